@@ -407,10 +407,15 @@ def _bus(s: Section, axes_scaling: dict) -> Bus:
         state_timeout_s=s.get("state_timeout", scaled(MS, "a time in ms > 0", positive=True), 1.0),
         simulated=s.get("simulated", boolean, True),
         sim_process=s.get("sim_process", boolean, False),
+        master_node_id=s.get("master_node", integer("a CANopen node id 1..127", lo=1, hi=127), 127),
+        max_lateness_s=s.get("max_lateness", scaled(MS, "a time in ms > 0", positive=True), None),
+        missed_tpdo_limit=s.get("missed_tpdo_limit", integer("a count of cycles 0..1000", lo=0, hi=1000), 0),
+        buffer_time_s=s.get("buffer_time", scaled(MS, "a time in ms 50..10000", lo=50, hi=10000), 1.0),
     )
-    if b.sim_process:
-        raise ConfigError(f"{s.where('sim_process')}: simulated drives in a separate process are not available yet "
-                          "(docs/drives.md); set it to false")
+    if b.sim_process and not b.simulated:
+        raise ConfigError(f"{s.where('sim_process')}: needs simulated: true (the simulated drives run in that process)")
+    if any(a.node_id == b.master_node_id for a in b.axes):
+        raise ConfigError(f"{s.where('master_node')}: {b.master_node_id} is also a drive's node id")
     if b.heartbeat_timeout_s <= b.heartbeat_period_s:
         raise ConfigError(f"{s.where('heartbeat_timeout')}: must be longer than heartbeat_period")
     s.done()

@@ -7,6 +7,8 @@
     DriveBus.cycle(targets_rad (n,)) -> Feedback one control period: supervise, write RPDOs, SYNC
     DriveBus.feed(block_rad (K, n)); DriveBus.run() -> StreamResult   look-ahead buffer and its consumer
     DriveBus.stream(block_rad (K, n)) -> StreamResult                  feed + run
+    DriveBus.submit(block_rad (K, n), tag); .take_completed() -> [(tag, StreamResult)]; .drain()
+                                                 queue a block without waiting for it (the host's print path)
     DriveBus.feedback -> Feedback                position_rad (n,), torque_nm (n,), statusword (n,)
     DriveBus.quick_stop_all(reason) -> DriveFault
     DriveBus.close()
@@ -26,8 +28,16 @@ Frame delivery, a deliberate choice:
   the simulated drives and then drain the master's receive queue, so every SDO is answered before the
   SDO client waits, and every cycle's TPDOs are in before `cycle()` returns. With a `VirtualClock` the
   run is deterministic and as fast as the CPU allows.
-* real hardware (or drives in another process): a python-can `Notifier` thread per channel feeds the
-  same frame handler; the cycle loop sleeps on the clock until each period starts.
+* real hardware (or drives in another process, `bus.sim_process`): a python-can `Notifier` thread per
+  channel feeds the same frame handler, and the cycle loop runs in its own thread from the end of
+  `start()` until `close()`, every period, without pause: it takes the next row of the look-ahead buffer
+  or, when the buffer is empty, repeats the last targets (drives in CSP expect a SYNC every period).
+  The host queues blocks with `submit()` up to `bus.buffer_time` ahead and collects their feedback with
+  `take_completed()`, so planning and the model run while the drives move. A buffer that runs dry while
+  an axis still moves is an underrun: a coordinated stop, as any other fault.
+Master heartbeat: every `heartbeat_period` the master sends its own heartbeat (node `bus.master_node`,
+state operational) from the cycle loop, and every drive is configured (0x1016) to consume it within
+`heartbeat_timeout`: a host that hangs or dies is noticed by the drives themselves (EMCY 0x8130).
 Supervision runs at the start of every cycle on what has arrived since the previous SYNC, so a fault
 seen in cycle k is answered by quick-stop RPDOs to every axis followed by one SYNC per channel in cycle
 k, and nothing is sent after that.
@@ -38,6 +48,8 @@ from __future__ import annotations
 import functools
 import math
 import struct
+import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -169,38 +181,49 @@ class StreamResult:
     position_rad: np.ndarray  # (K, n)
     torque_nm: np.ndarray  # (K, n)
     statusword: np.ndarray  # (K, n)
+    answered: np.ndarray | None = None  # (K, n) bool: the feedback answers that row's SYNC (None: all do)
+
+    def fresh(self) -> np.ndarray:
+        """(K, n) bool: rows whose feedback is the answer to their own SYNC, not an earlier one (late TPDO)."""
+        return np.ones(self.position_rad.shape, dtype=bool) if self.answered is None else self.answered
 
 
 class SetpointBuffer:
-    """Look-ahead buffer of setpoint blocks (K, n) rad, consumed one row per cycle."""
+    """Look-ahead buffer of setpoint blocks (K, n) rad, consumed one row per cycle; each block has a tag."""
 
     def __init__(self, n_axes: int):
         self.n_axes = n_axes
-        self._blocks: deque[np.ndarray] = deque()
+        self._blocks: deque[tuple[np.ndarray, object]] = deque()
         self._row = 0
         self._pending = 0
 
-    def push(self, block_rad: np.ndarray) -> None:
+    def push(self, block_rad: np.ndarray, tag: object = None) -> None:
         block = np.asarray(block_rad, dtype=float)
         if block.ndim != 2 or block.shape[1] != self.n_axes:
             raise ValueError(f"setpoint block of shape {block.shape}: expected (K, {self.n_axes})")
         if not np.all(np.isfinite(block)):
             raise ValueError("setpoint block holds NaN or infinite targets")
         if block.shape[0]:
-            self._blocks.append(block)
+            self._blocks.append((block, tag))
             self._pending += block.shape[0]
 
     def pop(self) -> np.ndarray | None:
+        item = self.pop_tagged()
+        return None if item is None else item[0]
+
+    def pop_tagged(self) -> tuple[np.ndarray, object, int, int] | None:
+        """(row, tag of its block, row index in the block, block length), or None when empty."""
         if not self._blocks:
             return None
-        block = self._blocks[0]
-        row = block[self._row]
+        block, tag = self._blocks[0]
+        index = self._row
+        row = block[index]
         self._row += 1
         self._pending -= 1
         if self._row == block.shape[0]:
             self._blocks.popleft()
             self._row = 0
-        return row
+        return row, tag, index, block.shape[0]
 
     def clear(self) -> None:
         self._blocks.clear()
@@ -209,6 +232,44 @@ class SetpointBuffer:
 
     def __len__(self) -> int:
         return self._pending
+
+
+class _Recorder:
+    """The feedback of one block's rows, as the cycle thread runs them."""
+
+    def __init__(self, tag: object, size: int, n: int):
+        self.tag = tag
+        self.size = size
+        self.k = 0
+        self.cycle = np.zeros(size, dtype=np.int64)
+        self.time_s = np.zeros(size)
+        self.target = np.zeros((size, n))
+        self.pos = np.zeros((size, n), dtype=np.int64)
+        self.torque = np.zeros((size, n), dtype=np.int64)
+        self.sw = np.zeros((size, n), dtype=np.int64)
+        self.answered = np.zeros((size, n), dtype=bool)
+
+    def add(self, cycle, time_s, target, pos, torque, sw, answered) -> None:
+        k = self.k
+        self.cycle[k], self.time_s[k], self.target[k] = cycle, time_s, target
+        self.pos[k], self.torque[k], self.sw[k], self.answered[k] = pos, torque, sw, answered
+        self.k = k + 1
+
+    def result(self, counts_per_rad, torque_scale) -> StreamResult:
+        k = self.k
+        return StreamResult(self.cycle[:k], self.time_s[:k], self.target[:k], self.pos[:k] / counts_per_rad,
+                            self.torque[:k] * torque_scale, self.sw[:k], self.answered[:k])
+
+
+def _concat(results: list[StreamResult], n: int) -> StreamResult:
+    if not results:
+        return StreamResult(np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((0, n)), np.zeros((0, n)),
+                            np.zeros((0, n)), np.zeros((0, n), dtype=np.int64))
+    if len(results) == 1:
+        return results[0]
+    return StreamResult(*(np.concatenate([getattr(r, f) for r in results]) for f in
+                          ("cycle", "time_s", "target_rad", "position_rad", "torque_nm", "statusword")),
+                        np.concatenate([r.fresh() for r in results]))
 
 
 class _PumpedNetwork(canopen.Network):
@@ -273,8 +334,12 @@ class DriveBus:
     def open(cls, bus_cfg: Bus, clock: Clock, simulated: SimulatedDrives | None = None, *,
              motor: Motor | None = None, effective_radius_fn=None, max_speed_rad_s=None,
              quick_stop_decel_rad_s2: float | None = None, lateness_limit_s: float | None = None,
-             record_lateness: bool = False, eds=EDS_PATH) -> DriveBus:
-        """Check the budget, open every channel and add the nodes; nothing is sent yet."""
+             record_lateness: bool = False, eds=EDS_PATH, bus_factory=None) -> DriveBus:
+        """Check the budget, open every channel and add the nodes; nothing is sent yet.
+
+        bus_factory(channel: BusChannel) -> can.BusABC, when given, opens the python-can bus of a channel
+        (drives in another process reach the master through it); else the channel's interface is opened.
+        """
         check_budget(bus_loads(bus_cfg), bus_cfg.load_ceiling)
         self = object.__new__(cls)
         self.cfg = bus_cfg
@@ -296,7 +361,18 @@ class DriveBus:
         max_speed = np.broadcast_to(np.asarray(max_speed_rad_s, dtype=float), (n,))
         self.max_step_rad = max_speed * self.period_s * 1.05
         self.quick_stop_decel_rad_s2 = quick_stop_decel_rad_s2
-        self.lateness_limit_s = self.period_s if lateness_limit_s is None else lateness_limit_s
+        self.lateness_limit_s = bus_cfg.lateness_limit_s if lateness_limit_s is None else lateness_limit_s
+        self.threaded = not clock.is_virtual
+        self._cond = threading.Condition()
+        self._thread: threading.Thread | None = None
+        self._closing = False
+        self._stop_request: str | None = None
+        self._open: list[_Recorder] = []  # blocks whose rows are not all answered yet
+        self._completed: deque[tuple[object, StreamResult]] = deque()
+        self.underrun_speed_rad_s = 0.02 * max_speed  # an empty buffer above this speed is an underrun
+        self._heartbeat_frame = Frame(arbitration_id=0x700 + bus_cfg.master_node_id, data=b"\x05",
+                                      is_extended_id=False)
+        self._next_heartbeat_s = -math.inf
         self.record_lateness = record_lateness
         # feedback, raw, written by the frame handlers
         self._sw = np.zeros(n, dtype=np.int64)
@@ -304,6 +380,8 @@ class DriveBus:
         self._torque = np.zeros(n, dtype=np.int64)
         self._rx_count = np.zeros(n, dtype=np.int64)
         self._rx_seen = np.zeros(n, dtype=np.int64)
+        self._rx_missed = np.zeros(n, dtype=np.int64)  # SYNCs sent minus TPDOs received, per node
+        self._syncs_sent = 0  # since NMT start: each synchronous TPDO answers one SYNC
         self._last_heartbeat = np.full(n, -np.inf)
         self._booted = np.zeros(n, dtype=bool)
         self._emcy: list[tuple[int, int, str, float]] = []
@@ -312,6 +390,7 @@ class DriveBus:
         self._sync_time = 0.0
         self._sync_pending = False
         self._t0 = clock.now()
+        self._t_origin = 0.0 if clock.is_virtual else self._t0
         self._idle = True
         self._streaming = False
         self.fault: DriveFault | None = None
@@ -334,6 +413,8 @@ class DriveBus:
                 if simulated is not None:
                     bus = can.Bus(interface="virtual", channel=simulated.channel_id(ch.name),
                                   receive_own_messages=False)
+                elif bus_factory is not None:
+                    bus = bus_factory(ch)
                 else:
                     kwargs = {"bitrate": ch.bitrate}
                     if ch.fd:
@@ -361,6 +442,10 @@ class DriveBus:
             self.close()
             raise
         return self
+
+    def _run_time(self) -> float:
+        """Time for reports: the virtual clock's own, or seconds since open() on the real clock."""
+        return self.clock.now() - self._t_origin
 
     # -- frame delivery ------------------------------------------------------------------------------------
     def _pump(self) -> None:
@@ -426,11 +511,11 @@ class DriveBus:
             except SdoAbortedError as e:
                 raise DriveFault(f"{self._where(i)}: SDO {verb} of {self._object_name(i, index, subindex)} "
                                  f"aborted with code 0x{e.code:08X} ({e})", node=self.node_ids[i],
-                                 code=e.code, cycle=self._cycle, time_s=self.clock.now()) from e
+                                 code=e.code, cycle=self._cycle, time_s=self._run_time()) from e
             except SdoCommunicationError as e:
                 raise DriveFault(f"{self._where(i)}: SDO {verb} of {self._object_name(i, index, subindex)} "
                                  f"got no answer within {self.cfg.sdo_timeout_s} s ({e})",
-                                 node=self.node_ids[i], cycle=self._cycle, time_s=self.clock.now()) from e
+                                 node=self.node_ids[i], cycle=self._cycle, time_s=self._run_time()) from e
 
         node.sdo.upload = lambda index, subindex: checked(upload, "read", index, subindex)
         node.sdo.download = lambda index, subindex, data, force_segment=False: checked(
@@ -447,7 +532,7 @@ class DriveBus:
             quiet = np.flatnonzero(~self._booted)
             silent = [self._where(i) for i in quiet]
             raise DriveFault(f"no boot-up within {boot_timeout} s after NMT reset from {', '.join(silent)}",
-                             node=self.node_ids[int(quiet[0])], time_s=self.clock.now())
+                             node=self.node_ids[int(quiet[0])], time_s=self._run_time())
         for node in self.nodes:
             node.nmt.send_command(0x80)  # pre-operational
         for i in range(self.n):
@@ -456,10 +541,14 @@ class DriveBus:
             self._build_frames(ch)
         start_counts = [self.nodes[i].sdo[0x6064].raw for i in range(self.n)]
         self._pos[:] = start_counts
+        self._rx_count[:] = 0  # no TPDO flows before NMT start, so from here answers and SYNCs pair up
+        self._syncs_sent = 0
         for node in self.nodes:
             node.nmt.send_command(0x01)  # operational: PDOs flow from the next SYNC
         self._last_heartbeat[:] = self.clock.now()
         self._enable(fault_reset)
+        if self.threaded:
+            self._start_loop()
 
     def _configure(self, i: int) -> None:
         sdo = self.nodes[i].sdo
@@ -479,6 +568,8 @@ class DriveBus:
         if self.quick_stop_decel_rad_s2 is not None:
             sdo[0x6085].raw = int(round(self.quick_stop_decel_rad_s2 * axis.counts_per_rev / TWO_PI))
         sdo[0x1017].raw = int(round(self.cfg.heartbeat_period_s * 1000.0))
+        consumer_ms = min(int(round(self.cfg.heartbeat_timeout_s * 1000.0)), 0xFFFF)
+        sdo[0x1016][1].raw = (self.cfg.master_node_id << 16) | consumer_ms
         node = self.nodes[i]
         layouts = rpdo_layouts(self.cfg)
         for maps, wanted in ((node.rpdo.map, layouts), (node.tpdo.map, {1: TPDO1_OBJECTS})):
@@ -538,7 +629,7 @@ class DriveBus:
                 if state is State.FAULT and not fault_reset:
                     raise DriveFault(f"{self._where(i)} is in FAULT (statusword 0x{int(self._sw[i]):04X}) "
                                      f"and no fault reset was asked", node=self.node_ids[i],
-                                     cycle=self._cycle, time_s=self.clock.now())
+                                     cycle=self._cycle, time_s=self._run_time())
                 cw = cia402.controlword_towards_enabled(state, fault_reset)
                 if cw == Controlword.FAULT_RESET and self._cw[i] & 0x80:
                     cw = Controlword.DISABLE_VOLTAGE  # bit 7 must fall before it can rise again
@@ -550,7 +641,7 @@ class DriveBus:
                         f"(statusword 0x{int(self._sw[i]):04X})" for i in np.flatnonzero(~enabled)]
                 raise DriveFault(f"not in OPERATION ENABLED within {self.cfg.state_timeout_s} s: "
                                  f"{'; '.join(late)}", node=self.node_ids[int(np.flatnonzero(~enabled)[0])],
-                                 cycle=self._cycle, time_s=self.clock.now())
+                                 cycle=self._cycle, time_s=self._run_time())
             self._next_slot()
             self._counts_out = hold.tolist()
             self._send_cyclic()
@@ -575,8 +666,13 @@ class DriveBus:
                 self._t0 = self.clock.now() - (k - 1) * self.period_s
         t_k = self._t0 + k * self.period_s
         self.clock.sleep_until(t_k)
-        late = self.clock.now() - t_k
+        now = self.clock.now()
+        late = now - t_k
         self._cycle = k
+        if now >= self._next_heartbeat_s:
+            self._next_heartbeat_s = max(self._next_heartbeat_s + self.cfg.heartbeat_period_s, now)
+            for ch in self.channels:
+                ch.bus.send(self._heartbeat_frame)
         if late > self.max_lateness_s:
             self.max_lateness_s = late
         if late > 0.25 * self.period_s:
@@ -598,6 +694,7 @@ class DriveBus:
                     st.pack_into(msg.data, 0, *(values[k] for k in keys))
                 send(msg)
             send(ch.sync)
+        self._syncs_sent += 1
         self._sync_cycle = self._cycle
         self._sync_time = self.clock.now()
         self._sync_pending = True
@@ -612,12 +709,18 @@ class DriveBus:
         if self._emcy:
             i, code, desc, _ = self._emcy[0]
             return i, f"EMCY 0x{code:04X} ({desc}), statusword 0x{int(self._sw[i]):04X}", code
-        missing = (self._rx_count == self._rx_seen) & self._sync_pending
-        self._rx_seen[:] = self._rx_count
-        self._sync_pending = False
-        if missing.any():
-            i = int(np.flatnonzero(missing)[0])
-            return i, f"no TPDO answered the SYNC of cycle {self._sync_cycle} (late or missing)", None
+        if self._sync_pending:
+            # how many SYNCs each node's answers lag behind (0: the last SYNC is answered)
+            self._rx_missed = self._syncs_sent - self._rx_count
+            self._rx_seen[:] = self._rx_count
+            self._sync_pending = False
+            over = self._rx_missed > self.cfg.missed_tpdo_limit
+            if over.any():
+                i = int(np.flatnonzero(over)[0])
+                m = int(self._rx_missed[i])
+                return i, (f"no TPDO answered the SYNC of cycle {self._sync_cycle}" + (
+                    f" nor the {m - 1} before it (missed_tpdo_limit {self.cfg.missed_tpdo_limit})" if m > 1
+                    else " (late or missing)")), None
         bad = (self._sw & 0x6F) != 0x27
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
@@ -626,7 +729,8 @@ class DriveBus:
             name = state.value if state else "a reserved state"
             return i, f"statusword 0x{sw:04X}: left OPERATION ENABLED for {name}", None
         error = self._targets_prev - self._pos / self.counts_per_rad
-        over = np.abs(error) > self.cfg.following_error_window_rad
+        # a node whose TPDO is late (within missed_tpdo_limit) has a stale position: not judged this cycle
+        over = (np.abs(error) > self.cfg.following_error_window_rad) & (self._rx_missed == 0)
         if over.any():
             i = int(np.flatnonzero(over)[0])
             return i, (f"following error {error[i]:+.5f} rad beyond the window "
@@ -655,6 +759,8 @@ class DriveBus:
                               f"{self.max_step_rad[i]:.5f} rad"), None
         if problem is not None:
             raise self._stop(*problem)
+        if self.threaded:  # the answer to the previous SYNC, before this cycle's TPDOs start coming in
+            self._fb_answer = (self._pos.copy(), self._torque.copy(), self._sw.copy(), self._rx_missed == 0)
         counts = np.rint(targets_rad * self.counts_per_rad).astype(np.int64)
         self._counts_out = counts.tolist()
         if self.cfg.velocity_feedforward == "pdo":
@@ -666,15 +772,29 @@ class DriveBus:
 
     def cycle(self, targets_rad) -> Feedback:
         """One control period with these targets (n,) rad; returns the feedback of its SYNC."""
-        self._cycle_once(np.array(targets_rad, dtype=float).reshape(self.n))
+        row = np.array(targets_rad, dtype=float).reshape(self.n)
+        if self.threaded:
+            self.stream(row[None, :])
+        else:
+            self._cycle_once(row)
         return self.feedback
 
     def feed(self, block_rad: np.ndarray) -> None:
-        """Queue a setpoint block (K, n) rad in the look-ahead buffer."""
-        self.buffer.push(block_rad)
+        """Queue a setpoint block (K, n) rad in the look-ahead buffer (run() consumes it)."""
+        if self.threaded:
+            self.submit(block_rad, None)
+        else:
+            self.buffer.push(block_rad)
 
     def run(self, max_cycles: int | None = None) -> StreamResult:
-        """Run cycles from the buffer until it is empty (or max_cycles); the next run starts a new stream."""
+        """Run cycles from the buffer until it is empty (or max_cycles); the next run starts a new stream.
+
+        With the cycle loop in its own thread (real clock): wait until what feed() queued has run."""
+        if self.threaded:
+            if max_cycles is not None:
+                raise ValueError("run(max_cycles) needs the virtual clock")
+            self.drain()
+            return _concat([r for tag, r in self.take_completed() if tag is None], self.n)
         k_total = len(self.buffer) if max_cycles is None else min(max_cycles, len(self.buffer))
         n = self.n
         cycles = np.zeros(k_total, dtype=np.int64)
@@ -703,8 +823,138 @@ class DriveBus:
 
     def stream(self, block_rad: np.ndarray) -> StreamResult:
         """Feed a block (K, n) rad and run it to the end."""
+        if self.threaded:
+            tag = object()
+            self.submit(block_rad, tag)
+            self.drain()
+            mine = [r for t, r in self.take_completed(keep=lambda t: t is not tag)]
+            return _concat(mine, self.n)
         self.feed(block_rad)
         return self.run()
+
+    # -- queued streaming (the host's print path) --------------------------------------------------------
+    def submit(self, block_rad: np.ndarray, tag: object = None) -> None:
+        """Queue a block (K, n) rad; its feedback comes back as (tag, StreamResult) from take_completed().
+
+        Virtual clock: the block runs now. Real clock: it is queued for the cycle thread, waiting while
+        more than `bus.buffer_time` is already queued. Raises the DriveFault of a stop."""
+        if not self.threaded:
+            self.buffer.push(block_rad)
+            res = self.run()
+            self._completed.append((tag, res))
+            return
+        limit = max(1, int(round(self.cfg.buffer_time_s / self.period_s)))
+        with self._cond:
+            while len(self.buffer) >= limit and self._loop_alive():
+                self._cond.wait(0.05)
+            if self.fault is not None:
+                raise self.fault
+            if not self._loop_alive():
+                raise DriveFault("the cycle loop is not running: call start() first")
+            self.buffer.push(block_rad, tag)
+            self._cond.notify_all()
+
+    def take_completed(self, keep=None) -> list[tuple[object, StreamResult]]:
+        """The blocks run to their end (or to a stop) since the last call, in order: [(tag, StreamResult)].
+
+        keep(tag) -> True leaves that block's result for a later call."""
+        with self._cond:
+            out, left = [], deque()
+            while self._completed:
+                item = self._completed.popleft()
+                (left if keep is not None and keep(item[0]) else out).append(item)
+            self._completed = left
+        return out
+
+    def drain(self) -> None:
+        """Wait until every queued row has run; raises the DriveFault of a stop."""
+        if not self.threaded:
+            if self.fault is not None:
+                raise self.fault
+            return
+        with self._cond:
+            while (len(self.buffer) or self._open) and self._loop_alive():
+                self._cond.wait(0.05)
+            if self.fault is not None:
+                raise self.fault
+
+    @property
+    def queued_s(self) -> float:
+        """Setpoints queued ahead of the drives, in s."""
+        return len(self.buffer) * self.period_s
+
+    # -- the cycle thread (real clock) ---------------------------------------------------------------------
+    def _record(self, rec: _Recorder, row, cycle: int, time_s: float) -> None:
+        """A row sent last cycle got its answer (the feedback at this cycle's supervision): record it."""
+        rec.add(cycle, time_s, row, *self._fb_answer)
+        if rec.k == rec.size:
+            with self._cond:
+                self._open.remove(rec)
+                self._completed.append((rec.tag, rec.result(self.counts_per_rad, self._torque_scale)))
+                self._cond.notify_all()
+
+    def _loop_alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive() and self.fault is None
+
+    def _start_loop(self) -> None:
+        # the GIL is handed over every 5 ms by default: far too coarse next to a 4 ms period
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.1 * self.period_s))
+        self._thread = threading.Thread(target=self._loop, name="cdpr-cycle-loop", daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        """Every period: the next queued row (or the last targets again), RPDOs, SYNC. The TPDOs answering
+        SYNC k arrive on the receive thread during period k; they are recorded for row k at cycle k + 1."""
+        cond = self._cond
+        sent = None  # (row, cycle, time, is the last row of its block) sent in the previous cycle
+        try:
+            while True:
+                with cond:
+                    if self._closing:
+                        return
+                    reason = self._stop_request
+                    item = self.buffer.pop_tagged() if reason is None else None
+                    cond.notify_all()
+                if reason is not None:
+                    self._next_slot()
+                    self._stop(None, reason, None)
+                    return
+                if item is None:
+                    speed = np.abs(self._targets_last - self._targets_prev) / self.period_s
+                    if np.any(speed > self.underrun_speed_rad_s):
+                        i = int(np.argmax(speed - self.underrun_speed_rad_s))
+                        self._next_slot()
+                        self._stop(i, f"setpoint underrun: the look-ahead buffer ran dry while moving at "
+                                      f"{speed[i]:.3f} rad/s (the host did not keep up)", None)
+                        return
+                    row = self._targets_last
+                else:
+                    row, tag, index, size = item
+                    if index == 0:
+                        rec = _Recorder(tag, size, self.n)
+                        with cond:
+                            self._open.append(rec)
+                    else:
+                        rec = self._open[-1]
+                self._cycle_once(row)
+                if sent is not None:
+                    self._record(*sent)
+                sent = None if item is None else (rec, row, self._sync_cycle, self._sync_time)
+        except DriveFault:
+            pass  # self.fault holds it
+        except Exception as e:  # a CAN error, a closed socket: stop what can still be stopped
+            if self.fault is None:
+                try:
+                    self._stop(None, f"cycle loop failed: {type(e).__name__}: {e}", None)
+                except Exception:
+                    self.fault = DriveFault(f"host: cycle loop failed at cycle {self._cycle}: {e}; the quick "
+                                            f"stop could not be sent", cycle=self._cycle, time_s=self._run_time())
+        finally:
+            with cond:
+                for rec in self._open:  # cut short by a stop: what ran, with its feedback
+                    self._completed.append((rec.tag, rec.result(self.counts_per_rad, self._torque_scale)))
+                self._open.clear()
+                cond.notify_all()
 
     @property
     def feedback(self) -> Feedback:
@@ -723,7 +973,7 @@ class DriveBus:
     # -- stopping --------------------------------------------------------------------------------------------
     def _stop(self, i: int | None, what: str, code: int | None) -> DriveFault:
         """Quick stop on every axis in this cycle (RPDOs then SYNC per channel), then send nothing more."""
-        k, now = self._cycle, self.clock.now()
+        k, now = self._cycle, self._run_time()
         self._cw = [int(Controlword.QUICK_STOP)] * self.n
         self._counts_out = np.rint(self._targets_last * self.counts_per_rad).astype(np.int64).tolist()
         self._vff_out = [0] * self.n
@@ -743,6 +993,16 @@ class DriveBus:
         """Stop every axis now (in one cycle) and refuse further targets; returns the DriveFault."""
         if self.fault is not None:
             return self.fault
+        if self.threaded and self._thread is not None:
+            with self._cond:
+                self._stop_request = reason
+                self._cond.notify_all()
+            self._thread.join(max(1.0, 10 * self.period_s))
+            if self.fault is not None:
+                return self.fault
+            if self._thread.is_alive():
+                raise DriveFault(f"host: the cycle loop did not stop within {max(1.0, 10 * self.period_s)} s "
+                                 f"({reason})")
         self._next_slot()
         return self._stop(None, reason, None)
 
@@ -755,7 +1015,15 @@ class DriveBus:
         return self._cycle
 
     def close(self) -> None:
-        """Stop the receive threads and release the buses (drives keep holding their last target)."""
+        """Stop the cycle loop and the receive threads and release the buses.
+
+        The drives keep holding their last target; without the master's heartbeat they fault (to their
+        brakes) after `heartbeat_timeout`, and the next start() resets them."""
+        if self._thread is not None:
+            with self._cond:
+                self._closing = True
+                self._cond.notify_all()
+            self._thread.join(2.0)
         for ch in self.channels:
             if ch.notifier is not None:
                 ch.notifier.stop(1.0)

@@ -3,7 +3,10 @@
 One `Host` serves `print`, `console` and `serve`. Its pipeline per released setpoint block:
   planner samples (platform poses, E) → machine model (elastic free lengths, exact tension distribution)
   → winch angles − home offsets → CiA-402 targets, the extruder (with pressure advance) as the ninth axis
-  → `DriveBus.stream` in chunks of at most `chunk_s`, heaters stepped on the same clock.
+  → `DriveBus.submit` in chunks of at most `chunk_s`, heaters stepped on the same clock. On the virtual
+  clock a chunk runs at once; on the real clock the drives' cycle thread runs the chunks while the host
+  plans the next ones (up to `bus.buffer_time` ahead), and each chunk is accounted (statistics, the
+  job state's last sample, deferred M104/M106) when its feedback is back.
 Any fault (drive, heater, E below the minimum extrusion temperature, Ctrl-C, M112) ends in
 `coordinated_stop`: every drive quick-stops in the same cycle holding its cable's tension, heaters go off,
 and the job state (file, line, byte offset, pose, E, temperatures, G-code state) is written atomically so
@@ -11,7 +14,8 @@ that `print --resume` can finish the job.
 
 On the simulated bus (the default) the drives are `SimulatedDrives` on the virtual clock: deterministic
 and as fast as the CPU allows. The simulated world remembers where its encoders were (`sim_world.json` in
-the state directory), so a restart finds the platform where it was left.
+the state directory), so a restart finds the platform where it was left. With `bus.sim_process` they run
+in a process of their own (`SimulatedDrivesProcess`) and the host takes the hardware path on wall time.
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ from cdpr_printer.machine import Machine
 from cdpr_printer.planner import Planner
 from cdpr_printer.runlog import LOG
 from cdpr_printer.sim_drive import SimulatedDrives
+from cdpr_printer.sim_process import SimulatedDrivesProcess
 from cdpr_printer.state_files import read_checked, write_atomic
 from cdpr_printer.trajectory import SetpointBlock, platform_to_tip, tip_to_platform
 
@@ -108,15 +113,19 @@ class Host(HostHooks):
         self.n_cables = self.robot.n
         self.heaters = Heaters(machine.heaters)
         self.simulated = machine.bus.simulated
-        # the simulated bus always runs on the virtual clock; `realtime` paces it to the wall clock
+        # simulated drives in their own process take the hardware path: wall time, a cycle thread
+        self.sim_process = self.simulated and machine.bus.sim_process
+        # the simulated bus in this process runs on the virtual clock; `realtime` paces it to the wall clock
         # (console, serve) so that motion takes its real time and ESTOP can land mid-move
-        self.realtime = (not self.simulated) if realtime is None else realtime
-        self.clock = VirtualClock() if self.simulated else RealClock()
+        self.realtime = (not self.simulated or self.sim_process) if realtime is None else realtime
+        self.clock = VirtualClock() if self.simulated and not self.sim_process else RealClock()
         self.period_s = machine.bus.period_s
         self.chunk = max(1, int(round(chunk_s / self.period_s)))
         self.respond_fn = respond or (lambda msg: None)
         self.sim = None
-        if self.simulated:
+        if self.sim_process:
+            self.sim = SimulatedDrivesProcess(machine.bus, machine.motor, machine.servo, faults=sim_faults)
+        elif self.simulated:
             self.sim = SimulatedDrives(machine.bus, machine.motor, machine.servo, self.clock, faults=sim_faults)
         self.bus: DriveBus | None = None
         self.offsets: np.ndarray | None = None  # home calibration
@@ -224,8 +233,11 @@ class Host(HostHooks):
         speed = np.full(len(self.machine.bus.axes), self.machine.motor.speed_max_rad_s)
         # the extruder's own limit, doubled for the pressure-advance term
         speed[self.n_cables] = 2.0 * ext.max_velocity_m_s / ext.rotation_distance_m * 2 * np.pi
-        self.bus = DriveBus.open(self.machine.bus, self.clock, self.sim, motor=self.machine.motor,
-                                 effective_radius_fn=self._radius_of_encoders, max_speed_rad_s=speed)
+        in_process = None if self.sim_process else self.sim
+        factory = self.sim.bus_factory if self.sim_process else None
+        self.bus = DriveBus.open(self.machine.bus, self.clock, in_process, motor=self.machine.motor,
+                                 effective_radius_fn=self._radius_of_encoders, max_speed_rad_s=speed,
+                                 bus_factory=factory)
         self.bus.start()
         enc = self.bus.feedback.position_rad
         self._last_targets = enc.copy()
@@ -263,7 +275,7 @@ class Host(HostHooks):
             off = self._sim_encoder_offsets()[: self.n_cables]
             pose, _ = self.robot.forward(enc[: self.n_cables] + off, guess=self.machine.volume.home_pose)
         inv = self.robot.inverse(pose)
-        self.sim.load_torque_nm[: self.n_cables] = inv.tension_n[0] * inv.radius_m[0]
+        self.sim.set_cable_load(inv.tension_n[0] * inv.radius_m[0])
 
     def _radius_of_encoders(self, enc_rad: np.ndarray) -> np.ndarray:
         angles = enc_rad[: self.n_cables] + (self.offsets if self.offsets is not None else 0.0)
@@ -354,6 +366,7 @@ class Host(HostHooks):
 
     def motion_done(self) -> None:
         """HostHooks: after a flush every heater and fan change read with the moves is due."""
+        self._finish_stream()
         self._run_deferred(math.inf)
 
     def run_file(self, path: str | Path, resume: dict | None = None) -> RunStats:
@@ -437,16 +450,39 @@ class Host(HostHooks):
         e = self.pa.apply(block.e_m[start:stop], block.e_velocity_m_s[start:stop], printing)
         targets[:, self.n_cables] = self.e_motor_offset + e / self.machine.extruder.rotation_distance_m * 2 * np.pi
         if self.sim is not None:
-            self.sim.load_torque_nm[: self.n_cables] = inv.tension_n[-1] * inv.radius_m[-1]
+            self.sim.set_cable_load(inv.tension_n[-1] * inv.radius_m[-1])
         wall0, t0 = time.monotonic(), self.clock.now()
-        res = self.bus.stream(targets)
+        try:
+            self.bus.submit(targets, (block, start, stop, inv, targets))
+        finally:
+            self._collect()
+        self._step_heaters(self.clock.now())
+        self._pace(wall0, t0)
+
+    def _collect(self) -> None:
+        """Account the chunks the drives have run (on the real clock they run behind the planner)."""
+        if self.bus is None:
+            return
+        for ctx, res in self.bus.take_completed():
+            if ctx is None:
+                continue
+            block, start, stop, inv, targets = ctx
+            if len(res.cycle) != stop - start:
+                continue  # cut short by a stop: the job state keeps the last whole chunk
+            self._account(block, start, stop, inv, res, targets)
+            if self._deferred:
+                self._run_deferred(self._last_sample["line_no"])
         if self.bus.stopped:
             raise DriveFault(str(self.bus.fault))
-        self._account(block, start, stop, inv, res, targets)
-        self._step_heaters(self.clock.now())
-        if self._deferred:
-            self._run_deferred(self._last_sample["line_no"])
-        self._pace(wall0, t0)
+
+    def _finish_stream(self) -> None:
+        """Wait until the drives have run everything queued, and account it."""
+        if self.bus is None:
+            return
+        try:
+            self.bus.drain()
+        finally:
+            self._collect()
 
     def _pace(self, wall0: float, t0: float) -> None:
         """With `realtime` on the simulated bus, let the wall clock catch up with the virtual one."""
@@ -468,6 +504,7 @@ class Host(HostHooks):
         if len(res.position_rad) > 1:
             # the drives interpolate towards each target over one period: compare with the previous one
             fe = np.abs(res.position_rad[1:, : self.n_cables] - res.target_rad[:-1, : self.n_cables])
+            fe *= res.fresh()[1:, : self.n_cables]  # a late TPDO's position is an earlier cycle's
             st.following_error_max_m = max(st.following_error_max_m, float((fe * inv.radius_m[1:]).max()))
         self._last_targets = targets[-1].copy()
         self.pose = block.poses[stop - 1].copy()
@@ -488,6 +525,7 @@ class Host(HostHooks):
     def hold(self, seconds: float, until=None) -> bool:
         """Keep every drive at its last target for a while (heating waits); True if `until()` came true."""
         self._require_bus()
+        self._finish_stream()
         cycles = max(1, int(round(seconds / self.period_s)))
         done = 0
         while done < cycles:
@@ -590,7 +628,7 @@ class Host(HostHooks):
         s = 0.5 - 0.5 * np.cos(np.linspace(0, np.pi, steps))[:, None]
         path = self._last_targets[None, :] + s * (target - self._last_targets)[None, :]
         if self.sim is not None:
-            self.sim.load_torque_nm[: self.n_cables] = inv.tension_n[0] * inv.radius_m[0]
+            self.sim.set_cable_load(inv.tension_n[0] * inv.radius_m[0])
         self.bus.stream(path)
         self._last_targets = target
         self.respond(f"preload reference {level_n:g} N: tensions {np.round(inv.tension_n[0], 2).tolist()} N")
@@ -612,6 +650,11 @@ class Host(HostHooks):
         self._stopped_once = True
         if self.bus is not None and not self.bus.stopped:
             self.bus.quick_stop_all(reason)
+        if self.bus is not None:
+            try:
+                self._collect()
+            except DriveFault:
+                pass  # the stop we asked for
         self.enabled = False
         temps = {n: h.target_c for n, h in self.heaters.by_name.items()}
         self.heaters.all_off()

@@ -243,6 +243,14 @@ class Bus:
     state_timeout_s: float
     simulated: bool
     sim_process: bool
+    master_node_id: int = 127  # the master's own node id: its heartbeat, which the drives consume
+    max_lateness_s: float | None = None  # host lateness that stops the machine; None: one period
+    missed_tpdo_limit: int = 0  # SYNCs in a row a node may leave unanswered before it is a fault
+    buffer_time_s: float = 1.0  # real clock: how far ahead of the drives the host may queue setpoints
+
+    @property
+    def lateness_limit_s(self) -> float:
+        return self.period_s if self.max_lateness_s is None else self.max_lateness_s
 
 
 @dataclass(frozen=True)

@@ -6,8 +6,12 @@
         .on_step                 optional callable(position_rad (n,), velocity_rad_s (n,), dt_s) -> load (n,)
         .initial_position_rad    (n_axes,) rad, settable before start: absolute encoder positions
         .channel_id(name) -> the virtual channel id the master must open for bus channel `name`
-        .process()               handle every frame waiting on the simulated side (called by the master)
+        .process(frames=None)    handle every frame waiting on the simulated side (called by the master), or
+                                 the given [(channel name, can.Message)] (drives in their own process)
+        .set_cable_load(torque_nm (n_cables,))   the load torque of the first n_cables axes
+        .buses() -> [(channel name, can.BusABC)]   the drives' side
         .close()
+`bus_factory(channel) -> can.BusABC` replaces the virtual buses (drives in their own process, sim_process.py).
 Axis order and coordinates are the master's (`Bus.axes`, rad of winch angle after `direction`).
 
 One python-can `virtual` Bus per channel carries all the simulated drives of that channel; the master uses
@@ -19,7 +23,9 @@ and all axes are stepped together by one vectorised `CascadeModel` over the inte
 Gaps of canopen 2.4.1's `LocalNode` filled here (issues #145, #558): received RPDOs are decoded with
 struct into arrays (and served back to SDO reads), TPDOs are sent on SYNC, PDO maps written by the master
 are re-read from the dictionary on NMT start, NMT reset sends the boot-up and enters PRE-OPERATIONAL, and
-the heartbeat is produced on the simulated clock instead of by canopen's periodic-send thread.
+the heartbeat is produced on the simulated clock instead of by canopen's periodic-send thread. Each drive
+consumes the master's heartbeat as configured in 0x1016 (monitoring starts with the first one received, as
+CiA 301 says) and faults with EMCY 0x8130 when it stays away longer than the consumer time.
 
 The motor (Figure 15, Table 2, Table 3): position P (kp), velocity PI (kv, tv), current PI (ki, ti), an RL
 winding with back-EMF and the rotor inertia, load torque as input. Resistance and inductance are not in
@@ -51,6 +57,7 @@ from cdpr_printer.sim_faults import FAULT_EMCY_CODE, SDO_ABORT_CODE, FaultInject
 
 TWO_PI = 2.0 * math.pi
 FOLLOWING_ERROR_EMCY = 0x8611
+HEARTBEAT_EMCY = 0x8130
 CSP_MODE = 8
 
 # state vector of one axis, motor side
@@ -164,7 +171,7 @@ class SimulatedDrives:
     _serial = itertools.count(1)
 
     def __init__(self, bus_cfg: Bus, motor: Motor, servo: Servo, clock, *, faults=(),
-                 electrical: MotorElectrical = MotorElectrical(), eds=EDS_PATH):
+                 electrical: MotorElectrical = MotorElectrical(), eds=EDS_PATH, bus_factory=None):
         self.bus_cfg = bus_cfg
         self.motor = motor
         self.clock = clock
@@ -196,6 +203,8 @@ class SimulatedDrives:
         self.quick_stop_decel = np.full(n, np.inf)  # rad/s², motor side
         self.heartbeat_s = [0.0] * n
         self._next_heartbeat = [math.inf] * n
+        self.consumer = [(0, 0.0)] * n  # 0x1016:1 per axis: (producer node id, consumer time s)
+        self._heard: dict[int, float] = {}  # producer node id -> time of its last heartbeat
         self._held_tpdos: list[list[can.Message]] = [[] for _ in range(n)]
         self._rpdo_slots: dict[int, tuple] = {}
         self._tpdos: list[list[tuple]] = [[] for _ in range(n)]
@@ -210,7 +219,10 @@ class SimulatedDrives:
         for ch in bus_cfg.channels:
             cid = f"{ch.channel}@sim{tag}"
             self._channel_ids[ch.name] = cid
-            bus = can.Bus(interface="virtual", channel=cid, receive_own_messages=False)
+            if bus_factory is None:
+                bus = can.Bus(interface="virtual", channel=cid, receive_own_messages=False)
+            else:
+                bus = bus_factory(ch)
             network = canopen.Network(bus)  # no Notifier: process() delivers frames
             idx = [i for i, a in enumerate(axes) if a.channel == ch.name]
             for i in idx:
@@ -225,6 +237,7 @@ class SimulatedDrives:
                 self.nodes[i] = node
             network.subscribe(0, self._make_nmt_handler(idx))
             self._channels.append((bus, network, idx))
+        self._network_of = {ch.name: nw for ch, (_, nw, _) in zip(bus_cfg.channels, self._channels, strict=True)}
         for i in range(n):
             self._reset_application(i)
             self.nmt_state[i] = 127  # powered up: boot-up done, pre-operational
@@ -233,6 +246,10 @@ class SimulatedDrives:
     # -- public -----------------------------------------------------------------------------------------
     def channel_id(self, name: str) -> str:
         return self._channel_ids[name]
+
+    def buses(self) -> list[tuple[str, can.BusABC]]:
+        """(channel name, python-can Bus) of the drives' side of every channel."""
+        return [(ch.name, bus) for ch, (bus, _, _) in zip(self.bus_cfg.channels, self._channels, strict=True)]
 
     @property
     def initial_position_rad(self) -> np.ndarray:
@@ -262,31 +279,51 @@ class SimulatedDrives:
     def state_of(self, node_id: int) -> State:
         return self.cia_state[self._index_of[node_id]]
 
-    def process(self) -> None:
-        """Handle every waiting frame in order; after any SYNC, step the motors one period."""
+    def process(self, frames=None) -> None:
+        """Handle every waiting frame in order (or the given [(channel name, msg)]); after a SYNC, step the
+        motors one period; then produce and check heartbeats."""
         now = self.clock.now()
         self._synced[:] = False
-        for bus, network, _ in self._channels:
-            recv = bus.recv
-            slots = self._rpdo_slots
-            while True:
-                msg = recv(0)
-                if msg is None:
-                    break
-                cid = msg.arbitration_id
-                slot = slots.get(cid)
-                if slot is not None:
-                    i, st, arrays = slot
-                    if self.nmt_state[i] == 5:
-                        for arr, v in zip(arrays, st.unpack_from(msg.data), strict=True):
-                            arr[i] = v
-                elif cid == 0x80:
-                    self._on_sync(network, now)
-                elif not (msg.is_error_frame or msg.is_remote_frame):
-                    network.notify(cid, msg.data, now)
+        if frames is None:
+            for bus, network, _ in self._channels:
+                recv = bus.recv
+                while True:
+                    msg = recv(0)
+                    if msg is None:
+                        break
+                    self._handle(network, msg, now)
+        else:
+            # frames as they came off a real bus: several cycles may be in one batch, so the motors step
+            # at each SYNC, before the next cycle's RPDOs are latched
+            networks = self._network_of
+            for name, msg in frames:
+                self._handle(networks[name], msg, now)
+                if msg.arbitration_id == 0x80:
+                    self._step()
+                    self._synced[:] = False
         if self._synced.any():
             self._step()
         self._heartbeats(now)
+
+    def _handle(self, network, msg, now: float) -> None:
+        cid = msg.arbitration_id
+        slot = self._rpdo_slots.get(cid)
+        if slot is not None:
+            i, st, arrays = slot
+            if self.nmt_state[i] == 5:
+                for arr, v in zip(arrays, st.unpack_from(msg.data), strict=True):
+                    arr[i] = v
+        elif cid == 0x80:
+            self._on_sync(network, now)
+        elif 0x701 <= cid <= 0x77F and not msg.is_remote_frame:
+            self._heard[cid - 0x700] = now
+        elif not (msg.is_error_frame or msg.is_remote_frame):
+            network.notify(cid, msg.data, now)
+
+    def set_cable_load(self, torque_nm) -> None:
+        """The load torque (cable tension × winding radius) of the first len(torque_nm) axes, N·m."""
+        t = np.asarray(torque_nm, dtype=float)
+        self.load_torque_nm[: t.shape[0]] = t
 
     def close(self) -> None:
         if self._closed:
@@ -427,6 +464,7 @@ class SimulatedDrives:
         self.following_error_flag[i] = False
         self.heartbeat_s[i] = 0.0
         self._next_heartbeat[i] = math.inf
+        self.consumer[i] = (0, 0.0)
         self._held_tpdos[i] = []
         self._drop_pdos(i)
 
@@ -499,6 +537,12 @@ class SimulatedDrives:
         self._next_heartbeat[i] = self.clock.now() + period if period > 0 else math.inf
 
     def _heartbeats(self, now: float) -> None:
+        for i, (producer, timeout_s) in enumerate(self.consumer):
+            if producer and self.nmt_state[i] == 5:
+                heard = self._heard.get(producer)
+                if heard is not None and now - heard > timeout_s:
+                    self._enter_fault(i, HEARTBEAT_EMCY, now)
+                    self.consumer[i] = (0, 0.0)  # reported once; configured again at the next start
         for i in range(self.n):
             if now >= self._next_heartbeat[i]:
                 period = self.heartbeat_s[i]
@@ -530,6 +574,11 @@ class SimulatedDrives:
             elif index == 0x1017:
                 self.heartbeat_s[i] = struct.unpack("<H", data)[0] / 1000.0
                 self._schedule_heartbeat(i)
+            elif index == 0x1016 and subindex == 1:
+                value = struct.unpack("<I", data)[0]
+                producer, ms = (value >> 16) & 0x7F, value & 0xFFFF
+                self.consumer[i] = (producer, ms / 1000.0) if producer and ms else (0, 0.0)
+                self._heard.pop(producer, None)  # monitoring starts with the next heartbeat
         return on_write
 
     def _make_read_callback(self, i: int):

@@ -55,7 +55,8 @@ def test_missing_key_names_the_section_and_its_line():
     (lambda d: d["platforms"]["init_x"]["anchors"].pop(), "expected 8 anchor points, got 7"),
     (lambda d: d.update(platform="nope"), "platform: expected one of init_x, optim, got 'nope'"),
     (lambda d: d["cables"][0]["winch"].update(theta_end=100), "theta_end: must be greater than theta_start"),
-    (lambda d: d["bus"].update(sim_process=True), "bus.sim_process: simulated drives in a separate process are not"),
+    (lambda d: d["bus"].update(sim_process=True, simulated=False), "bus.sim_process: needs simulated: true"),
+        (lambda d: d["bus"].update(master_node=3), "bus.master_node: 3 is also a drive's node id"),
     (lambda d: d["motion"].update(max_velocity="fast"),
      "motion.max_velocity: expected a speed in mm/s > 0, got 'fast'"),
 ])
