@@ -884,6 +884,13 @@ class DriveBus:
         return len(self.buffer) * self.period_s
 
     # -- the cycle thread (real clock) ---------------------------------------------------------------------
+    def _record_last(self, sent) -> None:
+        """Before a stop: the row sent last cycle gets the feedback that has come in for it."""
+        if sent is not None:
+            answered = (self._syncs_sent - self._rx_count) == 0
+            self._fb_answer = (self._pos.copy(), self._torque.copy(), self._sw.copy(), answered)
+            self._record(*sent)
+
     def _record(self, rec: _Recorder, row, cycle: int, time_s: float) -> None:
         """A row sent last cycle got its answer (the feedback at this cycle's supervision): record it."""
         rec.add(cycle, time_s, row, *self._fb_answer)
@@ -917,15 +924,19 @@ class DriveBus:
                     cond.notify_all()
                 if reason is not None:
                     self._next_slot()
-                    self._stop(None, reason, None)
+                    with cond:  # (a re-entrant lock) nobody sees the last row done before the stop
+                        self._record_last(sent)
+                        self._stop(None, reason, None)
                     return
                 if item is None:
                     speed = np.abs(self._targets_last - self._targets_prev) / self.period_s
                     if np.any(speed > self.underrun_speed_rad_s):
                         i = int(np.argmax(speed - self.underrun_speed_rad_s))
                         self._next_slot()
-                        self._stop(i, f"setpoint underrun: the look-ahead buffer ran dry while moving at "
-                                      f"{speed[i]:.3f} rad/s (the host did not keep up)", None)
+                        with cond:
+                            self._record_last(sent)
+                            self._stop(i, f"setpoint underrun: the look-ahead buffer ran dry while moving at "
+                                          f"{speed[i]:.3f} rad/s (the host did not keep up)", None)
                         return
                     row = self._targets_last
                 else:

@@ -409,9 +409,14 @@ class Host(HostHooks):
         return self.stats
 
     def request_stop(self, reason: str) -> None:
-        """Ask a running stream to stop at its next chunk (thread-safe: ESTOP from a console)."""
+        """Stop a running stream (thread-safe: ESTOP from a console). On the virtual clock it stops at its
+        next chunk; on the real clock the cycle loop quick-stops every axis in its next cycle, even while
+        the host waits for queued motion."""
         self._abort_reason = reason
         self._abort.set()
+        bus = self.bus
+        if bus is not None and bus.threaded and not bus.stopped:
+            bus.quick_stop_all(reason)
 
     # --- the stream --------------------------------------------------------------------------------------
 
@@ -454,8 +459,10 @@ class Host(HostHooks):
         wall0, t0 = time.monotonic(), self.clock.now()
         try:
             self.bus.submit(targets, (block, start, stop, inv, targets))
-        finally:
-            self._collect()
+        except DriveFault:
+            self._collect()  # what ran, and the stop as the reason it was asked for
+            raise
+        self._collect()
         self._step_heaters(self.clock.now())
         self._pace(wall0, t0)
 
@@ -473,6 +480,8 @@ class Host(HostHooks):
             if self._deferred:
                 self._run_deferred(self._last_sample["line_no"])
         if self.bus.stopped:
+            if self._abort.is_set():
+                raise StopRequested(self._abort_reason)
             raise DriveFault(str(self.bus.fault))
 
     def _finish_stream(self) -> None:
@@ -481,8 +490,10 @@ class Host(HostHooks):
             return
         try:
             self.bus.drain()
-        finally:
+        except DriveFault:
             self._collect()
+            raise
+        self._collect()
 
     def _pace(self, wall0: float, t0: float) -> None:
         """With `realtime` on the simulated bus, let the wall clock catch up with the virtual one."""

@@ -204,6 +204,7 @@ class SimulatedDrives:
         self.heartbeat_s = [0.0] * n
         self._next_heartbeat = [math.inf] * n
         self.consumer = [(0, 0.0)] * n  # 0x1016:1 per axis: (producer node id, consumer time s)
+        self._fault_at = [0.0] * n
         self._heard: dict[int, float] = {}  # producer node id -> time of its last heartbeat
         self._held_tpdos: list[list[can.Message]] = [[] for _ in range(n)]
         self._rpdo_slots: dict[int, tuple] = {}
@@ -449,6 +450,7 @@ class SimulatedDrives:
         if self.cia_state[i] in (State.FAULT, State.FAULT_REACTION_ACTIVE):
             return
         self.cia_state[i] = State.FAULT_REACTION_ACTIVE
+        self._fault_at[i] = now
         node = self.nodes[i]
         node.data_store.setdefault(0x1001, {})[0] = bytes([0x01 | (0x02 if code & 0xF000 == 0x2000 else 0)])
         node.emcy.send(code, 0x01)
@@ -537,6 +539,10 @@ class SimulatedDrives:
         self._next_heartbeat[i] = self.clock.now() + period if period > 0 else math.inf
 
     def _heartbeats(self, now: float) -> None:
+        for i, state in enumerate(self.cia_state):
+            # the fault reaction ends on the drive's own time, SYNC or not (a master that fell silent)
+            if state is State.FAULT_REACTION_ACTIVE and now - self._fault_at[i] >= self.period_s:
+                self.cia_state[i] = State.FAULT
         for i, (producer, timeout_s) in enumerate(self.consumer):
             if producer and self.nmt_state[i] == 5:
                 heard = self._heard.get(producer)

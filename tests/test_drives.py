@@ -1,8 +1,10 @@
-"""The CiA-402 master against simulated drives on the virtual bus, on a virtual clock (no sleeps)."""
+"""The CiA-402 master against simulated drives on the virtual bus: on a virtual clock (no sleeps), and at the
+end on the real clock, where the cycle loop runs in its own thread."""
 
 from __future__ import annotations
 
 import struct
+import time
 from dataclasses import replace
 
 import can
@@ -10,7 +12,7 @@ import numpy as np
 import pytest
 
 from cdpr_printer.cia402 import State
-from cdpr_printer.clock import VirtualClock
+from cdpr_printer.clock import RealClock, VirtualClock
 from cdpr_printer.drives import DriveBus, cable_tension_n, interpolation_period
 from cdpr_printer.errors import ConfigError, DriveFault
 from cdpr_printer.machine import Bus, BusChannel, DriveAxis, Motor, Servo
@@ -239,3 +241,131 @@ def test_interpolation_period_encoding():
     assert interpolation_period(0.004) == (4, -3)
     assert interpolation_period(0.0025) == (25, -4)
     assert interpolation_period(0.001) == (1, -3)
+
+
+def test_master_heartbeat_is_produced_and_every_drive_consumes_it(rig):
+    cfg = rig.cfg
+    for node in rig.master.nodes:
+        value = node.sdo[0x1016][1].raw
+        assert value >> 16 == cfg.master_node_id and value & 0xFFFF == round(cfg.heartbeat_timeout_s * 1e3)
+    rig.frames()
+    rig.hold(1.0)
+    beats = [m for m in rig.frames() if m.arbitration_id == 0x700 + cfg.master_node_id]
+    assert all(m.data == b"\x05" for m in beats)  # operational
+    assert len(beats) == pytest.approx(1.0 / cfg.heartbeat_period_s, abs=1)
+
+
+def test_drives_fault_when_the_master_falls_silent(rig):
+    rig.hold(0.2)
+    t_last = rig.clock.now()
+    # the master stops (a host that hangs): the drives' own clock goes on without its heartbeat
+    while rig.clock.now() < t_last + rig.cfg.heartbeat_timeout_s + 0.05:
+        rig.clock.advance(0.001)
+        rig.sim.process()
+    states = [rig.sim.state_of(n) for n in range(1, 10)]
+    assert states == [State.FAULT] * 9
+    emcy = [(node, code) for node, code, _ in rig.sim.emcy_sent]
+    assert sorted(emcy) == [(n, 0x8130) for n in range(1, 10)]
+    # silent for less than the consumer time is fine
+    r = Rig()
+    try:
+        r.hold(0.2)
+        t0 = r.clock.now()
+        while r.clock.now() < t0 + r.cfg.heartbeat_timeout_s - 0.01:
+            r.clock.advance(0.001)
+            r.sim.process()
+        assert [r.sim.state_of(n) for n in range(1, 10)] == [State.OPERATION_ENABLED] * 9
+    finally:
+        r.close()
+
+
+def test_missed_tpdo_limit_tolerates_that_many_late_answers():
+    # late-tpdo holds a node's TPDOs back by one cycle each: one SYNC behind, for the rest of the run
+    r = Rig(make_bus(missed_tpdo_limit=1), faults=["late-tpdo:7@0.1"])
+    try:
+        t = np.arange(1, 151)[:, None] * PERIOD
+        res = r.master.stream(r.start_rad + 0.2 * (1 - np.cos(2 * np.pi * t)))
+        fresh = res.fresh()
+        assert len(res.cycle) == 150 and not r.master.stopped
+        assert fresh.all()  # the virtual clock records the answer of each SYNC itself
+    finally:
+        r.close()
+
+
+class ThreadedRig(Rig):
+    """The in-process simulated drives on the real clock: the cycle loop runs in its own thread."""
+
+    def __init__(self, bus_cfg=None, faults=()):
+        self.cfg = bus_cfg or make_bus(max_lateness_s=0.2, missed_tpdo_limit=50)
+        self.clock = RealClock()
+        self.sim = SimulatedDrives(self.cfg, MOTOR, SERVO, self.clock, faults=faults)
+        self.start_rad = np.linspace(0.5, 4.5, self.sim.n)
+        self.sim.initial_position_rad = self.start_rad
+        self.sim.load_torque_nm = np.full(self.sim.n, 0.5)
+        self.sniffer = can.Bus(interface="virtual", channel=self.sim.channel_id("can0"))
+        self.master = DriveBus.open(self.cfg, self.clock, self.sim, motor=MOTOR)
+        self.master.start()
+
+
+def rest_to_rest(start, k, amplitude=0.3):
+    s = np.linspace(0, np.pi, k + 1)[1:, None]
+    return start + amplitude * 0.5 * (1 - np.cos(s))
+
+
+def test_real_clock_cycle_loop_runs_queued_blocks_in_order_while_the_caller_goes_on():
+    r = ThreadedRig()
+    try:
+        assert r.master.threaded
+        block = rest_to_rest(r.start_rad, 150)
+        parts = np.split(block, [40, 100])
+        t0 = time.perf_counter()
+        for tag, part in zip("abc", parts, strict=True):
+            r.master.submit(part, tag)
+        queued_in_s = time.perf_counter() - t0
+        assert queued_in_s < 150 * PERIOD / 2  # submit does not wait for the drives
+        r.master.drain()
+        done = r.master.take_completed()
+        assert [tag for tag, _ in done] == ["a", "b", "c"]
+        assert [len(res.cycle) for _, res in done] == [40, 60, 50]
+        cycles = np.concatenate([res.cycle for _, res in done])
+        assert np.all(np.diff(cycles) == 1)
+        np.testing.assert_array_equal(np.concatenate([res.target_rad for _, res in done]), block)
+        # while idle the loop keeps the SYNC going with the last targets: the drives stay where they are
+        n0 = r.master.cycle_count
+        time.sleep(0.1)
+        assert r.master.cycle_count > n0
+        np.testing.assert_allclose(r.master.feedback.position_rad, block[-1], atol=1e-4)
+    finally:
+        r.close()
+
+
+def test_real_clock_underrun_while_moving_is_a_coordinated_stop():
+    r = ThreadedRig()
+    try:
+        block = rest_to_rest(r.start_rad, 200)[:100]  # ends at full speed: nothing follows it
+        r.master.submit(block, "cut")
+        with pytest.raises(DriveFault) as err:
+            r.master.drain()
+        assert "setpoint underrun" in str(err.value) and "quick stop sent to all 9 axes" in str(err.value)
+        assert r.master.stopped
+        (tag, res), = r.master.take_completed()
+        assert tag == "cut" and len(res.cycle) == 100  # every row ran before the buffer went dry
+        with pytest.raises(DriveFault):
+            r.master.submit(block, "again")
+    finally:
+        r.close()
+
+
+def test_real_clock_quick_stop_all_is_sent_by_the_cycle_loop():
+    r = ThreadedRig()
+    try:
+        r.master.submit(rest_to_rest(r.start_rad, 500), "long")
+        time.sleep(0.3)
+        fault = r.master.quick_stop_all("operator pressed stop")
+        assert "operator pressed stop" in str(fault)
+        (tag, res), = r.master.take_completed()
+        assert tag == "long" and 0 < len(res.cycle) < 500  # cut short, with what ran
+        assert [r.sim.state_of(n) for n in range(1, 10)] == [State.QUICK_STOP_ACTIVE] * 9
+        assert r.master._thread is not None and not r.master._thread.is_alive()
+    finally:
+        r.close()

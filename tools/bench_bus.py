@@ -3,8 +3,12 @@
     python tools/bench_bus.py [--cycles 5000] [--nodes 9] [--period 0.004]
         virtual clock, as fast as the CPU allows: cycles/s, and CPU per cycle split into host (master)
         and simulated drives
-    python tools/bench_bus.py --realtime 600 --period 0.004   (and 0.002)
-        real clock: overruns (lateness > period / 4) and lateness percentiles over that many seconds
+    python tools/bench_bus.py --realtime 600 --period 0.004 [--sim-process] [--fifo]   (and 0.002)
+        real clock, the cycle loop in its own thread as on hardware: overruns (lateness > period / 4),
+        lateness percentiles and late TPDOs over that many seconds; --sim-process puts the simulated drives
+        in their own process behind the socketcand hub (the hardware path end to end)
+    python tools/bench_bus.py --realtime 60 --baseline
+        a bare Python loop that only sleeps to the same grid: what the machine allows at all
 Budget note: 9 nodes at 2 ms need more than one classic 1 Mbit/s channel; the bench then uses a CAN FD
 channel at 1/5 Mbit/s (the virtual bus does not care, the budget does).
 """
@@ -24,6 +28,7 @@ from cdpr_printer.clock import RealClock, VirtualClock
 from cdpr_printer.drives import DriveBus, bus_loads
 from cdpr_printer.machine import Bus, BusChannel, DriveAxis, Motor, Servo
 from cdpr_printer.sim_drive import SimulatedDrives
+from cdpr_printer.sim_process import SimulatedDrivesProcess
 
 MOTOR = Motor(torque_max_nm=6.0, speed_max_rad_s=100 * 2 * np.pi / 60, peak_torque_nm=18.0,
               current_at_torque_max_a=5.6, rotor_inertia_kg_m2=4.4e-4)
@@ -79,38 +84,71 @@ def run_virtual(n: int, period_s: float, cycles: int) -> dict:
         sim.close()
 
 
-def run_realtime(n: int, period_s: float, seconds: float) -> dict:
-    bus = make_bus(n, period_s)
+def rest_to_rest(start: np.ndarray, cycles: int, period_s: float) -> np.ndarray:
+    """0.5 (1 − cos ωt) rad on every axis over `cycles`, ω chosen so that it ends at rest (peak ≈ 1 rad/s)."""
+    seconds = cycles * period_s
+    omega = 2 * np.pi * max(1, round(seconds / np.pi)) / seconds
+    t = (np.arange(cycles)[:, None] + 1) * period_s
+    return start + 0.5 * (1 - np.cos(omega * t))
+
+
+def lateness_stats(late_s: np.ndarray, period_s: float) -> dict:
+    late = np.asarray(late_s) * 1e6
+    over = int(np.count_nonzero(late > period_s * 1e6 / 4))
+    return {"cycles": int(late.size), "overruns": over, "overrun_rate": over / max(late.size, 1),
+            "lateness_us": {f"p{p}": round(float(np.percentile(late, p)), 1)
+                            for p in (50, 90, 99, 99.9, 99.99)} | {"max": round(float(late.max()), 1)}}
+
+
+def run_realtime(n: int, period_s: float, seconds: float, process: bool) -> dict:
+    """The hardware path: the cycle loop in its own thread on the real clock, blocks queued ahead as the
+    host does. Lateness and late TPDOs are measured, not stopped on."""
+    bus = replace(make_bus(n, period_s), max_lateness_s=10.0, missed_tpdo_limit=1000)
     clock = RealClock()
-    sim = SimulatedDrives(bus, MOTOR, SERVO, clock)
-    # measure lateness rather than stop on it: the supervision limit is one period
-    master = DriveBus.open(bus, clock, sim, motor=MOTOR, record_lateness=True, lateness_limit_s=10.0)
+    if process:
+        sim = SimulatedDrivesProcess(bus, MOTOR, SERVO)
+        master = DriveBus.open(bus, clock, None, motor=MOTOR, record_lateness=True, bus_factory=sim.bus_factory)
+    else:
+        sim = SimulatedDrives(bus, MOTOR, SERVO, clock)
+        master = DriveBus.open(bus, clock, sim, motor=MOTOR, record_lateness=True)
     try:
         master.start()
-        master.lateness_s.clear()
-        master.overruns = 0
         start = master.feedback.position_rad
         cycles = int(seconds / period_s)
-        chunk = 250
-        k = 0
-        while k < cycles:
-            m = min(chunk, cycles - k)
-            master.feed(block(start, k, m, period_s))
-            k += m
-            master.run()
-            master._idle = False  # one continuous stream across the chunks
-        late = np.array(master.lateness_s) * 1e6
-        return {
-            "mode": "real clock, host + simulated drives in one process",
-            "nodes": n, "period_ms": period_s * 1e3, "cycles": int(late.size),
-            "overruns": int(np.count_nonzero(late > period_s * 1e6 / 4)),
-            "overrun_rate": float(np.count_nonzero(late > period_s * 1e6 / 4) / max(late.size, 1)),
-            "lateness_us": {f"p{p}": round(float(np.percentile(late, p)), 1)
-                            for p in (50, 90, 99, 99.9, 99.99)} | {"max": round(float(late.max()), 1)},
-        }
+        motion = rest_to_rest(start, cycles, period_s)
+        master.lateness_s.clear()
+        master.overruns = 0
+        cpu = time.process_time()
+        for k in range(0, cycles, 250):
+            master.submit(motion[k:k + 250], k)
+        master.drain()
+        cpu = time.process_time() - cpu
+        done = master.take_completed()
+        stale = sum(int((~res.fresh()).any(axis=1).sum()) for _, res in done)
+        rows = sum(len(res.cycle) for _, res in done)
+        where = "simulated drives in a separate process over socketcand" if process else \
+            "simulated drives in the same process"
+        return {"mode": f"real clock, cycle loop in its own thread, {where}", "nodes": n,
+                "period_ms": period_s * 1e3} | lateness_stats(master.lateness_s, period_s) | {
+                "rows_with_a_late_tpdo": stale, "rows": rows,
+                "process_cpu_per_cycle_us": round(cpu / max(rows, 1) * 1e6, 1)}
     finally:
         master.close()
         sim.close()
+
+
+def run_baseline(period_s: float, seconds: float) -> dict:
+    """What the machine itself allows: a bare loop that only sleeps to the same grid (no CAN, no numpy)."""
+    clock = RealClock()
+    cycles = int(seconds / period_s)
+    late = np.zeros(cycles)
+    t0 = clock.now() + period_s
+    for k in range(cycles):
+        t_k = t0 + k * period_s
+        clock.sleep_until(t_k)
+        late[k] = clock.now() - t_k
+    return {"mode": "baseline: a bare Python loop sleeping to the period grid", "period_ms": period_s * 1e3} | \
+        lateness_stats(late, period_s)
 
 
 def main(argv=None) -> int:
@@ -119,6 +157,10 @@ def main(argv=None) -> int:
     ap.add_argument("--period", type=float, default=0.004, help="control period in s")
     ap.add_argument("--cycles", type=int, default=5000, help="cycles for the virtual-clock run")
     ap.add_argument("--realtime", type=float, metavar="SECONDS", help="real-time run of this length instead")
+    ap.add_argument("--sim-process", action="store_true",
+                    help="real-time run with the simulated drives in their own process (over socketcand)")
+    ap.add_argument("--baseline", action="store_true",
+                    help="real-time run of a bare sleep loop instead: what this machine allows at all")
     ap.add_argument("--fifo", action="store_true",
                     help="real-time run under SCHED_FIFO priority 50 with the garbage collector frozen")
     ap.add_argument("--json", action="store_true")
@@ -128,8 +170,10 @@ def main(argv=None) -> int:
         gc.freeze()
         gc.disable()
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
-    if args.realtime:
-        result = run_realtime(args.nodes, args.period, args.realtime)
+    if args.realtime and args.baseline:
+        result = run_baseline(args.period, args.realtime)
+    elif args.realtime:
+        result = run_realtime(args.nodes, args.period, args.realtime, args.sim_process)
     else:
         result = run_virtual(args.nodes, args.period, args.cycles)
     if args.json:
