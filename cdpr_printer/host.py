@@ -664,7 +664,7 @@ class Host(HostHooks):
         if self.bus is not None:
             try:
                 self._collect()
-            except DriveFault:
+            except (DriveFault, StopRequested):
                 pass  # the stop we asked for
         self.enabled = False
         temps = {n: h.target_c for n, h in self.heaters.by_name.items()}
