@@ -905,11 +905,17 @@ class DriveBus:
 
     def _start_loop(self) -> None:
         # the GIL is handed over every 5 ms by default: far too coarse next to a 4 ms period
-        sys.setswitchinterval(min(sys.getswitchinterval(), 0.1 * self.period_s))
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch_interval, 0.1 * self.period_s))
         self._thread = threading.Thread(target=self._loop, name="cdpr-cycle-loop", daemon=True)
         self._thread.start()
 
     def _loop(self) -> None:
+        """The cycle thread: cycles until a stop or close(), then the heartbeat alone until close()."""
+        self._cycles()
+        self._heartbeat_until_closed()
+
+    def _cycles(self) -> None:
         """Every period: the next queued row (or the last targets again), RPDOs, SYNC. The TPDOs answering
         SYNC k arrive on the receive thread during period k; they are recorded for row k at cycle k + 1."""
         cond = self._cond
@@ -967,6 +973,22 @@ class DriveBus:
                 self._open.clear()
                 cond.notify_all()
 
+    def _heartbeat_until_closed(self) -> None:
+        """After a stop the master is still there: its heartbeat goes on until close(), so the drives keep
+        holding in QUICK STOP ACTIVE instead of faulting on a lost master after heartbeat_timeout."""
+        period = self.cfg.heartbeat_period_s
+        while True:
+            with self._cond:
+                if self._closing:
+                    return
+                self._cond.wait(period)
+                if self._closing:
+                    return
+            try:
+                for ch in self.channels:
+                    ch.bus.send(self._heartbeat_frame)
+            except Exception:
+                return  # the bus is gone: nothing left to tell the drives
     @property
     def feedback(self) -> Feedback:
         return Feedback(self._sync_cycle, self._sync_time, self._pos / self.counts_per_rad,
@@ -1004,16 +1026,16 @@ class DriveBus:
         """Stop every axis now (in one cycle) and refuse further targets; returns the DriveFault."""
         if self.fault is not None:
             return self.fault
-        if self.threaded and self._thread is not None:
+        if self.threaded and self._thread is not None and self._thread.is_alive():
+            wait_s = max(1.0, 10 * self.period_s)
             with self._cond:
                 self._stop_request = reason
                 self._cond.notify_all()
-            self._thread.join(max(1.0, 10 * self.period_s))
+                self._cond.wait_for(lambda: self.fault is not None or not self._thread.is_alive(), wait_s)
             if self.fault is not None:
                 return self.fault
             if self._thread.is_alive():
-                raise DriveFault(f"host: the cycle loop did not stop within {max(1.0, 10 * self.period_s)} s "
-                                 f"({reason})")
+                raise DriveFault(f"host: the cycle loop did not stop within {wait_s} s ({reason})")
         self._next_slot()
         return self._stop(None, reason, None)
 
@@ -1035,6 +1057,7 @@ class DriveBus:
                 self._closing = True
                 self._cond.notify_all()
             self._thread.join(2.0)
+            sys.setswitchinterval(self._switch_interval)
         for ch in self.channels:
             if ch.notifier is not None:
                 ch.notifier.stop(1.0)

@@ -366,6 +366,15 @@ def test_real_clock_quick_stop_all_is_sent_by_the_cycle_loop():
         (tag, res), = r.master.take_completed()
         assert tag == "long" and 0 < len(res.cycle) < 500  # cut short, with what ran
         assert [r.sim.state_of(n) for n in range(1, 10)] == [State.QUICK_STOP_ACTIVE] * 9
-        assert r.master._thread is not None and not r.master._thread.is_alive()
+        # no further cycles; the master's heartbeat goes on, so the drives keep holding, not faulting
+        n0 = r.master.cycle_count
+        r.frames()
+        time.sleep(3 * r.cfg.heartbeat_timeout_s)
+        r.sim.process()
+        frames = r.frames()
+        assert r.master.cycle_count == n0
+        assert not [m for m in frames if m.arbitration_id == 0x80 or 0x200 < m.arbitration_id < 0x280]
+        assert [m.arbitration_id for m in frames].count(0x700 + r.cfg.master_node_id) >= 3
+        assert [r.sim.state_of(n) for n in range(1, 10)] == [State.QUICK_STOP_ACTIVE] * 9
     finally:
         r.close()
