@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from cdpr_printer import calibration as cal
+from cdpr_printer import plots
 from cdpr_printer.cfg_writer import write_config
 from cdpr_printer.config import load_machine
 from cdpr_printer.errors import CdprError, ConfigError
@@ -201,7 +202,7 @@ def _winding(args) -> int:
                               fit_pitch=args.fit_pitch, resolution_m=args.resolution * cal.MM)
         d = fit.to_json()
         if args.plot:
-            d["plots"] = [str(p) for p in cal.plot_winding(fit, args.plot)]
+            d["plots"] = [str(p) for p in plots.winding_figures(fit, args.plot)]
         updates.update(fit.config_updates())
         results.append(d)
         sig = d["sigma"].get("theta_start_deg")

@@ -527,38 +527,6 @@ def read_winding(path) -> Table:
     return read_csv(path, ("angle_deg", "length_mm"), (), (), ("cable", "phase"), "draw-wire samples")
 
 
-def plot_winding(fit: WindingFit, directory) -> list[Path]:
-    """Figures 19 and 20 for one winch as PNGs in directory: length error vs winch angle, with the layer."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out_dir = Path(directory)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    deg = np.degrees(fit.angle_rad)
-    order = np.argsort(deg, kind="stable")
-    paths = []
-    for fig_no, res, title in ((19, fit.linear_residual_m, "continuous winding radius (eq. 33)"),
-                               (20, fit.layer_residual_m, "winding radius variation (Algorithm 1)")):
-        fig, ax = plt.subplots(figsize=(8, 4.5))
-        ax.plot(deg[order], res[order] / MM, ".-", color="tab:blue", ms=3, lw=0.8, label="length error")
-        ax.axhspan(-fit.resolution_m / MM, fit.resolution_m / MM, color="0.85", label="sensor resolution")
-        ax.set_xlabel("winch angle (deg)")
-        ax.set_ylabel("length error (mm)", color="tab:blue")
-        ax2 = ax.twinx()
-        ax2.step(deg[order], fit.layer[order], where="post", color="tab:red", lw=1.0)
-        ax2.set_ylabel("layer", color="tab:red")
-        ax.set_title(f"cable {fit.cable + 1}: length error with {title}")
-        ax.legend(loc="upper left")
-        fig.tight_layout()
-        p = out_dir / f"winding_cable{fit.cable + 1}_fig{fig_no}.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        paths.append(p)
-    return paths
-
-
 # --- preload and static equilibrium ------------------------------------------------------------------
 
 _WRENCH_KEYS = ("Fx_N", "Fy_N", "Fz_N", "Mx_Nm", "My_Nm", "Mz_Nm")

@@ -6,6 +6,7 @@
     path_errors(s_m, err_m, path, title)   error along a printed path (simulate)
     error_parts_in_time(time_s, err_m, path, marks_s, title)   3-D, horizontal, vertical error against time
     layer_errors(rows, path, title)        RMS and max per layer, bars (simulate's layer rows)
+    winding_figures(fit, dir)     Figures 19 / 20: a winch's length error against its angle, with the layer
 matplotlib is imported inside each function, with the Agg backend, so the package never needs it
 unless a plot is asked for; without it `PlotError` says how to install it.
 """
@@ -88,11 +89,7 @@ def circle_fft(run, path, f_max_hz: float = 50.0) -> Path:
 def circle_figures(runs, directory) -> list[Path]:
     """The figures of a circle-test invocation in `directory`: errors and FFT per run, and, with more than
     one run, the comparison (Figure 27). Returns the paths written."""
-    d = Path(directory)
-    try:
-        d.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise PlotError(f"{d}: cannot create the plot directory: {e.strerror}") from None
+    d = _plot_dir(directory)
     out = []
     for r in runs:
         s = r.spec
@@ -154,6 +151,41 @@ def layer_errors(rows: list[dict], path, title: str = "Error per layer") -> Path
     axes[-1].set_xlabel("layer")
     fig.suptitle(title)
     return _save(fig, plt, path)
+
+
+def winding_figures(fit, directory) -> list[Path]:
+    """Figures 19 and 20 for one winch (a `calibration.WindingFit`) as PNGs in directory: the length error
+    (mm) against the winch angle with the continuous radius of eq. 33 and with Algorithm 1's layers, the
+    layer on a second axis. Returns the paths written."""
+    plt = _pyplot()
+    d = _plot_dir(directory)
+    mm = 1e-3
+    deg = np.degrees(fit.angle_rad)
+    order = np.argsort(deg, kind="stable")
+    paths = []
+    for fig_no, res, title in ((19, fit.linear_residual_m, "continuous winding radius (eq. 33)"),
+                               (20, fit.layer_residual_m, "winding radius variation (Algorithm 1)")):
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        ax.plot(deg[order], res[order] / mm, ".-", color="tab:blue", ms=3, lw=0.8, label="length error")
+        ax.axhspan(-fit.resolution_m / mm, fit.resolution_m / mm, color="0.85", label="sensor resolution")
+        ax.set_xlabel("winch angle (deg)")
+        ax.set_ylabel("length error (mm)", color="tab:blue")
+        ax2 = ax.twinx()
+        ax2.step(deg[order], fit.layer[order], where="post", color="tab:red", lw=1.0)
+        ax2.set_ylabel("layer", color="tab:red")
+        ax.set_title(f"cable {fit.cable + 1}: length error with {title}")
+        ax.legend(loc="upper left")
+        paths.append(_save(fig, plt, d / f"winding_cable{fit.cable + 1}_fig{fig_no}.png"))
+    return paths
+
+
+def _plot_dir(directory) -> Path:
+    d = Path(directory)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise PlotError(f"{d}: cannot create the plot directory: {e.strerror}") from None
+    return d
 
 
 def _save(fig, plt, path) -> Path:

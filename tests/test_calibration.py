@@ -6,7 +6,10 @@ too few, NaN, too short a sweep) is a clear error, not a wrong answer; the CSV r
 from __future__ import annotations
 
 import json
+import os
+import sys
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -398,11 +401,8 @@ def test_commands_from_tracker_csv_to_machine_cfg(tmp_path, capsys):
     th, y, ph = draw_wire(w, rng)
     rows = "\n".join(f"6,{p},{a / DEG:.1f},{v / MM:.1f}" for a, v, p in zip(th, y, ph, strict=True))
     _csv(tmp_path, "winding.csv", "cable,phase,angle_deg,length_mm\n" + rows + "\n")
-    assert main(["winding", str(tmp_path / "winding.csv"), "--config", str(cfg), "--plot", str(tmp_path / "plots"),
-                 "--write-config"]) == 0
+    assert main(["winding", str(tmp_path / "winding.csv"), "--config", str(cfg), "--write-config"]) == 0
     assert "θ_start" in capsys.readouterr().out
-    assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == ["winding_cable6_fig19.png",
-                                                                      "winding_cable6_fig20.png"]
     assert abs(load_machine(cfg).cables[5].winch.theta_start_rad - w.theta_start_rad) < 4 * DEG
     assert (tmp_path / "machine.cfg.bak.1").exists()
 
@@ -437,3 +437,30 @@ def test_a_bad_row_is_an_error_message_and_exit_code_1(tmp_path, capsys):
     assert main(["pulley", str(bad), "--config", str(cfg), "--write-config"]) == 1
     assert "p.csv:3: column z_mm: expected a number" in capsys.readouterr().err
     assert cfg.read_text(encoding="utf-8") == CFG and not (tmp_path / "machine.cfg.bak").exists()
+
+
+def test_winding_plots_figures_19_and_20_or_says_how_to_get_matplotlib(tmp_path, capsys, monkeypatch):
+    cfg = _csv(tmp_path, "machine.cfg", CFG)
+    w = load_machine(cfg).cables[5].winch
+    th, y, ph = draw_wire(w, np.random.default_rng(3))
+    rows = "\n".join(f"6,{p},{a / DEG:.1f},{v / MM:.1f}" for a, v, p in zip(th, y, ph, strict=True))
+    _csv(tmp_path, "winding.csv", "cable,phase,angle_deg,length_mm\n" + rows + "\n")
+    argv = ["winding", str(tmp_path / "winding.csv"), "--config", str(cfg),
+            "--plot", str(tmp_path / "plots"), "--json"]
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        have_matplotlib = False
+    else:
+        have_matplotlib = True
+    if have_matplotlib:
+        assert main(argv) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert [Path(p).name for p in out["cables"][0]["plots"]] == ["winding_cable6_fig19.png",
+                                                                     "winding_cable6_fig20.png"]
+        assert all((tmp_path / "plots" / n).stat().st_size > 10_000 for n in os.listdir(tmp_path / "plots"))
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if it were not installed
+    before = cfg.read_text(encoding="utf-8")
+    assert main(argv + ["--write-config"]) == 1
+    assert "plots need matplotlib" in capsys.readouterr().err
+    assert cfg.read_text(encoding="utf-8") == before  # nothing written
