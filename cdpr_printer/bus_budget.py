@@ -4,6 +4,8 @@ Classic CAN (11-bit identifiers), after Davis et al. (2007): a frame of n data b
 8n + 47 + floor((34 + 8n - 1) / 4) bits including the 3-bit interframe space, i.e. 55 + 10n for n <= 8.
 CAN FD with bit-rate switch: the arbitration phase and the ACK/EOF/IFS tail (12 bits) run at the nominal
 rate, the rest at the data rate; dynamic stuffing covers SOF..data, the CRC field has fixed stuff bits.
+Besides the cyclic frames, each channel carries one heartbeat (1 byte) per drive and one from the master
+every heartbeat period: a steady share of the channel's time, added to the load.
 
     classic_frame_bits(n_bytes) -> int
     fd_frame_bits(n_bytes) -> (nominal_bits, data_bits)
@@ -76,6 +78,7 @@ class ChannelLoad:
     load: float  # fraction of the channel's time
     fastest_period_s: float  # at the configured ceiling
     sync_time_s: float  # the SYNC's share of time_per_cycle_s
+    heartbeat_load: float = 0.0  # fraction of the channel's time taken by the heartbeats (drives + master)
 
     def as_dict(self) -> dict:
         return {
@@ -86,13 +89,16 @@ class ChannelLoad:
             "time_per_cycle_us": round(self.time_per_cycle_s * 1e6, 3),
             "period_ms": self.period_s * 1e3,
             "load_percent": round(self.load * 100.0, 2),
-            "fastest_period_ms": round(self.fastest_period_s * 1e3, 4),
+            "heartbeat_load_percent": round(self.heartbeat_load * 100.0, 3),
+            "fastest_period_ms": (round(self.fastest_period_s * 1e3, 4) if math.isfinite(self.fastest_period_s)
+                                  else None),
             "max_rate_hz_at_100_percent": round(1.0 / self.time_per_cycle_s, 1),
         }
 
 
 def channel_loads(bus: Bus, frames_per_node: list[tuple[str, int]]) -> list[ChannelLoad]:
-    """Load of every channel of `bus`: each node's cyclic frames plus one SYNC (0 bytes) per channel."""
+    """Load of every channel of `bus`: each node's cyclic frames plus one SYNC (0 bytes) per channel every
+    period, and the heartbeats of its nodes and of the master every heartbeat period."""
     loads = []
     for ch in bus.channels:
         nodes = tuple(a.node_id for a in bus.axes if a.channel == ch.name)
@@ -103,10 +109,13 @@ def channel_loads(bus: Bus, frames_per_node: list[tuple[str, int]]) -> list[Chan
             bits = sum(sum(fd_frame_bits(n)) for _, n in frames)
         else:
             bits = sum(classic_frame_bits(n) for _, n in frames)
+        heartbeat_load = (len(nodes) + 1) * frame_time_s(1, ch) / bus.heartbeat_period_s
+        room = bus.load_ceiling - heartbeat_load
         loads.append(ChannelLoad(
             channel=ch.name, nodes=nodes, frames=tuple(frames), time_per_cycle_s=t, bits_per_cycle=bits,
-            period_s=bus.period_s, load=t / bus.period_s, fastest_period_s=t / bus.load_ceiling,
-            sync_time_s=frame_time_s(0, ch),
+            period_s=bus.period_s, load=t / bus.period_s + heartbeat_load,
+            fastest_period_s=t / room if room > 0 else math.inf, sync_time_s=frame_time_s(0, ch),
+            heartbeat_load=heartbeat_load,
         ))
     return loads
 
@@ -119,12 +128,18 @@ def check_budget(loads: list[ChannelLoad], ceiling: float) -> None:
     lines = []
     for ld in over:
         per_node = (ld.time_per_cycle_s - ld.sync_time_s) / max(len(ld.nodes), 1)
-        fit = max(int((ceiling * ld.period_s - ld.sync_time_s) / per_node), 0) if per_node > 0 else 0
+        per_node_heartbeat = ld.heartbeat_load / (len(ld.nodes) + 1)
+        room = (ceiling - per_node_heartbeat) * ld.period_s - ld.sync_time_s  # the master's heartbeat stays
+        per_node_total = per_node + per_node_heartbeat * ld.period_s
+        fit = max(int(room / per_node_total), 0) if per_node_total > 0 else 0
+        fastest = (f"the fastest feasible period is {ld.fastest_period_s * 1e3:.3f} ms"
+                   if math.isfinite(ld.fastest_period_s) else
+                   f"no period is feasible: the heartbeats alone take {ld.heartbeat_load * 100:.1f} % "
+                   f"(a longer bus.heartbeat_period)")
         lines.append(
             f"bus channel {ld.channel!r}: {ld.load * 100:.1f} % load at period {ld.period_s * 1e3:g} ms "
-            f"({len(ld.frames)} frames, {ld.bits_per_cycle} bits per cycle worst case) is above the "
-            f"{ceiling * 100:.0f} % ceiling; the fastest feasible period is "
-            f"{ld.fastest_period_s * 1e3:.3f} ms. "
+            f"({len(ld.frames)} frames, {ld.bits_per_cycle} bits per cycle worst case, heartbeats "
+            f"{ld.heartbeat_load * 100:.2f} %) is above the {ceiling * 100:.0f} % ceiling; {fastest}. "
             f"Options: a longer bus.period_s; fewer feedback PDOs per cycle (e.g. velocity_feedforward: "
             f"interpolator instead of pdo); another channel (this one fits {fit} of its {len(ld.nodes)} "
             f"nodes at this period); CAN FD with a data bitrate"

@@ -47,15 +47,15 @@ def run(args, machine: Machine | None = None) -> int:
     else:
         frames = ", ".join(f"{label} {n} B" for label, n in cyclic_frames(bus))
         print(f"period {bus.period_s * 1e3:g} ms, ceiling {bus.load_ceiling * 100:.0f} %, "
-              f"per node: {frames}, one SYNC per channel")
+              f"per node: {frames}, one SYNC per channel; heartbeats every {bus.heartbeat_period_s * 1e3:g} ms")
         for ld in loads:
             ch = next(c for c in bus.channels if c.name == ld.channel)
             rate = f"{ch.bitrate / 1e6:g}/{ch.data_bitrate / 1e6:g} Mbit/s FD" if ch.fd else \
                 f"{ch.bitrate / 1e6:g} Mbit/s"
             print(f"  {ld.channel} ({ch.interface} {ch.channel}, {rate}): nodes {list(ld.nodes)}, "
                   f"{len(ld.frames)} frames, {ld.bits_per_cycle} bits/cycle, "
-                  f"{ld.time_per_cycle_s * 1e6:.1f} us/cycle, load {ld.load * 100:.1f} %, "
-                  f"fastest period {ld.fastest_period_s * 1e3:.3f} ms")
+                  f"{ld.time_per_cycle_s * 1e6:.1f} us/cycle, load {ld.load * 100:.1f} % "
+                  f"(heartbeats {ld.heartbeat_load * 100:.2f} %), fastest period {ld.fastest_period_s * 1e3:.3f} ms")
     if refusal:
         print(f"bus-info: start-up would refuse: {refusal}", file=sys.stderr)
         return 2

@@ -1,10 +1,13 @@
 """Bus budget arithmetic against hand-computed frames, and the refusal to start."""
 
+import json
 from dataclasses import replace
 
 import pytest
+from machines import machine_dict, machine_text
 
 from cdpr_printer import bus_budget
+from cdpr_printer.cli import main
 from cdpr_printer.drives import bus_loads, cyclic_frames
 from cdpr_printer.errors import ConfigError
 from cdpr_printer.machine import Bus, BusChannel, DriveAxis
@@ -53,8 +56,11 @@ def test_our_pdo_layout_and_its_load_at_4_ms():
     assert cyclic_frames(make_bus(feedforward="pdo")) == [("RPDO1", 6), ("RPDO2", 4), ("TPDO1", 8)]
     (load,) = bus_loads(make_bus())
     assert load.bits_per_cycle == 9 * (115 + 135) + 55
-    assert load.load == pytest.approx(2305e-6 / 0.004)
-    assert load.fastest_period_s == pytest.approx(2305e-6 / 0.8)
+    # 9 drive heartbeats + the master's, 1 byte = 65 bits each, every 100 ms: 0.65 % of 1 Mbit/s
+    assert bus_budget.classic_frame_bits(1) == 65
+    assert load.heartbeat_load == pytest.approx(650e-6 / 0.1)
+    assert load.load == pytest.approx(2305e-6 / 0.004 + 0.0065)
+    assert load.fastest_period_s == pytest.approx(2305e-6 / (0.8 - 0.0065))
     (with_ff,) = bus_loads(make_bus(feedforward="pdo"))
     assert with_ff.bits_per_cycle == load.bits_per_cycle + 9 * bus_budget.classic_frame_bits(4)
 
@@ -64,8 +70,8 @@ def test_refusal_names_the_load_the_fastest_period_and_the_options():
     with pytest.raises(ConfigError) as err:
         bus_budget.check_budget(loads, 0.8)
     text = str(err.value)
-    assert loads[0].load == pytest.approx(2305 / 2000)
-    assert "115.3 %" in text and "2.881 ms" in text
+    assert loads[0].load == pytest.approx(2305 / 2000 + 0.0065)
+    assert "115.9 %" in text and "2.905 ms" in text and "heartbeats 0.65 %" in text
     assert "another channel" in text and "fits 6 of its 9 nodes" in text
 
 
@@ -84,3 +90,30 @@ def test_fd_fits_2_ms():
     (load,) = bus_loads(make_bus(channel=FD, period_s=0.002))
     assert load.load < 0.8
     bus_budget.check_budget([load], 0.8)
+
+
+def test_heartbeats_alone_over_the_ceiling_are_named():
+    bus = replace(make_bus(), heartbeat_period_s=0.0005)  # 10 heartbeats of 65 µs every 0.5 ms: 130 %
+    (load,) = bus_loads(bus)
+    assert load.fastest_period_s == float("inf") and load.as_dict()["fastest_period_ms"] is None
+    with pytest.raises(ConfigError, match=r"no period is feasible: the heartbeats alone take 130\.0 %"):
+        bus_budget.check_budget([load], 0.8)
+
+
+def test_bus_info_prints_the_budget_and_exits_2_when_start_up_would_refuse(tmp_path, capsys):
+    d = machine_dict()
+    cfg = tmp_path / "machine.cfg"
+    cfg.write_text(machine_text(d), encoding="utf-8")
+    assert main(["bus-info", "--json", "--config", str(cfg)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    (ch,) = out["channels"]
+    assert ch["nodes"] == list(range(1, 10)) and ch["frames_per_cycle"] == 19 and ch["bits_per_cycle"] == 2305
+    assert ch["heartbeat_load_percent"] == pytest.approx(1.3)  # 10 × 65 bits every 50 ms
+    assert ch["load_percent"] == pytest.approx(57.625 + 1.3, abs=0.01) and out["refusal"] is None
+
+    d["bus"]["period"] = 2
+    cfg.write_text(machine_text(d), encoding="utf-8")
+    assert main(["bus-info", "--config", str(cfg)]) == 2
+    cap = capsys.readouterr()
+    assert "load 116.5 % (heartbeats 1.30 %)" in cap.out
+    assert "start-up would refuse" in cap.err and "fastest feasible period is 2.929 ms" in cap.err
