@@ -46,6 +46,7 @@ k, and nothing is sent after that.
 from __future__ import annotations
 
 import functools
+import gc
 import math
 import struct
 import sys
@@ -907,6 +908,11 @@ class DriveBus:
         # the GIL is handed over every 5 ms by default: far too coarse next to a 4 ms period
         self._switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(min(self._switch_interval, 0.1 * self.period_s))
+        # a full garbage collection of what the host has loaded (numpy, scipy, canopen's dictionaries, the
+        # machine model) takes 10-20 ms, several periods, in whichever thread triggers it: what exists now
+        # is moved out of the collector's sight, so later collections only scan what the run creates
+        gc.collect()
+        gc.freeze()
         self._thread = threading.Thread(target=self._loop, name="cdpr-cycle-loop", daemon=True)
         self._thread.start()
 
@@ -1058,6 +1064,7 @@ class DriveBus:
                 self._cond.notify_all()
             self._thread.join(2.0)
             sys.setswitchinterval(self._switch_interval)
+            gc.unfreeze()
         for ch in self.channels:
             if ch.notifier is not None:
                 ch.notifier.stop(1.0)

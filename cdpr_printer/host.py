@@ -275,7 +275,15 @@ class Host(HostHooks):
             off = self._sim_encoder_offsets()[: self.n_cables]
             pose, _ = self.robot.forward(enc[: self.n_cables] + off, guess=self.machine.volume.home_pose)
         inv = self.robot.inverse(pose)
-        self.sim.set_cable_load(inv.tension_n[0] * inv.radius_m[0])
+        self._sim_load(inv.tension_n[0] * inv.radius_m[0])
+
+    def _sim_load(self, torque_nm: np.ndarray) -> None:
+        """The simulated winches' load torque, (m,) or one row (K, m) per setpoint about to be queued: it
+        starts when those setpoints reach the drives (on the real clock up to buffer_time later)."""
+        if self.sim is None:
+            return
+        delay_s = None if self.bus is None else self.bus.queued_s + self.period_s
+        self.sim.set_cable_load(torque_nm, delay_s)
 
     def _radius_of_encoders(self, enc_rad: np.ndarray) -> np.ndarray:
         angles = enc_rad[: self.n_cables] + (self.offsets if self.offsets is not None else 0.0)
@@ -454,8 +462,7 @@ class Host(HostHooks):
         printing = np.abs(block.velocities[start:stop, :3]).sum(axis=1) > 1e-9
         e = self.pa.apply(block.e_m[start:stop], block.e_velocity_m_s[start:stop], printing)
         targets[:, self.n_cables] = self.e_motor_offset + e / self.machine.extruder.rotation_distance_m * 2 * np.pi
-        if self.sim is not None:
-            self.sim.set_cable_load(inv.tension_n[-1] * inv.radius_m[-1])
+        self._sim_load(inv.tension_n * inv.radius_m)
         wall0, t0 = time.monotonic(), self.clock.now()
         try:
             self.bus.submit(targets, (block, start, stop, inv, targets))
@@ -631,6 +638,7 @@ class Host(HostHooks):
         """Change the reference tension and move the winches so the free lengths match at this pose."""
         self._require_motion()
         self.flush()
+        load_before = self.robot.inverse(self.pose)
         self.robot.t_ref = float(level_n)
         inv = self.robot.inverse(self.pose)
         target = self._last_targets.copy()
@@ -638,8 +646,8 @@ class Host(HostHooks):
         steps = max(2, int(round(1.0 / self.period_s)))  # one second, smooth
         s = 0.5 - 0.5 * np.cos(np.linspace(0, np.pi, steps))[:, None]
         path = self._last_targets[None, :] + s * (target - self._last_targets)[None, :]
-        if self.sim is not None:
-            self.sim.set_cable_load(inv.tension_n[0] * inv.radius_m[0])
+        torque_before = load_before.tension_n[0] * load_before.radius_m[0]
+        self._sim_load(torque_before + s * (inv.tension_n[0] * inv.radius_m[0] - torque_before))
         self.bus.stream(path)
         self._last_targets = target
         self.respond(f"preload reference {level_n:g} N: tensions {np.round(inv.tension_n[0], 2).tolist()} N")

@@ -8,7 +8,8 @@
         .channel_id(name) -> the virtual channel id the master must open for bus channel `name`
         .process(frames=None)    handle every frame waiting on the simulated side (called by the master), or
                                  the given [(channel name, can.Message)] (drives in their own process)
-        .set_cable_load(torque_nm (n_cables,))   the load torque of the first n_cables axes
+        .set_cable_load(torque_nm (m,) or (K, m), delay_s=None)   the load torque of the first m axes, one
+                                 row per period from delay_s on (the host's queue ahead of the drives)
         .buses() -> [(channel name, can.BusABC)]   the drives' side
         .close()
 `bus_factory(channel) -> can.BusABC` replaces the virtual buses (drives in their own process, sim_process.py).
@@ -40,6 +41,7 @@ from __future__ import annotations
 import itertools
 import math
 import struct
+from collections import deque
 from dataclasses import dataclass
 
 import can
@@ -186,6 +188,7 @@ class SimulatedDrives:
         self.model = CascadeModel(n, motor, servo, bus_cfg.period_s, electrical)
         self.period_s = bus_cfg.period_s
         self.load_torque_nm = np.zeros(n)
+        self._load_plans: deque[list] = deque()  # [start time (clock s), rows (K, m), row index] from set_cable_load
         self.on_step = None
         self.feedforward = bus_cfg.velocity_feedforward
         # drive-side data, per axis
@@ -321,10 +324,34 @@ class SimulatedDrives:
         elif not (msg.is_error_frame or msg.is_remote_frame):
             network.notify(cid, msg.data, now)
 
-    def set_cable_load(self, torque_nm) -> None:
-        """The load torque (cable tension × winding radius) of the first len(torque_nm) axes, N·m."""
-        t = np.asarray(torque_nm, dtype=float)
-        self.load_torque_nm[: t.shape[0]] = t
+    def set_cable_load(self, torque_nm, delay_s: float | None = None) -> None:
+        """The load torque (cable tension × winding radius) of the first m axes, N·m: torque_nm (m,) is one
+        load, (K, m) one row per period. Without delay_s it applies at once (rows from the next SYNC on);
+        with it, from the first SYNC at or after delay_s from now — the host passes how far ahead of the
+        drives its setpoints are queued, so each row meets the setpoint it belongs to. The last row stays."""
+        rows = np.atleast_2d(np.asarray(torque_nm, dtype=float))
+        if delay_s is None:
+            self._load_plans.clear()
+            self.load_torque_nm[: rows.shape[1]] = rows[0]
+            if rows.shape[0] == 1:
+                return
+            delay_s = 0.0
+        self._load_plans.append([self.clock.now() + delay_s, rows, -1])
+
+    def _advance_load(self) -> None:
+        """Per step: the row of the load plan due now (plans in the order given; a later one, once due,
+        replaces an earlier one)."""
+        plans = self._load_plans
+        due = self.clock.now() + 0.5 * self.period_s
+        while len(plans) > 1 and plans[1][0] <= due:
+            plans.popleft()
+        if plans and plans[0][0] <= due:
+            plan = plans[0]
+            rows = plan[1]
+            plan[2] = k = min(plan[2] + 1, rows.shape[0] - 1)
+            self.load_torque_nm[: rows.shape[1]] = rows[k]
+            if k == rows.shape[0] - 1 and len(plans) == 1:
+                plans.clear()
 
     def close(self) -> None:
         if self._closed:
@@ -423,6 +450,8 @@ class SimulatedDrives:
         if self.on_step is not None:
             load = np.asarray(self.on_step(self.position_rad, self.velocity_rad_s, t), dtype=float)
         else:
+            if self._load_plans:
+                self._advance_load()
             load = self.load_torque_nm
         u[:, TL] = self.direction * load
         synced = self._synced

@@ -5,7 +5,7 @@
         .port                                              the hub's TCP port on 127.0.0.1
         .initial_position_rad                              settable before the master starts; reads the true angles
         .position_rad -> (n,) rad                          the true winch angles now
-        .set_cable_load(torque_nm (n_cables,))             the load torque of the cable axes
+        .set_cable_load(torque_nm, delay_s=None)           the load torque of the cable axes (as SimulatedDrives)
         .stats() -> dict                                   sync_count, saturated_periods, emcy, states
         .close()                                           stop the process (idempotent)
 
@@ -158,7 +158,8 @@ def _control(sim, op: str, args: tuple):
         sim.initial_position_rad = np.asarray(args[0], dtype=float)
         return None
     if op == "load":
-        sim.set_cable_load(np.asarray(args[0], dtype=float))
+        torque, at = args
+        sim.set_cable_load(np.asarray(torque, dtype=float), None if at is None else at - time.monotonic())
         return None
     if op == "position":
         return sim.position_rad.tolist()
@@ -228,8 +229,11 @@ class SimulatedDrivesProcess:
         """SYNCs seen, periods with the current limit active, EMCYs sent and the CiA-402 states."""
         return self._call("stats")
 
-    def set_cable_load(self, torque_nm) -> None:
-        self._call("load", np.asarray(torque_nm, dtype=float).tolist())
+    def set_cable_load(self, torque_nm, delay_s: float | None = None) -> None:
+        """As `SimulatedDrives.set_cable_load`; delay_s is carried as a time on the system-wide monotonic
+        clock, so the time the request spends in the pipe does not shift it."""
+        at = None if delay_s is None else time.monotonic() + delay_s
+        self._call("load", np.asarray(torque_nm, dtype=float).tolist(), at)
 
     def close(self) -> None:
         with self._lock:

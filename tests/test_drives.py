@@ -3,6 +3,7 @@ end on the real clock, where the cycle loop runs in its own thread."""
 
 from __future__ import annotations
 
+import gc
 import struct
 import time
 from dataclasses import replace
@@ -16,7 +17,7 @@ from cdpr_printer.clock import RealClock, VirtualClock
 from cdpr_printer.drives import DriveBus, cable_tension_n, interpolation_period
 from cdpr_printer.errors import ConfigError, DriveFault
 from cdpr_printer.machine import Bus, BusChannel, DriveAxis, Motor, Servo
-from cdpr_printer.sim_drive import SimulatedDrives
+from cdpr_printer.sim_drive import TL, SimulatedDrives
 
 MOTOR = Motor(torque_max_nm=6.0, speed_max_rad_s=100 * 2 * np.pi / 60, peak_torque_nm=18.0,
               current_at_torque_max_a=5.6, rotor_inertia_kg_m2=4.4e-4)
@@ -106,6 +107,37 @@ def test_steady_load_gives_tension_through_the_winding_radius(rig):
     np.testing.assert_allclose(fb.torque_nm, 0.5, atol=0.007)  # 1 ‰ of 6 N·m resolution
     np.testing.assert_allclose(fb.tension_n(np.full(8, 0.025)), 20.0, atol=0.3)
     assert cable_tension_n(fb.torque_nm, np.full(8, 0.05)).shape == (8,)
+
+
+def _record_load(sim):
+    """The load torque each motor step applies, per step (in the master's axis coordinates)."""
+    steps, model_step = [], sim.model.step
+
+    def step(u, powered):
+        steps.append(sim.direction * u[:, TL])
+        return model_step(u, powered)
+
+    sim.model.step = step
+    return steps
+
+
+def test_load_rows_meet_the_setpoints_they_belong_to(rig):
+    steps = _record_load(rig.sim)
+    k = 12
+    rng = np.random.default_rng(5)
+    first, second = rng.uniform(0.1, 0.9, (k, 9)), rng.uniform(0.1, 0.9, (k, 9))
+    # as the host does: each chunk's loads start when its setpoints reach the drives, here the second
+    # chunk queued behind the first (k periods further on)
+    rig.sim.set_cable_load(first, delay_s=rig.master.queued_s + PERIOD)
+    rig.sim.set_cable_load(second, delay_s=rig.master.queued_s + (k + 1) * PERIOD)
+    assert np.array_equal(rig.sim.load_torque_nm, np.full(9, 0.5))  # nothing before its setpoints
+    rig.hold(2 * k * PERIOD)
+    got = np.array(steps[-2 * k:])
+    assert np.allclose(got[:k], first) and np.allclose(got[k:], second)
+    rig.hold(5 * PERIOD)
+    assert np.allclose(steps[-1], second[-1])  # the last row stays
+    rig.sim.set_cable_load(np.full(9, 0.2))  # no delay: at once, replacing any plan
+    assert np.array_equal(rig.sim.load_torque_nm, np.full(9, 0.2))
 
 
 def test_injected_fault_stops_every_axis_in_the_same_cycle_and_nothing_follows():
@@ -335,8 +367,10 @@ def test_real_clock_cycle_loop_runs_queued_blocks_in_order_while_the_caller_goes
         time.sleep(0.1)
         assert r.master.cycle_count > n0
         np.testing.assert_allclose(r.master.feedback.position_rad, block[-1], atol=1e-4)
+        assert gc.get_freeze_count() > 10_000  # what was loaded is out of the collector's way while it runs
     finally:
         r.close()
+    assert gc.get_freeze_count() == 0
 
 
 def test_real_clock_underrun_while_moving_is_a_coordinated_stop():

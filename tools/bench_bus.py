@@ -26,6 +26,7 @@ import numpy as np
 
 from cdpr_printer.clock import RealClock, VirtualClock
 from cdpr_printer.drives import DriveBus, bus_loads
+from cdpr_printer.errors import DriveFault
 from cdpr_printer.machine import Bus, BusChannel, DriveAxis, Motor, Servo
 from cdpr_printer.sim_drive import SimulatedDrives
 from cdpr_printer.sim_process import SimulatedDrivesProcess
@@ -102,8 +103,9 @@ def lateness_stats(late_s: np.ndarray, period_s: float) -> dict:
 
 def run_realtime(n: int, period_s: float, seconds: float, process: bool) -> dict:
     """The hardware path: the cycle loop in its own thread on the real clock, blocks queued ahead as the
-    host does. Lateness and late TPDOs are measured, not stopped on."""
-    bus = replace(make_bus(n, period_s), max_lateness_s=10.0, missed_tpdo_limit=1000)
+    host does. Lateness, late TPDOs and heartbeat gaps are measured, not stopped on (limits of 10 s); if
+    the run stops anyway (a drive fault), the figures so far are reported with the reason."""
+    bus = replace(make_bus(n, period_s), max_lateness_s=10.0, missed_tpdo_limit=1000, heartbeat_timeout_s=10.0)
     clock = RealClock()
     if process:
         sim = SimulatedDrivesProcess(bus, MOTOR, SERVO)
@@ -119,9 +121,13 @@ def run_realtime(n: int, period_s: float, seconds: float, process: bool) -> dict
         master.lateness_s.clear()
         master.overruns = 0
         cpu = time.process_time()
-        for k in range(0, cycles, 250):
-            master.submit(motion[k:k + 250], k)
-        master.drain()
+        stopped = None
+        try:
+            for k in range(0, cycles, 250):
+                master.submit(motion[k:k + 250], k)
+            master.drain()
+        except DriveFault as e:
+            stopped = str(e)
         cpu = time.process_time() - cpu
         done = master.take_completed()
         stale = sum(int((~res.fresh()).any(axis=1).sum()) for _, res in done)
@@ -131,7 +137,7 @@ def run_realtime(n: int, period_s: float, seconds: float, process: bool) -> dict
         return {"mode": f"real clock, cycle loop in its own thread, {where}", "nodes": n,
                 "period_ms": period_s * 1e3} | lateness_stats(master.lateness_s, period_s) | {
                 "rows_with_a_late_tpdo": stale, "rows": rows,
-                "process_cpu_per_cycle_us": round(cpu / max(rows, 1) * 1e6, 1)}
+                "process_cpu_per_cycle_us": round(cpu / max(rows, 1) * 1e6, 1), "stopped": stopped}
     finally:
         master.close()
         sim.close()
