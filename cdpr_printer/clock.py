@@ -24,11 +24,15 @@ class Clock(Protocol):
 
 
 class RealClock:
-    """Monotonic wall time. `sleep_until` sleeps coarsely, then spins the last `spin_s` for accuracy."""
+    """Monotonic wall time. `sleep_until` sleeps coarsely, then spins the last `spin_s` for accuracy.
+
+    Measured here (tools/bench_bus.py, 4 ms, 60 s): `time.sleep` alone wakes a median 106 µs late (p90
+    153 µs); spinning the last 0.2 ms brings that to 0.8 µs (p90 2.4 µs) for about 100 µs of CPU per cycle,
+    where spinning 0.5 ms cost 390 µs for no better timing. The spin holds the GIL for at most that long."""
 
     is_virtual = False
 
-    def __init__(self, spin_s: float = 0.0005):
+    def __init__(self, spin_s: float = 0.0002):
         self.spin_s = spin_s
 
     def now(self) -> float:
