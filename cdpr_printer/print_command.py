@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import sys
@@ -29,7 +30,15 @@ def add_state_args(p) -> None:
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("print", help="print a G-code file (simulated bus by default)")
+    p = sub.add_parser(
+        "print", help="print a G-code file (simulated bus by default)",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="The summary (--json keys): print_time_s (machine clock, heating included), motion_time_s,\n"
+               "heating_wait_s, wall_time_s, speed_vs_real_time, filament_mm, tension_min_n / tension_max_n\n"
+               "(model), tension_margin_min_n, torque_max_nm, following_error_max_um (of cable, from the drives'\n"
+               "feedback), bus_cycles, bus_overruns (cycles started more than a quarter period late) and\n"
+               "bus_max_lateness_ms (0 on the virtual clock), warnings, log, resumed. Exit status 0 when\n"
+               "printed, 1 on an error, 130 when stopped (the job is saved for --resume).")
     p.add_argument("file", type=Path)
     p.add_argument("--resume", action="store_true", help="continue the stopped job of this file (after re-homing)")
     p.add_argument("--no-check", action="store_true", help="skip the pre-flight check")
@@ -115,6 +124,9 @@ def run(args) -> int:
             "tension_max_n": stats.tension_max_n, "tension_margin_min_n": stats.margin_min_n,
             "torque_max_nm": stats.torque_max_nm, "following_error_max_um": stats.following_error_max_m * 1e6,
             "warnings": stats.warnings, "log": str(host.log_path), "resumed": job is not None,
+            # how well this host kept the control period (all zero on the virtual clock)
+            "bus_cycles": host.bus.cycle_count, "bus_overruns": host.bus.overruns,
+            "bus_max_lateness_ms": host.bus.max_lateness_s * 1e3,
         }
         LOG.info("summary: %s", json.dumps(summary))
         if args.json:
@@ -127,6 +139,9 @@ def run(args) -> int:
             print(f"  cable tension {stats.tension_min_n:.2f} .. {stats.tension_max_n:.2f} N, least margin "
                   f"{stats.margin_min_n:.2f} N, max motor torque {stats.torque_max_nm:.2f} N·m")
             print(f"  max following error {summary['following_error_max_um']:.1f} µm of cable")
+            if not host.clock.is_virtual:
+                print(f"  bus: {host.bus.cycle_count} cycles, {host.bus.overruns} started more than a quarter "
+                      f"period late, latest by {summary['bus_max_lateness_ms']:.1f} ms")
             for w in stats.warnings:
                 print(f"  warning: {w}")
             print(f"  log: {host.log_path}")

@@ -198,6 +198,9 @@ def test_bundled_file_prints_end_to_end_and_summary_matches_the_plan(tmp_path, c
     assert summary["filament_mm"] == pytest.approx(plan["filament_m"] * 1e3, rel=1e-6)
     assert 5 <= summary["tension_min_n"] and summary["tension_max_n"] <= 100
     assert summary["following_error_max_um"] < 50
+    # on the virtual clock every cycle is on time; one per period of the whole job, plus start-up
+    assert summary["bus_overruns"] == 0 and summary["bus_max_lateness_ms"] == 0
+    assert summary["print_time_s"] / 0.004 < summary["bus_cycles"] < summary["print_time_s"] / 0.004 + 2000
     log = Path(summary["log"]).read_text()
     head = log.splitlines()[:6]
     assert head[0].startswith("# cdpr-printer ") and "resolved machine configuration" in log.split("\n# command")[1]
