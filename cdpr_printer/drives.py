@@ -995,6 +995,7 @@ class DriveBus:
                     ch.bus.send(self._heartbeat_frame)
             except Exception:
                 return  # the bus is gone: nothing left to tell the drives
+
     @property
     def feedback(self) -> Feedback:
         return Feedback(self._sync_cycle, self._sync_time, self._pos / self.counts_per_rad,
