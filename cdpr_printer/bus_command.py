@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 
 from cdpr_printer.bus_budget import check_budget
@@ -55,7 +56,8 @@ def run(args, machine: Machine | None = None) -> int:
             print(f"  {ld.channel} ({ch.interface} {ch.channel}, {rate}): nodes {list(ld.nodes)}, "
                   f"{len(ld.frames)} frames, {ld.bits_per_cycle} bits/cycle, "
                   f"{ld.time_per_cycle_s * 1e6:.1f} us/cycle, load {ld.load * 100:.1f} % "
-                  f"(heartbeats {ld.heartbeat_load * 100:.2f} %), fastest period {ld.fastest_period_s * 1e3:.3f} ms")
+                  f"(heartbeats {ld.heartbeat_load * 100:.2f} %), fastest period "
+                  + (f"{ld.fastest_period_s * 1e3:.3f} ms" if math.isfinite(ld.fastest_period_s) else "none"))
     if refusal:
         print(f"bus-info: start-up would refuse: {refusal}", file=sys.stderr)
         return 2

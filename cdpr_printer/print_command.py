@@ -124,7 +124,7 @@ def run(args) -> int:
             "tension_max_n": stats.tension_max_n, "tension_margin_min_n": stats.margin_min_n,
             "torque_max_nm": stats.torque_max_nm, "following_error_max_um": stats.following_error_max_m * 1e6,
             "warnings": stats.warnings, "log": str(host.log_path), "resumed": job is not None,
-            # how well this host kept the control period (all zero on the virtual clock)
+            # how well this host kept the control period (no overruns, no lateness on the virtual clock)
             "bus_cycles": host.bus.cycle_count, "bus_overruns": host.bus.overruns,
             "bus_max_lateness_ms": host.bus.max_lateness_s * 1e3,
         }

@@ -117,3 +117,10 @@ def test_bus_info_prints_the_budget_and_exits_2_when_start_up_would_refuse(tmp_p
     cap = capsys.readouterr()
     assert "load 116.5 % (heartbeats 1.30 %)" in cap.out
     assert "start-up would refuse" in cap.err and "fastest feasible period is 2.929 ms" in cap.err
+
+    d["bus"]["heartbeat_period"] = 0.5  # ms: the heartbeats alone fill the channel
+    d["bus"]["heartbeat_timeout"] = 2
+    cfg.write_text(machine_text(d), encoding="utf-8")
+    assert main(["bus-info", "--config", str(cfg)]) == 2
+    cap = capsys.readouterr()
+    assert "fastest period none" in cap.out and "no period is feasible" in cap.err
