@@ -1,3 +1,3 @@
-from cdpr_printer.cli import main
+from cdpr_printer.cli.main import main
 
 raise SystemExit(main())

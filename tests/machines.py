@@ -6,7 +6,7 @@ import copy
 
 import yaml
 
-from cdpr_printer.config import parse_machine
+from cdpr_printer.config.loader import parse_machine
 
 # Table 1 anchors (mm) of the two platforms, Table 4 transition angles (deg)
 INIT_X = [[48.7, -39.3, -24.8], [47.3, 41.1, -25.1], [-47.9, 39.6, -26.9], [-46.5, -40.8, -26.6],

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cdpr_printer.arcs import centre_from_radius, segment_arc, sweep_angle
 from cdpr_printer.errors import GCodeError
+from cdpr_printer.gcode.arcs import centre_from_radius, segment_arc, sweep_angle
 
 
 def chord_error(start, points, centre, radius, plane=(0, 1)):
@@ -85,7 +85,7 @@ def test_r_form_errors():
 
 @pytest.mark.parametrize("plane", [17, 18, 19])
 def test_planes_and_helical_axis(plane):
-    from cdpr_printer.arcs import PLANES
+    from cdpr_printer.gcode.arcs import PLANES
 
     p, q, h = PLANES[plane]
     start, end, centre = np.zeros(3), np.zeros(3), np.zeros(3)

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from cdpr_printer import blending
-from cdpr_printer.trajectory import BLEND, platform_to_tip
+from cdpr_printer.motion import blending
+from cdpr_printer.motion.trajectory import BLEND, platform_to_tip
 
 
 def corner(theta, d, c=(0.0, 0.0, 0.0)):

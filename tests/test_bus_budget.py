@@ -6,11 +6,11 @@ from dataclasses import replace
 import pytest
 from machines import machine_dict, machine_text
 
-from cdpr_printer import bus_budget
-from cdpr_printer.cli import main
-from cdpr_printer.drives import bus_loads, cyclic_frames
+from cdpr_printer.bus import budget as bus_budget
+from cdpr_printer.bus.master import bus_loads, cyclic_frames
+from cdpr_printer.cli.main import main
+from cdpr_printer.config.machine import Bus, BusChannel, DriveAxis
 from cdpr_printer.errors import ConfigError
-from cdpr_printer.machine import Bus, BusChannel, DriveAxis
 
 CLASSIC = BusChannel(name="can0", interface="virtual", channel="can0", bitrate=1_000_000, fd=False,
                      data_bitrate=0)

@@ -17,14 +17,14 @@ from machines import make_machine
 from scipy.spatial.transform import Rotation
 from test_cfg_writer import CFG
 
-from cdpr_printer import calibration as cal
-from cdpr_printer.calibrate_command import main
-from cdpr_printer.config import load_machine
+from cdpr_printer.calibration import steps as cal
+from cdpr_printer.calibration.fitting import fit_circle, fit_plane, fit_rigid
+from cdpr_printer.cli.calibrate import main
+from cdpr_printer.config.loader import load_machine
 from cdpr_printer.errors import CalibrationError, ConfigError
-from cdpr_printer.fitting import fit_circle, fit_plane, fit_rigid
-from cdpr_printer.kinematics import CableRobot
-from cdpr_printer.pose import rotation_matrices
-from cdpr_printer.winch import radius_profile
+from cdpr_printer.model.pose import rotation_matrices
+from cdpr_printer.model.robot import CableRobot
+from cdpr_printer.model.winch import radius_profile
 
 MM, DEG = 1e-3, np.pi / 180
 TRACKER_M = 21e-6

@@ -20,7 +20,7 @@ from can.interfaces.socketcand.socketcand import (
     convert_can_message_to_ascii_message,
 )
 
-from cdpr_printer.can_hub import CanHub, frame_line, parse_send
+from cdpr_printer.bus.hub import CanHub, frame_line, parse_send
 
 ROOT = Path(__file__).resolve().parent.parent
 GRACE_S = 0.05
@@ -259,11 +259,11 @@ def test_a_malformed_or_unknown_command_is_ignored_and_the_connection_stays_usab
                                                                                    caplog):
     b = open_bus("can0")
     raw = raw_client("can0")
-    with caplog.at_level(logging.WARNING, logger="cdpr_printer.can_hub"):
+    with caplog.at_level(logging.WARNING, logger="cdpr_printer.bus.hub"):
         raw.sock.sendall(b"< send 12G 1 1 >< bogus 1 2 >< send 123 2 1 >junk< >< open can1 >")
         raw.sock.sendall(b"< echo >")
         assert raw.read_token() == b"< echo >"
-    texts = [r.getMessage() for r in caplog.records if r.name == "cdpr_printer.can_hub"]
+    texts = [r.getMessage() for r in caplog.records if r.name == "cdpr_printer.bus.hub"]
     port = raw.sock.getsockname()[1]
     for needle in ("send 12G 1 1", "bogus 1 2", "send 123 2 1", "junk", "open can1"):
         assert any(needle in t and f":{port}" in t for t in texts), needle
@@ -338,7 +338,7 @@ def test_close_is_idempotent_and_then_nothing_listens():
 
 def test_main_runs_a_hub_in_the_foreground_until_ctrl_c():
     env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.Popen([sys.executable, "-m", "cdpr_printer.can_hub", "--port", "0"], cwd=ROOT, env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "cdpr_printer.bus.hub", "--port", "0"], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()

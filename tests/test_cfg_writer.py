@@ -10,8 +10,8 @@ import pytest
 import yaml
 from machines import machine_dict
 
-from cdpr_printer.cfg_writer import format_value, parse_key_path, update_text, write_config
-from cdpr_printer.config import load_machine, parse_machine
+from cdpr_printer.config.loader import load_machine, parse_machine
+from cdpr_printer.config.writer import format_value, parse_key_path, update_text, write_config
 from cdpr_printer.errors import ConfigError
 
 THETA_START = [136.58, 61.75, 234.92, 242.91, 385.11, 363.99, 206.10, 301.61]

@@ -2,8 +2,8 @@
 
 import pytest
 
-from cdpr_printer import cia402
-from cdpr_printer.cia402 import Command, Controlword, State
+from cdpr_printer.bus import cia402
+from cdpr_printer.bus.cia402 import Command, Controlword, State
 
 
 @pytest.mark.parametrize("state", list(State))

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from machines import make_machine
 
-from cdpr_printer import circle_test
-from cdpr_printer.circle_test import CircleSpec, circle_path, format_table, quintic, run_circle
-from cdpr_printer.twin import Mismatch
+from cdpr_printer.twin import circle as circle_test
+from cdpr_printer.twin.body import Mismatch
+from cdpr_printer.twin.circle import CircleSpec, circle_path, format_table, quintic, run_circle
 
 
 @pytest.fixture(scope="module")

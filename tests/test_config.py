@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from machines import machine_dict, machine_text, modified
 
-from cdpr_printer.cli import main
-from cdpr_printer.config import load_machine, parse_machine
+from cdpr_printer.cli.main import main
+from cdpr_printer.config.loader import load_machine, parse_machine
 from cdpr_printer.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -132,7 +132,7 @@ def test_every_option_is_documented():
     # every key config.py reads must appear in docs/config.md, in backticks
     import re
 
-    src = (ROOT / "cdpr_printer" / "config.py").read_text()
+    src = (ROOT / "cdpr_printer" / "config" / "loader.py").read_text()
     keys = set(re.findall(r'\.(?:get|section|items|has)\("([a-z_]+)"', src))
     keys |= set(re.findall(r'val\("([a-z_]+)"', src))
     doc = (ROOT / "docs" / "config.md").read_text()

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 from machines import machine_text
 
-from cdpr_printer import console_commands
-from cdpr_printer.console import first_word
+from cdpr_printer.frontends.console import first_word
+from cdpr_printer.host import commands as console_commands
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "console.md"
 BANNER = "cdpr-printer console"

@@ -12,12 +12,12 @@ import can
 import numpy as np
 import pytest
 
-from cdpr_printer.cia402 import State
-from cdpr_printer.clock import RealClock, VirtualClock
-from cdpr_printer.drives import DriveBus, cable_tension_n, interpolation_period
+from cdpr_printer.bus.cia402 import State
+from cdpr_printer.bus.clock import RealClock, VirtualClock
+from cdpr_printer.bus.master import DriveBus, cable_tension_n, interpolation_period
+from cdpr_printer.config.machine import Bus, BusChannel, DriveAxis, Motor, Servo
 from cdpr_printer.errors import ConfigError, DriveFault
-from cdpr_printer.machine import Bus, BusChannel, DriveAxis, Motor, Servo
-from cdpr_printer.sim_drive import TL, SimulatedDrives
+from cdpr_printer.sim.drives import TL, SimulatedDrives
 
 MOTOR = Motor(torque_max_nm=6.0, speed_max_rad_s=100 * 2 * np.pi / 60, peak_torque_nm=18.0,
               current_at_torque_max_a=5.6, rotor_inertia_kg_m2=4.4e-4)

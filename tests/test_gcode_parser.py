@@ -12,9 +12,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cdpr_printer.commands import GCodeInterpreter, RecordingHooks
 from cdpr_printer.errors import GCodeError
-from cdpr_printer.gcode import checksum, parse_line, parse_lines, read_file
+from cdpr_printer.gcode.interpreter import GCodeInterpreter, RecordingHooks
+from cdpr_printer.gcode.parser import checksum, parse_line, parse_lines, read_file
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "gcode.md"
 

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from cdpr_printer.config import load_machine
-from cdpr_printer.heaters import Heater, HeaterFault, Heaters
+from cdpr_printer.config.loader import load_machine
+from cdpr_printer.host.heaters import Heater, HeaterFault, Heaters
 
 CFG = load_machine(Path(__file__).resolve().parent.parent / "machine.cfg").heaters
 

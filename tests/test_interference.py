@@ -1,9 +1,9 @@
-"""Height map and cable-segment test of cdpr_printer/interference.py, on shapes whose answer is known by hand."""
+"""Height map and cable-segment test of cdpr_printer/model/interference.py, on shapes whose answer is known by hand."""
 
 import numpy as np
 import pytest
 
-from cdpr_printer.interference import HeightMap, penetration
+from cdpr_printer.model.interference import HeightMap, penetration
 
 MM = 1e-3
 

@@ -7,9 +7,9 @@ from hypothesis import strategies as st
 from machines import make_machine
 
 from cdpr_printer.errors import WorkspaceError
-from cdpr_printer.kinematics import CableRobot
-from cdpr_printer.pose import rotation_matrices
-from cdpr_printer.pulley import pulley_geometry, tangent_points
+from cdpr_printer.model.pose import rotation_matrices
+from cdpr_printer.model.pulley import pulley_geometry, tangent_points
+from cdpr_printer.model.robot import CableRobot
 
 ROBOTS = {name: CableRobot(make_machine(name)) for name in ("init_x", "optim")}
 
@@ -123,7 +123,7 @@ def test_equilibrium_and_bounds_held_by_exact_method():
     assert (ok & ~cf.feasible).any()
     # and the polygon really is empty where it says so: a dense λ search finds nothing either
     bad = np.flatnonzero(~ok)[:20]
-    from cdpr_printer.tension import _decompose
+    from cdpr_printer.model.tension import _decompose
 
     t_p, h = _decompose(w[bad], w_ext[bad])
     grid = np.linspace(-400, 400, 401)

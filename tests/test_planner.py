@@ -10,12 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdpr_printer.commands import GCodeInterpreter, RecordingHooks
+from cdpr_printer.config.machine import Extruder, Motion, Platform, PrintVolume
 from cdpr_printer.errors import GCodeError
-from cdpr_printer.gcode import parse_lines, read_file
-from cdpr_printer.machine import Extruder, Motion, Platform, PrintVolume
-from cdpr_printer.planner import Planner, max_reachable_speed
-from cdpr_printer.trajectory import (
+from cdpr_printer.gcode.interpreter import GCodeInterpreter, RecordingHooks
+from cdpr_printer.gcode.parser import parse_lines, read_file
+from cdpr_printer.motion.planner import Planner, max_reachable_speed
+from cdpr_printer.motion.trajectory import (
     BLEND,
     SetpointBlock,
     platform_rates,
@@ -335,8 +335,8 @@ _MEMORY_SCRIPT = """
 import math, resource, sys
 sys.path.insert(0, {tests!r})
 from test_planner import make_planner, make_motion, make_volume, make_platform
-from cdpr_printer.commands import GCodeInterpreter, RecordingHooks
-from cdpr_printer.gcode import parse_lines
+from cdpr_printer.gcode.interpreter import GCodeInterpreter, RecordingHooks
+from cdpr_printer.gcode.parser import parse_lines
 
 def lines(n):
     yield "G1 Z1 F6000\\n"
@@ -400,8 +400,8 @@ def test_sampled_slicer_file_stays_within_limits():
 
 
 def test_real_machine_model_plans_a_slicer_file_if_available():
-    config = pytest.importorskip("cdpr_printer.config")
-    kinematics = pytest.importorskip("cdpr_printer.kinematics")
+    config = pytest.importorskip("cdpr_printer.config.loader")
+    kinematics = pytest.importorskip("cdpr_printer.model.robot")
     cfg = Path(__file__).resolve().parent.parent / "machine.cfg"
     if not cfg.exists() or not hasattr(kinematics, "CableRobot"):
         pytest.skip("machine.cfg or CableRobot not there yet")

@@ -1,4 +1,4 @@
-"""The pre-flight check (cdpr_printer/preflight.py, `cdpr-printer check`): planted violations are found at
+"""The pre-flight check (cdpr_printer/host/preflight.py, `cdpr-printer check`): planted violations are found at
 their lines with their cable and amount, and clean files pass."""
 
 import json
@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from machines import make_machine
 
-from cdpr_printer.cli import main
-from cdpr_printer.kinematics import CableRobot
-from cdpr_printer.preflight import Checker, check_file, evaluate_poses
-from cdpr_printer.pulley import tangent_points
-from cdpr_printer.trajectory import SetpointBlock
-from cdpr_printer.workspace import tip_to_platform
+from cdpr_printer.cli.main import main
+from cdpr_printer.host.preflight import Checker, check_file, evaluate_poses
+from cdpr_printer.model.pulley import tangent_points
+from cdpr_printer.model.robot import CableRobot
+from cdpr_printer.model.workspace import tip_to_platform
+from cdpr_printer.motion.trajectory import SetpointBlock
 
 ROOT = Path(__file__).resolve().parent.parent
 HEADER = ["G28", "G90", "M82", "M104 S200", "G92 E0"]
@@ -135,7 +135,7 @@ def test_a_winch_faster_than_the_motor_is_reported_once_per_line_with_the_worst_
 # --- whole files ---------------------------------------------------------------------------------------
 
 def test_bundled_disc_passes_clean_with_the_default_machine():
-    from cdpr_printer.config import load_machine
+    from cdpr_printer.config.loader import load_machine
 
     machine = load_machine(str(ROOT / "machine.cfg"))
     report = check_file(machine, ROOT / "gcode" / "disc_short.gcode")
@@ -240,7 +240,7 @@ def test_a_lower_cable_through_the_bed_is_a_violation(tmp_path, machine):
     # the nozzle 80 mm below the platform: the lower cables reach the bed plane inside the bed
     from machines import machine_text, modified
 
-    from cdpr_printer.config import parse_machine
+    from cdpr_printer.config.loader import parse_machine
 
     def short_stalk(d):
         d["platforms"]["init_x"]["tool_offset"] = [0, 0, -80]

@@ -7,12 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdpr_printer.cli import main
-from cdpr_printer.config import load_machine
+from cdpr_printer.cli.main import main
+from cdpr_printer.config.loader import load_machine
 from cdpr_printer.errors import CdprError, GCodeError
-from cdpr_printer.heaters import HeaterFault
-from cdpr_printer.homing import PreloadError
-from cdpr_printer.host import Host, StopRequested
+from cdpr_printer.host.heaters import HeaterFault
+from cdpr_printer.host.homing import PreloadError
+from cdpr_printer.host.host import Host, StopRequested
 
 ROOT = Path(__file__).resolve().parent.parent
 MACHINE = load_machine(ROOT / "machine.cfg")
@@ -68,7 +68,7 @@ def test_motion_refused_until_the_pose_is_known(tmp_path):
     (tmp_path / "sim_world.json").parent.mkdir(parents=True, exist_ok=True)
     # a world that has run before but lost its home calibration
     h._save_sim_world = lambda: None
-    from cdpr_printer.state_files import write_atomic
+    from cdpr_printer.host.state_files import write_atomic
 
     enc = np.zeros(9)
     enc[:8] = h.robot.inverse(MACHINE.volume.home_pose).motor_angle_rad[0] - h._sim_encoder_offsets()[:8]

@@ -16,8 +16,8 @@ import pytest
 import serial
 from machines import machine_text, modified
 
-from cdpr_printer.gcode import checksum
-from cdpr_printer.serial_server import LineFramer, SerialServer, command_word
+from cdpr_printer.frontends.serial import LineFramer, SerialServer, command_word
+from cdpr_printer.gcode.parser import checksum
 
 ROOT = Path(__file__).resolve().parent.parent
 DISC = ROOT / "gcode" / "disc_short.gcode"

@@ -23,17 +23,17 @@ import pytest
 import yaml
 from test_drives import MOTOR, PERIOD, SERVO, make_bus
 
-from cdpr_printer.cia402 import Controlword, State, state_from_statusword
-from cdpr_printer.cli import main
-from cdpr_printer.clock import RealClock
-from cdpr_printer.config import load_machine
-from cdpr_printer.drives import DriveBus
+from cdpr_printer.bus.cia402 import Controlword, State, state_from_statusword
+from cdpr_printer.bus.clock import RealClock
+from cdpr_printer.bus.master import DriveBus
+from cdpr_printer.cli.main import main
+from cdpr_printer.config.loader import load_machine
 from cdpr_printer.errors import DriveFault
-from cdpr_printer.homing import pose_from_encoders
-from cdpr_printer.host import Host, tips_to_poses
-from cdpr_printer.sim_drive import HEARTBEAT_EMCY
-from cdpr_printer.sim_faults import FAULT_EMCY_CODE
-from cdpr_printer.sim_process import SimulatedDrivesProcess
+from cdpr_printer.host.homing import pose_from_encoders
+from cdpr_printer.host.host import Host, tips_to_poses
+from cdpr_printer.sim.drives import HEARTBEAT_EMCY
+from cdpr_printer.sim.faults import FAULT_EMCY_CODE
+from cdpr_printer.sim.process import SimulatedDrivesProcess
 
 ROOT = Path(__file__).resolve().parent.parent
 N = 9

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from machines import machine_text, make_machine, modified
 
-from cdpr_printer import cli
-from cdpr_printer.config import parse_machine
-from cdpr_printer.simulate_command import SimulateSpec, contour_errors, format_report, simulate_file
-from cdpr_printer.twin import Mismatch
+from cdpr_printer.cli import main as cli
+from cdpr_printer.config.loader import parse_machine
+from cdpr_printer.twin.body import Mismatch
+from cdpr_printer.twin.simulate import SimulateSpec, contour_errors, format_report, simulate_file
 
 # Bounds for the nominal twin (its machine = the controller's), init_x platform, elastic + dynamic targets.
 # Measured on this file (docs/simulate.md): distance to the path 13.8 / 12.0 µm RMS, 38 / 32 µm max in layers

@@ -8,11 +8,10 @@ import numpy as np
 import pytest
 from machines import machine_text, make_machine, modified
 
-from cdpr_printer.clock import VirtualClock
-from cdpr_printer.config import parse_machine
-from cdpr_printer.drives import DriveBus
-from cdpr_printer.laser_tracker import LaserTracker
-from cdpr_printer.twin import (
+from cdpr_printer.bus.clock import VirtualClock
+from cdpr_printer.bus.master import DriveBus
+from cdpr_printer.config.loader import parse_machine
+from cdpr_printer.twin.body import (
     OMEGA_H_TARGET,
     DirectDrives,
     Mismatch,
@@ -23,6 +22,7 @@ from cdpr_printer.twin import (
     closed_loop_modes,
     perturb,
 )
+from cdpr_printer.twin.laser_tracker import LaserTracker
 
 START = np.array([0.1, 0.0, -0.2, 0.0, 0.0, 0.0])
 

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from machines import THETA_END, THETA_START, make_machine
 from scipy.integrate import quad
 
-from cdpr_printer.winch import algorithm_1_radius, layer_index, radius_profile, winch_points, winch_span
+from cdpr_printer.model.winch import algorithm_1_radius, layer_index, radius_profile, winch_points, winch_span
 
 MACHINE = make_machine()
 WINCHES = [c.winch for c in MACHINE.cables]

@@ -24,12 +24,12 @@ from dataclasses import replace
 
 import numpy as np
 
-from cdpr_printer.clock import RealClock, VirtualClock
-from cdpr_printer.drives import DriveBus, bus_loads
+from cdpr_printer.bus.clock import RealClock, VirtualClock
+from cdpr_printer.bus.master import DriveBus, bus_loads
+from cdpr_printer.config.machine import Bus, BusChannel, DriveAxis, Motor, Servo
 from cdpr_printer.errors import DriveFault
-from cdpr_printer.machine import Bus, BusChannel, DriveAxis, Motor, Servo
-from cdpr_printer.sim_drive import SimulatedDrives
-from cdpr_printer.sim_process import SimulatedDrivesProcess
+from cdpr_printer.sim.drives import SimulatedDrives
+from cdpr_printer.sim.process import SimulatedDrivesProcess
 
 MOTOR = Motor(torque_max_nm=6.0, speed_max_rad_s=100 * 2 * np.pi / 60, peak_torque_nm=18.0,
               current_at_torque_max_a=5.6, rotor_inertia_kg_m2=4.4e-4)

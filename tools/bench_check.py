@@ -28,8 +28,8 @@ SPEED_TARGET = 500.0
 _PEAK_SCRIPT = """
 import resource, sys
 sys.path.insert(0, {root!r})
-from cdpr_printer.config import load_machine
-from cdpr_printer.preflight import check_file
+from cdpr_printer.config.loader import load_machine
+from cdpr_printer.host.preflight import check_file
 r = check_file(load_machine(sys.argv[1]), sys.argv[2])
 print(r.lines, r.print_time_s, len(r.violations), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
@@ -58,9 +58,9 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--copies", type=int, default=4)
     args = ap.parse_args()
-    from cdpr_printer.config import load_machine
-    from cdpr_printer.kinematics import CableRobot
-    from cdpr_printer.preflight import check_file
+    from cdpr_printer.config.loader import load_machine
+    from cdpr_printer.host.preflight import check_file
+    from cdpr_printer.model.robot import CableRobot
 
     path = Path(args.file)
     machine = load_machine(args.config)

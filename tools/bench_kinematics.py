@@ -18,8 +18,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from cdpr_printer.config import load_machine  # noqa: E402
-from cdpr_printer.kinematics import CableRobot  # noqa: E402
+from cdpr_printer.config.loader import load_machine  # noqa: E402
+from cdpr_printer.model.robot import CableRobot  # noqa: E402
 
 
 def best_of(fn, repeat: int) -> float:

@@ -17,9 +17,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from cdpr_printer.commands import GCodeInterpreter, RecordingHooks  # noqa: E402
-from cdpr_printer.gcode import read_file  # noqa: E402
-from cdpr_printer.planner import Planner  # noqa: E402
+from cdpr_printer.gcode.interpreter import GCodeInterpreter, RecordingHooks  # noqa: E402
+from cdpr_printer.gcode.parser import read_file  # noqa: E402
+from cdpr_printer.motion.planner import Planner  # noqa: E402
 
 PARSE_TARGET = 300_000
 PLAN_TARGET = 20_000
@@ -60,8 +60,8 @@ def main() -> int:
     ap.add_argument("--config", default=str(ROOT / "machine.cfg"))
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
-    from cdpr_printer.config import load_machine
-    from cdpr_printer.kinematics import CableRobot
+    from cdpr_printer.config.loader import load_machine
+    from cdpr_printer.model.robot import CableRobot
 
     path = Path(args.file)
     machine = load_machine(args.config)

@@ -14,8 +14,8 @@ import tempfile
 import time
 import tracemalloc
 
-from cdpr_printer.config import load_machine
-from cdpr_printer.host import Host
+from cdpr_printer.config.loader import load_machine
+from cdpr_printer.host.host import Host
 
 
 def main() -> None:
@@ -26,7 +26,7 @@ def main() -> None:
     args = ap.parse_args()
     machine = load_machine(args.config)
     try:
-        from cdpr_printer.preflight import check_file
+        from cdpr_printer.host.preflight import check_file
 
         t0 = time.perf_counter()
         report = check_file(machine, args.file)

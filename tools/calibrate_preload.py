@@ -3,7 +3,7 @@ See docs/calibration.md."""
 
 import sys
 
-from cdpr_printer.calibrate_command import main
+from cdpr_printer.cli.calibrate import main
 
 if __name__ == "__main__":
     raise SystemExit(main(["preload", *sys.argv[1:]]))

@@ -4,7 +4,7 @@
 
 import sys
 
-from cdpr_printer.calibrate_command import main
+from cdpr_printer.cli.calibrate import main
 
 if __name__ == "__main__":
     argv = sys.argv[1:]

@@ -9,7 +9,7 @@ import argparse
 import os
 from pathlib import Path
 
-from cdpr_printer.cli import build_parser
+from cdpr_printer.cli.main import build_parser
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -1,0 +1,33 @@
+"""`cdpr-printer check FILE`: the pre-flight check — the whole file planned and verified before anything moves.
+
+Printing box, tension feasibility with margin, cable capacity, motor torque, winch speed and cable–part
+interference at every sampled pose (`preflight.py`). Every violation names the G-code line, the cable and the
+amount; the exit status is 1 if there is any. `print` runs this first unless told `--no-check`.
+"""
+
+from __future__ import annotations
+
+import json
+
+from cdpr_printer.host.preflight import check_file
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("check", help="pre-flight check of a G-code file: limits, tensions, cable–part "
+                                            "interference (exit status 1 on any violation)",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("file", metavar="FILE", help="G-code file")
+    p.add_argument("--json", action="store_true", help="print the report as JSON (SI units, every violation)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from cdpr_printer.config.loader import load_machine
+
+    machine = load_machine(getattr(args, "config", "machine.cfg"), platform=getattr(args, "platform", None))
+    report = check_file(machine, args.file)
+    if getattr(args, "json", False):
+        print(json.dumps(report.to_dict(), indent=2))
+    else:
+        print(report.text())
+    return 0 if report.ok else 1

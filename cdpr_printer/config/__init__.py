@@ -1,0 +1,1 @@
+"""Configuration: machine.cfg (YAML with line numbers) into immutable SI objects, and back."""

@@ -1,0 +1,458 @@
+"""The pre-flight check of issue 4: a whole G-code file planned and verified offline before anything moves.
+
+The file is planned by the real `Planner` (so its speeds are the ones the printer would run, slowed by the
+winch limits) but with a machine model that never rejects a pose (`_NeverRejects`): the planner then plans
+to the end instead of stopping at the first infeasible pose, and `Checker`, the planner's sink, verifies the
+sampled `SetpointBlock`s as they are released, block by block in constant memory:
+
+- box: the nozzle tip of every sample inside the printing box (mm past the face);
+- tension / unwound / capacity / torque: the machine model at the sampled poses, with the configured
+  tension margin (margin shortfall in N, mm of cable past the clamp or past the capacity, N·m over the
+  motor torque), through `evaluate_poses`, which is `CableRobot.check_poses` with the amounts kept;
+- winch_speed: the winch rates at the sampled velocities against the motor speed (rpm over the limit;
+  the planner should have slowed these, so one here is a planner bug);
+- interference: the lower cables (frame pulley below the platform) as straight segments from the
+  pulley tangent point A_i to the anchor B_i against the part printed so far (`interference.HeightMap`,
+  raised by the extrusion samples): the depth in mm of the deepest point and where it is.
+The model and interference checks use samples at most `spacing_m` of travel apart and the first sample of
+every G-code line (so every layer change); the box check uses every sample. Targets outside the box, which
+the interpreter rejects, are reported as box violations and planned anyway, so the check goes on.
+Consecutive violations of one kind, cable and line are one `Violation` with the worst amount.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from cdpr_printer.gcode.interpreter import GCodeInterpreter, HostHooks
+from cdpr_printer.gcode.parser import read_file
+from cdpr_printer.model.interference import HeightMap, clip_to_box, penetration
+from cdpr_printer.model.pulley import tangent_points
+from cdpr_printer.model.robot import CableRobot, PoseCheck, PoseEvaluation
+from cdpr_printer.motion.planner import Planner
+from cdpr_printer.motion.trajectory import platform_to_tip
+
+MM = 1e-3
+RAD_S_TO_RPM = 60.0 / (2.0 * math.pi)
+ANGLE_LENGTH_M = 0.1  # a radian of platform turn counts as this much travel when spacing the checked samples
+KINDS = ("box", "tension", "unwound", "capacity", "torque", "winch_speed", "interference", "bed")
+UNITS = {"box": "mm", "tension": "N", "unwound": "mm", "capacity": "mm", "torque": "N·m", "winch_speed": "rpm",
+         "interference": "mm", "bed": "mm"}
+_BOX_EPS_M = 1e-9
+TEXT_LIMIT = 50  # violations listed in the text output; to_dict (--json) has all
+
+
+@dataclass
+class Violation:
+    """One violation: kind (one of KINDS), the G-code line, the cable name (None if no single cable),
+    the amount in unit (the worst over the run it stands for) and a sentence for people."""
+
+    kind: str
+    line_no: int
+    cable: str | None
+    amount: float
+    unit: str
+    detail: str
+
+
+@dataclass
+class CheckReport:
+    """What `check` found. SI inside (m, s, N, N·m, rad/s); violations in line order."""
+
+    file: str
+    lines: int = 0
+    moves: int = 0
+    layers: int = 0
+    print_time_s: float = 0.0
+    filament_m: float = 0.0
+    samples: int = 0
+    checked_poses: int = 0
+    tension_min_n: float = math.nan
+    tension_max_n: float = math.nan
+    margin_min_n: float = math.nan
+    winch_speed_max_rad_s: float = 0.0
+    torque_max_nm: float = 0.0
+    part_height_m: float = 0.0
+    wall_s: float = 0.0
+    violations: list[Violation] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.violations
+
+    def counts(self) -> dict:
+        """Number of violation entries per kind (only kinds that occur)."""
+        out: dict = {}
+        for v in self.violations:
+            out[v.kind] = out.get(v.kind, 0) + 1
+        return out
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["ok"] = self.ok
+        return d
+
+    def summary_line(self) -> str:
+        """One line: file, size, time, result and the extremes."""
+        minutes, seconds = divmod(self.print_time_s, 60.0)
+        result = "OK" if self.ok else f"{len(self.violations)} violations"
+        return (f"{self.file}: {self.lines} lines, {int(minutes)} min {seconds:.0f} s of print, {result}; tension "
+                f"{self.tension_min_n:.1f}..{self.tension_max_n:.1f} N (least margin {self.margin_min_n:.1f} N), "
+                f"winch ≤ {self.winch_speed_max_rad_s * RAD_S_TO_RPM:.1f} rpm, torque ≤ {self.torque_max_nm:.2f} N·m")
+
+    def text(self, limit: int = TEXT_LIMIT) -> str:
+        """The report for people: statistics, then the first `limit` violations."""
+        minutes, seconds = divmod(self.print_time_s, 60.0)
+        out = [
+            f"file:                {self.file}",
+            f"lines:               {self.lines}",
+            f"moves:               {self.moves} ({self.layers} layers)",
+            f"print time:          {self.print_time_s:.1f} s ({int(minutes)} min {seconds:.0f} s)",
+            f"filament:            {self.filament_m * 1e3:.1f} mm",
+            f"samples:             {self.samples} ({self.checked_poses} checked against the model and the part)",
+            f"tension:             {self.tension_min_n:.1f} .. {self.tension_max_n:.1f} N, "
+            f"least margin {self.margin_min_n:.1f} N",
+            f"max winch speed:     {self.winch_speed_max_rad_s * RAD_S_TO_RPM:.1f} rpm",
+            f"max motor torque:    {self.torque_max_nm:.2f} N·m",
+            f"part height:         {self.part_height_m * 1e3:.1f} mm",
+            f"check wall time:     {self.wall_s:.2f} s ({self.print_time_s / max(self.wall_s, 1e-9):.0f}× real time)",
+        ]
+        if self.ok:
+            out.append("result:              OK, no violations")
+            return "\n".join(out)
+        counts = ", ".join(f"{n} {kind}" for kind, n in self.counts().items())
+        out.append(f"result:              {len(self.violations)} violations ({counts})")
+        for v in self.violations[:limit]:
+            who = f" {v.cable}" if v.cable else ""
+            out.append(f"  {self.file}:{v.line_no}: {v.kind}{who}: {v.amount:.2f} {v.unit} {v.detail}")
+        if len(self.violations) > limit:
+            out.append(f"  ... and {len(self.violations) - limit} more (--json lists them all)")
+        return "\n".join(out)
+
+
+# --- the machine model at sampled poses -------------------------------------------------------------
+
+def evaluate_poses(robot: CableRobot, poses: np.ndarray, velocities: np.ndarray,
+                   margin_n: float | None = None) -> PoseEvaluation:
+    """The model's limits with their amounts and the winch rates at N sampled poses (`CableRobot.evaluate`)."""
+    return robot.evaluate(poses, velocities, margin_n)
+
+
+class _NeverRejects:
+    """The machine model as the planner sees it during a check: every pose passes `check_poses`, so the
+    planner plans the whole file; `winch_rates` is the real one, so the speeds are the real ones."""
+
+    def __init__(self, robot: CableRobot):
+        self.robot = robot
+
+    def check_poses(self, poses, margin_n=None) -> PoseCheck:
+        n = len(poses)
+        return PoseCheck(np.ones(n, dtype=bool), np.full(n, -1), np.full(n, "", dtype=object), np.full(n, np.inf))
+
+    def winch_rates(self, poses, pose_rates):
+        return self.robot.winch_rates(poses, pose_rates)
+
+
+# --- the sink that verifies ---------------------------------------------------------------------------
+
+class Checker:
+    """Verifies `SetpointBlock`s as the planner releases them (a planner sink); keeps only running state.
+
+    spacing_m: travel between the samples checked against the model and for interference. cell_m: height
+    map cell. tolerance_m: how far below the part's top a cable point may lie before it counts (the cells
+    over-estimate the part). layer_allowance_m: added to the tip z where filament is laid. chunk: samples
+    per step of the part's growth (cables are tested against the part as it was before their step).
+    """
+
+    def __init__(self, machine, robot: CableRobot, spacing_m: float = 1e-3, cell_m: float = 1e-3,
+                 tolerance_m: float = 0.2e-3, layer_allowance_m: float = 0.0, chunk: int = 256):
+        self.machine = machine
+        self.robot = robot
+        vol = machine.volume
+        self.origin_m = np.asarray(vol.origin_m, dtype=float)
+        self.box_min_m = np.asarray(vol.box_min_m, dtype=float)
+        self.box_max_m = np.asarray(vol.box_max_m, dtype=float)
+        self.tool_offset_m = np.asarray(machine.platform.tool_offset_m, dtype=float)
+        self.speed_max_rad_s = machine.motor.speed_max_rad_s if machine.motor is not None else math.inf
+        self.margin_n = robot.margin
+        self.spacing_m = spacing_m
+        self.tolerance_m = tolerance_m
+        self.layer_allowance_m = layer_allowance_m
+        self.chunk = max(1, int(chunk))
+        self.names = [c.name for c in machine.cables]
+        self.hmap = HeightMap.over_box(self.box_min_m, self.box_max_m, cell_m)
+        self.pulley_z_m = robot.pz[:, 0]
+        self.pulley_reach_m = 2.0 * float(robot.r_p.max())  # |A_i − P_i| ≤ 2 r_p
+        self.violations: dict = {}  # (kind, cable, line) -> Violation, in order of first occurrence
+        self.samples = 0
+        self.checked = 0
+        self.tension_min_n = math.inf
+        self.tension_max_n = -math.inf
+        self.margin_min_n = math.inf
+        self.speed_peak_rad_s = 0.0
+        self.torque_peak_nm = 0.0
+        self._travel = 0.0  # since the last checked sample
+        self._last_tip = None  # (6,) tip of the previous sample
+        self._last_line = None
+        self._last_e = None
+
+    # --- recording -------------------------------------------------------------------------------------
+
+    def _record(self, kind: str, line_no: int, cable: int | None, amount: float, detail: str) -> None:
+        name = self.names[cable] if cable is not None and cable >= 0 else None
+        key = (kind, name, int(line_no))
+        old = self.violations.get(key)
+        if old is None:
+            self.violations[key] = Violation(kind, int(line_no), name, float(amount), UNITS[kind], detail)
+        elif amount > old.amount:
+            old.amount, old.detail = float(amount), detail
+
+    def _runs(self, kind: str, lines: np.ndarray, cables: np.ndarray, amounts: np.ndarray, describe) -> None:
+        """Record per-sample violations (time order): one entry per run of equal (line, cable), the worst."""
+        if lines.size == 0:
+            return
+        change = np.flatnonzero((lines[1:] != lines[:-1]) | (cables[1:] != cables[:-1])) + 1
+        starts = np.concatenate([[0], change])
+        ends = np.append(change, lines.size)
+        for s, e in zip(starts.tolist(), ends.tolist(), strict=True):
+            k = s + int(np.argmax(amounts[s:e]))
+            c = int(cables[k])
+            self._record(kind, int(lines[k]), c, float(amounts[k]), describe(k))
+
+    def _gcode(self, tip) -> str:
+        g = (np.asarray(tip[:3]) - self.origin_m) / MM
+        return f"X{g[0]:.2f} Y{g[1]:.2f} Z{g[2]:.2f}"
+
+    def box_target(self, line_no: int, tip_m: np.ndarray, message: str = "") -> None:
+        """A target the interpreter rejected as outside the box (robot-frame tip (3,)); planned all the same."""
+        excess = np.maximum(self.box_min_m - tip_m, tip_m - self.box_max_m)
+        axis = int(np.argmax(excess))
+        face = "XYZ"[axis] + (" min" if tip_m[axis] < self.box_min_m[axis] else " max")
+        self._record("box", line_no, None, float(excess[axis]) / MM,
+                     f"past the {face} face of the printing box: target {self._gcode(tip_m)} (G-code mm)")
+
+    # --- the sink ----------------------------------------------------------------------------------------
+
+    def __call__(self, block) -> None:
+        n = len(block)
+        if n == 0:
+            return
+        self.samples += n
+        tips = platform_to_tip(block.poses, self.tool_offset_m)
+        lines = np.asarray(block.line_no)
+        self._check_box(tips, lines)
+        pick = self._pick(tips, lines)
+        if pick.size:
+            self._check_model(block, tips, lines, pick)
+        self._grow_and_test(block, tips, lines, pick)
+        self._last_tip = tips[-1].copy()
+        self._last_line = int(lines[-1])
+        self._last_e = float(block.e_m[-1])
+
+    def _check_box(self, tips, lines) -> None:
+        excess = np.maximum(self.box_min_m - tips[:, :3], tips[:, :3] - self.box_max_m)
+        worst = excess.max(axis=1)
+        bad = np.flatnonzero(worst > _BOX_EPS_M)
+        if bad.size == 0:
+            return
+        axis = np.argmax(excess[bad], axis=1)
+
+        def describe(k):
+            i = bad[k]
+            a = int(axis[k])
+            face = "XYZ"[a] + (" min" if tips[i, a] < self.box_min_m[a] else " max")
+            return f"past the {face} face of the printing box: tip at {self._gcode(tips[i])}"
+
+        self._runs("box", lines[bad], np.full(bad.size, -1), worst[bad] / MM, describe)
+
+    def _pick(self, tips, lines) -> np.ndarray:
+        """Indices of the samples to check: every spacing_m of travel and the first of each line."""
+        prev_tip = tips[0] if self._last_tip is None else self._last_tip
+        steps = np.diff(np.vstack([prev_tip[None, :], tips]), axis=0)
+        travel = np.sqrt((steps[:, :3] ** 2).sum(axis=1)) + ANGLE_LENGTH_M * np.sqrt((steps[:, 3:] ** 2).sum(axis=1))
+        cum = self._travel + np.cumsum(travel)
+        units = np.floor(cum / self.spacing_m)
+        prev_units = np.concatenate([[math.floor(self._travel / self.spacing_m)], units[:-1]])
+        prev_line = np.concatenate([[-1 if self._last_line is None else self._last_line], lines[:-1]])
+        pick = np.flatnonzero((units > prev_units) | (lines != prev_line))
+        self._travel = float(cum[-1] - self.spacing_m * units[-1])
+        return pick
+
+    def _check_model(self, block, tips, lines, pick) -> None:
+        ev = evaluate_poses(self.robot, block.poses[pick], block.velocities[pick], self.margin_n)
+        self.checked += pick.size
+        self.tension_min_n = min(self.tension_min_n, float(ev.tension_n.min()))
+        self.tension_max_n = max(self.tension_max_n, float(ev.tension_n.max()))
+        self.margin_min_n = min(self.margin_min_n, float(ev.margin_n.min()))
+        self.torque_peak_nm = max(self.torque_peak_nm, float(ev.torque_nm.max()))
+        speed = np.abs(ev.winch_rate_rad_s)
+        self.speed_peak_rad_s = max(self.speed_peak_rad_s, float(speed.max()))
+        for kind in ("tension", "unwound", "capacity", "torque"):
+            bad = np.flatnonzero(ev.kind == kind)
+            if bad.size == 0:
+                continue
+
+            def describe(k, bad=bad, kind=kind):
+                i = pick[bad[k]]
+                where = f"at {self._gcode(tips[i])} A{math.degrees(tips[i, 3]):.1f} " \
+                        f"B{math.degrees(tips[i, 4]):.1f} C{math.degrees(tips[i, 5]):.1f}"
+                if kind == "tension":
+                    return (f"short of the {self.margin_n:g} N tension margin: no tensions within "
+                            f"[{self.robot.t_min + self.margin_n:g}, {self.robot.t_max - self.margin_n:g}] N "
+                            f"{where}")
+                if kind == "unwound":
+                    return f"unwound past its clamp {where}"
+                if kind == "capacity":
+                    return f"wound past the winch capacity {where}"
+                return f"over the motor torque: {ev.amount[bad[k]] + self.robot.torque_max:.2f} N·m " \
+                       f"(limit {self.robot.torque_max:g}) {where}"
+
+            self._runs(kind, lines[pick[bad]], ev.cable[bad], ev.amount[bad], describe)
+        fast = speed > self.speed_max_rad_s * (1.0 + 1e-6)
+        if fast.any():
+            rows, cols = np.nonzero(fast)
+            excess = (speed[rows, cols] - self.speed_max_rad_s) * RAD_S_TO_RPM
+
+            def describe_fast(k):
+                rpm = speed[rows[k], cols[k]] * RAD_S_TO_RPM
+                return (f"over the motor speed: winch at {rpm:.1f} rpm (limit "
+                        f"{self.speed_max_rad_s * RAD_S_TO_RPM:.1f}) at {self._gcode(tips[pick[rows[k]]])}; "
+                        "the planner should have slowed this move")
+
+            self._runs("winch_speed", lines[pick[rows]], cols, excess, describe_fast)
+
+    def _grow_and_test(self, block, tips, lines, pick) -> None:
+        """Test the picked samples' lower cables against the part, then add the filament laid, in steps."""
+        if pick.size:
+            self._test_bed(block.poses[pick], tips[pick], lines[pick])
+        e = np.asarray(block.e_m)
+        e_rate = np.asarray(block.e_velocity_m_s)
+        prev_tip = tips[0] if self._last_tip is None else self._last_tip
+        prev_e = e[0] if self._last_e is None else self._last_e
+        n = tips.shape[0]
+        for s0 in range(0, n, self.chunk):
+            s1 = min(n, s0 + self.chunk)
+            if not self.hmap.empty:
+                sel = pick[(pick >= s0) & (pick < s1)]
+                if sel.size:
+                    self._test_cables(block.poses[sel], tips[sel], lines[sel])
+            before_tip = np.vstack([prev_tip[None, :] if s0 == 0 else tips[s0 - 1:s0], tips[s0:s1 - 1]])
+            before_e = np.concatenate([[prev_e if s0 == 0 else e[s0 - 1]], e[s0:s1 - 1]])
+            self._deposit(before_tip, tips[s0:s1], before_e, e[s0:s1], e_rate[s0:s1])
+
+    def _deposit(self, tip0, tip1, e0, e1, e_rate1) -> None:
+        """Raise the height map under the steps tip0 → tip1 ((K, 6)) that lay filament: E rises, XY moves and
+        the step ends while extruding (not in the travel after the last extrusion of a layer)."""
+        dxy = tip1[:, :2] - tip0[:, :2]
+        step = np.hypot(dxy[:, 0], dxy[:, 1])
+        laying = np.flatnonzero((e1 - e0 > 1e-12) & (e_rate1 > 0.0) & (step > 1e-9))
+        if laying.size == 0:
+            return
+        half = 0.5 * self.hmap.cell_m
+        counts = np.ceil(step[laying] / half).astype(np.int64)  # points along each step, ≤ half a cell apart
+        owner = np.repeat(laying, counts)
+        first = np.cumsum(counts) - counts
+        frac = (np.arange(owner.size) - np.repeat(first, counts) + 1) / np.repeat(counts, counts)
+        pts = tip0[owner, :3] + (tip1[owner, :3] - tip0[owner, :3]) * frac[:, None]
+        self.hmap.deposit(pts[:, 0], pts[:, 1], pts[:, 2] + self.layer_allowance_m)
+
+    def _test_bed(self, poses, tips, lines) -> None:
+        """A lower cable must not pass through the bed: the plane of the box bottom over the box footprint."""
+        robot = self.robot
+        _rx, _ry, _rz, bx, by, bz = robot.anchors_world(poses)  # (8, M)
+        z_bed = self.box_min_m[2]
+        lower = (self.pulley_z_m[:, None] < z_bed) & (bz > z_bed)
+        if not lower.any():
+            return
+        (ax, ay, az), _m = tangent_points(bx, by, bz, robot.px, robot.py, robot.pz, robot.rot, robot.r_p)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = np.where(lower, (bz - z_bed) / (bz - az), np.nan)
+        cx, cy = bx + f * (ax - bx), by + f * (ay - by)
+        inside = np.minimum.reduce([cx - self.box_min_m[0], self.box_max_m[0] - cx,
+                                    cy - self.box_min_m[1], self.box_max_m[1] - cy])
+        hit_c, hit_s = np.nonzero(np.nan_to_num(inside, nan=-1.0) > 0.0)
+        if hit_s.size == 0:
+            return
+        order = np.lexsort((hit_c, hit_s))
+        hit_c, hit_s = hit_c[order], hit_s[order]
+
+        def describe(k):
+            c, m = hit_c[k], hit_s[k]
+            g = (np.array([cx[c, m], cy[c, m], z_bed]) - self.origin_m) / MM
+            return (f"through the bed at X{g[0]:.1f} Y{g[1]:.1f} ({inside[c, m] / MM:.1f} mm inside its edge) "
+                    f"with the tip at {self._gcode(tips[m])}")
+
+        self._runs("bed", lines[hit_s], hit_c, inside[hit_c, hit_s] / MM, describe)
+
+    def _test_cables(self, poses, tips, lines) -> None:
+        robot = self.robot
+        box = self.hmap.bounds()
+        _rx, _ry, _rz, bx, by, bz = robot.anchors_world(poses)  # (8, M)
+        lower = self.pulley_z_m[:, None] < poses[None, :, 2]
+        # a coarse pass with the pulley point P_i, within 2 r_p of A_i, against the part's box grown by that
+        cab, smp = np.nonzero(lower)
+        if cab.size == 0:
+            return
+        b = np.stack([bx[cab, smp], by[cab, smp], bz[cab, smp]], axis=1)
+        p = np.stack([robot.px[cab, 0], robot.py[cab, 0], robot.pz[cab, 0]], axis=1)
+        reach = self.pulley_reach_m
+        _t0, _t1, near = clip_to_box(p, b - p, box[0] - reach, box[1] + reach)
+        if not near.any():
+            return
+        cab, smp, b = cab[near], smp[near], b[near]
+        cols = np.unique(smp)
+        (ax, ay, az), _m = tangent_points(bx[:, cols], by[:, cols], bz[:, cols], robot.px, robot.py, robot.pz,
+                                          robot.rot, robot.r_p)
+        at = np.searchsorted(cols, smp)
+        a = np.stack([ax[cab, at], ay[cab, at], az[cab, at]], axis=1)
+        pen = penetration(self.hmap, a, b, self.tolerance_m)
+        hit = np.flatnonzero(pen.depth_m > 0)
+        if hit.size == 0:
+            return
+        order = hit[np.lexsort((cab[hit], smp[hit]))]  # time order, then cable
+
+        def describe(k):
+            i = order[k]
+            g = (np.array([pen.x_m[i], pen.y_m[i], pen.z_m[i]]) - self.origin_m) / MM
+            return (f"deep into the printed part at X{g[0]:.1f} Y{g[1]:.1f} Z{g[2]:.1f} (its deepest point, "
+                    f"G-code mm) with the tip at {self._gcode(tips[smp[i]])}")
+
+        self._runs("interference", lines[smp[order]], cab[order], pen.depth_m[order] / MM, describe)
+
+    # --- the result ----------------------------------------------------------------------------------
+
+    def sorted_violations(self) -> list[Violation]:
+        rank = {k: i for i, k in enumerate(KINDS)}
+        return sorted(self.violations.values(), key=lambda v: (v.line_no, rank[v.kind], v.cable or ""))
+
+
+def check_file(machine, path, robot: CableRobot | None = None, *, spacing_m: float = 1e-3, cell_m: float = 1e-3,
+               tolerance_m: float = 0.2e-3, layer_allowance_m: float = 0.0) -> CheckReport:
+    """Plan the G-code file at path on machine and verify it (see the module text). GCodeError (a line that
+    cannot be run at all) and ConfigError propagate; every other finding is a `Violation` in the report."""
+    start = time.perf_counter()
+    robot = robot if robot is not None else CableRobot(machine)
+    checker = Checker(machine, robot, spacing_m=spacing_m, cell_m=cell_m, tolerance_m=tolerance_m,
+                      layer_allowance_m=layer_allowance_m)
+    planner = Planner(machine.motion, machine.extruder, machine.platform, machine.volume, robot=_NeverRejects(robot),
+                      winch_speed_max_rad_s=machine.motor.speed_max_rad_s if machine.motor else None,
+                      sink=checker, source=str(path))
+    interp = GCodeInterpreter(planner, machine.volume, machine.platform, machine.extruder, HostHooks(),
+                              source=str(path), on_box_violation=checker.box_target)
+    interp.run(read_file(path))
+    st = planner.stats
+    finite = math.isfinite
+    return CheckReport(
+        file=str(path), lines=interp.lines, moves=st.moves, layers=interp.state.layers,
+        print_time_s=st.print_time_s, filament_m=st.filament_m, samples=checker.samples,
+        checked_poses=checker.checked,
+        tension_min_n=checker.tension_min_n if finite(checker.tension_min_n) else math.nan,
+        tension_max_n=checker.tension_max_n if finite(checker.tension_max_n) else math.nan,
+        margin_min_n=checker.margin_min_n if finite(checker.margin_min_n) else math.nan,
+        winch_speed_max_rad_s=checker.speed_peak_rad_s, torque_max_nm=checker.torque_peak_nm,
+        part_height_m=max(checker.hmap.top_m - checker.hmap.bed_z_m, 0.0) if not checker.hmap.empty else 0.0,
+        wall_s=time.perf_counter() - start, violations=checker.sorted_violations())

@@ -1,0 +1,400 @@
+"""The machine model: platform poses ↔ cable lengths ↔ motor angles, with tensions (§3.1).
+
+`CableRobot` is the one object the planner, the streaming layer and the tools talk to; only it knows
+about cables, pulleys and winches. Its methods are vectorised over N poses, (N, 6) arrays
+[x, y, z, a, b, c] in m and rad (R_0E = Rz(c)·Ry(b)·Rx(a)), of the platform frame origin in the robot frame.
+
+The chain for one pose (per cable i):
+  B_i = x + R a_i                                   platform anchor (eq. 1)
+  l_robot = r_p β_p + |A_i B_i|                     frame pulley (eqs. 2–11)
+  t = tension distribution(W(x), w_ext)             (eqs. 23–31, `tension.py`)
+  l_winch(r_e) = |A_i B_i| + r_p β                  winch pulley (eqs. 12–18, `winch.py`)
+  l = l_winch + l_const + l_robot                   (eq. 19)
+  l_0 = ES / (t + ES) · l                           free length (eq. 22)
+  W(θ) = cut length − l_0                           wound length, exact inverse for θ
+Because l_winch depends on r_e(θ), θ is found by a fixed point that contracts by about
+(dr_e/dθ) / r_e ≈ 0.06 per step at a layer transition and is exact elsewhere.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from cdpr_printer.config.machine import GRAVITY_M_S2, Machine
+from cdpr_printer.errors import WorkspaceError
+from cdpr_printer.model import tension as tension_mod
+from cdpr_printer.model.pose import angular_velocity, as_poses, rotation_components
+from cdpr_printer.model.pulley import pulley_geometry
+from cdpr_printer.model.winch import layer_index, radius_profile, winch_span
+
+_THETA_TOL_RAD = 1e-12
+_MAX_FIXED_POINT = 30
+
+
+@dataclass
+class InverseResult:
+    """Everything the inverse model knows per pose and cable; arrays (N, 8) unless noted."""
+
+    l_robot_m: np.ndarray  # eq. 11
+    l_winch_m: np.ndarray  # eq. 18
+    length_m: np.ndarray  # eq. 19
+    free_length_m: np.ndarray  # eq. 22 (equal to length_m without elasticity)
+    tension_n: np.ndarray
+    motor_angle_rad: np.ndarray
+    radius_m: np.ndarray  # winding radius r_e at that angle
+    layer: np.ndarray  # int
+    torque_nm: np.ndarray  # t · r_e
+    wound_m: np.ndarray  # cable on the disk
+    feasible: np.ndarray  # (N,) bool: tensions, capacity, torque
+    margin_n: np.ndarray  # (N,) tension margin
+    reason: np.ndarray  # (N,) object: '' or why not feasible
+    limiting_cable: np.ndarray  # (N,) int, -1 if feasible
+
+
+@dataclass
+class PoseCheck:
+    """Per pose: ok (N,) bool; cable (N,) int, 0-based limiting cable or -1; reason (N,) object str;
+    margin_n (N,): distance of the chosen tensions to [t_min, t_max]."""
+
+    ok: np.ndarray
+    cable: np.ndarray
+    reason: np.ndarray
+    margin_n: np.ndarray
+
+    def first_failure(self) -> int | None:
+        bad = np.flatnonzero(~self.ok)
+        return int(bad[0]) if bad.size else None
+
+
+LIMIT_KINDS = np.array(["", "tension", "unwound", "capacity", "torque"], dtype=object)
+LIMIT_UNITS = {"tension": "N", "unwound": "mm", "capacity": "mm", "torque": "N·m"}
+
+
+@dataclass
+class PoseEvaluation:
+    """The machine model's limits at N poses, with amounts (`CableRobot.evaluate`).
+
+    kind (N,) object: '' (feasible) or the first failing of 'tension', 'unwound', 'capacity', 'torque';
+    cable (N,) 0-based or -1; amount (N,) in LIMIT_UNITS[kind] (N short of the margin, mm past the clamp or
+    the capacity, N·m over the motor); margin_n (N,) distance of the tensions to [t_min, t_max];
+    tension_n, torque_nm (N, 8); winch_rate_rad_s (N, 8) or None without velocities.
+    """
+
+    kind: np.ndarray
+    cable: np.ndarray
+    amount: np.ndarray
+    margin_n: np.ndarray
+    tension_n: np.ndarray
+    torque_nm: np.ndarray
+    winch_rate_rad_s: np.ndarray | None
+
+
+class CableRobot:
+    """The machine model built from a `Machine` (machine.cfg)."""
+
+    def __init__(self, machine: Machine):
+        self.machine = machine
+        cables = machine.cables
+        col = lambda v: np.array(v, dtype=float)[:, None]  # noqa: E731 - (8, 1) column
+        self.n = len(cables)
+        self.px = col([c.pulley.position_m[0] for c in cables])
+        self.py = col([c.pulley.position_m[1] for c in cables])
+        self.pz = col([c.pulley.position_m[2] for c in cables])
+        self.rot = np.array([c.pulley.rotation for c in cables])
+        self.r_p = col([c.pulley.radius_m for c in cables])
+        anchors = machine.platform.anchors_m[[c.anchor_index for c in cables]]
+        self.anchors = anchors  # (8, 3) platform frame, in cable order
+        self.const_length = np.array([c.const_length_m for c in cables])
+        self.cut_length = np.array([c.cut_length_m for c in cables])
+        self.profiles = [radius_profile(c.winch) for c in cables]
+        self.winch_r_p = np.array([c.winch.pulley_radius_m for c in cables])
+        self.disk_centre = np.array([c.winch.disk_centre_m for c in cables])
+        self.configuration = [c.winch.configuration for c in cables]
+        self.max_angle = np.array([c.winch.max_angle_rad for c in cables])
+        self.clamp_angle = np.array([p.theta_clamp for p in self.profiles])
+        self.es_n = machine.material.axial_stiffness_n
+        lim = machine.tension
+        self.t_min, self.t_max, self.t_ref = lim.min_n, lim.max_n, lim.reference_n
+        self.margin = lim.margin_n
+        self.method = lim.method
+        self.torque_max = machine.motor.torque_max_nm
+
+    # --- geometry -----------------------------------------------------------------------------------
+
+    def anchors_world(self, poses):
+        """Anchor lever arms r_i = R a_i and anchor positions B_i: six (8, N) arrays."""
+        p = as_poses(poses)
+        r = rotation_components(p[:, 3], p[:, 4], p[:, 5])
+        ax, ay, az = (self.anchors[:, k][:, None] for k in range(3))
+        rx = r[0][0] * ax + r[0][1] * ay + r[0][2] * az
+        ry = r[1][0] * ax + r[1][1] * ay + r[1][2] * az
+        rz = r[2][0] * ax + r[2][1] * ay + r[2][2] * az
+        return rx, ry, rz, rx + p[:, 0], ry + p[:, 1], rz + p[:, 2]
+
+    def geometry(self, poses):
+        """Frame pulley model for N poses: (PulleyGeometry, lever arms rx, ry, rz)."""
+        rx, ry, rz, bx, by, bz = self.anchors_world(poses)
+        g = pulley_geometry(bx, by, bz, self.px, self.py, self.pz, self.rot, self.r_p)
+        return g, (rx, ry, rz)
+
+    def wrench_matrix(self, poses) -> np.ndarray:
+        """(N, 6, 8) eq. 24, u_i from the pulley tangent point A_i."""
+        g, (rx, ry, rz) = self.geometry(poses)
+        return tension_mod.wrench_matrix(g.ux, g.uy, g.uz, rx, ry, rz)
+
+    def external_wrench(self, poses, accel=None, extra_wrench=None) -> np.ndarray:
+        """(N, 6) w_ext about the platform origin: gravity, optional inertial load, optional extra.
+
+        accel: (N, 6) [ẍ, ÿ, z̈, α_x, α_y, α_z] platform-origin acceleration and angular acceleration
+        (robot frame) for dynamic compensation: adds −m·a_cog and −I·α (gyroscopic term neglected).
+        """
+        p = as_poses(poses)
+        plat = self.machine.platform
+        r = rotation_components(p[:, 3], p[:, 4], p[:, 5])
+        cx, cy, cz = plat.cog_m
+        cog = np.stack([r[i][0] * cx + r[i][1] * cy + r[i][2] * cz for i in range(3)], axis=1)
+        w = tension_mod.gravity_wrench(plat.mass_kg, cog, GRAVITY_M_S2)
+        if accel is not None:
+            acc = as_poses(accel)
+            alpha = acc[:, 3:]
+            a_cog = acc[:, :3] + np.cross(alpha, cog)
+            f = -plat.mass_kg * a_cog
+            rot = np.stack([np.stack(row, -1) for row in r], -2)
+            inertia_world = rot @ plat.inertia_kg_m2 @ np.transpose(rot, (0, 2, 1))
+            m = np.cross(cog, f) - np.einsum("nij,nj->ni", inertia_world, alpha)
+            w = w + np.concatenate([f, m], axis=1)
+        if extra_wrench is not None:
+            w = w + np.broadcast_to(np.asarray(extra_wrench, dtype=float), w.shape)
+        return w
+
+    def tensions(self, poses, accel=None, extra_wrench=None, margin_n: float = 0.0,
+                 method: str | None = None, geometry=None) -> tension_mod.TensionResult:
+        """Tension distribution over N poses (bounds shrunk by margin_n on both sides)."""
+        if geometry is None:
+            geometry = self.geometry(poses)
+        g, (rx, ry, rz) = geometry
+        w = tension_mod.wrench_matrix(g.ux, g.uy, g.uz, rx, ry, rz)
+        w_ext = self.external_wrench(poses, accel, extra_wrench)
+        lo, hi = self.t_min + margin_n, self.t_max - margin_n
+        if (method or self.method) == "closed_form":
+            return tension_mod.closed_form(w, w_ext, lo, hi)
+        return tension_mod.exact(w, w_ext, lo, hi, float(np.clip(self.t_ref, lo, hi)))
+
+    # --- winch --------------------------------------------------------------------------------------
+
+    def solve_winches(self, stretch_free_m: np.ndarray, scale: np.ndarray | float = 1.0):
+        """Motor angles for the part of each cable beyond the winch.
+
+        stretch_free_m: (8, N) free length of l_const + l_robot; scale: (8, N) or 1, the elastic factor
+        ES/(t+ES) that also applies to l_winch. Returns θ, r_e, l_winch, wound (each (8, N)).
+        """
+        n = stretch_free_m.shape[1]
+        theta = np.empty((self.n, n))
+        radius = np.empty_like(theta)
+        lw = np.empty_like(theta)
+        wound = np.empty_like(theta)
+        scale = np.broadcast_to(scale, theta.shape)
+        for i, prof in enumerate(self.profiles):
+            ex, ez = self.disk_centre[i]
+            rp, cfg = self.winch_r_p[i], self.configuration[i]
+            target = self.cut_length[i] - stretch_free_m[i]
+            s = scale[i]
+            # two passes over all poses put every pose on its layer; poses on a transition ramp then
+            # iterate alone until θ stops moving
+            th = prof.angle_for_wound(target - s * winch_span(prof.radius[0], rp, ex, ez, cfg)[0])
+            idx = np.arange(n)
+            for _ in range(_MAX_FIXED_POINT):
+                r = prof.radius_at(th[idx] if idx.size < n else th)
+                sub = s[idx] if idx.size < n else s
+                tgt = target[idx] if idx.size < n else target
+                th_new = prof.angle_for_wound(tgt - sub * winch_span(r, rp, ex, ez, cfg)[0])
+                moved = np.abs(th_new - (th[idx] if idx.size < n else th)) >= _THETA_TOL_RAD
+                th[idx] = th_new
+                if not moved.any():
+                    break
+                idx = idx[moved]
+            r = prof.radius_at(th)
+            theta[i], radius[i] = th, r
+            lw[i] = winch_span(r, rp, ex, ez, cfg)[0]
+            wound[i] = target - s * lw[i]
+        return theta, radius, lw, wound
+
+    # --- the inverse model --------------------------------------------------------------------------
+
+    def inverse(self, poses, elastic: bool = True, accel=None, extra_wrench=None,
+                tensions_n: np.ndarray | None = None) -> InverseResult:
+        """The whole chain for N poses. tensions_n (N, 8) overrides the distribution."""
+        p = as_poses(poses)
+        geo = self.geometry(p)
+        g = geo[0]
+        if tensions_n is None:
+            tr = self.tensions(p, accel, extra_wrench, geometry=geo)
+            t, feasible, margin, limiting = tr.tension_n, tr.feasible, tr.margin_n, tr.limiting
+        else:
+            t = np.asarray(tensions_n, dtype=float)
+            feasible = np.all((t >= self.t_min) & (t <= self.t_max), axis=1)
+            margin = np.minimum(t - self.t_min, self.t_max - t).min(axis=1)
+            limiting = (t <= self.t_min) | (t >= self.t_max)
+        tt = t.T  # (8, N)
+        scale = self.es_n / (tt + self.es_n) if elastic else 1.0
+        outer = self.const_length[:, None] + g.l_robot_m
+        theta, radius, l_w, wound = self.solve_winches(outer * scale, scale)
+        length = l_w + outer
+        free = length * scale if elastic else length
+        torque = tt * radius
+        layer = np.stack([layer_index(c.winch, theta[i]) for i, c in enumerate(self.machine.cables)])
+        reason, cable = self._reasons(feasible, limiting, wound, torque)
+        return InverseResult(
+            l_robot_m=g.l_robot_m.T, l_winch_m=l_w.T, length_m=length.T, free_length_m=np.asarray(free).T,
+            tension_n=t, motor_angle_rad=theta.T, radius_m=radius.T, layer=layer.T, torque_nm=torque.T,
+            wound_m=wound.T, feasible=reason == "", margin_n=margin, reason=reason, limiting_cable=cable)
+
+    def _classify(self, tension_ok, limiting, margin_n, wound, torque):
+        """The first limit each pose breaks, in the order tension, unwound, capacity, torque: kind code
+        (N,) into LIMIT_KINDS, the limiting cable (N,) (-1 if none is singled out) and the amount (N,)."""
+        n = wound.shape[1]
+        kind = np.zeros(n, dtype=np.int8)
+        cable = np.full(n, -1)
+        amount = np.zeros(n)
+        bad = ~tension_ok
+        if bad.any():
+            idx = np.flatnonzero(bad)
+            flagged = limiting[idx]
+            kind[idx] = 1
+            cable[idx] = np.where(flagged.any(axis=1), np.argmax(flagged, axis=1), -1)
+            amount[idx] = np.maximum(-margin_n[idx], 0.0)  # how far the best tensions miss the bounds
+        capacity = np.array([c.winch.capacity_m for c in self.machine.cables])[:, None]
+        for code, excess, to_unit in ((2, -wound, 1e3), (3, wound - capacity, 1e3),
+                                      (4, torque - self.torque_max, 1.0)):
+            hit = (excess > 0).any(axis=0) & (kind == 0)
+            if hit.any():
+                idx = np.flatnonzero(hit)
+                worst = np.argmax(excess[:, idx], axis=0)
+                kind[idx], cable[idx], amount[idx] = code, worst, excess[worst, idx] * to_unit
+        return kind, cable, amount
+
+    def _reason_texts(self, kind: np.ndarray) -> np.ndarray:
+        texts = np.array(["", "no tension distribution within limits", "cable fully unwound (past its clamp)",
+                          "winch full (more than its capacity wound)",
+                          f"motor torque above {self.torque_max} N·m"], dtype=object)
+        return texts[kind]
+
+    def _reasons(self, tension_ok, limiting, wound, torque, margin_n=None):
+        """Why each pose fails (text, '' if feasible) and its limiting cable (0 when none is singled out)."""
+        margin = np.zeros(wound.shape[1]) if margin_n is None else margin_n
+        kind, cable, _ = self._classify(tension_ok, limiting, margin, wound, torque)
+        cable = np.where((kind != 0) & (cable < 0), 0, cable)
+        return self._reason_texts(kind), cable
+
+    def motor_angles(self, poses, elastic: bool = True, accel=None) -> np.ndarray:
+        """(N, 8) motor angles in rad: the streaming path."""
+        return self.inverse(poses, elastic=elastic, accel=accel).motor_angle_rad
+
+    def _evaluate(self, poses, velocities, margin_n):
+        """One geometry, one tension distribution (bounds shrunk by the margin) and one winch solution per
+        pose; returns the limit codes, cables, amounts, the margin used, tensions, torques and winch rates."""
+        p = as_poses(poses)
+        m = self.margin if margin_n is None else margin_n
+        geo = self.geometry(p)
+        g, (rx, ry, rz) = geo
+        tr = self.tensions(p, margin_n=m, geometry=geo)
+        tt = tr.tension_n.T
+        scale = self.es_n / (tt + self.es_n)
+        outer = self.const_length[:, None] + g.l_robot_m
+        _theta, radius, _lw, wound = self.solve_winches(outer * scale, scale)
+        torque = tt * radius
+        kind, cable, amount = self._classify(tr.feasible, tr.limiting, tr.margin_n, wound, torque)
+        rates = None
+        if velocities is not None:
+            q = as_poses(velocities)
+            w = angular_velocity(p, q)
+            vx = q[:, 0] + w[:, 1] * rz - w[:, 2] * ry
+            vy = q[:, 1] + w[:, 2] * rx - w[:, 0] * rz
+            vz = q[:, 2] + w[:, 0] * ry - w[:, 1] * rx
+            rates = ((g.ux * vx + g.uy * vy + g.uz * vz) / radius).T  # winding in at −dl/dt / r_e
+        return kind, cable, amount, tr.margin_n + m, tr.tension_n, torque.T, rates
+
+    def evaluate(self, poses, velocities=None, margin_n: float | None = None) -> PoseEvaluation:
+        """Every limit at N poses with its amount and, given (N, 6) pose velocities, the winch rates."""
+        kind, cable, amount, margin, tension, torque, rates = self._evaluate(poses, velocities, margin_n)
+        return PoseEvaluation(LIMIT_KINDS[kind], cable, amount, margin, tension, torque, rates)
+
+    def check_poses(self, poses, margin_n: float | None = None) -> PoseCheck:
+        """Feasibility of N poses: tensions within [t_min+margin, t_max−margin], capacity, torque."""
+        kind, cable, _amount, margin, _t, _tq, _r = self._evaluate(poses, None, margin_n)
+        cable = np.where((kind != 0) & (cable < 0), 0, cable)
+        return PoseCheck(kind == 0, cable, self._reason_texts(kind), margin)
+
+    def require_feasible(self, poses, what: str = "pose") -> None:
+        """Raise WorkspaceError naming the first infeasible pose (mm, degrees) and its limiting cable."""
+        p = as_poses(poses)
+        chk = self.check_poses(p)
+        k = chk.first_failure()
+        if k is not None:
+            c = int(chk.cable[k])
+            name = self.machine.cables[c].name if c >= 0 else "?"
+            raise WorkspaceError(f"{what} {format_pose(p[k])} is not feasible: {chk.reason[k]} "
+                                 f"(limiting cable: {name})", pose=p[k], cables=(c,), index=k)
+
+    # --- rates --------------------------------------------------------------------------------------
+
+    def length_rates(self, poses, pose_rates, geometry=None) -> np.ndarray:
+        """(N, 8) rates of l_robot in m/s: dl_i/dt = −u_i · (v + ω × r_i) (exact with pulleys)."""
+        p = as_poses(poses)
+        q = as_poses(pose_rates)
+        g, (rx, ry, rz) = self.geometry(p) if geometry is None else geometry
+        w = angular_velocity(p, q)
+        vx = q[:, 0] + w[:, 1] * rz - w[:, 2] * ry
+        vy = q[:, 1] + w[:, 2] * rx - w[:, 0] * rz
+        vz = q[:, 2] + w[:, 0] * ry - w[:, 1] * rx
+        return -(g.ux * vx + g.uy * vy + g.uz * vz).T
+
+    def winch_rates(self, poses, pose_rates) -> np.ndarray:
+        """(N, 8) winch angular rates in rad/s (positive = winding in) for the pose derivative.
+
+        The winding radius is taken without elastic stretch: it changes r_e by far less than 1 %."""
+        p = as_poses(poses)
+        geo = self.geometry(p)
+        rates = self.length_rates(p, pose_rates, geometry=geo)
+        outer = self.const_length[:, None] + geo[0].l_robot_m
+        radius = self.solve_winches(outer)[1]
+        return -rates / radius.T
+
+    # --- forward model ------------------------------------------------------------------------------
+
+    def forward(self, motor_angles_rad, guess=None, elastic: bool = True, lengths: bool = False):
+        """Pose from 8 motor angles (or, with lengths=True, from 8 free lengths l_0 in m).
+
+        Least squares (scipy) on the inverse model itself, so FK(IK(x)) = x; warm-start with `guess`
+        (defaults to the park pose). Returns (pose (6,), rms residual).
+        """
+        target = np.asarray(motor_angles_rad, dtype=float).reshape(-1)
+        x0 = np.array(self.machine.volume.park_pose if guess is None else guess, dtype=float)
+
+        fixed = np.full((1, self.n), self.t_ref)
+
+        def residual(x, elastic_now):
+            # the rigid stage holds tensions fixed: a smooth problem whose basin is wide; the elastic stage
+            # then starts next to the answer, where the tension distribution's kinks cannot mislead it
+            r = self.inverse(x[None, :], elastic=elastic_now, tensions_n=None if elastic_now else fixed)
+            if lengths:
+                return r.free_length_m[0] - target
+            return (r.motor_angle_rad[0] - target) * r.radius_m[0]  # in m of cable, well scaled
+
+        scale = np.array([1, 1, 1, 0.1, 0.1, 0.1])
+        sol = least_squares(residual, x0, args=(False,), method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12,
+                            x_scale=scale)
+        if elastic:
+            sol = least_squares(residual, sol.x, args=(True,), method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15,
+                                x_scale=scale)
+        return sol.x, float(np.sqrt(np.mean(sol.fun**2)))
+
+
+def format_pose(pose) -> str:
+    """A pose for people: X Y Z in mm and A B C in degrees."""
+    p = np.asarray(pose, dtype=float)
+    return (f"X{p[0] * 1e3:.3f} Y{p[1] * 1e3:.3f} Z{p[2] * 1e3:.3f} "
+            f"A{np.degrees(p[3]):.3f} B{np.degrees(p[4]):.3f} C{np.degrees(p[5]):.3f}")

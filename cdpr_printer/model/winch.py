@@ -1,0 +1,149 @@
+"""Winches: the radial layered disk of §3.1.2 and §3.3.2, a spiral disk and a plain drum.
+
+Winding radius. Every winch type has a radius r_e(θ) that is piecewise linear in the winding angle θ
+(the motor angle, rad, increasing as cable winds on):
+- "layered" — Algorithm 1: layer n has radius r_init + n·pitch; in the window
+  [θ_start + 2πn, θ_end + 2πn] the radius rises linearly to the next layer;
+- "spiral" — r_init + k·(θ − θ_clamp), the paper's proposed next disk;
+- "drum" — constant r_init.
+The cable is clamped at θ_clamp = θ_start − 2π (one turn before its first overlap), so the wound length
+W(θ) = ∫ r_e dθ from θ_clamp is exact: quadratic on each piece, and inverted exactly (it is strictly
+monotone) instead of the paper's Δθ = Δl / r.
+
+Winch-side pulley (eqs. 12–18). In the plane of the disk and its intermediate pulley: the pulley's entry
+point is the origin, its centre M at (r_p, 0), the disk centre E at (x_E, z_E). A = M − r_p·n and
+B = E ∓ r_e·n with n = (cos β, sin β); configuration 1 is the open belt (B = E − r_e n), configuration 2
+the crossed one (B = E + r_e n). Tangency of AB gives n·(E − M) = r_e − r_p (1) or −(r_e + r_p) (2), so
+β = ψ + arccos(c / d_ME) with ψ the direction of E − M. That is eq. 14 exactly; eq. 13 as printed
+repeats r_p + r_e, which is not tangent for the open belt, so we use r_e − r_p there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cdpr_printer.config.machine import Winch
+
+TWO_PI = 2.0 * np.pi
+
+
+@dataclass(frozen=True)
+class RadiusProfile:
+    """Piecewise-linear r_e(θ): breakpoints theta (K+1,), radius at each, wound length at each (m)."""
+
+    theta: np.ndarray
+    radius: np.ndarray
+    wound: np.ndarray
+
+    @property
+    def theta_clamp(self) -> float:
+        return float(self.theta[0])
+
+    def radius_at(self, theta: np.ndarray) -> np.ndarray:
+        """r_e(θ) in m; θ outside the profile is clamped to its ends."""
+        return np.interp(theta, self.theta, self.radius)
+
+    def wound_length(self, theta: np.ndarray) -> np.ndarray:
+        """W(θ) = ∫ r_e from θ_clamp (m); exact, extrapolated linearly past the ends."""
+        th = np.asarray(theta, dtype=float)
+        k = np.clip(np.searchsorted(self.theta, th, side="right") - 1, 0, len(self.theta) - 2)
+        t0 = self.theta[k]
+        r0 = self.radius[k]
+        slope = (self.radius[k + 1] - r0) / (self.theta[k + 1] - t0)
+        dt = th - t0
+        inside = (th >= self.theta[0]) & (th <= self.theta[-1])
+        quad = np.where(inside, 0.5 * slope * dt * dt, 0.0)
+        return self.wound[k] + r0 * dt + quad
+
+    def angle_for_wound(self, wound_m: np.ndarray) -> np.ndarray:
+        """The exact inverse of `wound_length`."""
+        w = np.asarray(wound_m, dtype=float)
+        k = np.clip(np.searchsorted(self.wound, w, side="right") - 1, 0, len(self.wound) - 2)
+        t0 = self.theta[k]
+        r0 = self.radius[k]
+        slope = (self.radius[k + 1] - r0) / (self.theta[k + 1] - t0)
+        dw = w - self.wound[k]
+        inside = (w >= self.wound[0]) & (w <= self.wound[-1])
+        slope = np.where(inside, slope, 0.0)
+        # root of slope/2·Δ² + r0·Δ − dw = 0 in the form that stays accurate when slope → 0
+        disc = np.sqrt(np.maximum(r0 * r0 + 2.0 * slope * dw, 0.0))
+        return t0 + 2.0 * dw / (r0 + disc)
+
+
+def radius_profile(w: Winch, turns: int | None = None) -> RadiusProfile:
+    """The piecewise-linear radius of a winch from its clamp to past its capacity."""
+    r0 = w.r_init_m
+    clamp = w.theta_start_rad - TWO_PI
+    if turns is None:
+        turns = int(np.ceil(w.capacity_m / (TWO_PI * r0))) + 2
+    if w.kind == "drum":
+        theta = np.array([clamp, clamp + TWO_PI * turns])
+        radius = np.array([r0, r0])
+    elif w.kind == "spiral":
+        theta = np.array([clamp, clamp + TWO_PI * turns])
+        radius = r0 + w.spiral_pitch_m_per_rad * (theta - clamp)
+    elif w.kind == "layered":
+        pts_t = [clamp]
+        pts_r = [r0]
+        for n in range(turns):
+            s = w.theta_start_rad + TWO_PI * n
+            e = w.theta_end_rad + TWO_PI * n
+            pts_t += [s, e]
+            pts_r += [r0 + n * w.layer_pitch_m, r0 + (n + 1) * w.layer_pitch_m]
+        theta = np.array(pts_t)
+        radius = np.array(pts_r)
+    else:  # config.py rejects other kinds; a hand-built Winch may not
+        raise ValueError(f"unknown winch kind {w.kind!r}")
+    dt = np.diff(theta)
+    wound = np.concatenate([[0.0], np.cumsum(0.5 * (radius[:-1] + radius[1:]) * dt)])
+    for a in (theta, radius, wound):
+        a.setflags(write=False)
+    return RadiusProfile(theta, radius, wound)
+
+
+def algorithm_1_radius(theta: float, theta_start: float, theta_end: float, r_init: float,
+                       d_cable: float) -> float:
+    """Algorithm 1 of the paper, transcribed literally for one winch (the reference our profile meets).
+
+    The layer number n is the number of transition windows already completed.
+    """
+    n = max(0, int(np.floor((theta - theta_end) / TWO_PI)) + 1)
+    # inside the window of layer n?
+    if theta_start + TWO_PI * n <= theta <= theta_end + TWO_PI * n:
+        return d_cable / (theta_end - theta_start) * (theta - (theta_start + TWO_PI * n)) + r_init + d_cable * n
+    return r_init + d_cable * n
+
+
+def layer_index(w: Winch, theta: np.ndarray) -> np.ndarray:
+    """The layer the cable leaves the disk from (0 = on the disk surface), as Algorithm 1 counts it."""
+    if w.kind != "layered":
+        return np.zeros(np.shape(theta), dtype=int)
+    n = np.floor((np.asarray(theta) - w.theta_end_rad) / TWO_PI).astype(int) + 1
+    return np.maximum(n, 0)
+
+
+def winch_span(r_e, r_p, ex, ez, configuration):
+    """Eqs. 12–18: the cable from the winch-side pulley's entry point to its exit point B_i on the disk.
+
+    r_e: winding radius (m, any shape); r_p: that pulley's effective radius; (ex, ez): disk centre E in
+    the pulley plane; configuration 1 or 2. Returns (l_winch, β): eq. 18 length and the wrap angle.
+    """
+    mx = ex - r_p
+    d = np.hypot(mx, ez)  # eq. 12
+    psi = np.arctan2(ez, mx)
+    c = (r_e - r_p) if configuration == 1 else -(r_e + r_p)
+    beta = psi + np.arccos(np.clip(c / d, -1.0, 1.0))
+    # |B − A|: both tangent points' offsets along n cancel in the tangent direction
+    span = np.sqrt(np.maximum(d * d - c * c, 0.0))
+    return span + r_p * beta, beta
+
+
+def winch_points(r_e, r_p, ex, ez, configuration):
+    """A_i and B_i of eqs. 15–17 in the pulley plane, (x, z) each — for tests and plots."""
+    _, beta = winch_span(r_e, r_p, ex, ez, configuration)
+    n = np.array([np.cos(beta), np.sin(beta)])
+    a = np.array([r_p, 0.0]) - r_p * n
+    b = np.array([ex, ez]) + (-r_e if configuration == 1 else r_e) * n
+    return a, b, beta

@@ -1,0 +1,1 @@
+"""Motion planning: the look-ahead planner, corner blends and setpoint sampling on the control period."""

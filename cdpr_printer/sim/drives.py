@@ -1,0 +1,637 @@
+"""Simulated CiA-402 drives: canopen `LocalNode` slaves on python-can's virtual bus, and their motors.
+
+    SimulatedDrives(bus_cfg: Bus, motor: Motor, servo: Servo, clock: Clock, *, faults=(),
+                    electrical=MotorElectrical(), eds=EDS_PATH)
+        .load_torque_nm          (n_axes,) N·m, settable: the load each winch feels (cable tension × radius)
+        .on_step                 optional callable(position_rad (n,), velocity_rad_s (n,), dt_s) -> load (n,)
+        .initial_position_rad    (n_axes,) rad, settable before start: absolute encoder positions
+        .channel_id(name) -> the virtual channel id the master must open for bus channel `name`
+        .process(frames=None)    handle every frame waiting on the simulated side (called by the master), or
+                                 the given [(channel name, can.Message)] (drives in their own process)
+        .set_cable_load(torque_nm (m,) or (K, m), delay_s=None)   the load torque of the first m axes, one
+                                 row per period from delay_s on (the host's queue ahead of the drives)
+        .buses() -> [(channel name, can.BusABC)]   the drives' side
+        .close()
+`bus_factory(channel) -> can.BusABC` replaces the virtual buses (drives in their own process, sim_process.py).
+Axis order and coordinates are the master's (`Bus.axes`, rad of winch angle after `direction`).
+
+One python-can `virtual` Bus per channel carries all the simulated drives of that channel; the master uses
+another Bus on the same channel. Nothing here runs a thread: the master's cycle loop calls `process()`
+after it has sent its frames, the drives answer at once, so a run on a `VirtualClock` is deterministic.
+Per SYNC every drive samples its state into its TPDO, latches the RPDO values it received before the SYNC,
+and all axes are stepped together by one vectorised `CascadeModel` over the interpolation period.
+
+Gaps of canopen 2.4.1's `LocalNode` filled here (issues #145, #558): received RPDOs are decoded with
+struct into arrays (and served back to SDO reads), TPDOs are sent on SYNC, PDO maps written by the master
+are re-read from the dictionary on NMT start, NMT reset sends the boot-up and enters PRE-OPERATIONAL, and
+the heartbeat is produced on the simulated clock instead of by canopen's periodic-send thread. Each drive
+consumes the master's heartbeat as configured in 0x1016 (monitoring starts with the first one received, as
+CiA 301 says) and faults with EMCY 0x8130 when it stays away longer than the consumer time.
+
+The motor (Figure 15, Table 2, Table 3): position P (kp), velocity PI (kv, tv), current PI (ki, ti), an RL
+winding with back-EMF and the rotor inertia, load torque as input. Resistance and inductance are not in
+Table 2: MotorElectrical picks L/R = ti (the PI zero cancels the electrical pole, as Table 3's gains imply).
+Velocity feed-forward (Bus.velocity_feedforward): "interpolator" derives it from successive targets (the
+slope of the linear interpolation over 0x60C2), "pdo" takes 0x60B1 from RPDO2, "none" leaves it out
+(the position loop then lags by v / kp). Disabled or faulted axes hold on their brake.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import struct
+from collections import deque
+from dataclasses import dataclass
+
+import can
+import canopen
+import numpy as np
+from canopen.sdo import SdoAbortedError
+from scipy.linalg import expm
+
+from cdpr_printer.bus import cia402
+from cdpr_printer.bus.cia402 import State
+from cdpr_printer.bus.frames import Frame
+from cdpr_printer.bus.master import EDS_PATH, object_dictionary, pdo_struct
+from cdpr_printer.config.machine import Bus, Motor, Servo
+from cdpr_printer.sim.faults import FAULT_EMCY_CODE, SDO_ABORT_CODE, FaultInjector
+
+TWO_PI = 2.0 * math.pi
+FOLLOWING_ERROR_EMCY = 0x8611
+HEARTBEAT_EMCY = 0x8130
+CSP_MODE = 8
+
+# state vector of one axis, motor side
+# setpoint, angle, speed, velocity-PI integral (A), current, current-PI integral (V)
+S, TH, W, ZV, I, ZI = range(6)
+N_STATES = 6
+# inputs held over one period
+VR, VFF, TL, IFF = range(4)  # setpoint slope, velocity feed-forward, load torque, current feed-forward
+N_INPUTS = 4
+
+_POWERED = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
+
+
+@dataclass(frozen=True)
+class MotorElectrical:
+    """What the simulation needs beyond Table 2: winding, supply, friction, inertia on the shaft."""
+
+    resistance_ohm: float = 3.0
+    inductance_h: float = 2.4e-3  # L / R = 0.8 ms = ti
+    bus_voltage_v: float = 320.0
+    viscous_friction_nm_per_rad_s: float = 0.0
+    extra_inertia_kg_m2: float = 0.0  # winch disk, reduced to the motor shaft
+
+
+class CascadeModel:
+    """Figure 15's cascade for n axes with the same gains, stepped exactly over one control period.
+
+    state: (n, 6) [setpoint, angle, speed, zv, current, zi] in rad, rad/s, A, V. step(u (n, 4), powered (n,)).
+    Linear between limits, so one period is one matrix product (zero-order hold on the inputs; the
+    setpoint ramps, which is the CSP linear interpolation). If the commanded current would pass the peak
+    current at any of `n_check` instants in the period, that period is redone in `substep_s` steps with
+    the current and the velocity integral clamped (approximate, and only under saturation).
+    """
+
+    def __init__(self, n: int, motor: Motor, servo: Servo, period_s: float,
+                 electrical: MotorElectrical = MotorElectrical(), n_check: int = 4, substep_s: float = 1e-4):
+        self.n = n
+        self.period_s = period_s
+        kt = motor.torque_constant_nm_per_a
+        self.kt = kt
+        self.i_peak = motor.peak_torque_nm / kt
+        j = motor.rotor_inertia_kg_m2 + electrical.extra_inertia_kg_m2
+        kp, kv, tv, ki, ti = servo.kp_per_s, servo.kv_a_per_rad_s, servo.tv_s, servo.ki_v_per_a, servo.ti_s
+        r, ind = electrical.resistance_ohm, electrical.inductance_h
+        b = electrical.viscous_friction_nm_per_rad_s
+        ke = kt  # SI: back-EMF constant equals the torque constant
+        a = np.zeros((N_STATES, N_STATES))
+        bm = np.zeros((N_STATES, N_INPUTS))
+        bm[S, VR] = 1.0
+        a[TH, W] = 1.0
+        a[W, I], a[W, W], bm[W, TL] = kt / j, -b / j, -1.0 / j
+        # commanded current i_cmd = kv * (kp (s - th) + v_ff - w) + zv + i_ff
+        c_icmd = np.array([kv * kp, -kv * kp, -kv, 1.0, 0.0, 0.0])
+        d_icmd = np.array([0.0, kv, 0.0, 1.0])
+        a[ZV] = kv / tv * np.array([kp, -kp, -1.0, 0.0, 0.0, 0.0])
+        bm[ZV, VFF] = kv / tv
+        e_i = c_icmd - np.eye(N_STATES)[I]
+        a[ZI], bm[ZI] = ki / ti * e_i, ki / ti * d_icmd
+        a[I] = (ki * e_i + np.eye(N_STATES)[ZI] - r * np.eye(N_STATES)[I] - ke * np.eye(N_STATES)[W]) / ind
+        bm[I] = ki * d_icmd / ind
+        self.a_cont, self.b_cont = a, bm
+        self.c_icmd, self.d_icmd = c_icmd, d_icmd
+        self.ad, self.bd = self._discretise(period_s)
+        # states at n_check instants in one product: (6, 6 m) and (4, 6 m), transposed for row vectors
+        mats = [self._discretise(period_s * (k + 1) / n_check) for k in range(n_check)]
+        self._ad_check = np.hstack([m[0].T for m in mats])
+        self._bd_check = np.hstack([m[1].T for m in mats])
+        self._n_check = n_check
+        self._n_sub = max(1, math.ceil(period_s / substep_s - 1e-9))
+        self._ad_sub, self._bd_sub = self._discretise(period_s / self._n_sub)
+        self.state = np.zeros((n, N_STATES))
+        self.saturated_periods = 0
+
+    def _discretise(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        m = np.zeros((N_STATES + N_INPUTS, N_STATES + N_INPUTS))
+        m[:N_STATES, :N_STATES] = self.a_cont * dt
+        m[:N_STATES, N_STATES:] = self.b_cont * dt
+        e = expm(m)
+        return e[:N_STATES, :N_STATES], e[:N_STATES, N_STATES:]
+
+    def commanded_current(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return x @ self.c_icmd + u @ self.d_icmd
+
+    def step(self, u: np.ndarray, powered: np.ndarray) -> None:
+        """Advance one period with inputs u (n, 4); unpowered axes stay on their brake."""
+        x = self.state
+        checks = (x @ self._ad_check + u @ self._bd_check).reshape(self.n, self._n_check, N_STATES)
+        i_cmd = checks @ self.c_icmd + (u @ self.d_icmd)[:, None]
+        if np.any(np.abs(i_cmd[powered]) > self.i_peak) or np.any(np.abs(x[powered, I]) > self.i_peak):
+            self.saturated_periods += 1
+            new = x.copy()
+            lim = self.i_peak
+            for _ in range(self._n_sub):
+                new = new @ self._ad_sub.T + u @ self._bd_sub.T
+                np.clip(new[:, I], -lim, lim, out=new[:, I])
+                np.clip(new[:, ZV], -lim, lim, out=new[:, ZV])
+        else:
+            new = checks[:, -1, :].copy()
+        held = ~powered
+        if held.any():
+            th = x[held, TH]
+            new[held] = 0.0
+            new[held, TH] = th
+            new[held, S] = th
+        self.state = new
+
+
+class SimulatedDrives:
+    """All simulated drives of a machine's bus; see the module docstring."""
+
+    _serial = itertools.count(1)
+
+    def __init__(self, bus_cfg: Bus, motor: Motor, servo: Servo, clock, *, faults=(),
+                 electrical: MotorElectrical = MotorElectrical(), eds=EDS_PATH, bus_factory=None):
+        self.bus_cfg = bus_cfg
+        self.motor = motor
+        self.clock = clock
+        self.faults = faults if isinstance(faults, FaultInjector) else FaultInjector(faults)
+        axes = bus_cfg.axes
+        self.n = n = len(axes)
+        self.node_ids = [a.node_id for a in axes]
+        self.faults.check_nodes(self.node_ids)
+        self._index_of = {a.node_id: i for i, a in enumerate(axes)}
+        self.direction = np.array([a.direction for a in axes], dtype=float)
+        self.counts_per_rad = np.array([a.counts_per_rev / TWO_PI for a in axes])
+        self.model = CascadeModel(n, motor, servo, bus_cfg.period_s, electrical)
+        self.period_s = bus_cfg.period_s
+        self.load_torque_nm = np.zeros(n)
+        self._load_plans: deque[list] = deque()  # [start time (clock s), rows (K, m), row index] from set_cable_load
+        self.on_step = None
+        self.feedforward = bus_cfg.velocity_feedforward
+        # drive-side data, per axis
+        self.cia_state = [State.NOT_READY_TO_SWITCH_ON] * n
+        self.nmt_state = [0] * n
+        self.controlword = np.zeros(n, dtype=np.int64)
+        self._cw_applied = [0] * n
+        self.target_counts = np.zeros(n, dtype=np.int64)
+        self.velocity_offset = np.zeros(n, dtype=np.int64)
+        self.torque_offset = np.zeros(n, dtype=np.int64)
+        self.mode = [0] * n
+        self.following_window_counts = np.full(n, np.inf)
+        self.following_error_flag = np.zeros(n, dtype=bool)
+        self.rated_torque_nm = np.full(n, 6.0)
+        self.quick_stop_decel = np.full(n, np.inf)  # rad/s², motor side
+        self.heartbeat_s = [0.0] * n
+        self._next_heartbeat = [math.inf] * n
+        self.consumer = [(0, 0.0)] * n  # 0x1016:1 per axis: (producer node id, consumer time s)
+        self._fault_at = [0.0] * n
+        self._heard: dict[int, float] = {}  # producer node id -> time of its last heartbeat
+        self._held_tpdos: list[list[can.Message]] = [[] for _ in range(n)]
+        self._rpdo_slots: dict[int, tuple] = {}
+        self._tpdos: list[list[tuple]] = [[] for _ in range(n)]
+        self._synced = np.zeros(n, dtype=bool)
+        self.sync_count = 0
+        self.emcy_sent: list[tuple[int, int, float]] = []  # (node, code, time)
+        # canopen side: one Bus and Network per channel
+        tag = next(self._serial)
+        self._channel_ids = {}
+        self._channels = []
+        self.nodes: list[canopen.LocalNode] = [None] * n
+        for ch in bus_cfg.channels:
+            cid = f"{ch.channel}@sim{tag}"
+            self._channel_ids[ch.name] = cid
+            if bus_factory is None:
+                bus = can.Bus(interface="virtual", channel=cid, receive_own_messages=False)
+            else:
+                bus = bus_factory(ch)
+            network = canopen.Network(bus)  # no Notifier: process() delivers frames
+            idx = [i for i, a in enumerate(axes) if a.channel == ch.name]
+            for i in idx:
+                node_id = axes[i].node_id
+                node = canopen.LocalNode(node_id, object_dictionary(node_id, str(eds)))
+                network.add_node(node)
+                network.unsubscribe(0, node.nmt.on_command)
+                # canopen's NmtSlave starts a periodic-send thread on a 0x1017 write: heartbeats are ours
+                node._write_callbacks.clear()
+                node.add_write_callback(self._make_write_callback(i))
+                node.add_read_callback(self._make_read_callback(i))
+                self.nodes[i] = node
+            network.subscribe(0, self._make_nmt_handler(idx))
+            self._channels.append((bus, network, idx))
+        self._network_of = {ch.name: nw for ch, (_, nw, _) in zip(bus_cfg.channels, self._channels, strict=True)}
+        for i in range(n):
+            self._reset_application(i)
+            self.nmt_state[i] = 127  # powered up: boot-up done, pre-operational
+        self._closed = False
+
+    # -- public -----------------------------------------------------------------------------------------
+    def channel_id(self, name: str) -> str:
+        return self._channel_ids[name]
+
+    def buses(self) -> list[tuple[str, can.BusABC]]:
+        """(channel name, python-can Bus) of the drives' side of every channel."""
+        return [(ch.name, bus) for ch, (bus, _, _) in zip(self.bus_cfg.channels, self._channels, strict=True)]
+
+    @property
+    def initial_position_rad(self) -> np.ndarray:
+        return self.direction * self.model.state[:, TH]
+
+    @initial_position_rad.setter
+    def initial_position_rad(self, value) -> None:
+        th = self.direction * np.broadcast_to(np.asarray(value, dtype=float), (self.n,))
+        self.model.state[:] = 0.0
+        self.model.state[:, TH] = th
+        self.model.state[:, S] = th
+
+    @property
+    def position_rad(self) -> np.ndarray:
+        """True winch angle (axis coordinates), not quantised."""
+        return self.direction * self.model.state[:, TH]
+
+    @property
+    def velocity_rad_s(self) -> np.ndarray:
+        return self.direction * self.model.state[:, W]
+
+    @property
+    def torque_nm(self) -> np.ndarray:
+        """Motor torque kt·i (axis coordinates)."""
+        return self.direction * self.model.kt * self.model.state[:, I]
+
+    def state_of(self, node_id: int) -> State:
+        return self.cia_state[self._index_of[node_id]]
+
+    def process(self, frames=None) -> None:
+        """Handle every waiting frame in order (or the given [(channel name, msg)]); after a SYNC, step the
+        motors one period; then produce and check heartbeats."""
+        now = self.clock.now()
+        self._synced[:] = False
+        if frames is None:
+            for bus, network, _ in self._channels:
+                recv = bus.recv
+                while True:
+                    msg = recv(0)
+                    if msg is None:
+                        break
+                    self._handle(network, msg, now)
+        else:
+            # frames as they came off a real bus: several cycles may be in one batch, so the motors step
+            # at each SYNC, before the next cycle's RPDOs are latched
+            networks = self._network_of
+            for name, msg in frames:
+                self._handle(networks[name], msg, now)
+                if msg.arbitration_id == 0x80:
+                    self._step()
+                    self._synced[:] = False
+        if self._synced.any():
+            self._step()
+        self._heartbeats(now)
+
+    def _handle(self, network, msg, now: float) -> None:
+        cid = msg.arbitration_id
+        slot = self._rpdo_slots.get(cid)
+        if slot is not None:
+            i, st, arrays = slot
+            if self.nmt_state[i] == 5:
+                for arr, v in zip(arrays, st.unpack_from(msg.data), strict=True):
+                    arr[i] = v
+        elif cid == 0x80:
+            self._on_sync(network, now)
+        elif 0x701 <= cid <= 0x77F and not msg.is_remote_frame:
+            self._heard[cid - 0x700] = now
+        elif not (msg.is_error_frame or msg.is_remote_frame):
+            network.notify(cid, msg.data, now)
+
+    def set_cable_load(self, torque_nm, delay_s: float | None = None) -> None:
+        """The load torque (cable tension × winding radius) of the first m axes, N·m: torque_nm (m,) is one
+        load, (K, m) one row per period. Without delay_s it applies at once (rows from the next SYNC on);
+        with it, from the first SYNC at or after delay_s from now — the host passes how far ahead of the
+        drives its setpoints are queued, so each row meets the setpoint it belongs to. The last row stays."""
+        rows = np.atleast_2d(np.asarray(torque_nm, dtype=float))
+        if delay_s is None:
+            self._load_plans.clear()
+            self.load_torque_nm[: rows.shape[1]] = rows[0]
+            if rows.shape[0] == 1:
+                return
+            delay_s = 0.0
+        self._load_plans.append([self.clock.now() + delay_s, rows, -1])
+
+    def _advance_load(self) -> None:
+        """Per step: the row of the load plan due now (plans in the order given; a later one, once due,
+        replaces an earlier one)."""
+        plans = self._load_plans
+        due = self.clock.now() + 0.5 * self.period_s
+        while len(plans) > 1 and plans[1][0] <= due:
+            plans.popleft()
+        if plans and plans[0][0] <= due:
+            plan = plans[0]
+            rows = plan[1]
+            plan[2] = k = min(plan[2] + 1, rows.shape[0] - 1)
+            self.load_torque_nm[: rows.shape[1]] = rows[k]
+            if k == rows.shape[0] - 1 and len(plans) == 1:
+                plans.clear()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for bus, _, _ in self._channels:
+            bus.shutdown()
+
+    # -- SYNC ---------------------------------------------------------------------------------------------
+    def _on_sync(self, network, now: float) -> None:
+        self.sync_count += 1
+        idx = next(ix for _, nw, ix in self._channels if nw is network)
+        x = self.model.state
+        for f in self.faults.take_due("fault", now):
+            i = self._index_of[f.node]
+            if i in idx:
+                self._enter_fault(i, FAULT_EMCY_CODE, now)
+        for i in idx:
+            if self.nmt_state[i] != 5:
+                continue
+            cw = int(self.controlword[i])
+            state = self.cia_state[i]
+            transient = state in (State.FAULT_REACTION_ACTIVE, State.NOT_READY_TO_SWITCH_ON)
+            if cw != self._cw_applied[i] or transient:
+                command = cia402.command_from_controlword(cw, self._cw_applied[i])
+                self._cw_applied[i] = cw
+                new = cia402.next_state(state, command)
+                if new is not state:
+                    if new is State.OPERATION_ENABLED and state is not State.QUICK_STOP_ACTIVE:
+                        x[i, S] = x[i, TH]  # demand starts at the actual position
+                        self.target_counts[i] = int(round(x[i, TH] * self.counts_per_rad[i]))
+                    if new is State.SWITCH_ON_DISABLED and state is State.FAULT:
+                        self.following_error_flag[i] = False
+                    self.cia_state[i] = new
+        # drive-side following error, on the state at this SYNC
+        fe_counts = (x[idx, S] - x[idx, TH]) * self.counts_per_rad[idx]
+        for k, i in enumerate(idx):
+            beyond = abs(fe_counts[k]) > self.following_window_counts[i]
+            if self.cia_state[i] is State.OPERATION_ENABLED and beyond:
+                self.following_error_flag[i] = True
+                self._enter_fault(i, FOLLOWING_ERROR_EMCY, now)
+        self._send_tpdos(idx, now)
+        self._synced[idx] = True
+
+    def _send_tpdos(self, idx, now: float) -> None:
+        x = self.model.state
+        values = {
+            0x6041: [self._statusword(i) for i in range(self.n)],
+            0x6064: np.floor(x[:, TH] * self.counts_per_rad + 0.5).astype(np.int64).tolist(),
+            0x606C: np.rint(x[:, W] * self.counts_per_rad).astype(np.int64).tolist(),
+            0x6077: np.clip(np.rint(1000.0 * self.model.kt * x[:, I] / self.rated_torque_nm),
+                            -32768, 32767).astype(np.int64).tolist(),
+            0x60F4: np.rint((x[:, S] - x[:, TH]) * self.counts_per_rad).astype(np.int64).tolist(),
+            0x6061: self.mode,
+        }
+        for i in idx:
+            if self.nmt_state[i] != 5:
+                continue
+            late = self.faults.active("late-tpdo", self.node_ids[i], now)
+            held = self._held_tpdos[i]
+            out = []
+            for msg, st, keys in self._tpdos[i]:
+                data = st.pack(*(values[k][i] for k in keys))
+                out.append(Frame(arbitration_id=msg, data=data, is_extended_id=False))
+            if late:
+                send, self._held_tpdos[i] = held, out
+            else:
+                send, self._held_tpdos[i] = held + out, []
+            bus = self._bus_of(i)
+            for m in send:
+                bus.send(m)
+
+    def _step(self) -> None:
+        n = self.n
+        x = self.model.state
+        powered = np.array([s in _POWERED for s in self.cia_state]) & self._synced
+        enabled = np.array([s is State.OPERATION_ENABLED for s in self.cia_state])
+        quick = powered & ~enabled
+        t = self.period_s
+        u = np.zeros((n, N_INPUTS))
+        target = self.target_counts / self.counts_per_rad
+        slope = np.where(enabled, (target - x[:, S]) / t, 0.0)
+        if quick.any():
+            # quick stop: the setpoint decelerates at 0x6085, then holds
+            v0 = x[:, W]
+            dv = self.quick_stop_decel * t
+            slowed = np.where(np.isfinite(dv), np.sign(v0) * np.maximum(np.abs(v0) - dv, 0.0), 0.0)
+            slope = np.where(quick, slowed, slope)
+        u[:, VR] = slope
+        if self.feedforward == "interpolator":
+            u[:, VFF] = slope
+        elif self.feedforward == "pdo":
+            offset = self.velocity_offset / self.counts_per_rad
+            u[:, VFF] = np.where(enabled, offset, np.where(quick, slope, 0.0))
+        u[:, IFF] = np.where(enabled, self.torque_offset * self.rated_torque_nm / 1000.0 / self.model.kt, 0.0)
+        if self.on_step is not None:
+            load = np.asarray(self.on_step(self.position_rad, self.velocity_rad_s, t), dtype=float)
+        else:
+            if self._load_plans:
+                self._advance_load()
+            load = self.load_torque_nm
+        u[:, TL] = self.direction * load
+        synced = self._synced
+        if synced.all():
+            self.model.step(u, powered)
+        else:
+            old = self.model.state.copy()
+            self.model.step(u, powered)
+            self.model.state[~synced] = old[~synced]
+        if enabled.any():
+            # the ramp ends exactly on the target (no drift from the matrix product)
+            self.model.state[enabled & synced, S] = target[enabled & synced]
+
+    # -- CiA-402 and NMT ---------------------------------------------------------------------------------
+    def _statusword(self, i: int) -> int:
+        state = self.cia_state[i]
+        extra = cia402.SW_REMOTE
+        if state is State.OPERATION_ENABLED and self.mode[i] == CSP_MODE:
+            extra |= cia402.SW_CSP_FOLLOWING
+        if self.following_error_flag[i]:
+            extra |= cia402.SW_FOLLOWING_ERROR
+        return cia402.statusword_for(state, extra)
+
+    def _enter_fault(self, i: int, code: int, now: float) -> None:
+        if self.cia_state[i] in (State.FAULT, State.FAULT_REACTION_ACTIVE):
+            return
+        self.cia_state[i] = State.FAULT_REACTION_ACTIVE
+        self._fault_at[i] = now
+        node = self.nodes[i]
+        node.data_store.setdefault(0x1001, {})[0] = bytes([0x01 | (0x02 if code & 0xF000 == 0x2000 else 0)])
+        node.emcy.send(code, 0x01)
+        self.emcy_sent.append((self.node_ids[i], code, now))
+
+    def _reset_application(self, i: int) -> None:
+        node = self.nodes[i]
+        node.data_store.clear()
+        self.cia_state[i] = State.SWITCH_ON_DISABLED  # NOT READY passes at once (transition 1)
+        self.controlword[i] = 0
+        self._cw_applied[i] = 0
+        self.mode[i] = 0
+        self.following_error_flag[i] = False
+        self.heartbeat_s[i] = 0.0
+        self._next_heartbeat[i] = math.inf
+        self.consumer[i] = (0, 0.0)
+        self._held_tpdos[i] = []
+        self._drop_pdos(i)
+
+    def _drop_pdos(self, i: int) -> None:
+        self._rpdo_slots = {c: s for c, s in self._rpdo_slots.items() if s[0] != i}
+        self._tpdos[i] = []
+
+    def _make_nmt_handler(self, idx):
+        def on_nmt(can_id, data, timestamp):
+            cmd, target = data[0], data[1]
+            for i in idx:
+                if target not in (0, self.node_ids[i]):
+                    continue
+                self._nmt_command(i, cmd)
+        return on_nmt
+
+    def _nmt_command(self, i: int, cmd: int) -> None:
+        node = self.nodes[i]
+        if cmd in (0x81, 0x82):
+            if cmd == 0x81:
+                self._reset_application(i)
+            else:
+                for key in [k for k in node.data_store if 0x1000 <= k < 0x2000]:
+                    del node.data_store[key]
+                self._drop_pdos(i)
+            self.nmt_state[i] = 0
+            self._bus_of(i).send(can.Message(arbitration_id=0x700 + self.node_ids[i], data=b"\x00",
+                                             is_extended_id=False))
+            self.nmt_state[i] = 127  # canopen's slave would stay INITIALISING
+            self._schedule_heartbeat(i)
+        elif cmd == 0x01:
+            self._load_parameters(i)
+            self.nmt_state[i] = 5
+        elif cmd == 0x02:
+            self.nmt_state[i] = 4
+        elif cmd == 0x80:
+            self.nmt_state[i] = 127
+
+    def _load_parameters(self, i: int) -> None:
+        """Re-read what the master configured: PDO maps and the CiA-402 parameters (on NMT start)."""
+        node = self.nodes[i]
+        sdo = node.sdo
+        self._drop_pdos(i)
+        node.rpdo.read()
+        node.tpdo.read()
+        arrays = {0x6040: self.controlword, 0x607A: self.target_counts, 0x60B1: self.velocity_offset,
+                  0x60B2: self.torque_offset}
+        for pdo_map in node.rpdo.map.values():
+            if pdo_map.enabled and pdo_map.map:
+                st, keys = pdo_struct(pdo_map)
+                self._rpdo_slots[pdo_map.cob_id] = (i, st, tuple(arrays[k] for k in keys))
+        for pdo_map in node.tpdo.map.values():
+            if pdo_map.enabled and pdo_map.map:
+                st, keys = pdo_struct(pdo_map)
+                self._tpdos[i].append((pdo_map.cob_id, st, keys))
+        self.mode[i] = sdo[0x6060].raw
+        window = sdo[0x6065].raw
+        self.following_window_counts[i] = math.inf if window == 0xFFFFFFFF else float(window)
+        self.rated_torque_nm[i] = sdo[0x6076].raw / 1000.0
+        decel = sdo[0x6085].raw
+        self.quick_stop_decel[i] = math.inf if decel >= 0x7FFFFFFF else decel / self.counts_per_rad[i]
+        value, index = sdo[0x60C2][1].raw, sdo[0x60C2][2].raw
+        period = value * 10.0 ** index
+        if abs(period - self.period_s) > 1e-9:
+            # the vectorised model has one period for all drives: a different one is a parameter error
+            self._enter_fault(i, 0x6320, self.clock.now())
+
+    def _schedule_heartbeat(self, i: int) -> None:
+        period = self.heartbeat_s[i]
+        self._next_heartbeat[i] = self.clock.now() + period if period > 0 else math.inf
+
+    def _heartbeats(self, now: float) -> None:
+        for i, state in enumerate(self.cia_state):
+            # the fault reaction ends on the drive's own time, SYNC or not (a master that fell silent)
+            if state is State.FAULT_REACTION_ACTIVE and now - self._fault_at[i] >= self.period_s:
+                self.cia_state[i] = State.FAULT
+        for i, (producer, timeout_s) in enumerate(self.consumer):
+            if producer and self.nmt_state[i] == 5:
+                heard = self._heard.get(producer)
+                if heard is not None and now - heard > timeout_s:
+                    self._enter_fault(i, HEARTBEAT_EMCY, now)
+                    self.consumer[i] = (0, 0.0)  # reported once; configured again at the next start
+        for i in range(self.n):
+            if now >= self._next_heartbeat[i]:
+                period = self.heartbeat_s[i]
+                while self._next_heartbeat[i] <= now:
+                    self._next_heartbeat[i] += period
+                if self.faults.active("heartbeat", self.node_ids[i], now):
+                    continue
+                self._bus_of(i).send(can.Message(arbitration_id=0x700 + self.node_ids[i],
+                                                 data=bytes([self.nmt_state[i]]), is_extended_id=False))
+
+    def _bus_of(self, i: int):
+        for bus, _, idx in self._channels:
+            if i in idx:
+                return bus
+        raise KeyError(i)
+
+    # -- object dictionary hooks -------------------------------------------------------------------------
+    def _make_write_callback(self, i: int):
+        node_id = self.node_ids[i]
+
+        def on_write(index, subindex, od, data):
+            if self.faults.active("sdo-abort", node_id, self.clock.now()):
+                raise SdoAbortedError(SDO_ABORT_CODE)
+            if index == 0x6060:
+                mode = struct.unpack("<b", data)[0]
+                if mode not in (0, CSP_MODE):
+                    raise SdoAbortedError(0x06090030)  # value range exceeded: CSP only
+                self.mode[i] = mode
+            elif index == 0x1017:
+                self.heartbeat_s[i] = struct.unpack("<H", data)[0] / 1000.0
+                self._schedule_heartbeat(i)
+            elif index == 0x1016 and subindex == 1:
+                value = struct.unpack("<I", data)[0]
+                producer, ms = (value >> 16) & 0x7F, value & 0xFFFF
+                self.consumer[i] = (producer, ms / 1000.0) if producer and ms else (0, 0.0)
+                self._heard.pop(producer, None)  # monitoring starts with the next heartbeat
+        return on_write
+
+    def _make_read_callback(self, i: int):
+        def on_read(index, subindex, od):
+            x = self.model.state
+            if index == 0x6041:
+                return self._statusword(i)
+            if index == 0x6061:
+                return self.mode[i]
+            if index == 0x6064:
+                return int(math.floor(x[i, TH] * self.counts_per_rad[i] + 0.5))
+            if index == 0x606C:
+                return int(round(x[i, W] * self.counts_per_rad[i]))
+            if index == 0x6077:
+                return int(round(1000.0 * self.model.kt * x[i, I] / self.rated_torque_nm[i]))
+            if index == 0x6040:
+                return int(self.controlword[i])
+            if index == 0x607A:
+                return int(self.target_counts[i])
+            return None
+        return on_read

@@ -1,0 +1,1 @@
+"""The digital twin of the platform, and the tools that print on it (simulate, circle test)."""

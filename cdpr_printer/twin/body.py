@@ -1,0 +1,697 @@
+"""Digital twin of the platform: a 6-DoF rigid body on 8 linear elastic cables, driven by the winch motors.
+
+    Twin(machine, params=TwinParams())            the twin's own (possibly perturbed) machine copy
+        .set_rest(pose (6,), tensions_n (8,)) -> θ (8,)   motor angles that hold the platform at rest there
+        .place(pose (6,), velocity (6,) = 0)      put the platform somewhere (robot frame, m / rad)
+        .step(theta_rad (8,), theta_dot_rad_s (8,), dt_s)  one sub-step with these motor angles
+        .tension_n (8,), .load_torque_nm (8,) = t · r_e, .pose (6,), .point(p_b (3,)) -> (3,)
+        .energy_j() total mechanical energy; .slack_events (8,) counts taut → slack transitions
+    perturb(machine, Mismatch(seed, anchor_m=..)) -> Machine       seeded calibration error
+    TwinDrives(bus_cfg, motor, servo, clock, twin)  SimulatedDrives whose motors and the twin are co-stepped
+    modal_frequencies(twin) -> (6,) Hz              small-oscillation modes at the current pose, motors locked
+    closed_loop_modes(machine, pose) -> ClosedLoopModes   the linearised platform + cables + servo loop at rest
+
+The model (per cable i, the same chain as `CableRobot`, eq. 19, but at the platform's *actual* pose and with
+the twin's own parameters):
+  l_i   = l_winch(r_e(θ_i)) + l_const + l_robot(B_i)       stretched length, B_i = C + R (a_i − cog)
+  l_0,i = cut_i − W_i(θ_i)                                  free length: what the disk has not wound
+  t_i   = max(0, ES/l_0,i · (l_i − l_0,i) + β·ES/l_0,i · (l̇_i − l̇_0,i))   (eq. 21 + stiffness damping;
+                                                            zero while slack, l_i < l_0,i)
+This inverts the controller's relation W(θ) = cut − l_0 (`CableRobot.solve_winches`): if the twin's machine
+equals the controller's, the angles the controller computes for a pose and tensions give exactly those
+tensions at that pose. Forces t_i u_i act at B_i (u_i from the pulley tangent point, eqs. 1–11), gravity at
+the centre of gravity; the cable mass (1.2 g/m) is neglected. Each cable's tension loads its motor with
+t_i · r_e(θ_i).
+
+Integration: kick–drift–kick leapfrog (velocity Verlet) on the centre-of-gravity position and velocity,
+the rotation matrix R (updated by the exact rotation of the body angular velocity over the step, Rodrigues)
+and the body angular velocity (Euler's equations, gyroscopic term included). One force evaluation per
+sub-step. It is symplectic for the conservative part (the cable forces are −∂V/∂x because dl/dB = −u
+exactly with the pulley model), so without damping the energy error stays bounded, O((ω h)²), and does not
+drift. The damping term uses the half-step velocity. Stability needs ω_max h < 2; we take ω_max h ≤ 0.1
+(see `choose_substeps`), which for the CABFAB prototype is 16 sub-steps of 0.25 ms per 4 ms bus period.
+
+Closed loop: the motors are not position sources. Figure 15's cascade with Table 3's gains, seen from the
+cable, is a dynamic stiffness Z(jω) = kv kt (1 + 1/(jω tv)) (jω + kp) − J ω² whose imaginary part is
+negative below √(kp / tv) ≈ 29 Hz: through the elastic cable it feeds *negative* damping into the platform
+modes below that frequency. `closed_loop_modes` linearises the coupled step map (this twin, `TwinCascade`,
+the CSP hold) by finite differences and returns its eigenvalues, so that can be checked at a pose
+(docs/twin.md, "Closed-loop stability").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from cdpr_printer.config.machine import GRAVITY_M_S2, Machine
+from cdpr_printer.model.pose import pose_from_matrix, rotation_matrices
+from cdpr_printer.model.robot import CableRobot
+from cdpr_printer.model.winch import radius_profile
+from cdpr_printer.sim.drives import TH, TL, ZI, ZV, CascadeModel, I, MotorElectrical, S, SimulatedDrives
+
+W_STATE = 2  # speed index in the cascade state (sim_drive's W; named here so it does not shadow a wrench)
+# substep counts per bus period that keep 5 ms (the 200 Hz tracker) a whole number of sub-steps at 4 ms
+_SUBSTEP_CHOICES = (8, 16, 20, 40, 80, 160)
+OMEGA_H_TARGET = 0.1  # ω_max · h: accuracy target (stability limit of the leapfrog is 2)
+
+
+# --- parameters and calibration error -------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TwinParams:
+    """What the twin adds to the machine. damping_ratio at damping_ref_hz sets the stiffness-proportional
+    damping β = 2ζ / (2π f) (s) of every cable; substeps per bus period (None: from the stiffness)."""
+
+    damping_ratio: float = 0.02
+    damping_ref_hz: float = 16.0
+    substeps: int | None = None
+    gravity_m_s2: float = GRAVITY_M_S2
+
+    @property
+    def beta_s(self) -> float:
+        return 2.0 * self.damping_ratio / (2.0 * math.pi * self.damping_ref_hz)
+
+
+@dataclass(frozen=True)
+class Mismatch:
+    """Seeded calibration error of the twin relative to the controller's machine.cfg.
+
+    anchor_m / pulley_m: every platform anchor / frame pulley point moves by this distance in a random
+    direction. radius_m: every winch's disk radius changes by ± this (random sign). youngs_rel, mass_rel:
+    E and the platform mass scale by (1 ± this) (random sign, one draw each).
+    """
+
+    seed: int
+    anchor_m: float = 0.0
+    pulley_m: float = 0.0
+    radius_m: float = 0.0
+    youngs_rel: float = 0.0
+    mass_rel: float = 0.0
+
+    def describe(self) -> str:
+        parts = [f"seed {self.seed}"]
+        for name, v, unit, k in (("anchors", self.anchor_m, "mm", 1e3), ("pulleys", self.pulley_m, "mm", 1e3),
+                                 ("winding radii", self.radius_m, "mm", 1e3), ("E", self.youngs_rel, "%", 100),
+                                 ("mass", self.mass_rel, "%", 100)):
+            if v:
+                parts.append(f"{name} {v * k:g} {unit}")
+        return ", ".join(parts)
+
+
+def _random_directions(rng: np.random.Generator, n: int) -> np.ndarray:
+    v = rng.normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def perturb(machine: Machine, mismatch: Mismatch | None) -> Machine:
+    """The machine with the calibration error of `mismatch` applied (deterministic for its seed)."""
+    if mismatch is None:
+        return machine
+    rng = np.random.default_rng(mismatch.seed)
+    # always draw every variate, in a fixed order, so that one magnitude does not reshuffle the others
+    d_anchor = _random_directions(rng, len(machine.platform.anchors_m))
+    d_pulley = _random_directions(rng, machine.n_cables)
+    s_radius = rng.choice([-1.0, 1.0], size=machine.n_cables)
+    s_e, s_m = rng.choice([-1.0, 1.0], size=2)
+
+    def frozen(a):
+        a = np.array(a, dtype=float)
+        a.setflags(write=False)
+        return a
+
+    plat = machine.platform
+    plat = replace(plat, anchors_m=frozen(plat.anchors_m + mismatch.anchor_m * d_anchor),
+                   mass_kg=plat.mass_kg * (1.0 + s_m * mismatch.mass_rel))
+    cables = []
+    for i, c in enumerate(machine.cables):
+        pulley = replace(c.pulley, position_m=frozen(c.pulley.position_m + mismatch.pulley_m * d_pulley[i]))
+        winch = replace(c.winch, disk_radius_m=c.winch.disk_radius_m + s_radius[i] * mismatch.radius_m)
+        cables.append(replace(c, pulley=pulley, winch=winch))
+    material = replace(machine.material,
+                       youngs_modulus_pa=machine.material.youngs_modulus_pa * (1.0 + s_e * mismatch.youngs_rel))
+    platforms = dict(machine.platforms)
+    platforms[plat.name] = plat
+    return replace(machine, platform=plat, platforms=platforms, cables=tuple(cables), material=material)
+
+
+# --- stacked winch profiles ------------------------------------------------------------------------------
+
+class _Profiles:
+    """The 8 piecewise-linear r_e(θ) of `winch.radius_profile` stacked into (8, K) arrays, evaluated at
+    once (same values as RadiusProfile.radius_at / wound_length inside the profile)."""
+
+    def __init__(self, profiles):
+        k = max(len(p.theta) for p in profiles)
+        n = len(profiles)
+        self.theta = np.empty((n, k))
+        self.radius = np.empty((n, k))
+        self.wound = np.empty((n, k))
+        for i, p in enumerate(profiles):
+            m = len(p.theta)
+            extra = np.arange(1, k - m + 1, dtype=float)  # pad past the end at the last radius
+            self.theta[i] = np.concatenate([p.theta, p.theta[-1] + extra])
+            self.radius[i] = np.concatenate([p.radius, np.full(k - m, p.radius[-1])])
+            self.wound[i] = np.concatenate([p.wound, p.wound[-1] + p.radius[-1] * extra])
+        self.slope = np.diff(self.radius, axis=1) / np.diff(self.theta, axis=1)
+        self._inner = self.theta[:, 1:-1]
+        self._rows = np.arange(n)
+
+    def evaluate(self, theta: np.ndarray):
+        """(r_e (8,), W (8,)) at angles θ (8,) rad."""
+        k = np.count_nonzero(self._inner <= theta[:, None], axis=1)
+        rows = self._rows
+        t0 = self.theta[rows, k]
+        r0 = self.radius[rows, k]
+        s = self.slope[rows, k]
+        dt = theta - t0
+        return r0 + s * dt, self.wound[rows, k] + dt * (r0 + 0.5 * s * dt)
+
+
+_EYE3 = np.eye(3)
+
+
+def _rotation_step(w: np.ndarray) -> np.ndarray:
+    """exp([w]×) by Rodrigues (w: rotation vector, rad)."""
+    wx, wy, wz = float(w[0]), float(w[1]), float(w[2])
+    a2 = wx * wx + wy * wy + wz * wz
+    k = np.array([[0.0, -wz, wy], [wz, 0.0, -wx], [-wy, wx, 0.0]])
+    if a2 < 1e-16:
+        s, c = 1.0, 0.5
+    else:
+        a = math.sqrt(a2)
+        s, c = math.sin(a) / a, (1.0 - math.cos(a)) / a2
+    return _EYE3 + s * k + c * (k @ k)
+
+
+# --- the twin ----------------------------------------------------------------------------------------------
+
+class Twin:
+    """The platform on its cables; see the module docstring. All state in SI, robot frame."""
+
+    def __init__(self, machine: Machine, params: TwinParams = TwinParams()):
+        self.machine = machine
+        self.params = params
+        self.robot = CableRobot(machine)  # the twin's own model: for rest states and the forward model
+        r = self.robot
+        plat = machine.platform
+        self.mass = plat.mass_kg
+        self.inertia_b = np.array(plat.inertia_kg_m2, dtype=float)
+        self.cog_b = np.array(plat.cog_m, dtype=float)
+        if np.count_nonzero(self.inertia_b - np.diag(np.diag(self.inertia_b))):
+            raise ValueError("the twin needs the platform inertia in principal axes (a diagonal matrix)")
+        self.j_b = np.diag(self.inertia_b).copy()
+        self.arm_b_t = (r.anchors - self.cog_b).T.copy()  # (3, 8) anchors relative to the CoG, platform frame
+        self.p_t = np.stack([r.px[:, 0], r.py[:, 0], r.pz[:, 0]])  # (3, 8) frame pulley points P_i
+        self.rot = np.array(r.rot)  # (8, 3, 3) R_0Pi
+        self.r_p = r.r_p[:, 0]
+        self.outer_const = r.const_length
+        self.cut_length = r.cut_length
+        self.profiles = _Profiles([radius_profile(c.winch) for c in machine.cables])
+        # winch-side pulley (eqs. 12–18): c = ±r_e − r_p, d_ME and ψ constant per winch
+        self.w_rp = r.winch_r_p
+        mx = r.disk_centre[:, 0] - self.w_rp
+        self.w_d = np.hypot(mx, r.disk_centre[:, 1])
+        self.w_d2 = self.w_d**2
+        self.w_psi = np.arctan2(r.disk_centre[:, 1], mx)
+        self.w_sign = np.where(np.array(r.configuration) == 1, 1.0, -1.0)
+        self.es = machine.material.axial_stiffness_n
+        self.beta = params.beta_s
+        self.g = np.array([0.0, 0.0, -params.gravity_m_s2])
+        # state
+        self.c = np.zeros(3)  # CoG position
+        self.v = np.zeros(3)  # CoG velocity
+        self.R = np.eye(3)
+        self.w_b = np.zeros(3)  # body angular velocity
+        self.time_s = 0.0
+        self._U = np.empty((6, r.n))
+        self._up = np.empty((3, r.n))
+        self._twist = np.empty(6)
+        self.theta = np.zeros(r.n)
+        self.theta_dot = np.zeros(r.n)
+        self.damping = True
+        self.observers: list = []  # called as obs(twin) after every sub-step (the laser tracker)
+        self._reset_stats()
+        self._evaluate()
+
+    # -- state -------------------------------------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        return self.robot.n
+
+    @property
+    def origin(self) -> np.ndarray:
+        """Platform frame origin in the robot frame (3,)."""
+        return self.c - self.R @ self.cog_b
+
+    @property
+    def pose(self) -> np.ndarray:
+        """(6,) [x, y, z, a, b, c] of the platform origin."""
+        return pose_from_matrix(self.origin, self.R)
+
+    def point(self, p_b) -> np.ndarray:
+        """Robot-frame position (3,) of a point given in the platform frame."""
+        return self.origin + self.R @ np.asarray(p_b, dtype=float)
+
+    def place(self, pose, velocity=None) -> None:
+        """Put the platform at `pose` (6,) with origin velocity and Euler-angle rates `velocity` (6,) or 0."""
+        pose = np.asarray(pose, dtype=float)
+        self.R = rotation_matrices(pose)[0]
+        self.c = pose[:3] + self.R @ self.cog_b
+        self.v = np.zeros(3)
+        self.w_b = np.zeros(3)
+        if velocity is not None:
+            from cdpr_printer.model.pose import angular_velocity
+
+            vel = np.asarray(velocity, dtype=float)
+            w = angular_velocity(pose, vel)[0]
+            self.w_b = self.R.T @ w
+            self.v = vel[:3] + np.cross(w, self.R @ self.cog_b)
+        self._evaluate()
+
+    def set_motors(self, theta_rad, theta_dot_rad_s=None) -> None:
+        self.theta = np.array(theta_rad, dtype=float)
+        self.theta_dot = np.zeros(self.n) if theta_dot_rad_s is None else np.array(theta_dot_rad_s, dtype=float)
+        self._evaluate()
+
+    def set_rest(self, pose, tensions_n) -> np.ndarray:
+        """Place the platform at rest at `pose` and return (and set) the motor angles (8,) whose free lengths
+        give exactly `tensions_n` (8,) there (the twin's own inverse model, eq. 22)."""
+        pose = np.asarray(pose, dtype=float)
+        inv = self.robot.inverse(pose[None, :], elastic=True, tensions_n=np.asarray(tensions_n, float)[None, :])
+        self.place(pose)
+        self.set_motors(inv.motor_angle_rad[0])
+        self._reset_stats()
+        return self.theta.copy()
+
+    def _reset_stats(self) -> None:
+        self.slack_events = np.zeros(self.n, dtype=int)
+        self.t_min_seen = np.full(self.n, np.inf)
+        self.t_max_seen = np.full(self.n, -np.inf)
+        self._taut = np.ones(self.n, dtype=bool)
+
+    def reset_stats(self) -> None:
+        """Forget the tension extremes and slack counts (e.g. after settling)."""
+        self._reset_stats()
+        self._taut = self.tension_n > 0
+        self.t_min_seen = self.tension_n.copy()
+        self.t_max_seen = self.tension_n.copy()
+
+    # -- the model ---------------------------------------------------------------------------------------
+    def cable_state(self, c, R, theta):
+        """Lengths at CoG c (3,), rotation R (3, 3) and motor angles θ (8,).
+
+        Returns U (6, 8): the wrench matrix about the CoG (u_i over arm_i × u_i, eq. 24; u_i the unit
+        vector B_i → A_i), l (8,) stretched length (eq. 19), l_0 (8,) free length, r_e (8,) winding radius.
+        """
+        arm = R @ self.arm_b_t  # (3, 8) world lever arms from the CoG
+        d = arm + (c[:, None] - self.p_t)
+        q = np.einsum("ikj,ji->ki", self.rot, d)  # eq. 1, pulley frame
+        x, y, z = q[0], q[1], q[2]
+        rho = np.hypot(x, y)
+        rp = self.r_p
+        dist = np.hypot(rho - rp, z)
+        beta = np.arccos(z / dist) + np.arcsin(rp / dist)
+        sx = rho - rp * (1.0 - np.cos(beta))
+        sz = z - rp * np.sin(beta)
+        span = np.hypot(sx, sz)
+        l_robot = rp * beta + span  # eq. 11
+        up = self._up
+        f = -sx / (span * rho)
+        up[0] = x * f
+        up[1] = y * f
+        up[2] = -sz / span
+        U = self._U
+        u = np.einsum("ikj,ki->ji", self.rot, up, out=U[:3])  # back to the robot frame
+        ax, ay, az = arm[0], arm[1], arm[2]
+        ux, uy, uz = u[0], u[1], u[2]
+        U[3] = ay * uz - az * uy
+        U[4] = az * ux - ax * uz
+        U[5] = ax * uy - ay * ux
+        r_e, wound = self.profiles.evaluate(theta)
+        cw = self.w_sign * r_e - self.w_rp
+        l_winch = np.sqrt(self.w_d2 - cw * cw) + self.w_rp * (self.w_psi + np.arccos(cw / self.w_d))
+        length = l_winch + self.outer_const + l_robot
+        free = self.cut_length - wound
+        return U, length, free, r_e
+
+    def _evaluate(self, v=None, w_b=None) -> None:
+        """Tensions and the cable wrench at the current state (velocities v, w_b for the damping term)."""
+        v = self.v if v is None else v
+        w_b = self.w_b if w_b is None else w_b
+        U, length, free, r_e = self.cable_state(self.c, self.R, self.theta)
+        k = self.es / free
+        stretch = length - free
+        t = k * stretch
+        if self.damping and self.beta > 0.0:
+            twist = self._twist
+            twist[:3] = v
+            twist[3:] = self.R @ w_b
+            # l̇ − l̇_0: l̇_robot = −u·(v + ω × arm) = −[u; arm × u]·[v; ω], l̇_0 = −r_e θ̇
+            rate = r_e * self.theta_dot - twist @ U
+            t += self.beta * k * rate
+        taut = stretch > 0.0
+        np.maximum(t, 0.0, out=t)
+        t[~taut] = 0.0
+        self.slack_events += self._taut & ~taut
+        self._taut = taut
+        self.tension_n = t
+        self.radius_m = r_e
+        self.stretch_m = stretch
+        self.free_length_m = free
+        w = U @ t
+        self.force = w[:3]
+        self.torque = w[3:]
+        np.minimum(self.t_min_seen, t, out=self.t_min_seen)
+        np.maximum(self.t_max_seen, t, out=self.t_max_seen)
+
+    @property
+    def load_torque_nm(self) -> np.ndarray:
+        """(8,) torque each cable puts on its winch, t · r_e (N·m, unwinding)."""
+        return self.tension_n * self.radius_m
+
+    def _angular_accel(self, w_b):
+        """Euler's equations in the body frame (principal axes: inertia_b is diagonal)."""
+        tau = self.torque @ self.R  # Rᵀ τ
+        j = self.j_b
+        l0, l1, l2 = j[0] * w_b[0], j[1] * w_b[1], j[2] * w_b[2]
+        gyro = np.array([w_b[1] * l2 - w_b[2] * l1, w_b[2] * l0 - w_b[0] * l2, w_b[0] * l1 - w_b[1] * l0])
+        return (tau - gyro) / j
+
+    def step(self, theta_rad, theta_dot_rad_s, dt_s: float) -> None:
+        """Advance dt_s: kick (forces at the old state), drift, set the motors to θ, evaluate, kick."""
+        h2 = 0.5 * dt_s
+        v = self.v + h2 * (self.force / self.mass + self.g)
+        w_b = self.w_b + h2 * self._angular_accel(self.w_b)
+        self.c = self.c + dt_s * v
+        self.R = self.R @ _rotation_step(dt_s * w_b)
+        self.theta = theta_rad
+        self.theta_dot = theta_dot_rad_s
+        self._evaluate(v, w_b)
+        self.v = v + h2 * (self.force / self.mass + self.g)
+        self.w_b = w_b + h2 * self._angular_accel(w_b)
+        self.time_s += dt_s
+        for obs in self.observers:
+            obs(self)
+
+    def run_free(self, duration_s: float, dt_s: float) -> None:
+        """Advance with the motors held where they are."""
+        for _ in range(int(round(duration_s / dt_s))):
+            self.step(self.theta, self.theta_dot, dt_s)
+
+    # -- energy and modes -----------------------------------------------------------------------------------
+    def energy_j(self) -> float:
+        """Kinetic + gravity + elastic energy (J) of the platform and cables (motors excluded)."""
+        kin = 0.5 * self.mass * float(self.v @ self.v) + 0.5 * float(self.w_b @ self.inertia_b @ self.w_b)
+        pot = -self.mass * float(self.g @ self.c)
+        s = np.maximum(self.stretch_m, 0.0)
+        elastic = 0.5 * float(np.sum(self.es / self.free_length_m * s * s))
+        return kin + pot + elastic
+
+    def wrench_at(self, c, R) -> np.ndarray:
+        """(6,) static cable + gravity wrench (force, torque about the CoG) at a configuration, motors fixed."""
+        U, length, free, _ = self.cable_state(c, R, self.theta)
+        w = U @ np.maximum(self.es / free * (length - free), 0.0)
+        w[:3] += self.mass * self.g
+        return w
+
+    def stiffness(self, eps: float = 1e-7) -> np.ndarray:
+        """(6, 6) stiffness −∂wrench/∂(δc, δφ) at the current state, δφ a world rotation vector."""
+        k = np.empty((6, 6))
+        for j in range(6):
+            dc = np.zeros(3)
+            dphi = np.zeros(3)
+            (dc if j < 3 else dphi)[j % 3] = eps
+            wp = self.wrench_at(self.c + dc, _rotation_step(dphi) @ self.R)
+            wm = self.wrench_at(self.c - dc, _rotation_step(-dphi) @ self.R)
+            k[:, j] = -(wp - wm) / (2 * eps)
+        return 0.5 * (k + k.T)
+
+    def modal_frequencies(self) -> np.ndarray:
+        """(6,) natural frequencies in Hz of the platform on its cables, motors held, at the current pose."""
+        m = np.zeros((6, 6))
+        m[:3, :3] = self.mass * np.eye(3)
+        m[3:, 3:] = self.R @ self.inertia_b @ self.R.T
+        lam = np.linalg.eigvals(np.linalg.solve(m, self.stiffness())).real
+        return np.sort(np.sqrt(np.maximum(lam, 0.0))) / (2 * math.pi)
+
+    def highest_rate_rad_s(self, rotor_inertia_kg_m2: float | None = None) -> float:
+        """The fastest natural rate (rad/s) the integrator must resolve: the platform modes and, with a rotor
+        inertia, each motor on its cable (√(k r_e² / J))."""
+        w = 2 * math.pi * float(self.modal_frequencies().max())
+        if rotor_inertia_kg_m2:
+            k = self.es / self.free_length_m
+            w = max(w, float(np.sqrt(k * self.radius_m**2 / rotor_inertia_kg_m2).max()))
+        return w
+
+
+def choose_substeps(twin: Twin, period_s: float, rotor_inertia_kg_m2: float | None = None) -> int:
+    """Sub-steps per bus period so that ω_max · h ≤ OMEGA_H_TARGET (or params.substeps if set)."""
+    if twin.params.substeps:
+        return int(twin.params.substeps)
+    need = period_s * twin.highest_rate_rad_s(rotor_inertia_kg_m2) / OMEGA_H_TARGET
+    for n in _SUBSTEP_CHOICES:
+        if n >= need:
+            return n
+    return int(math.ceil(need))
+
+
+# --- the twin and the motors, stepped together ---------------------------------------------------------
+
+class TwinCascade(CascadeModel):
+    """`CascadeModel` whose period is split into sub-steps, the twin advancing with the motors in each.
+
+    The load torque of each cable axis is the twin's t · r_e at the start of every sub-step (instead of the
+    value held over the period), so the cable–rotor coupling (≈ 50 Hz) is resolved. Axes on their brake
+    hold their angle; while held they carry the holding current in their integrators, so that enabling is
+    bumpless (a drive that pre-loads the brake-release torque), and the platform does not sag at enable.
+    """
+
+    def __init__(self, n, motor, servo, period_s, electrical: MotorElectrical, twin: Twin,
+                 cable_axes: list[int], direction: np.ndarray, substeps: int):
+        super().__init__(n, motor, servo, period_s, electrical)
+        self.twin = twin
+        self.cable_axes = np.asarray(cable_axes)
+        self.direction = np.asarray(direction, dtype=float)[self.cable_axes]
+        self.substeps = substeps
+        self.h = period_s / substeps
+        ad, bd = self._discretise(self.h)
+        self._adh_t, self._bdh_t = ad.T.copy(), bd.T.copy()
+        self.resistance_ohm = electrical.resistance_ohm
+
+    def _hold_currents(self, x, held):
+        i_hold = np.zeros(self.n)
+        i_hold[self.cable_axes] = self.direction * self.twin.load_torque_nm / self.kt
+        x[held, I] = i_hold[held]
+        x[held, ZV] = i_hold[held]
+        x[held, ZI] = self.resistance_ohm * i_hold[held]
+        x[held, W_STATE] = 0.0
+        x[held, S] = x[held, TH]
+
+    def step(self, u: np.ndarray, powered: np.ndarray) -> None:
+        x = self.state.copy()
+        u = u.copy()
+        held = ~powered
+        th_held = x[held, TH].copy()
+        ca, d, lim = self.cable_axes, self.direction, self.i_peak
+        twin, h = self.twin, self.h
+        saturated = False
+        for _ in range(self.substeps):
+            u[ca, TL] = d * twin.load_torque_nm
+            x = x @ self._adh_t + u @ self._bdh_t
+            if np.abs(x[:, I]).max() > lim:
+                saturated = True
+                np.clip(x[:, I], -lim, lim, out=x[:, I])
+                np.clip(x[:, ZV], -lim, lim, out=x[:, ZV])
+            if held.any():
+                x[held, TH] = th_held
+                self._hold_currents(x, held)
+            twin.step(d * x[ca, TH], d * x[ca, W_STATE], h)
+        self.saturated_periods += saturated
+        self.state = x
+
+
+class TwinDrives(SimulatedDrives):
+    """`SimulatedDrives` on the virtual bus whose motors are co-stepped with a `Twin` (sub-stepped).
+
+    Cable axes are matched by name (bus axis `cableN` ↔ machine cable `cableN`); other axes (the extruder)
+    carry `load_torque_nm`. The drive layer's `on_step` hook gives one load per 4 ms period, too coarse for
+    the 50 Hz rotor–cable mode; this subclass replaces the motor model instead (see `TwinCascade`).
+    """
+
+    def __init__(self, bus_cfg, motor, servo, clock, twin: Twin, *, electrical: MotorElectrical | None = None,
+                 substeps: int | None = None, **kw):
+        electrical = electrical or MotorElectrical()
+        super().__init__(bus_cfg, motor, servo, clock, electrical=electrical, **kw)
+        names = [c.name for c in twin.machine.cables]
+        axis_of = {a.axis: i for i, a in enumerate(bus_cfg.axes)}
+        missing = [nm for nm in names if nm not in axis_of]
+        if missing:
+            raise ValueError(f"bus has no axis for cable(s) {missing}")
+        self.cable_axes = [axis_of[nm] for nm in names]
+        j = motor.rotor_inertia_kg_m2 + electrical.extra_inertia_kg_m2
+        n_sub = substeps or choose_substeps(twin, bus_cfg.period_s, j)
+        self.model = TwinCascade(self.n, motor, servo, bus_cfg.period_s, electrical, twin, self.cable_axes,
+                                 self.direction, n_sub)
+        self.twin = twin
+
+    def hold_at(self, theta_rad) -> None:
+        """Initial encoder positions: the cable axes at θ (8,) (others at 0), holding the twin's load."""
+        pos = np.zeros(self.n)
+        pos[self.cable_axes] = theta_rad
+        self.initial_position_rad = pos
+        self.model._hold_currents(self.model.state, np.ones(self.n, dtype=bool))
+
+
+class DirectDrives:
+    """The same coupled motor model without CAN: CSP linear interpolation and the interpolator feed-forward
+    done here, targets and positions quantised to encoder counts and torques to 0x6077's per mille, as on
+    the bus. For fast tests and parameter sweeps. Read `position_rad` / `torque_nm` before `cycle` to get
+    what the TPDO of that cycle's SYNC carries."""
+
+    def __init__(self, machine: Machine, twin: Twin, *, electrical: MotorElectrical | None = None,
+                 substeps: int | None = None):
+        electrical = electrical or MotorElectrical()
+        self.period_s = machine.bus.period_s
+        n = machine.n_cables
+        j = machine.motor.rotor_inertia_kg_m2 + electrical.extra_inertia_kg_m2
+        n_sub = substeps or choose_substeps(twin, self.period_s, j)
+        self.direction = np.array([c.winch.encoder_direction for c in machine.cables], dtype=float)
+        self.counts_per_rad = np.array([c.winch.encoder_counts_per_rev for c in machine.cables]) / (2 * math.pi)
+        self.model = TwinCascade(n, machine.motor, machine.servo, self.period_s, electrical, twin, list(range(n)),
+                                 self.direction, n_sub)
+        self.twin = twin
+        self.n = n
+        self.rated_torque_nm = machine.motor.torque_max_nm
+        self._powered = np.ones(n, dtype=bool)
+
+    def hold_at(self, theta_rad) -> None:
+        th = self.direction * np.asarray(theta_rad, dtype=float)
+        self.model.state[:] = 0.0
+        self.model.state[:, TH] = th
+        self.model.state[:, S] = th
+        self.model._hold_currents(self.model.state, np.ones(self.n, dtype=bool))
+
+    @property
+    def position_rad(self) -> np.ndarray:
+        """Encoder reading (axis coordinates, quantised)."""
+        th = self.direction * self.model.state[:, TH]
+        return np.floor(th * self.counts_per_rad + 0.5) / self.counts_per_rad
+
+    @property
+    def torque_nm(self) -> np.ndarray:
+        """Torque actual as 0x6077 reports it: per mille of the rated torque (axis coordinates)."""
+        per_mille = np.rint(1000.0 * self.model.kt * self.model.state[:, I] / self.rated_torque_nm)
+        return self.direction * per_mille * self.rated_torque_nm / 1000.0
+
+    def cycle(self, target_rad) -> None:
+        target = np.rint(np.asarray(target_rad, dtype=float) * self.counts_per_rad) / self.counts_per_rad
+        x = self.model.state
+        u = np.zeros((self.n, 4))
+        slope = (self.direction * target - x[:, S]) / self.period_s
+        u[:, 0] = slope
+        u[:, 1] = slope
+        self.model.step(u, self._powered)
+        self.model.state[:, S] = self.direction * target
+
+
+# --- closed-loop stability at rest ------------------------------------------------------------------------
+
+def _rotation_vector(rm: np.ndarray) -> np.ndarray:
+    """log of a rotation matrix (3, 3) as a rotation vector (rad); the inverse of `_rotation_step`."""
+    skew = 0.5 * np.array([rm[2, 1] - rm[1, 2], rm[0, 2] - rm[2, 0], rm[1, 0] - rm[0, 1]])
+    s = float(np.linalg.norm(skew))
+    c = 0.5 * (float(np.trace(rm)) - 1.0)
+    a = math.atan2(s, c)
+    return skew if s < 1e-12 else skew * (a / s)
+
+
+@dataclass(frozen=True)
+class ClosedLoopModes:
+    """Eigenvalues of the coupled platform / cable / servo loop, linearised at rest at a pose.
+
+    rates_per_s (M,) complex: s = ln(λ) / T of the one-period step map, the oscillatory ones (Im s > 0) and
+    the real ones, sorted by growth rate (largest Re s first). growth_per_s > 0 means a small disturbance
+    grows as exp(growth · t); frequency_hz and damping_ratio (−Re s / |s|) are those of that worst mode.
+    locked_modes_hz (6,): the platform modes with the motors locked, for comparison."""
+
+    rates_per_s: np.ndarray
+    locked_modes_hz: np.ndarray
+
+    @property
+    def growth_per_s(self) -> float:
+        return float(self.rates_per_s[0].real)
+
+    @property
+    def frequency_hz(self) -> float:
+        return float(abs(self.rates_per_s[0].imag) / (2 * math.pi))
+
+    @property
+    def damping_ratio(self) -> float:
+        s = self.rates_per_s[0]
+        return float(-s.real / abs(s)) if abs(s) > 0 else 0.0
+
+    @property
+    def stable(self) -> bool:
+        return self.growth_per_s < 0.0
+
+
+def closed_loop_modes(machine: Machine, pose, tensions_n=None, params: TwinParams = TwinParams(), *,
+                      electrical: MotorElectrical | None = None, substeps: int | None = None) -> ClosedLoopModes:
+    """The twin of `machine` at rest at `pose` (6,) with `tensions_n` (8,) (default: the machine's own
+    tension distribution there), every drive enabled and holding its angle (CSP, constant target): the
+    Jacobian of one bus period of `DirectDrives.cycle` by central differences, and its eigenvalues.
+
+    The state is the whole of what one period reads: the platform (CoG, rotation vector from the rest
+    orientation, velocities), the 8 tensions the last sub-step left (they set the next kick and the motor
+    loads) and the 8 × 6 cascade states; 68 numbers, 136 periods of the coupled model (≈ 0.3 s)."""
+    pose = np.asarray(pose, dtype=float)
+    twin = Twin(machine, params)
+    if tensions_n is None:
+        tensions_n = twin.robot.inverse(pose[None, :]).tension_n[0]
+    theta = twin.set_rest(pose, tensions_n)
+    drv = DirectDrives(machine, twin, electrical=electrical, substeps=substeps)
+    drv.hold_at(theta)
+    hold = drv.position_rad
+    drv.cycle(hold)
+    r0 = twin.R.copy()
+    model = drv.model  # its .state is a new array after every step
+    shape = model.state.shape
+
+    def get():
+        return np.concatenate([twin.c, _rotation_vector(twin.R @ r0.T), twin.v, twin.w_b, twin.tension_n,
+                               model.state.ravel()])
+
+    def period(x):
+        twin.c, twin.R = x[0:3].copy(), _rotation_step(x[3:6]) @ r0
+        twin.v, twin.w_b = x[6:9].copy(), x[9:12].copy()
+        model.state = x[20:].reshape(shape).copy()
+        twin.theta = drv.direction * model.state[:, TH]
+        twin.theta_dot = drv.direction * model.state[:, W_STATE]
+        u, length, free, r_e = twin.cable_state(twin.c, twin.R, twin.theta)
+        twin.tension_n, twin.radius_m = x[12:20].copy(), r_e
+        twin.stretch_m, twin.free_length_m = length - free, free
+        w = u @ twin.tension_n
+        twin.force, twin.torque = w[:3].copy(), w[3:].copy()
+        drv.cycle(hold)
+        return get()
+
+    x0 = get()
+    # perturbations: 0.1 µm, 1 µrad, 1 µm/s, 10 µrad/s, 0.1 mN; per axis [S, θ, ω, zv, i, zi]
+    axis_eps = np.array([1e-7, 1e-7, 1e-5, 1e-5, 1e-5, 1e-4])
+    eps = np.concatenate([np.full(3, 1e-7), np.full(3, 1e-6), np.full(3, 1e-6), np.full(3, 1e-5), np.full(8, 1e-4),
+                          np.tile(axis_eps, shape[0])])
+    jac = np.empty((len(x0), len(x0)))
+    for j, e in enumerate(eps):
+        d = np.zeros(len(x0))
+        d[j] = e
+        jac[:, j] = (period(x0 + d) - period(x0 - d)) / (2 * e)
+    lam = np.linalg.eigvals(jac)
+    lam = lam[np.abs(lam) > 1e-9]  # the setpoints, reset to the target every period, are exact zeros
+    s = np.log(lam.astype(complex)) / drv.period_s
+    s = s[s.imag >= -1e-9]
+    s = s[np.argsort(-s.real)]
+    twin.set_rest(pose, tensions_n)
+    return ClosedLoopModes(rates_per_s=s, locked_modes_hz=twin.modal_frequencies())

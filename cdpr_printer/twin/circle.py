@@ -1,0 +1,425 @@
+"""The paper's circle experiment (§4) on the digital twin: `cdpr-printer circle-test`.
+
+    run_circle(machine, CircleSpec(...)) -> CircleRun      one run; .table() the Table 7 row as a dict
+    format_table(runs) -> str                               Table 7 layout, µm
+    add_parser(subparsers); run(args) -> int                the `circle-test` subcommand
+
+The experiment (§3.2.2, §4.1): the platform rests at (0.1, 0, −0.2) m, orientation 0, with the initial
+preload of Table 5; the controller then drives it once round the horizontal circle of radius 0.1 m about
+(0, 0, −0.2) m in 6.28 s, the angle following a quintic (zero speed and acceleration at 0° and 360°).
+The laser tracker samples point 1 at 200 Hz. Errors are taken against the commanded position of the same
+point at the same time stamp (the paper does not consider the time delay): radial = distance from the
+circle's centre in xy − 0.1 m, height = z − the commanded z.
+
+Modelling choices (docs/twin.md):
+- Point 1 is the platform anchor CB_1 of the controller's machine.cfg (the tracker ball sits in a hole of
+  the plate; its true position on the twin's body is that nominal point even when the twin's cable anchors
+  are perturbed).
+- Preload: Table 5's tensions (measured on the prototype) do not balance our model's gravity wrench (they
+  leave ≈ 3 N of F_z, as Table 6 found on the prototype). The twin starts in equilibrium with the tensions
+  nearest to Table 5's, in the least-squares sense, among those that balance its own weight (the kernel
+  projection of `tension.exact` with Table 5 as the per-cable reference, bounds [1 N, t_max]).
+- As on the prototype, the controller reads the initial motor angles from the encoders and the preload
+  from the motor torques (t = τ / r_e(θ), §3.3.3) after the drives are enabled, and commands
+  q(t) = θ_init + θ_model(x(t)) − θ_model(x(0)) (§3.2.2). The rigid model is the geometric chain only;
+  `elastic` adds eq. 22 with tensions from the distribution nearest to the measured preload (§4.3), and
+  `dynamic` adds the platform's inertial wrench to that distribution.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cdpr_printer.bus.clock import VirtualClock
+from cdpr_printer.config.machine import Machine
+from cdpr_printer.model import tension as tension_mod
+from cdpr_printer.model.robot import CableRobot
+from cdpr_printer.twin.body import DirectDrives, Mismatch, Twin, TwinDrives, TwinParams, perturb
+from cdpr_printer.twin.laser_tracker import TRACKER_ACCURACY_M, LaserTracker
+
+# Table 5: initial preload levels in N of cables 1..8, estimated on the prototype from the motor torques
+TABLE_5_PRELOAD_N = {
+    "init_x": {1: (12.55, 16.41, 10.65, 14.41, 5.44, 11.15, 2.05, 6.75),
+               2: (14.27, 18.04, 12.49, 14.87, 7.75, 14.14, 4.12, 8.24),
+               3: (18.99, 22.22, 15.02, 19.13, 15.34, 20.59, 9.53, 12.62)},
+    "optim": {1: (17.61, 15.57, 14.91, 12.80, 11.20, 13.57, 6.08, 6.17),
+              2: (20.60, 17.42, 17.90, 13.03, 14.54, 17.94, 8.50, 9.39),
+              3: (22.68, 22.37, 18.48, 16.71, 19.83, 23.24, 12.64, 12.39)},
+}
+# Table 7: the prototype's errors at point 1 without elastic compensation, µm
+# [circular min, max, rms, height min, max, rms]
+TABLE_7_PAPER_UM = {
+    ("init_x", 1): (-248, 680, 235, -104, 100, 27), ("init_x", 2): (-229, 535, 202, -135, 85, 40),
+    ("init_x", 3): (-103, 847, 290, -167, 89, 61), ("optim", 1): (-1097, 110, 461, -150, 87, 61),
+    ("optim", 2): (-1727, 135, 788, -167, 74, 65), ("optim", 3): (-1400, 190, 611, -165, 63, 69),
+}
+CIRCLE_RADIUS_M = 0.1  # §4.1
+CIRCLE_CENTRE_M = (0.0, 0.0, -0.2)
+CIRCLE_DURATION_S = 6.28
+PRELOAD_MIN_N = 1.0  # lower bound of the initial preload distribution (Table 5 goes down to 2.05 N)
+SETTLE_S = 0.1  # held after enabling, while the controller reads the encoders and torques
+
+
+@dataclass(frozen=True)
+class CircleSpec:
+    """One circle run. drives: "bus" (DriveBus over the simulated CAN bus) or "direct" (no CAN)."""
+
+    platform: str = "init_x"
+    preload: int = 1
+    elastic: bool = False
+    dynamic: bool = False
+    mismatch: Mismatch | None = None
+    tracker_noise_m: float = 0.0
+    duration_s: float = CIRCLE_DURATION_S
+    hold_s: float = 0.2  # after the circle, still recorded (plots)
+    drives: str = "bus"
+    params: TwinParams = field(default_factory=TwinParams)
+
+    @property
+    def label(self) -> str:
+        comp = "elastic+dynamic" if self.dynamic else ("elastic" if self.elastic else "rigid")
+        mis = f", mismatch {self.mismatch.describe()}" if self.mismatch else ""
+        return f"{self.platform} level {self.preload} {comp}{mis}"
+
+
+@dataclass
+class CircleRun:
+    """What one run measured. Arrays over the tracker samples of the whole record (circle + hold)."""
+
+    spec: CircleSpec
+    time_s: np.ndarray  # (K,) trajectory time (0 = first target of the circle)
+    measured_m: np.ndarray  # (K, 3) point 1, tracker
+    desired_m: np.ndarray  # (K, 3) point 1, commanded, same time stamp
+    radial_m: np.ndarray  # (K,)
+    height_m: np.ndarray  # (K,)
+    preload_n: np.ndarray  # (8,) the twin's initial tensions
+    measured_preload_n: np.ndarray  # (8,) what the controller read from the torques
+    tension_min_n: np.ndarray  # (8,) over the circle
+    tension_max_n: np.ndarray
+    slack_events: np.ndarray  # (8,)
+    following_error_max_rad: np.ndarray  # (8,) target − encoder, one period apart
+    following_error_max_m: np.ndarray  # (8,) the same in cable (× r_e)
+    lag_s: float  # along-path delay of the measured point behind the commanded one
+    modes_hz: np.ndarray  # (6,) small-oscillation frequencies at the start pose
+    substeps: int
+    period_s: float
+
+    @property
+    def on_circle(self) -> np.ndarray:
+        return (self.time_s >= 0.0) & (self.time_s <= self.spec.duration_s + 1e-9)
+
+    def table(self) -> dict:
+        """Table 7's row: circular and height error min / max / RMS in µm over the circle, and the rest."""
+        m = self.on_circle
+        r, h = self.radial_m[m] * 1e6, self.height_m[m] * 1e6
+
+        def stats(e):
+            return {"min": float(e.min()), "max": float(e.max()), "rms": float(np.sqrt(np.mean(e * e)))}
+        s = self.spec
+        return {
+            "platform": s.platform, "preload_level": s.preload, "elastic": s.elastic, "dynamic": s.dynamic,
+            "mismatch": s.mismatch.describe() if s.mismatch else None, "drives": s.drives,
+            "tracker_noise_um": s.tracker_noise_m * 1e6, "duration_s": s.duration_s, "samples": int(m.sum()),
+            "circular_um": stats(r), "height_um": stats(h),
+            "lag_ms": self.lag_s * 1e3,
+            "preload_n": self.preload_n.round(3).tolist(),
+            "measured_preload_n": self.measured_preload_n.round(3).tolist(),
+            "tension_min_n": self.tension_min_n.round(3).tolist(),
+            "tension_max_n": self.tension_max_n.round(3).tolist(),
+            "slack_events": self.slack_events.tolist(),
+            "following_error_max_um": (self.following_error_max_m * 1e6).round(2).tolist(),
+            "modes_hz": self.modes_hz.round(2).tolist(),
+            "substeps_per_period": self.substeps, "substep_ms": self.period_s / self.substeps * 1e3,
+            "paper_table_7_um": (list(TABLE_7_PAPER_UM[(s.platform, s.preload)])
+                                 if not s.elastic and not s.mismatch else None),
+        }
+
+
+# --- the path -------------------------------------------------------------------------------------------
+
+def quintic(tau: np.ndarray):
+    """s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ on [0, 1] (clamped outside) and its first two derivatives in τ."""
+    t = np.clip(tau, 0.0, 1.0)
+    s = t**3 * (10 - 15 * t + 6 * t * t)
+    ds = 30 * t * t * (1 - t) ** 2
+    dds = 60 * t * (1 - t) * (1 - 2 * t)
+    return s, ds, dds
+
+
+def circle_path(t_s: np.ndarray, duration_s: float = CIRCLE_DURATION_S, radius_m: float = CIRCLE_RADIUS_M,
+                centre_m=CIRCLE_CENTRE_M):
+    """Platform poses (N, 6) and accelerations (N, 6) on the circle at times t_s (N,) (§3.2.2)."""
+    s, ds, dds = quintic(np.asarray(t_s, dtype=float) / duration_s)
+    phi = 2 * math.pi * s
+    dphi = 2 * math.pi * ds / duration_s
+    ddphi = 2 * math.pi * dds / duration_s**2
+    c, sn = np.cos(phi), np.sin(phi)
+    n = len(phi)
+    poses = np.zeros((n, 6))
+    poses[:, 0] = centre_m[0] + radius_m * c
+    poses[:, 1] = centre_m[1] + radius_m * sn
+    poses[:, 2] = centre_m[2]
+    acc = np.zeros((n, 6))
+    acc[:, 0] = -radius_m * (dphi * dphi * c + ddphi * sn)
+    acc[:, 1] = radius_m * (ddphi * c - dphi * dphi * sn)
+    return poses, acc
+
+
+def preload_distribution(robot: CableRobot, pose, reference_n) -> np.ndarray:
+    """(8,) tensions balancing the platform's weight at `pose` nearest to `reference_n` (8,) (Table 5)."""
+    p = np.asarray(pose, dtype=float)[None, :]
+    res = tension_mod.exact(robot.wrench_matrix(p), robot.external_wrench(p), PRELOAD_MIN_N, robot.t_max,
+                            np.asarray(reference_n, dtype=float))
+    return res.tension_n[0]
+
+
+# --- one run -------------------------------------------------------------------------------------------------
+
+def run_circle(machine: Machine, spec: CircleSpec = CircleSpec()) -> CircleRun:
+    """Run the circle experiment on the twin; see the module docstring."""
+    if spec.preload not in (1, 2, 3):
+        raise ValueError(f"preload level must be 1, 2 or 3 (Table 5), got {spec.preload}")
+    if spec.dynamic and not spec.elastic:
+        raise ValueError("dynamic compensation acts through the elastic model: it needs elastic=True")
+    ctrl_machine = machine.with_platform(spec.platform)
+    twin_machine = perturb(ctrl_machine, spec.mismatch)
+    ctrl = CableRobot(ctrl_machine)
+    twin = Twin(twin_machine, spec.params)
+    period = ctrl_machine.bus.period_s
+    start = circle_path(np.zeros(1), spec.duration_s)[0][0]
+    preload = preload_distribution(twin.robot, start, TABLE_5_PRELOAD_N[spec.platform][spec.preload])
+    theta_rest = twin.set_rest(start, preload)
+    modes = twin.modal_frequencies()
+    point_b = ctrl_machine.platform.anchors_m[0]  # point 1: CB_1
+    tracker = LaserTracker(point_b, noise_m=spec.tracker_noise_m, seed=0 if spec.mismatch is None else
+                           spec.mismatch.seed)
+    twin.observers.append(tracker)
+    n_settle = int(round(SETTLE_S / period))
+    if spec.drives == "bus":
+        from cdpr_printer.bus.master import DriveBus
+
+        clock = VirtualClock()
+        sim = TwinDrives(ctrl_machine.bus, ctrl_machine.motor, ctrl_machine.servo, clock, twin)
+        sim.hold_at(theta_rest)
+        bus = DriveBus.open(ctrl_machine.bus, clock, sim, motor=ctrl_machine.motor)
+        cable_axes = sim.cable_axes
+        substeps = sim.model.substeps
+        try:
+            bus.start()
+            hold = bus.feedback.position_rad.copy()
+            settle = bus.stream(np.tile(hold, (n_settle, 1)))
+            theta0 = settle.position_rad[-1][cable_axes]
+            torque0 = settle.torque_nm[-1][cable_axes]
+            targets, measured_preload, radius0 = _commands(ctrl, spec, theta0, torque0, period)
+            block = np.tile(hold, (len(targets), 1))
+            block[:, cable_axes] = targets
+            t0 = twin.time_s
+            tracker.restart(t0)
+            twin.reset_stats()
+            res = bus.stream(block)
+            position = res.position_rad[:, cable_axes]
+        finally:
+            bus.close()
+            sim.close()
+    elif spec.drives == "direct":
+        drv = DirectDrives(ctrl_machine, twin)
+        drv.hold_at(theta_rest)
+        substeps = drv.model.substeps
+        hold = drv.position_rad
+        for _ in range(n_settle):
+            drv.cycle(hold)
+        theta0, torque0 = drv.position_rad, drv.torque_nm
+        targets, measured_preload, radius0 = _commands(ctrl, spec, theta0, torque0, period)
+        t0 = twin.time_s
+        tracker.restart(t0)
+        twin.reset_stats()
+        position = np.empty_like(targets)
+        for k, row in enumerate(targets):
+            position[k] = drv.position_rad  # what the SYNC of cycle k samples, as on the bus
+            drv.cycle(row)
+    else:
+        raise ValueError(f"drives must be 'bus' or 'direct', got {spec.drives!r}")
+    t_abs, measured = tracker.samples()
+    time_s = t_abs - t0
+    poses, _ = circle_path(time_s, spec.duration_s)
+    desired = poses[:, :3] + point_b  # orientation 0 all along
+    centre = np.asarray(CIRCLE_CENTRE_M) + point_b
+    radial = np.hypot(measured[:, 0] - centre[0], measured[:, 1] - centre[1]) - CIRCLE_RADIUS_M
+    height = measured[:, 2] - desired[:, 2]
+    fe = targets[:-1] - position[1:]  # the master's check: previous target − actual at this SYNC
+    return CircleRun(
+        spec=spec, time_s=time_s, measured_m=measured, desired_m=desired, radial_m=radial, height_m=height,
+        preload_n=preload, measured_preload_n=measured_preload,
+        tension_min_n=twin.t_min_seen.copy(), tension_max_n=twin.t_max_seen.copy(),
+        slack_events=twin.slack_events.copy(), following_error_max_rad=np.abs(fe).max(axis=0),
+        following_error_max_m=np.abs(fe).max(axis=0) * radius0,
+        lag_s=_lag(time_s, measured, desired, spec.duration_s), modes_hz=modes, substeps=substeps,
+        period_s=period)
+
+
+def _commands(ctrl: CableRobot, spec: CircleSpec, theta0, torque0, period):
+    """Motor angle targets (K, 8) of the circle plus the hold, from the encoder angles and torques read at
+    rest (§3.2.2: q = θ_init + θ(x) − θ(x_0)); also the preload read from the torques (8,) and the
+    winding radii (8,) the controller uses at rest."""
+    n_move = int(round(spec.duration_s / period))
+    n_hold = int(round(spec.hold_s / period))
+    t = np.arange(n_move + n_hold + 1) * period
+    poses, acc = circle_path(t, spec.duration_s)
+    # §3.3.3: preload from the torques through the controller's winding radius at the measured angles
+    radius0 = np.array([p.radius_at(th) for p, th in zip(ctrl.profiles, theta0, strict=True)])
+    measured = np.asarray(torque0, dtype=float) / radius0
+    if spec.elastic:
+        w = ctrl.wrench_matrix(poses)
+        w_ext = ctrl.external_wrench(poses, accel=acc if spec.dynamic else None)
+        tensions = tension_mod.exact(w, w_ext, PRELOAD_MIN_N, ctrl.t_max, measured).tension_n
+    else:
+        tensions = np.tile(measured, (len(t), 1))
+    theta = ctrl.inverse(poses, elastic=spec.elastic, tensions_n=tensions).motor_angle_rad
+    return theta0 + (theta - theta[0]), measured, radius0
+
+
+def _lag(time_s, measured, desired, duration_s) -> float:
+    """Delay (s) of the measured point along the path: tangential error / speed where the speed is high."""
+    poses_a, _ = circle_path(time_s + 1e-4, duration_s)
+    poses_b, _ = circle_path(time_s - 1e-4, duration_s)
+    vel = (poses_a[:, :3] - poses_b[:, :3]) / 2e-4
+    speed = np.linalg.norm(vel, axis=1)
+    fast = speed > 0.5 * speed.max() if len(speed) else np.zeros(0, dtype=bool)
+    if not fast.any():
+        return 0.0
+    along = np.einsum("ij,ij->i", measured[fast] - desired[fast], vel[fast]) / speed[fast]
+    return float(-np.mean(along / speed[fast]))
+
+
+# --- reports -----------------------------------------------------------------------------------------------
+
+def format_table(runs: list[CircleRun]) -> str:
+    """Table 7's layout for the runs (µm), one row each, with the run's label."""
+    labels = [r.spec.label for r in runs]
+    width = max(20, *(len(s) for s in labels))
+    head = f"{'':{width}}  {'Circular (µm)':^26}  {'Height (µm)':^26}"
+    sub = f"{'':{width}}  " + "  ".join(f"{'Min':>8}{'Max':>9}{'RMS':>9}" for _ in range(2))
+    lines = [head, sub]
+    for label, r in zip(labels, runs, strict=True):
+        t = r.table()
+        c, h = t["circular_um"], t["height_um"]
+        lines.append(f"{label:{width}}  {c['min']:8.1f}{c['max']:9.1f}{c['rms']:9.1f}  "
+                     f"{h['min']:8.1f}{h['max']:9.1f}{h['rms']:9.1f}")
+    return "\n".join(lines)
+
+
+def _details(r: CircleRun) -> str:
+    t = r.table()
+    slack = sum(t["slack_events"])
+    return (f"  lag {t['lag_ms']:.2f} ms; tensions {min(t['tension_min_n']):.2f}..{max(t['tension_max_n']):.2f} N, "
+            f"{slack} slack event(s); following error max {max(t['following_error_max_um']):.1f} µm of cable; "
+            f"modes {', '.join(f'{f:.1f}' for f in t['modes_hz'])} Hz; "
+            f"{t['substeps_per_period']} sub-steps of {t['substep_ms']:.3f} ms")
+
+
+# --- the command --------------------------------------------------------------------------------------------
+
+def add_mismatch_args(p) -> None:
+    """--mismatch SEED and the sizes of the perturbation (circle-test and simulate)."""
+    p.add_argument("--mismatch", type=int, default=None, metavar="SEED",
+                   help="perturb the twin's parameters against machine.cfg, seeded (see the *-error options)")
+    p.add_argument("--anchor-error", type=float, default=0.5, metavar="MM",
+                   help="with --mismatch: every platform anchor moves this far (default 0.5 mm)")
+    p.add_argument("--pulley-error", type=float, default=0.0, metavar="MM", help="with --mismatch: frame pulleys")
+    p.add_argument("--radius-error", type=float, default=0.0, metavar="MM",
+                   help="with --mismatch: ± this on every winch's disk radius")
+    p.add_argument("--e-error", type=float, default=0.0, metavar="PCT", help="with --mismatch: ± on E")
+    p.add_argument("--mass-error", type=float, default=0.0, metavar="PCT", help="with --mismatch: ± on the mass")
+
+
+def mismatch_from_args(args) -> Mismatch:
+    """The twin's seeded perturbation from the command line (mm and percent at this edge)."""
+    return Mismatch(seed=args.mismatch, anchor_m=args.anchor_error * 1e-3, pulley_m=args.pulley_error * 1e-3,
+                    radius_m=args.radius_error * 1e-3, youngs_rel=args.e_error / 100, mass_rel=args.mass_error / 100)
+
+
+def add_parser(subparsers):
+    p = subparsers.add_parser("circle-test", help="the paper's circle experiment (§4) on the digital twin",
+                              description="Run the §4 circle (r = 0.1 m at z = -0.2 m in 6.28 s) through "
+                                          "the drives and the platform twin; print Table 7's errors.")
+    p.add_argument("--platform", choices=("init_x", "optim"), default=None,
+                   help="platform of Table 1 (default: machine.cfg's choice)")
+    p.add_argument("--preload", type=int, choices=(1, 2, 3), default=1, help="initial preload level of Table 5")
+    p.add_argument("--elastic", action=argparse.BooleanOptionalAction, default=False,
+                   help="add the cables' elastic deformation to the trajectory generation (§4.3)")
+    p.add_argument("--dynamic", action="store_true",
+                   help="also the inertial wrench in the tension distribution (implies --elastic)")
+    add_mismatch_args(p)
+    p.add_argument("--tracker-noise", action="store_true",
+                   help=f"add the tracker's {TRACKER_ACCURACY_M * 1e6:g} µm noise to every coordinate")
+    p.add_argument("--duration", type=float, default=CIRCLE_DURATION_S, metavar="S",
+                   help="time for the circle (default 6.28 s, §4.1: 0.1 m/s on average)")
+    p.add_argument("--direct", action="store_true", help="drive models without the CAN layer (faster)")
+    p.add_argument("--compare", action="store_true",
+                   help="also run the rigid model and, with --plot, draw Figure 27 (with/without elastic)")
+    p.add_argument("--json", action="store_true", help="print the table as JSON")
+    p.add_argument("--plot", metavar="DIR", default=None, help="write Figures 23/24, 25/26 (and 27) as PNGs")
+    p.set_defaults(func=run)
+    return p
+
+
+def spec_from_args(args, machine: Machine) -> CircleSpec:
+    mismatch = None
+    if args.mismatch is not None:
+        mismatch = mismatch_from_args(args)
+    return CircleSpec(platform=args.platform or machine.platform.name, preload=args.preload,
+                      elastic=args.elastic or args.dynamic, dynamic=args.dynamic, mismatch=mismatch,
+                      tracker_noise_m=TRACKER_ACCURACY_M if args.tracker_noise else 0.0,
+                      drives="direct" if args.direct else "bus", duration_s=args.duration)
+
+
+def run(args, machine: Machine | None = None) -> int:
+    from dataclasses import replace
+
+    if machine is None:
+        from cdpr_printer.config.loader import load_machine
+
+        machine = load_machine(getattr(args, "config", "machine.cfg"))
+    spec = spec_from_args(args, machine)
+    runs = []
+    if args.compare and spec.elastic:
+        runs.append(run_circle(machine, replace(spec, elastic=False, dynamic=False)))
+    runs.append(run_circle(machine, spec))
+    if args.json:
+        print(json.dumps([r.table() for r in runs] if len(runs) > 1 else runs[0].table(), indent=2))
+    else:
+        print("Circle test (§4): r = 0.1 m at z = -0.2 m in 6.28 s, point 1, errors at the same time stamp")
+        print(format_table(runs))
+        for r in runs:
+            print(f"{r.spec.label}:")
+            print(_details(r))
+            paper = r.table()["paper_table_7_um"]
+            if paper:
+                print(f"  the prototype (Table 7): circular {paper[0]}..{paper[1]} RMS {paper[2]} µm, "
+                      f"height {paper[3]}..{paper[4]} RMS {paper[5]} µm")
+    if args.plot:
+        from cdpr_printer import plots
+
+        written = plots.circle_figures(runs, args.plot)
+        for path in written:
+            print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m cdpr_printer.twin.circle")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = add_parser(sub)
+    p.add_argument("--config", default="machine.cfg")
+    args = parser.parse_args(["circle-test", *(sys.argv[1:] if argv is None else argv)])
+    return run(args)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
