@@ -6,7 +6,14 @@ and Klipper-style extended commands with `NAME=VALUE` parameters. `;LAYER…` an
 kept as markers for progress and reports. Files stream line by line in constant memory; every line
 carries its 1-based line number and the byte offset of its first byte (for resume and progress).
 
-Nothing here knows what a command does: see `commands.py` for that.
+  parse_line(raw, line_no, offset, source) -> GCodeLine | None    one line (None: blank or comment only)
+  parse_lines(lines, source) -> Iterator[GCodeLine]             lazily, with line numbers and offsets
+  read_file(path) -> Iterator[GCodeLine]                        a file, in constant memory
+  command_name(word) -> str                                     the normaliser: `G01` → `G1`, `g1` → `G1`
+  command_word(text) -> str                                     a raw line's command, leniently (front ends)
+
+Nothing here knows what a command does: see `interpreter.py` for that; the `N… *checksum` framing is
+`framing.py`'s.
 """
 
 from __future__ import annotations
@@ -15,7 +22,11 @@ import re
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
-from cdpr_printer.errors import GCodeError
+from cdpr_printer.errors import GCodeError, GCodeErrorKind
+from cdpr_printer.gcode.framing import checksum, unframe
+
+__all__ = ["GCodeLine", "TEXT_COMMANDS", "checksum", "command_name", "command_word", "parse_line", "parse_lines",
+           "read_file"]
 
 # The common slicer shape, `G1 X10.5 Y-3 E.25`, upper case and spaced: parsed with str.split.
 _FAST_LINE = re.compile(r"[GM][0-9]{1,3}(?:[ \t]+[A-Z][-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+))*[ \t]*")
@@ -26,7 +37,6 @@ _STANDARD_HEAD = re.compile(r"([GMTDgmtd])[ \t]*([0-9]+(?:\.[0-9]+)?)(?![0-9_.=]
 _EXTENDED_NAME = re.compile(r"[A-Z_][A-Z0-9_]*")
 _EXTENDED_PARAM = re.compile(r"""([A-Za-z_][A-Za-z0-9_]*)=("[^"]*"|'[^']*'|\S*)""")
 _PAREN_COMMENT = re.compile(r"\([^)]*\)")
-_LINE_NUMBER = re.compile(r"[ \t]*[Nn][ \t]*([0-9]+)[ \t]*")
 
 # Commands whose argument is free text in the original case (Klipper treats M117/M118 the same way).
 TEXT_COMMANDS = frozenset({"M117", "M118", "M23", "M28", "M30", "M32"})
@@ -77,8 +87,9 @@ def _is_standard_name(name: str) -> bool:
     return len(name) >= 2 and name[0] in "GMTD" and (name[1].isdigit() or name[1] == ".")
 
 
-def _command_name(word: str) -> str:
-    """`G01` → `G1`, `g1` → `G1`, `G29.1` stays; cached because slicers use a handful of names."""
+def command_name(word: str) -> str:
+    """A standard command word (letter and number) as the registry names it: `G01` → `G1`, `g1` → `G1`,
+    `G29.1` stays; cached because slicers use a handful of names."""
     name = _command_names.get(word)
     if name is None:
         letter, number = word[0].upper(), word[1:]
@@ -93,12 +104,17 @@ def _command_name(word: str) -> str:
     return name
 
 
-def checksum(text: str) -> int:
-    """The host checksum of `text` (everything before `*`): XOR of its bytes, as Marlin and Klipper."""
-    cs = 0
-    for ch in text.encode("latin-1", "replace"):
-        cs ^= ch
-    return cs
+def command_word(text: str) -> str:
+    """The command of a raw line as the parser would name it ("" for none), without raising: `N12 g01x10*7`
+    → `G1`, `estop ; now` → `ESTOP`. For front ends that must act on a word before the line runs (ESTOP)."""
+    body = text.split(";", 1)[0]
+    if "(" in body:
+        body = _PAREN_COMMENT.sub(" ", body)
+    body = unframe(body.split("*", 1)[0]).command
+    m = _STANDARD_HEAD.match(body)
+    if m:
+        return command_name(m.group(1) + m.group(2))
+    return body.split(None, 1)[0].upper() if body else ""
 
 
 def _marker(comment: str) -> tuple[str, str]:
@@ -134,10 +150,11 @@ def parse_line(raw: str, line_no: int = 1, offset: int = 0, source: str | None =
         s, _, comment = s.partition(";")
         if comment:
             marker, value = _marker(comment.rstrip("\r\n"))
+    sent = s  # what the checksum covers: the line as sent, paren comments included
     if "(" in s:
         s = _PAREN_COMMENT.sub(" ", s)
         if "(" in s:
-            raise GCodeError(f"unclosed '(' comment in {raw.strip()!r}", line_no, source)
+            raise GCodeError(f"unclosed '(' comment in {raw.strip()!r}", line_no, source, kind=GCodeErrorKind.SYNTAX)
     s = s.strip()
     if not s:
         if marker:
@@ -147,43 +164,38 @@ def parse_line(raw: str, line_no: int = 1, offset: int = 0, source: str | None =
         tokens = s.split()
         params = {t[0]: float(t[1:]) for t in tokens[1:]}
         if len(params) != len(tokens) - 1:
-            raise GCodeError(f"a word is repeated in {s!r}", line_no, source)
-        name = _command_names.get(tokens[0]) or _command_name(tokens[0])
+            raise GCodeError(f"a word is repeated in {s!r}", line_no, source, command=tokens[0].upper(),
+                             kind=GCodeErrorKind.SYNTAX)
+        name = _command_names.get(tokens[0]) or command_name(tokens[0])
         if name not in TEXT_COMMANDS:
             return GCodeLine(line_no, offset, name, params, "", marker, value)
-    return _parse_slow(s, raw, line_no, offset, source, marker, value)
+    return _parse_slow(s, sent, line_no, offset, source, marker, value)
 
 
-def _parse_slow(s: str, raw: str, line_no: int, offset: int, source: str | None,
+def _parse_slow(s: str, sent: str, line_no: int, offset: int, source: str | None,
                 marker: str, value: str) -> GCodeLine | None:
-    host_line = None
-    if "*" in s:
-        body, _, cs_text = s.rpartition("*")
-        cs_text = cs_text.strip()
-        if not cs_text.isdigit():
-            raise GCodeError(f"checksum {cs_text!r} is not a number in {s!r}", line_no, source)
-        expected = int(cs_text)
-        # The checksum covers the line as sent, up to the '*' (comments come after it, if any).
-        sent = raw.lstrip()
-        sent = sent[: sent.rfind("*")] if "*" in sent else body
-        got = checksum(sent)
-        if got != expected:
-            raise GCodeError(f"checksum mismatch: line says {expected}, computed {got} for {body!r}",
-                             line_no, source)
-        s = body.strip()
-    m = _LINE_NUMBER.match(s)
-    if m:
-        host_line = int(m.group(1))
-        s = s[m.end():]
-        if not s:
+    # a '*' inside a paren comment is no checksum: frame the raw text only when the line has one outside
+    frame = unframe(sent if "*" in s else s)
+    if frame.has_checksum:
+        if not frame.sent.isdigit():
+            raise GCodeError(f"checksum {frame.sent!r} is not a number in {s!r}", line_no, source,
+                             kind=GCodeErrorKind.CHECKSUM)
+        if not frame.checksum_ok:
+            raise GCodeError(f"checksum mismatch: line says {frame.sent}, computed {frame.computed} for "
+                             f"{s.rpartition('*')[0].strip()!r}", line_no, source, kind=GCodeErrorKind.CHECKSUM)
+    host_line = frame.line_number
+    s = _PAREN_COMMENT.sub(" ", frame.command).strip() if "(" in frame.command else frame.command
+    if not s:
+        if host_line is not None:
             return GCodeLine(line_no, offset, "", {}, "", marker, value, host_line)
+        return None
     cm = _STANDARD_HEAD.match(s)
     if cm:
-        name = _command_name(cm.group(1) + cm.group(2))
+        name = command_name(cm.group(1) + cm.group(2))
         remainder = s[cm.end():]
         if name in TEXT_COMMANDS:
             return GCodeLine(line_no, offset, name, {}, remainder.strip(), marker, value, host_line)
-        params = _standard_params(remainder.upper(), s, line_no, source, valueless=name == "G28")
+        params = _standard_params(remainder.upper(), s, line_no, source, name, valueless=name == "G28")
         return GCodeLine(line_no, offset, name, params, "", marker, value, host_line)
     first, _, rest = s.partition(" ")
     head = first.upper()
@@ -197,7 +209,8 @@ def _parse_slow(s: str, raw: str, line_no: int, offset: int, source: str | None,
                 continue
             pm = _EXTENDED_PARAM.match(rest_s, pos)
             if not pm:
-                raise GCodeError(f"{head}: expected NAME=VALUE at {rest_s[pos:]!r}", line_no, source)
+                raise GCodeError(f"{head}: expected NAME=VALUE at {rest_s[pos:]!r}", line_no, source, command=head,
+                                 kind=GCodeErrorKind.SYNTAX)
             v = pm.group(2)
             if len(v) >= 2 and v[0] == v[-1] and v[0] in "\"'":
                 v = v[1:-1]
@@ -207,10 +220,10 @@ def _parse_slow(s: str, raw: str, line_no: int, offset: int, source: str | None,
     if s == "%":  # program delimiter some CAM tools write
         return None
     raise GCodeError(f"cannot read {s!r}: a command is a letter and a number (G1) or a NAME", line_no,
-                     source)
+                     source, kind=GCodeErrorKind.SYNTAX)
 
 
-def _standard_params(text: str, whole: str, line_no: int, source: str | None,
+def _standard_params(text: str, whole: str, line_no: int, source: str | None, command: str,
                      valueless: bool = False) -> dict:
     """Words of a standard line; `valueless` lets a letter stand alone (`G28 X Y`), read as 0."""
     params: dict[str, float] = {}
@@ -221,12 +234,15 @@ def _standard_params(text: str, whole: str, line_no: int, source: str | None,
         if not m:
             if text[pos:].strip() == "":
                 break
-            raise GCodeError(f"cannot read {text[pos:].strip()!r} in {whole!r}", line_no, source)
+            raise GCodeError(f"cannot read {text[pos:].strip()!r} in {whole!r}", line_no, source, command=command,
+                             kind=GCodeErrorKind.SYNTAX)
         letter, number = m.group(1), m.group(2)
         if number is None and not valueless:
-            raise GCodeError(f"word {letter} has no number in {whole!r}", line_no, source)
+            raise GCodeError(f"word {letter} has no number in {whole!r}", line_no, source, command=command,
+                             kind=GCodeErrorKind.SYNTAX)
         if letter in params:
-            raise GCodeError(f"word {letter} is repeated in {whole!r}", line_no, source)
+            raise GCodeError(f"word {letter} is repeated in {whole!r}", line_no, source, command=command,
+                             kind=GCodeErrorKind.SYNTAX)
         params[letter] = float(number) if number is not None else 0.0
         pos = m.end()
     return params
