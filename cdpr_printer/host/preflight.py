@@ -28,7 +28,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from cdpr_printer.gcode.interpreter import GCodeInterpreter, HostHooks
+from cdpr_printer.gcode.interpreter import GCodeInterpreter, NullHooks
 from cdpr_printer.gcode.parser import read_file
 from cdpr_printer.model.interference import HeightMap, clip_to_box, penetration
 from cdpr_printer.model.pulley import tangent_points
@@ -441,7 +441,7 @@ def check_file(machine, path, robot: CableRobot | None = None, *, spacing_m: flo
     planner = Planner(machine.motion, machine.extruder, machine.platform, machine.volume, robot=_NeverRejects(robot),
                       winch_speed_max_rad_s=machine.motor.speed_max_rad_s if machine.motor else None,
                       sink=checker, source=str(path))
-    interp = GCodeInterpreter(planner, machine.volume, machine.platform, machine.extruder, HostHooks(),
+    interp = GCodeInterpreter(planner, machine.volume, machine.platform, machine.extruder, NullHooks(),
                               source=str(path), on_box_violation=checker.box_target)
     interp.run(read_file(path))
     st = planner.stats

@@ -39,7 +39,7 @@ import numpy as np
 
 from cdpr_printer.bus.clock import VirtualClock
 from cdpr_printer.config.machine import Machine
-from cdpr_printer.gcode.interpreter import GCodeInterpreter, HostHooks
+from cdpr_printer.gcode.interpreter import GCodeInterpreter, NullHooks
 from cdpr_printer.gcode.parser import read_file
 from cdpr_printer.model.pose import angular_velocity
 from cdpr_printer.model.robot import CableRobot
@@ -73,7 +73,7 @@ class SimulateSpec:
         return f"{comp}, {self.drives}{mis}"
 
 
-class InstantHeaters(HostHooks):
+class InstantHeaters(NullHooks):
     """HostHooks for the simulation: every temperature is reached at once (no heating model), fans and the
     display are ignored; the set temperatures and the messages are kept for the report."""
 

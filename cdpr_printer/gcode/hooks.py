@@ -1,0 +1,144 @@
+"""What the G-code interpreter asks of the rest of the host: two Protocols and their stand-ins.
+
+  MotionQueue   the interpreter's view of the look-ahead planner (`motion.planner.Planner` implements it):
+                add_move(tip (6,) m/rad, e_m, feed_m_s, line_no, offset), dwell(s, line_no, offset), flush(),
+                set_limits(**SI limits), limits() -> dict, set_position(tip (6,), e_m), motion.arc_tolerance_m
+  HostHooks     heaters, fan, motors, display, messages, progress, emergency stop, tool change
+  NullHooks     HostHooks that does nothing (dry runs, the pre-flight check)
+  RecordingHooks  NullHooks that records every call as (name, args...) for tests
+
+Temperatures in °C, fan speed as a fraction 0..1, progress in percent, times in s.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+
+class MotionLimits(Protocol):
+    """The part of `config.machine.Motion` the interpreter reads."""
+
+    arc_tolerance_m: float
+
+
+class MotionQueue(Protocol):
+    """The look-ahead planner as the G-code commands drive it. Tips are robot-frame nozzle poses (6,):
+    x, y, z in m, a, b, c in rad; E is the machine filament position in m."""
+
+    motion: MotionLimits
+
+    def add_move(self, target: np.ndarray, e_m: float, feed_m_s: float, line_no: int, offset: int) -> None: ...
+
+    def dwell(self, seconds: float, line_no: int, offset: int) -> None: ...
+
+    def flush(self) -> None: ...
+
+    def set_limits(self, **limits: float) -> None:
+        """Keyword SI limits: velocity_m_s, accel_m_s2, jerk_m_s3, square_corner_velocity_m_s,
+        extruder_velocity_m_s."""
+
+    def limits(self) -> dict: ...
+
+    def set_position(self, tip_pose: np.ndarray, e_m: float) -> None: ...
+
+
+class HostHooks(Protocol):
+    """What the G-code front end asks of the host (`host.host.Host` implements it)."""
+
+    def set_temperature(self, heater: str, celsius: float, wait: bool, tolerance_c: float | None = None) -> None:
+        """heater: "extruder" or "heater_bed"; with wait, after the queued moves, until it is reached."""
+
+    def temperatures(self) -> str:
+        """The M105 report, `T:<now> /<target> B:<now> /<target>`."""
+        ...
+
+    def set_fan(self, speed: float) -> None: ...
+
+    def motors_off(self) -> None: ...
+
+    def motion_done(self) -> None:
+        """The planner has flushed (M400, M18/M84, end of input): everything queued with the moves is due."""
+
+    def display(self, message: str) -> None: ...
+
+    def respond(self, message: str) -> None: ...
+
+    def progress(self, percent: float, remaining_s: float | None) -> None: ...
+
+    def emergency_stop(self, reason: str) -> None: ...
+
+    def tool(self, index: int) -> None: ...
+
+
+class NullHooks:
+    """HostHooks that does nothing: no heaters (every temperature is 0), no display, no messages."""
+
+    def set_temperature(self, heater: str, celsius: float, wait: bool, tolerance_c: float | None = None) -> None:
+        pass
+
+    def temperatures(self) -> str:
+        return "T:0.0 /0.0 B:0.0 /0.0"
+
+    def set_fan(self, speed: float) -> None:
+        pass
+
+    def motors_off(self) -> None:
+        pass
+
+    def motion_done(self) -> None:
+        pass
+
+    def display(self, message: str) -> None:
+        pass
+
+    def respond(self, message: str) -> None:
+        pass
+
+    def progress(self, percent: float, remaining_s: float | None) -> None:
+        pass
+
+    def emergency_stop(self, reason: str) -> None:
+        pass
+
+    def tool(self, index: int) -> None:
+        pass
+
+
+class RecordingHooks(NullHooks):
+    """NullHooks that records every call as (name, args...) in `calls`, for tests and dry runs."""
+
+    def __init__(self):
+        self.calls: list[tuple] = []
+
+    def set_temperature(self, heater, celsius, wait, tolerance_c=None):
+        self.calls.append(("set_temperature", heater, celsius, wait))
+
+    def temperatures(self):
+        self.calls.append(("temperatures",))
+        return super().temperatures()
+
+    def set_fan(self, speed):
+        self.calls.append(("set_fan", speed))
+
+    def motors_off(self):
+        self.calls.append(("motors_off",))
+
+    def display(self, message):
+        self.calls.append(("display", message))
+
+    def respond(self, message):
+        self.calls.append(("respond", message))
+
+    def progress(self, percent, remaining_s):
+        self.calls.append(("progress", percent, remaining_s))
+
+    def emergency_stop(self, reason):
+        self.calls.append(("emergency_stop", reason))
+
+    def tool(self, index):
+        self.calls.append(("tool", index))
+
+    def names(self) -> list[str]:
+        return [c[0] for c in self.calls]

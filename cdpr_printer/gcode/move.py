@@ -1,0 +1,276 @@
+"""The motion commands and the modal G-code state (Klipper's gcode_move): G0 G1 G2 G3 G4 G17-G19 G20 G21
+G28 G90 G91 G92 M82 M83 M114 M220 M221 M400.
+
+  GCodeState                      absolute/relative, units, feed, the M220/M221 factors, arc plane, position
+  GCodeMove(gcode, volume, platform, arc_tolerance_m, on_box_violation)
+    .state, .e_m, .park_tip (6,)  the modal state, the machine filament position (m), the G28 pose's tip
+    .tip(pos_mm, orient_deg)      the robot-frame tip (6,) m/rad of a G-code machine position
+    .feed_filament(line, e_m, speed_m_s)   move E alone to e_m (firmware retraction)
+
+G-code millimetres, mm/min and degrees are converted to SI here, once: robot tip = volume.origin_m +
+G-code XYZ; the printing box (`box.PrintingBox`) applies to the tip.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cdpr_printer.errors import GCodeError, GCodeErrorKind
+from cdpr_printer.gcode import arcs
+from cdpr_printer.gcode.box import PrintingBox
+from cdpr_printer.gcode.dispatch import GCodeDispatch
+from cdpr_printer.gcode.parser import GCodeLine
+from cdpr_printer.gcode.units import DEG, MM, tip_from_gcode
+from cdpr_printer.motion.trajectory import platform_to_tip
+
+MOVE_HELP = "Move in a straight line: X Y Z (mm), E (mm), F (mm/min), A B C (platform tilt, deg)"
+_OFFSET_WORDS = {17: "IJ", 18: "KI", 19: "JK"}  # arc centre offsets along the plane's (first, second) axes
+
+
+@dataclass
+class GCodeState:
+    """Modal G-code state. Positions in G-code frame millimetres (G92 offsets included in `offset_mm`)."""
+
+    absolute_coord: bool = True
+    absolute_extrude: bool = True
+    unit_mm: float = 1.0  # 25.4 after G20
+    feed_mm_s: float = 25.0
+    speed_factor: float = 1.0
+    extrude_factor: float = 1.0
+    plane: int = 17
+    position_mm: np.ndarray = field(default_factory=lambda: np.zeros(4))  # x, y, z, e without G92
+    offset_mm: np.ndarray = field(default_factory=lambda: np.zeros(4))  # G92: G-code = position - offset
+    orientation_deg: np.ndarray = field(default_factory=lambda: np.zeros(3))  # a, b, c
+    layer: str = ""
+    layers: int = 0
+    feature: str = ""
+
+
+class GCodeMove:
+    """The motion commands on one dispatcher; see the module docstring."""
+
+    def __init__(self, gcode: GCodeDispatch, volume, platform, arc_tolerance_m: float,
+                 on_box_violation: Callable[[int, np.ndarray, str], None] | None = None):
+        """on_box_violation(line_no, tip_m (3,), message): called instead of raising for a target outside the
+        printing box, which is then planned anyway (the pre-flight check reports every violation)."""
+        self.gcode = gcode
+        self.origin_m = np.asarray(volume.origin_m, dtype=float)
+        self.box = PrintingBox(volume)
+        self.arc_tolerance_m = arc_tolerance_m
+        self.on_box_violation = on_box_violation
+        self.state = GCodeState()
+        self.e_m = 0.0  # machine filament position: what the extruder has fed, retraction included
+        home_tip = platform_to_tip(np.asarray(volume.home_pose, dtype=float)[None, :], platform.tool_offset_m)[0]
+        # G28 moves to the park pose (a cable robot has no end stops: see HOME_CALIBRATE)
+        self.park_tip = platform_to_tip(np.asarray(volume.park_pose, dtype=float)[None, :], platform.tool_offset_m)[0]
+        self.state.position_mm[:3] = (home_tip[:3] - self.origin_m) / MM
+        self.state.orientation_deg[:] = home_tip[3:] / DEG
+        gcode.planner.set_position(home_tip, self.e_m)
+        r = gcode.register
+        r("G0", self._g1, MOVE_HELP)
+        r("G1", self._g1, MOVE_HELP)
+        r("G2", self._arc, "Clockwise arc: X Y Z end, I J K centre offset or R radius (mm), E, F")
+        r("G3", self._arc, "Counter-clockwise arc: X Y Z end, I J K centre offset or R radius (mm), E, F")
+        r("G4", self._g4, "Dwell: P milliseconds or S seconds (waits for the moves before it)")
+        r("G17", self._plane, "Arcs in the XY plane")
+        r("G18", self._plane, "Arcs in the ZX plane")
+        r("G19", self._plane, "Arcs in the YZ plane")
+        r("G20", self._g20, "Coordinates in inches")
+        r("G21", self._g21, "Coordinates in millimetres")
+        r("G28", self._g28, "Home: move to the park pose of machine.cfg (all axes move)")
+        r("G90", self._g90, "Absolute coordinates (X Y Z A B C, and E unless M83)")
+        r("G91", self._g91, "Relative coordinates (X Y Z A B C and E)")
+        r("G92", self._g92, "Set the G-code position: X Y Z E (mm); no words sets all to 0")
+        r("M82", self._m82, "Absolute extrusion")
+        r("M83", self._m83, "Relative extrusion")
+        r("M114", self._m114, "Report the G-code position X Y Z E A B C")
+        r("M220", self._m220, "Set the speed factor: S (percent)")
+        r("M221", self._m221, "Set the extrusion factor: S (percent)")
+        r("M400", self._m400, "Wait for the queued moves to finish")
+
+    def tip(self, pos_mm: np.ndarray, orient_deg: np.ndarray) -> np.ndarray:
+        return tip_from_gcode(self.origin_m, pos_mm, orient_deg)
+
+    def feed_filament(self, line: GCodeLine, e_m: float, speed_m_s: float) -> None:
+        """Move the filament alone to the machine position e_m (m) at speed_m_s; the tip stays."""
+        self.e_m = e_m
+        self.gcode.planner.add_move(self.tip(self.state.position_mm, self.state.orientation_deg), self.e_m,
+                                    speed_m_s, line.line_no, line.offset)
+
+    # --- targets and the box ------------------------------------------------------------------------------
+
+    def _target(self, line: GCodeLine) -> tuple[np.ndarray, np.ndarray, float]:
+        """New position (4,) mm, orientation (3,) deg and filament delta (mm of G-code E) of a move."""
+        st = self.state
+        p = line.params
+        pos = st.position_mm.copy()
+        unit = st.unit_mm
+        for i, axis in enumerate("XYZ"):
+            v = p.get(axis)
+            if v is not None:
+                pos[i] = v * unit + st.offset_mm[i] if st.absolute_coord else pos[i] + v * unit
+        orient = st.orientation_deg.copy()
+        for i, axis in enumerate("ABC"):
+            v = p.get(axis)
+            if v is not None:
+                orient[i] = v if st.absolute_coord else orient[i] + v
+        de = 0.0
+        v = p.get("E")
+        if v is not None:
+            if st.absolute_coord and st.absolute_extrude:
+                new_e = v * unit + st.offset_mm[3]
+            else:
+                new_e = pos[3] + v * unit
+            de = new_e - pos[3]
+            pos[3] = new_e
+        f = p.get("F")
+        if f is not None:
+            if not f > 0.0:
+                raise self.gcode.error(line, f"feed rate F{f:g} must be positive")
+            st.feed_mm_s = f * unit / 60.0
+        return pos, orient, de
+
+    def _check_box(self, line: GCodeLine, pos_mm: np.ndarray) -> None:
+        if self.box.contains_mm(float(pos_mm[0]), float(pos_mm[1]), float(pos_mm[2])):
+            return
+        tip = self.box.tip_m(pos_mm)
+        shown = " ".join(f"{a}{pos_mm[i] - self.state.offset_mm[i]:.3f}" for i, a in enumerate("XYZ"))
+        message = (f"target {shown} mm leaves the printing box on {self.box.outside_axes(tip)} "
+                   f"(box in G-code mm: {self.box.describe_mm()})")
+        if self.on_box_violation is not None:
+            self.on_box_violation(line.line_no, tip, f"{line.command}: {message}")
+            return
+        raise self.gcode.error(line, message, GCodeErrorKind.OUTSIDE_BOX)
+
+    def _move_to(self, line: GCodeLine, pos: np.ndarray, orient: np.ndarray, de_mm: float) -> None:
+        st = self.state
+        self._check_box(line, pos)
+        if de_mm:
+            self.e_m += de_mm * MM * st.extrude_factor
+        self.gcode.planner.add_move(self.tip(pos, orient), self.e_m, st.feed_mm_s * MM * st.speed_factor,
+                                    line.line_no, line.offset)
+        st.position_mm[:] = pos
+        st.orientation_deg[:] = orient
+
+    # --- the commands -------------------------------------------------------------------------------------
+
+    def _g1(self, line: GCodeLine) -> None:
+        pos, orient, de = self._target(line)
+        self._move_to(line, pos, orient, de)
+
+    def _arc(self, line: GCodeLine) -> None:
+        st = self.state
+        p = line.params
+        start = st.position_mm.copy()
+        start_orient = st.orientation_deg.copy()
+        end, orient, de = self._target(line)
+        unit = st.unit_mm
+        clockwise = line.command == "G2"
+        first, second, _ = arcs.PLANES[st.plane]
+        offset_words = _OFFSET_WORDS[st.plane]
+        try:
+            if "R" in p:
+                centre = arcs.centre_from_radius(start[:3], end[:3], p["R"] * unit, clockwise, st.plane)
+            else:
+                if not any(w in p for w in offset_words):
+                    raise self.gcode.error(line, f"an arc needs {offset_words[0]} {offset_words[1]} or R")
+                centre = start[:3].copy()
+                centre[first] += p.get(offset_words[0], 0.0) * unit
+                centre[second] += p.get(offset_words[1], 0.0) * unit
+            points = arcs.segment_arc(start[:3] * MM, end[:3] * MM, centre * MM, clockwise,
+                                      self.arc_tolerance_m, st.plane) / MM
+        except GCodeError as e:
+            if e.command is not None:  # ours, already located
+                raise
+            raise self.gcode.error(line, e.reason) from None
+        # E and the orientation follow the arc length, chord by chord.
+        chords = np.diff(np.vstack([start[:3], points]), axis=0)
+        lengths = np.sqrt((chords * chords).sum(axis=1))
+        total = lengths.sum()
+        frac = np.cumsum(lengths) / total if total > 0 else np.linspace(1, 1, len(lengths))
+        frac[-1] = 1.0
+        e_done = 0.0
+        for k in range(len(points)):
+            pos = end.copy() if k == len(points) - 1 else np.append(points[k], start[3] + de * frac[k])
+            o = orient if k == len(points) - 1 else start_orient + (orient - start_orient) * frac[k]
+            step_de = (pos[3] - start[3]) - e_done
+            e_done += step_de
+            self._move_to(line, pos, o, step_de)
+
+    def _g4(self, line: GCodeLine) -> None:
+        if "S" in line.params:
+            seconds = line.params["S"]
+        else:
+            seconds = line.params.get("P", 0.0) / 1000.0
+        if seconds < 0:
+            raise self.gcode.error(line, f"dwell time {seconds:g} s is negative")
+        self.gcode.planner.dwell(seconds, line.line_no, line.offset)
+
+    def _plane(self, line: GCodeLine) -> None:
+        self.state.plane = int(line.command[1:])
+
+    def _g20(self, line: GCodeLine) -> None:
+        self.state.unit_mm = 25.4
+
+    def _g21(self, line: GCodeLine) -> None:
+        self.state.unit_mm = 1.0
+
+    def _g28(self, line: GCodeLine) -> None:
+        st = self.state
+        pos = st.position_mm.copy()
+        pos[:3] = (self.park_tip[:3] - self.origin_m) / MM
+        orient = self.park_tip[3:] / DEG
+        self.gcode.planner.add_move(self.park_tip.copy(), self.e_m, math.inf, line.line_no, line.offset)
+        st.position_mm[:] = pos
+        st.orientation_deg[:] = orient
+
+    def _g90(self, line: GCodeLine) -> None:
+        self.state.absolute_coord = True
+
+    def _g91(self, line: GCodeLine) -> None:
+        self.state.absolute_coord = False
+
+    def _g92(self, line: GCodeLine) -> None:
+        st = self.state
+        p = line.params
+        if any(a in p for a in "ABC"):
+            raise self.gcode.error(line, "G92 cannot offset the platform orientation A B C")
+        if not any(a in p for a in "XYZE"):
+            st.offset_mm[:] = st.position_mm
+            return
+        for i, axis in enumerate("XYZE"):
+            if axis in p:
+                st.offset_mm[i] = st.position_mm[i] - p[axis] * st.unit_mm
+
+    def _m82(self, line: GCodeLine) -> None:
+        self.state.absolute_extrude = True
+
+    def _m83(self, line: GCodeLine) -> None:
+        self.state.absolute_extrude = False
+
+    def _m114(self, line: GCodeLine) -> None:
+        st = self.state
+        g = (st.position_mm - st.offset_mm) / st.unit_mm
+        o = st.orientation_deg
+        self.gcode.hooks.respond(f"X:{g[0]:.3f} Y:{g[1]:.3f} Z:{g[2]:.3f} E:{g[3]:.3f} "
+                                 f"A:{o[0]:.3f} B:{o[1]:.3f} C:{o[2]:.3f}")
+
+    def _m220(self, line: GCodeLine) -> None:
+        s = line.params.get("S", 100.0)
+        if not s > 0:
+            raise self.gcode.error(line, f"speed factor S{s:g} must be positive")
+        self.state.speed_factor = s / 100.0
+
+    def _m221(self, line: GCodeLine) -> None:
+        s = line.params.get("S", 100.0)
+        if not s >= 0:
+            raise self.gcode.error(line, f"extrusion factor S{s:g} must not be negative")
+        self.state.extrude_factor = s / 100.0
+
+    def _m400(self, line: GCodeLine) -> None:
+        self.gcode.planner.flush()
+        self.gcode.hooks.motion_done()

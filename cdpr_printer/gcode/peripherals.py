@@ -1,0 +1,88 @@
+"""The commands that go to the host rather than the planner: heaters, fan, display, messages, progress,
+motors, emergency stop and tools (M104 M105 M106 M107 M109 M112 M117 M118 M140 M190 M18 M84 M73 T<n>).
+
+  Peripherals(gcode)   registers them; each calls the dispatcher's `HostHooks` (°C, fan 0..1, percent, s)
+
+The waiting ones (M109, M190) and motors-off flush the planner first: they act after the queued moves.
+"""
+
+from __future__ import annotations
+
+from cdpr_printer.errors import GCodeErrorKind
+from cdpr_printer.gcode.dispatch import GCodeDispatch
+from cdpr_printer.gcode.parser import GCodeLine
+
+
+class Peripherals:
+    """The host-side commands on one dispatcher."""
+
+    def __init__(self, gcode: GCodeDispatch):
+        self.gcode = gcode
+        r = gcode.register
+        r("M104", lambda line: self._temperature(line, "extruder", False),
+          "Set the hotend temperature: S (degC), no wait")
+        r("M105", self._m105, "Report temperatures")
+        r("M106", self._m106, "Set the part fan: S 0..255")
+        r("M107", self._m107, "Turn the part fan off")
+        r("M109", lambda line: self._temperature(line, "extruder", True),
+          "Set the hotend temperature and wait: S (degC), after the queued moves")
+        r("M112", self._m112, "Emergency stop: stop everything now")
+        r("M117", self._m117, "Show a message on the display")
+        r("M118", self._m118, "Send a message to the host console")
+        r("M140", lambda line: self._temperature(line, "heater_bed", False),
+          "Set the bed temperature: S (degC), no wait")
+        r("M190", lambda line: self._temperature(line, "heater_bed", True),
+          "Set the bed temperature and wait: S (degC), after the queued moves")
+        r("M18", self._motors_off, "Turn the motors off after the queued moves")
+        r("M84", self._motors_off, "Turn the motors off after the queued moves")
+        r("M73", self._m73, "Report print progress: P (percent), R (minutes left)")
+        gcode.register_numbered("T", self._tool)
+
+    def _temperature(self, line: GCodeLine, heater: str, wait: bool) -> None:
+        s = self.gcode.number(line, "S", None)
+        if s is None:
+            s = self.gcode.number(line, "R", None)
+        if s is None:
+            raise self.gcode.error(line, "needs S (degC)")
+        if wait:
+            self.gcode.planner.flush()
+        self.gcode.hooks.set_temperature(heater, s, wait)
+
+    def _m105(self, line: GCodeLine) -> None:
+        hooks = self.gcode.hooks
+        hooks.respond(hooks.temperatures())
+
+    def _m106(self, line: GCodeLine) -> None:
+        s = line.params.get("S", 255.0)
+        self.gcode.hooks.set_fan(min(max(s / 255.0, 0.0), 1.0))
+
+    def _m107(self, line: GCodeLine) -> None:
+        self.gcode.hooks.set_fan(0.0)
+
+    def _m112(self, line: GCodeLine) -> None:
+        self.gcode.hooks.emergency_stop(f"M112 at line {line.line_no}")
+        raise self.gcode.error(line, "emergency stop", GCodeErrorKind.EMERGENCY_STOP)
+
+    def _m117(self, line: GCodeLine) -> None:
+        self.gcode.hooks.display(line.text)
+
+    def _m118(self, line: GCodeLine) -> None:
+        self.gcode.hooks.respond(line.text)
+
+    def _motors_off(self, line: GCodeLine) -> None:
+        self.gcode.planner.flush()
+        self.gcode.hooks.motion_done()
+        self.gcode.hooks.motors_off()
+
+    def _m73(self, line: GCodeLine) -> None:
+        p = line.params.get("P")
+        r = line.params.get("R")
+        if p is not None:
+            self.gcode.hooks.progress(p, None if r is None else r * 60.0)
+
+    def _tool(self, line: GCodeLine) -> None:
+        index = int(line.command[1:])
+        if index != 0:
+            raise self.gcode.error(line, f"this printer has one extruder, T{index} does not exist",
+                                   GCodeErrorKind.NO_SUCH_TOOL)
+        self.gcode.hooks.tool(index)
