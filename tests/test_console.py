@@ -12,7 +12,6 @@ from pathlib import Path
 import pytest
 from machines import machine_text
 
-from cdpr_printer.frontends.console import first_word
 from cdpr_printer.host import commands as console_commands
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "console.md"
@@ -123,7 +122,8 @@ def test_jog_moves_the_tip_relative_to_where_it_is(session):
 def test_a_jog_out_of_the_workspace_is_refused_with_the_reason_and_nothing_moves(session):
     refused = [line for line in session if line.startswith("error: JOG A=+40 refused")]
     assert len(refused) == 1
-    assert "outside the feasible workspace" in refused[0] and re.search(r"limiting cable: c[1-8]\)", refused[0])
+    assert re.search(r"at [0-9]+ % of the way the pose X", refused[0]) and "is not feasible" in refused[0]
+    assert re.search(r"limiting cable: c[1-8]\)", refused[0])
     poses = [pose_of(line) for line in session if POSE.match(line)]
     assert poses[2] == poses[1]
     assert any(line.startswith("error: JOG X=+400 refused") and "printing box on X" in line for line in session)
@@ -171,10 +171,3 @@ def test_estop_mid_move_stops_at_once_and_enable_recovers(cfg, tmp_path):
     finally:
         if con.proc.poll() is None:
             con.proc.kill()
-
-
-def test_a_line_word_is_read_as_the_parser_reads_it():
-    assert first_word("g01 x10") == "G1"
-    assert first_word("  estop ; now") == "ESTOP"
-    assert first_word("M112") == "M112"
-    assert first_word("; only a comment") == ""

@@ -16,8 +16,8 @@ import pytest
 import serial
 from machines import machine_text, modified
 
-from cdpr_printer.frontends.serial import LineFramer, SerialServer, command_word
-from cdpr_printer.gcode.parser import checksum
+from cdpr_printer.frontends.serial import LineFramer, SerialServer
+from cdpr_printer.gcode.parser import checksum, command_word
 
 ROOT = Path(__file__).resolve().parent.parent
 DISC = ROOT / "gcode" / "disc_short.gcode"

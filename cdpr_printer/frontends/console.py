@@ -1,10 +1,10 @@
 """`cdpr-printer console`: an interactive prompt on the same `Host` as `print`, simulated bus by default.
 
-Lines are G-code or the commands of `console_commands` (HELP lists all). A worker thread runs them one
-after the other, each to the end of its motion, so the prompt stays free while the platform moves: ESTOP
-(or M112, or Ctrl-C) typed during a move asks the stream to stop at its next chunk, and the worker then
-makes the coordinated stop. Errors are printed and the console goes on; after a stop it stays up with
-motion refused and says how to recover (ENABLE).
+Lines are G-code or the commands of `host.commands` (HELP lists all). A worker thread runs them one
+after the other, each to the end of its motion, through the guarded runner of `host.session`, so the
+prompt stays free while the platform moves: ESTOP (or M112, or Ctrl-C) typed during a move asks the stream
+to stop at its next chunk, and the worker then makes the coordinated stop. Errors are printed and the
+console goes on; after a stop it stays up with motion refused and says how to recover (ENABLE).
 
 On a terminal it uses readline: history in STATE_DIR/console_history and tab completion of command names.
 On a pipe it reads plain lines and prints no prompt, so it can be scripted and tested.
@@ -18,11 +18,13 @@ import threading
 from pathlib import Path
 
 from cdpr_printer.cli.print import add_state_args, default_state_dir, open_host
-from cdpr_printer.errors import CdprError, DriveFault, GCodeError
+from cdpr_printer.errors import CdprError, GCodeError
+from cdpr_printer.frontends.options import add_fast_option, pace, time_base
+from cdpr_printer.gcode.parser import command_word
 from cdpr_printer.host import commands as console_commands
-from cdpr_printer.host.heaters import HeaterFault
-from cdpr_printer.host.host import Host, StopRequested
+from cdpr_printer.host.host import Host
 from cdpr_printer.host.runlog import LOG
+from cdpr_printer.host.session import Session
 
 PROMPT = "cdpr> "
 HISTORY_FILE = "console_history"
@@ -33,20 +35,9 @@ _QUIT_WORDS = frozenset(("QUIT", "EXIT"))
 
 def add_parser(sub) -> None:
     p = sub.add_parser("console", help="interactive G-code and machine console (simulated bus by default)")
-    p.add_argument("--fast", action="store_true",
-                   help="simulated bus: run on virtual time as fast as the CPU allows (default: wall time)")
+    add_fast_option(p)
     add_state_args(p)
     p.set_defaults(func=run)
-
-
-def first_word(text: str) -> str:
-    """The command word of a console line, upper case, without an `N` line number or comment."""
-    body = text.split(";", 1)[0].strip()
-    word = body.split(None, 1)[0].upper() if body else ""
-    if word.startswith("G") or word.startswith("M"):
-        digits = word[1:].lstrip("0")
-        word = word[0] + (digits or "0") if word[1:].isdigit() else word
-    return word
 
 
 class Console:
@@ -55,9 +46,10 @@ class Console:
     def __init__(self, host: Host, write):
         self.host = host
         self.write = write
+        self.session = Session(host, self, "console")
         self.jobs: queue.Queue = queue.Queue()
         self.busy = threading.Event()
-        self.quit = threading.Event()
+        self.quit_requested = threading.Event()
         self.line_no = 0
         self.worker = threading.Thread(target=self._work, name="console worker", daemon=True)
         self.worker.start()
@@ -66,13 +58,13 @@ class Console:
 
     def handle(self, text: str) -> None:
         """One typed line: ESTOP/M112 act at once, QUIT stops reading, the rest goes to the worker."""
-        word = first_word(text)
+        word = command_word(text)
         if not word:
             return
         if word in _STOP_WORDS:
             self.estop(word)
         elif word in _QUIT_WORDS:
-            self.quit.set()
+            self.quit_requested.set()
         else:
             self.line_no += 1
             self.jobs.put(("line", self.line_no, text))
@@ -117,45 +109,32 @@ class Console:
             self.busy.set()
             try:
                 if kind == "stop":
-                    if not (self.host.bus is not None and self.host.bus.stopped):
-                        console_commands.emergency_stop(self.host, text)  # nothing was streaming
+                    self.session.stop(text)  # nothing was streaming, or the stream has stopped already
                 else:
-                    self._run(line_no, text)
+                    self.session.run_line(text, line_no, flush=True)
             finally:
                 self.busy.clear()
 
-    def _run(self, line_no: int, text: str) -> None:
-        host = self.host
-        try:
-            host.run_line(text, line_no)
-            host.flush()
-        except console_commands.QuitRequested:
-            self.quit.set()
-        except StopRequested as e:
-            console_commands.emergency_stop(host, str(e) or "stop requested")
-        except (DriveFault, HeaterFault) as e:
-            host.coordinated_stop(str(e))  # Host.execute has stopped already; this covers flush and hold
-            self.write(f"error: {e}")
-            self.write(console_commands.RECOVERY)
-        except CdprError as e:
-            self.write(f"error: {e.reason if isinstance(e, GCodeError) else e}")
-            if host.bus is not None and host.bus.stopped:
-                self.write("the drives are stopped: ENABLE to recover")
-            if console_commands.left_motion_queued(e):
-                self._after_error()
-        except Exception as e:  # a bug must not take the console (and the machine's state) with it
-            LOG.exception("console: %s", text)
-            self.write(f"internal error: {type(e).__name__}: {e} (see the run log)")
-            self._after_error()
+    # --- session.Replies: what the console prints -------------------------------------------------------
 
-    def _after_error(self) -> None:
-        """A refused or failed line: forget its queued motion, stay where the platform is."""
-        host = self.host
-        if host.bus is not None and not host.bus.stopped and host.pose is not None:
-            try:
-                console_commands.resync(host)
-            except CdprError as e:
-                self.write(f"error: {e}")
+    def quit(self) -> None:
+        self.quit_requested.set()
+
+    def stopped(self, reason: str) -> None:
+        pass  # emergency_stop has printed the recovery text
+
+    def fault(self, error: CdprError) -> None:
+        self.write(f"error: {error}")
+        self.write(console_commands.RECOVERY)
+
+    def refused(self, error: CdprError) -> None:
+        # one line at a time at a prompt: the location ("line 3:") says nothing
+        self.write(f"error: {error.reason if isinstance(error, GCodeError) else error}")
+        if self.host.bus is not None and self.host.bus.stopped:
+            self.write("the drives are stopped: ENABLE to recover")
+
+    def internal(self, error: Exception) -> None:
+        self.write(f"internal error: {type(error).__name__}: {error} (see the run log)")
 
 
 def _setup_readline(host: Host, history: Path):
@@ -192,9 +171,7 @@ def run(args) -> int:
             sys.stdout.flush()
 
     host = open_host(args, "console", respond=write)
-    if not args.fast:
-        # the simulated bus stays on its virtual clock, the host paces it to wall time
-        host.realtime = True
+    pace(host, args.fast)
     console_commands.register(host)
     interactive = sys.stdin.isatty()
     state_dir = args.state_dir or default_state_dir()
@@ -205,12 +182,12 @@ def run(args) -> int:
         except CdprError as e:
             write(f"error: {e}")
             write("motion is refused; fix the cause, then ENABLE (or HOME_CALIBRATE on the fixture)")
-        bus = "simulated bus" + (", virtual time" if args.fast else ", wall time") if host.simulated else "CAN bus"
+        bus = f"simulated bus, {time_base(args.fast)}" if host.simulated else "CAN bus"
         write(f"cdpr-printer console ({bus}): HELP lists the commands, STATUS shows the machine, QUIT leaves")
         console = Console(host, write)
         if interactive:
             rl = _setup_readline(host, state_dir / HISTORY_FILE)
-        while not console.quit.is_set():
+        while not console.quit_requested.is_set():
             try:
                 text = input(PROMPT) if interactive else sys.stdin.readline()
             except EOFError:

@@ -5,7 +5,8 @@ The protocol, as those hosts expect it from Marlin:
 - every command is answered `ok` once it is accepted; a move is accepted when it is in the planner's
   look-ahead queue, so that queue is the buffer and a host streaming G1s never waits on the motion itself
   (it waits when the queue is full, as with Marlin's block buffer);
-- `N<n> <command>*<checksum>` lines are verified (gcode.checksum): a wrong checksum, a missing checksum or a
+- `N<n> <command>*<checksum>` lines are verified (`gcode.framing`, as the file parser does): a wrong
+  checksum, a missing checksum or a
   line number other than the last + 1 is answered `Error:<why>, Last Line: <n>`, `Resend: <n + 1>`, `ok`;
   `M110 N<n>` sets the last line number;
 - `M105` answers `ok T:<hotend> /<target> B:<bed> /<target> @:.. B@:..`; `M115` the firmware name and `Cap:`
@@ -16,7 +17,8 @@ The protocol, as those hosts expect it from Marlin:
 - M112 acts as soon as its line is read (the emergency parser), even while another command runs.
 
 The commands run on the same `Host` (planner, machine model, supervision) as `print`, one after the other on
-a worker thread; the look-ahead queue is flushed when the host has sent nothing for `idle_flush_s`. By
+a worker thread, through the guarded runner of `host.session`; the look-ahead queue is flushed when the host
+has sent nothing for `idle_flush_s`. By
 default the simulated bus runs paced to wall time; --fast runs it on virtual time (tests).
 """
 
@@ -37,19 +39,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cdpr_printer.cli.print import add_state_args, open_host
-from cdpr_printer.errors import CdprError, DriveFault, GCodeError
-from cdpr_printer.gcode.parser import checksum
+from cdpr_printer.errors import CdprError, GCodeError, GCodeErrorKind
+from cdpr_printer.frontends.options import add_fast_option, pace, time_base
+from cdpr_printer.gcode.framing import unframe
+from cdpr_printer.gcode.parser import command_word
 from cdpr_printer.host import commands as console_commands
-from cdpr_printer.host.heaters import HeaterFault
-from cdpr_printer.host.host import Host, StopRequested
+from cdpr_printer.host.host import Host
 from cdpr_printer.host.runlog import LOG
+from cdpr_printer.host.session import Session
 
 DEFAULT_LINK = "/tmp/cdpr-printer"
 BUSY_INTERVAL_S = 2.0
 IDLE_FLUSH_S = 0.25
-_LINE_NUMBER = re.compile(r"[Nn][ \t]*(-?[0-9]+)[ \t]*")
-_M110 = re.compile(r"[Mm]0*110(?![0-9.])")
-_N_WORD = re.compile(r"[Nn][ \t]*(-?[0-9]+)")
+_M110_HEAD = re.compile(r"^[Mm]0*110")
+_N_WORD = re.compile(r"[Nn][ \t]*(-?[0-9]+)")  # M110's argument, not the line's framing
 _RAW_PREFIXES = ("ok", "echo:", "!!", "Error:", "//", "Resend:", "FIRMWARE_NAME:", "Cap:", "X:", "T:")
 _HEATING = frozenset(("M109", "M190"))
 
@@ -59,8 +62,7 @@ def add_parser(sub) -> None:
                                      "other print hosts")
     p.add_argument("--link", type=Path, default=Path(DEFAULT_LINK),
                    help=f"stable symlink to the pseudo-terminal (default: {DEFAULT_LINK})")
-    p.add_argument("--fast", action="store_true",
-                   help="simulated bus: run on virtual time as fast as the CPU allows (default: wall time)")
+    add_fast_option(p)
     add_state_args(p)
     p.set_defaults(func=run)
 
@@ -87,26 +89,20 @@ class LineFramer:
         return Framed(None, [f"Error:{why}, Last Line: {self.last_line}", f"Resend: {self.last_line + 1}", "ok"])
 
     def accept(self, raw: str) -> Framed:
-        text = raw.strip()
-        if not text:
+        if not raw.strip():
             return Framed(None)
-        m = _LINE_NUMBER.match(text)
-        n = int(m.group(1)) if m else None
-        if "*" in text:
-            body, _, sent = text.rpartition("*")
-            sent = sent.split(";", 1)[0].strip()
+        frame = unframe(raw)
+        n = frame.line_number
+        if frame.has_checksum:
             if n is None:
                 return self._resend("No Line Number with checksum")
-            if not sent.isdigit() or checksum(body) != int(sent):
+            if not frame.checksum_ok:
                 return self._resend("checksum mismatch")
-            command = body[m.end():]
         elif n is not None:
             return self._resend("No Checksum with line number")
-        else:
-            command = text
-        command = command.strip()
-        if _M110.match(command):
-            word = _N_WORD.search(command[4:])
+        command = frame.command
+        if command_word(command) == "M110":
+            word = _N_WORD.search(_M110_HEAD.sub("", command, count=1))
             if word is not None:
                 self.last_line = int(word.group(1))
             elif n is not None:
@@ -120,16 +116,7 @@ class LineFramer:
 
 def is_emergency_line(raw: str) -> bool:
     """Whether a raw line is M112, whatever its line number and checksum say."""
-    body = re.sub(r"^\s*N-?\d+\s*", "", raw.split("*", 1)[0], flags=re.IGNORECASE)
-    return command_word(body) == "M112"
-
-
-def command_word(text: str) -> str:
-    """G1, M105, STATUS: the command of a framed line, normalised as the parser does (G01 → G1)."""
-    body = text.split(";", 1)[0].strip()
-    word = body.split(None, 1)[0].upper() if body else ""
-    m = re.match(r"([GM])0*([0-9]+)", word)
-    return m.group(1) + m.group(2) if m else word
+    return command_word(raw) == "M112"
 
 
 # --- the pseudo-terminal ------------------------------------------------------------------------------
@@ -223,6 +210,7 @@ class SerialServer:
         self._dirty = False
         self._count = 0
         self._closing = threading.Event()
+        self.session = Session(host, self, "serve")
         host.respond_fn = self.respond
         self.worker = threading.Thread(target=self._work, name="serve worker", daemon=True)
         self.keepalive = threading.Thread(target=self._keepalive, name="serve keep-alive", daemon=True)
@@ -286,11 +274,11 @@ class SerialServer:
             except queue.Empty:
                 if self._dirty:
                     self._dirty = False
-                    self._guarded(self.host.flush)  # the host went quiet: run what the look-ahead holds
+                    self.session.flush()  # the host went quiet: run what the look-ahead holds
                 continue
             if job is None:
                 if self._dirty:
-                    self._guarded(self.host.flush)
+                    self.session.flush()
                 return
             kind, payload, line_no = job
             if kind == "reply":
@@ -311,55 +299,39 @@ class SerialServer:
         if word == "M105":
             return "ok " + self.host.heaters.report()  # Marlin reports on the ok line itself
         if word in ("M112", "ESTOP"):
-            if not (self.host.bus is not None and self.host.bus.stopped):  # else the stream has stopped already
-                self._stop(f"{word} from the print host")
+            self.session.stop(f"{word} from the print host")  # unless the stream has stopped on it already
             return "ok"
         self._dirty = True
-        self._guarded(lambda: self.host.run_line(text, line_no))
+        self.session.run_line(text, line_no)
         return "ok"
 
-    def _stop(self, reason: str) -> None:
+    # --- session.Replies: refusals as `!!`, a stop as `!!` and `Error:Printer halted` -----------------
+
+    def quit(self) -> None:
+        self.write("!! QUIT is a console command; the print host disconnects on its side")
+
+    def stopped(self, reason: str) -> None:
         """The coordinated stop, said the way print hosts expect a halted printer to say it."""
-        console_commands.emergency_stop(self.host, reason)
         self.write(f"!! emergency stop ({reason}): drives quick-stopped holding the cables, heaters off")
         self.write(f"Error:Printer halted: {reason}; ENABLE to recover")
 
-    def _guarded(self, action) -> None:
-        """Run action; a refusal answers `!!`, a stop answers `!!` and `Error:Printer halted`."""
-        host = self.host
-        try:
-            action()
-        except console_commands.QuitRequested:
-            self.write("!! QUIT is a console command; the print host disconnects on its side")
-        except StopRequested as e:
-            self._stop(str(e) or "stop requested")
-        except (DriveFault, HeaterFault) as e:
-            host.coordinated_stop(str(e))
-            self.write(f"!! {e}")
-            self.write(f"Error:Printer halted: {e}; ENABLE to recover")
-        except CdprError as e:
-            reason = e.reason if isinstance(e, GCodeError) else str(e)
-            if isinstance(e, GCodeError) and reason.startswith("unknown command"):
-                self.write(f'echo:Unknown command: "{text_of(e)}"')
-            else:
-                self.write(f"!! {reason}")
-            if console_commands.left_motion_queued(e) and host.bus is not None and not host.bus.stopped:
-                console_commands.resync(host)  # the refused moves (and those queued with them) are dropped
-        except Exception as e:  # a bug must not take the serial link with it
-            LOG.exception("serve: command failed")
-            self.write(f"!! internal error: {type(e).__name__}: {e} (see the run log)")
+    def fault(self, error: CdprError) -> None:
+        self.write(f"!! {error}")
+        self.write(f"Error:Printer halted: {error}; ENABLE to recover")
 
+    def refused(self, error: CdprError) -> None:
+        if isinstance(error, GCodeError) and error.kind is GCodeErrorKind.UNKNOWN_COMMAND:
+            self.write(f'echo:Unknown command: "{error.command}"')  # what OctoPrint and Pronterface expect
+        else:
+            self.write(f"!! {error.reason if isinstance(error, GCodeError) else error}")
 
-def text_of(e: GCodeError) -> str:
-    """The command an `unknown command X (...)` error names."""
-    parts = e.reason.split()
-    return parts[2] if len(parts) > 2 else e.reason
+    def internal(self, error: Exception) -> None:
+        self.write(f"!! internal error: {type(error).__name__}: {error} (see the run log)")
 
 
 def run(args) -> int:
     host = open_host(args, "serve", respond=lambda m: print(m, file=sys.stderr))
-    if not args.fast:
-        host.realtime = True  # the simulated bus stays on its virtual clock, paced to wall time by the host
+    pace(host, args.fast)
     console_commands.register(host)
     port = None
     server = None
@@ -377,7 +349,7 @@ def run(args) -> int:
         port = PtyPort(args.link)
         server = SerialServer(host, port.write_line)
         print(f"serving the Marlin protocol on {args.link} -> {port.name} "
-              f"({'virtual time' if args.fast else 'wall time'}); Ctrl-C stops", file=sys.stderr, flush=True)
+              f"({time_base(args.fast)}); Ctrl-C stops", file=sys.stderr, flush=True)
         server.write("start")
         while not stop.is_set():
             try:

@@ -1,29 +1,28 @@
 """Commands of `console` and `serve` on top of the `Host`: STATUS, JOG, ENABLE, DISABLE, ESTOP, QUIT, M115.
 
 Each is registered with the G-code interpreter (`host.gcode.register`) with a one-line help text, so HELP
-lists them with the G-code commands and both front ends run them the same way. Also here: `resync`, which
-puts the planner back at the platform's pose after a refused or failed command, and `enable`, which
-restarts quick-stopped drives. docs/console.md documents every command with the help texts below.
+lists them with the G-code commands and both front ends run them the same way (`host.session` guards
+them). `check_jog` refuses a jog before anything moves, with the printing box of `gcode.box` and the
+feasibility check of `CableRobot.require_feasible`; `enable` restarts quick-stopped drives.
+docs/console.md documents every command with the help texts below.
 """
 
 from __future__ import annotations
 
 import math
-import traceback
 
 import numpy as np
 
 from cdpr_printer import __version__
 from cdpr_printer.bus.cia402 import state_from_statusword
-from cdpr_printer.errors import CdprError, GCodeError, WorkspaceError
+from cdpr_printer.errors import CdprError, GCodeError, GCodeErrorKind, WorkspaceError
+from cdpr_printer.gcode.box import PrintingBox
 from cdpr_printer.gcode.parser import GCodeLine
+from cdpr_printer.gcode.units import DEG, MM, tip_from_gcode
 from cdpr_printer.host.host import Host
 from cdpr_printer.model.robot import format_pose
-from cdpr_printer.motion import planner as planner_module
 from cdpr_printer.motion.trajectory import tip_to_platform
 
-MM = 1e-3
-DEG = math.pi / 180.0
 JOG_FEED_MM_MIN = 600.0
 JOG_CHECK_SPACING_M = 0.001
 JOG_CHECK_SPACING_RAD = 0.5 * DEG
@@ -132,6 +131,10 @@ def _state_name(statusword: int) -> str:
 # --- JOG ---------------------------------------------------------------------------------------------
 
 
+def _jog_error(message: str) -> GCodeError:
+    return GCodeError(f"JOG: {message}", command="JOG", kind=GCodeErrorKind.BAD_PARAMETER)
+
+
 def jog_deltas(line: GCodeLine) -> tuple[np.ndarray, float | None]:
     """JOG's parameters: (6,) tip displacement in mm and deg, and F in mm/min (None if not given)."""
     delta = np.zeros(6)
@@ -140,29 +143,20 @@ def jog_deltas(line: GCodeLine) -> tuple[np.ndarray, float | None]:
         try:
             number = float(value)
         except (TypeError, ValueError):
-            raise GCodeError(f"JOG: {key}={value!r} is not a number") from None
+            raise _jog_error(f"{key}={value!r} is not a number") from None
         if not math.isfinite(number):
-            raise GCodeError(f"JOG: {key}={value!r} is not a finite number")
+            raise _jog_error(f"{key}={value!r} is not a finite number")
         if key == "F":
             if not number > 0:
-                raise GCodeError(f"JOG: F={value} must be positive (mm/min)")
+                raise _jog_error(f"F={value} must be positive (mm/min)")
             feed = number
         elif len(key) == 1 and key in "XYZABC":
             delta["XYZABC".index(key)] = number
         else:
-            raise GCodeError(f"JOG: unknown parameter {key}; takes X Y Z (mm), A B C (deg), F (mm/min)")
+            raise _jog_error(f"unknown parameter {key}; takes X Y Z (mm), A B C (deg), F (mm/min)")
     if not delta.any():
-        raise GCodeError("JOG: nothing to move; give X=, Y=, Z= (mm) or A=, B=, C= (deg), e.g. JOG X=+10")
+        raise _jog_error("nothing to move; give X=, Y=, Z= (mm) or A=, B=, C= (deg), e.g. JOG X=+10")
     return delta, feed
-
-
-def _tip_from_gcode(host: Host) -> np.ndarray:
-    """Where the queued G-code leaves the nozzle tip (6,) m/rad: JOG moves relative to it."""
-    st = host.gcode.state
-    tip = np.empty(6)
-    tip[:3] = host.machine.volume.origin_m + st.position_mm[:3] * MM
-    tip[3:] = st.orientation_deg * DEG
-    return tip
 
 
 def check_jog(host: Host, delta: np.ndarray) -> np.ndarray:
@@ -172,38 +166,35 @@ def check_jog(host: Host, delta: np.ndarray) -> np.ndarray:
     the printing box or the feasible workspace, how far along the path it lies and the limiting cable.
     """
     vol = host.machine.volume
-    start = _tip_from_gcode(host)
+    st = host.gcode.state
+    # JOG moves relative to where the queued G-code leaves the nozzle tip
+    start = tip_from_gcode(vol.origin_m, st.position_mm, st.orientation_deg)
     step = np.concatenate([delta[:3] * MM, delta[3:] * DEG])
     end = start + step
     what = "JOG " + " ".join(f"{a}={v:+g}" for a, v in zip("XYZABC", delta, strict=True) if v)
-    outside = [a for i, a in enumerate("XYZ") if not vol.box_min_m[i] - 1e-9 <= end[i] <= vol.box_max_m[i] + 1e-9]
+    box = PrintingBox(vol)
+    outside = box.outside_axes(end[:3])
     if outside:
-        lo = (vol.box_min_m - vol.origin_m) / MM
-        hi = (vol.box_max_m - vol.origin_m) / MM
-        box = ", ".join(f"{a} {lo[i]:.1f}..{hi[i]:.1f}" for i, a in enumerate("XYZ"))
         raise WorkspaceError(f"{what} refused, nothing moved: the tip would leave the printing box on "
-                             f"{''.join(outside)} (box in G-code mm: {box})", pose=tip_to_platform(
+                             f"{outside} (box in G-code mm: {box.describe_mm(decimals=1)})", pose=tip_to_platform(
                              end[None], host.machine.platform.tool_offset_m)[0])
     n = 1 + max(1, math.ceil(max(np.linalg.norm(step[:3]) / JOG_CHECK_SPACING_M,
                                  np.abs(step[3:]).max() / JOG_CHECK_SPACING_RAD)))
     frac = np.linspace(0.0, 1.0, n)
     tips = start[None, :] + frac[:, None] * step[None, :]
     poses = tip_to_platform(tips, host.machine.platform.tool_offset_m)
-    chk = host.robot.check_poses(poses)
-    k = chk.first_failure()
-    if k is not None:
-        c = int(chk.cable[k])
-        name = host.machine.cables[c].name if c >= 0 else "?"
-        raise WorkspaceError(f"{what} refused, nothing moved: at {100 * frac[k]:.0f} % of the way the pose "
-                             f"{format_pose(poses[k])} is outside the feasible workspace: {chk.reason[k]} "
-                             f"(limiting cable: {name})", pose=poses[k], cables=(c,), index=k)
+    try:
+        host.robot.require_feasible(poses, what="pose")
+    except WorkspaceError as e:
+        raise WorkspaceError(f"{what} refused, nothing moved: at {100 * frac[e.index]:.0f} % of the way the {e}",
+                             pose=e.pose, cables=e.cables, index=e.index) from None
     return poses
 
 
 def jog(host: Host, line: GCodeLine) -> None:
     """JOG: check the path, then run it as a relative G1 through the interpreter and planner, and wait."""
     delta, feed = jog_deltas(line)
-    host._require_motion()
+    host.require_motion()
     check_jog(host, delta)
     g = host.gcode
     st = g.state
@@ -223,37 +214,24 @@ def jog(host: Host, line: GCodeLine) -> None:
 # --- ENABLE, DISABLE, ESTOP ---------------------------------------------------------------------------
 
 
-def resync(host: Host) -> None:
-    """Forget queued motion and put planner and G-code position at the platform's last streamed pose."""
-    host.reset_motion()
-
-
-def left_motion_queued(error: BaseException) -> bool:
-    """True when error came out of the planner (its look-ahead check or the stream it feeds): the queue may
-    still hold the refused moves, so the front end calls `resync`. Errors raised before a line reached the
-    planner (unknown command, printing box, parse errors) leave the queued moves of earlier lines alone."""
-    frames = traceback.walk_tb(error.__traceback__)
-    return any(frame.f_code.co_filename == planner_module.__file__ for frame, _ in frames)
-
-
 def enable(host: Host) -> None:
     """ENABLE: restart stopped drives (NMT reset, fault reset, enable), re-read the pose, re-check the preload.
 
     On a stopped bus the DriveBus is closed and `Host.start` opens a new one: a quick-stopped DriveBus
     refuses every further target by design.
     """
-    host._abort.clear()
+    host.clear_abort()
     if host.bus is not None and host.bus.stopped:
         host.reenable()
     elif host.bus is None:
         host.start()
     else:
         host.flush()
-        resync(host)
+        host.reset_motion()
         if host.offsets is None:
             raise CdprError("ENABLE: no home calibration: put the platform on its fixture and run HOME_CALIBRATE")
         host.establish_pose()
-    resync(host)
+    host.reset_motion()
     if host.enabled:
         host.respond(f"motion enabled at {_pose_text(host.pose)}; preload OK")
 
@@ -270,5 +248,5 @@ def emergency_stop(host: Host, reason: str) -> None:
     """ESTOP / M112 on the thread that runs the host: the coordinated stop, then how to recover."""
     host.coordinated_stop(reason)
     if host.bus is not None and host.pose is not None:
-        resync(host)  # the G-code position is where the platform stopped, not where the lines led
+        host.reset_motion()  # the G-code position is where the platform stopped, not where the lines led
     host.respond(RECOVERY)

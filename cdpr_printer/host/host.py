@@ -332,6 +332,14 @@ class Host(HostHooks):
 
     # --- running G-code ----------------------------------------------------------------------------------
 
+    def require_motion(self) -> None:
+        """Raise CdprError unless motion is allowed now (front-end commands such as JOG check first)."""
+        self._require_motion()
+
+    def clear_abort(self) -> None:
+        """Forget a stop request, so that motion may run again (ENABLE)."""
+        self._abort.clear()
+
     def _require_motion(self) -> None:
         self._require_bus()
         if self.offsets is None or self.pose is None:
@@ -625,7 +633,7 @@ class Host(HostHooks):
           "Report cable tensions from motor torques and the force and moment sums (Table 6 form)")
 
     def _cmd_set_preload(self, line) -> None:
-        value = self.gcode._number(line, "LEVEL")
+        value = self.gcode.number(line, "LEVEL")
         if value is None:
             raise GCodeError("SET_PRELOAD: needs LEVEL=<tension in N>", line.line_no, self.gcode.source)
         lo, hi = self.robot.t_min + self.robot.margin, self.robot.t_max - self.robot.margin

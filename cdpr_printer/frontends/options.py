@@ -1,0 +1,26 @@
+"""Command-line options the interactive front ends (`console`, `serve`) share.
+
+  add_fast_option(parser)        --fast: the simulated bus on virtual time, as fast as the CPU allows
+  pace(host, fast)               without --fast the simulated bus stays on its virtual clock and the host
+                                 paces it to wall time, so motion takes its real time and ESTOP lands mid-move
+"""
+
+from __future__ import annotations
+
+from cdpr_printer.host.host import Host
+
+FAST_HELP = "simulated bus: run on virtual time as fast as the CPU allows (default: wall time)"
+
+
+def add_fast_option(parser) -> None:
+    parser.add_argument("--fast", action="store_true", help=FAST_HELP)
+
+
+def pace(host: Host, fast: bool) -> None:
+    if not fast:
+        host.realtime = True
+
+
+def time_base(fast: bool) -> str:
+    """How the banner names the clock."""
+    return "virtual time" if fast else "wall time"
