@@ -3,6 +3,7 @@ streaming with offsets, modal state and dispatch to the host hooks."""
 
 from __future__ import annotations
 
+import inspect
 import math
 import re
 from pathlib import Path
@@ -12,9 +13,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cdpr_printer.errors import GCodeError
-from cdpr_printer.gcode.interpreter import GCodeInterpreter, RecordingHooks
-from cdpr_printer.gcode.parser import checksum, parse_line, parse_lines, read_file
+from cdpr_printer.errors import GCodeError, GCodeErrorKind
+from cdpr_printer.gcode.framing import checksum, unframe
+from cdpr_printer.gcode.hooks import HostHooks, MotionQueue, NullHooks, RecordingHooks
+from cdpr_printer.gcode.interpreter import GCodeInterpreter
+from cdpr_printer.gcode.parser import command_word, parse_line, parse_lines, read_file
+from cdpr_printer.motion.planner import Planner
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "gcode.md"
 
@@ -136,7 +140,7 @@ def test_reader_is_lazy():
 # --- the command state machine --------------------------------------------------------------------------
 
 class RecordingPlanner:
-    """Records what the interpreter asks of the planner."""
+    """Records what the interpreter asks of the planner (a `MotionQueue`: see the conformance test)."""
 
     def __init__(self, motion):
         self.motion = motion
@@ -145,8 +149,8 @@ class RecordingPlanner:
         self._limits = {"velocity_m_s": 0.2, "accel_m_s2": 3.0, "jerk_m_s3": 100.0,
                         "square_corner_velocity_m_s": 0.005, "extruder_velocity_m_s": 0.05}
 
-    def set_position(self, tip, e):
-        self.calls.append(("set_position", tuple(tip), e))
+    def set_position(self, tip_pose, e_m):
+        self.calls.append(("set_position", tuple(tip_pose), e_m))
 
     def add_move(self, target, e_m, feed_m_s, line_no, offset):
         self.moves.append((np.array(target), e_m, feed_m_s, line_no))
@@ -280,3 +284,176 @@ def test_every_command_has_one_line_help_documented_in_docs(interp):
     for name, command in it.commands.items():
         assert re.search(rf"`{name}`", docs), name
         assert command.help in docs, name
+
+
+# --- the one normaliser and the one framing -------------------------------------------------------------
+
+
+def test_the_command_word_is_normalised_as_the_parser_names_it_even_glued_to_its_words():
+    assert parse_line("G01X10").command == "G1" and parse_line("G01X10").params == {"X": 10.0}
+    assert command_word("G01X10") == "G1"
+    assert command_word("g01 x10") == "G1" and command_word("M0112") == "M112"
+    assert command_word("N12 g01x10*7") == "G1"  # the framing is skipped, even with a wrong checksum
+    assert command_word("  estop ; now") == "ESTOP" and command_word("(why) M400") == "M400"
+    assert command_word("; only a comment") == "" and command_word("") == ""
+
+
+def test_unframe_splits_line_number_command_and_checksum():
+    # the checksum by hand: XOR of the bytes of "N-1 M110"
+    expected = 0
+    for ch in b"N-1 M110":
+        expected ^= ch
+    f = unframe(f"N-1 M110*{expected} ; a comment")
+    assert (f.line_number, f.command, f.computed, f.checksum_ok) == (-1, "M110", expected, True)
+    assert not unframe(f"N-1 M110*{(expected + 1) % 256}").checksum_ok
+    assert unframe("G1 X1") == unframe("  G1 X1  ") and not unframe("G1 X1").has_checksum
+
+
+def test_a_framed_line_reads_the_same_in_a_file_and_on_the_serial_link():
+    from cdpr_printer.frontends.serial import LineFramer
+
+    body = "N-1 M110 N-1"
+    good = f"{body}*{checksum(body)}"
+    line = parse_line(good)
+    framer = LineFramer()
+    framed = framer.accept(good)
+    assert (line.host_line, line.command, line.params) == (-1, "M110", {"N": -1.0})
+    assert (framed.line_number, framed.command, framed.replies) == (-1, "M110 N-1", [])
+    bad = f"{body}*{(checksum(body) + 1) % 256}"
+    with pytest.raises(GCodeError, match="checksum mismatch") as err:
+        parse_line(bad, 4)
+    assert err.value.kind is GCodeErrorKind.CHECKSUM and err.value.line_no == 4
+    assert framer.accept(bad).replies[0] == "Error:checksum mismatch, Last Line: -1"
+
+
+# --- typed errors ---------------------------------------------------------------------------------------
+
+
+def test_errors_carry_the_command_and_why_as_fields(interp):
+    it, _, _ = interp
+    cases = {"M999": (GCodeErrorKind.UNKNOWN_COMMAND, "M999"), "G1 X1000": (GCodeErrorKind.OUTSIDE_BOX, "G1"),
+             "G1 X1 F0": (GCodeErrorKind.BAD_PARAMETER, "G1"), "T1": (GCodeErrorKind.NO_SUCH_TOOL, "T1"),
+             "M112": (GCodeErrorKind.EMERGENCY_STOP, "M112"),
+             "SET_RETRACTION RETRACT_LENGTH=x": (GCodeErrorKind.BAD_PARAMETER, "SET_RETRACTION")}
+    for text, (kind, command) in cases.items():
+        with pytest.raises(GCodeError) as err:
+            run(it, text + "\n")
+        assert (err.value.kind, err.value.command, err.value.line_no) == (kind, command, 1), text
+    with pytest.raises(GCodeError) as err:
+        parse_line("G1 X1 X2", 3)
+    assert err.value.kind is GCodeErrorKind.SYNTAX and err.value.command == "G1"
+
+
+def test_t0_selects_the_extruder_and_t1_is_refused(interp):
+    it, _, hooks = interp
+    run(it, "T0\n")
+    assert hooks.calls == [("tool", 0)]
+    with pytest.raises(GCodeError, match="T1 does not exist") as err:
+        run(it, "G1 Z1 F600\nT1\n")
+    assert err.value.line_no == 2 and hooks.calls == [("tool", 0)]
+
+
+# --- retraction settings --------------------------------------------------------------------------------
+
+
+def test_m207_m208_set_what_g10_g11_do_and_get_retraction_reports_it(interp):
+    it, planner, hooks = interp
+    run(it, "G1 Z1 E5 F600\nM207 S2 F1800\nM208 S0.5 F600\nG10\nG11\nGET_RETRACTION\n")
+    (_, e_retract, v_retract, _), (_, e_back, v_back, _) = planner.moves[1:]
+    assert e_retract == pytest.approx(3e-3) and v_retract == pytest.approx(0.03)  # 2 mm at 1800 mm/min
+    assert e_back == pytest.approx(5.5e-3) and v_back == pytest.approx(0.01)  # 2 + 0.5 mm back at 600 mm/min
+    assert hooks.calls[-1] == ("respond", "RETRACT_LENGTH=2.00000 RETRACT_SPEED=30.00000 "
+                                          "UNRETRACT_EXTRA_LENGTH=0.50000 UNRETRACT_SPEED=10.00000")
+
+
+@pytest.mark.parametrize("text", ["M207 S-5", "M207 S1 F-60", "M208 S-1", "SET_RETRACTION RETRACT_SPEED=-1"])
+def test_a_negative_retraction_setting_is_refused_and_changes_nothing(interp, text):
+    it, _, hooks = interp
+    run(it, "GET_RETRACTION\n")
+    before = hooks.calls[-1]
+    with pytest.raises(GCodeError, match="must not be negative") as err:
+        run(it, f"G90\n{text}\n")
+    assert err.value.line_no == 2 and err.value.kind is GCodeErrorKind.BAD_PARAMETER
+    assert str(err.value).startswith(f"line 2: {text.split()[0]}: ")
+    run(it, "GET_RETRACTION\n")
+    assert hooks.calls[-1] == before
+
+
+@pytest.mark.parametrize("text", ["M205 X-5", "M205 Y-1", "SET_VELOCITY_LIMIT SQUARE_CORNER_VELOCITY=-1"])
+def test_a_negative_square_corner_velocity_is_refused(interp, text):
+    it, planner, _ = interp
+    with pytest.raises(GCodeError, match="must not be negative") as err:
+        run(it, text + "\n")
+    assert err.value.line_no == 1 and not [c for c in planner.calls if c[0] == "set_limits"]
+    run(it, "SET_VELOCITY_LIMIT SQUARE_CORNER_VELOCITY=0\n")  # zero is a legal corner speed
+    assert planner.limits()["square_corner_velocity_m_s"] == 0.0
+
+
+# --- arcs in the other planes -----------------------------------------------------------------------------
+
+
+def test_g18_arcs_turn_in_the_zx_plane_with_i_and_k(interp):
+    it, planner, _ = interp
+    # G2 is clockwise seen from +Y (right-handed about Y): from X+10 about (X0, Z10) to Z+10, a quarter turn
+    run(it, "G1 X10 Y5 Z10 F600\nG18\nG2 X0 Z20 I-10 K0\n")
+    xyz = np.array([gcode_xyz(m) for m in planner.moves[1:]])
+    assert len(xyz) > 10 and np.allclose(xyz[-1], [0, 5, 20]) and np.allclose(xyz[:, 1], 5.0)
+    assert np.allclose(np.hypot(xyz[:, 0], xyz[:, 2] - 10.0), 10.0)
+    assert np.all(xyz[:, 0] >= -1e-9) and np.all(xyz[:, 2] >= 10.0 - 1e-9)  # the short way round
+    mid = xyz[np.argmin(np.abs(xyz[:, 0] - xyz[:, 2] + 10.0))]
+    assert mid == pytest.approx([10 / math.sqrt(2), 5, 10 + 10 / math.sqrt(2)], abs=0.05)
+
+
+def test_g19_arcs_turn_in_the_yz_plane_with_j_and_k(interp):
+    it, planner, _ = interp
+    # G3 is counter-clockwise seen from +X: from Y+10 about (Y0, Z10) to Z+10, a quarter turn
+    run(it, "G1 X-3 Y10 Z10 F600\nG19\nG3 Y0 Z20 J-10 K0\n")
+    xyz = np.array([gcode_xyz(m) for m in planner.moves[1:]])
+    assert np.allclose(xyz[-1], [-3, 0, 20]) and np.allclose(xyz[:, 0], -3.0)
+    assert np.allclose(np.hypot(xyz[:, 1], xyz[:, 2] - 10.0), 10.0)
+    assert np.all(xyz[:, 1] >= -1e-9) and np.all(xyz[:, 2] >= 10.0 - 1e-9)
+    with pytest.raises(GCodeError, match="an arc needs J K or R"):
+        run(it, "G3 Y10 Z10 I5\n")  # I is no offset in the YZ plane
+
+
+# --- the interfaces -------------------------------------------------------------------------------------
+
+
+def conforms(cls, protocol) -> list[str]:
+    """Members of protocol that cls lacks or whose parameters cls cannot take by the same names."""
+    wrong = []
+    for name, member in vars(protocol).items():
+        if name.startswith("_") or not callable(member):
+            continue
+        impl = getattr(cls, name, None)
+        if impl is None:
+            wrong.append(f"{name} missing")
+            continue
+        want = [p for p in inspect.signature(member).parameters.values() if p.kind is not p.VAR_KEYWORD]
+        have = inspect.signature(impl).parameters
+        if any(p.name not in have for p in want):
+            wrong.append(f"{name}{inspect.signature(impl)} does not take {inspect.signature(member)}")
+    return wrong
+
+
+def test_planners_and_hooks_implement_the_interpreters_protocols():
+    assert conforms(RecordingPlanner, MotionQueue) == []
+    assert conforms(Planner, MotionQueue) == []
+    assert conforms(NullHooks, HostHooks) == [] and conforms(RecordingHooks, HostHooks) == []
+
+
+def test_a_planner_error_marks_the_motion_failed_and_a_new_planner_clears_it(interp):
+    it, planner, _ = interp
+
+    def refuse():
+        raise GCodeError("the look-ahead refuses")
+
+    with pytest.raises(GCodeError):
+        run(it, "M999\n")
+    assert not it.motion_failed  # refused before the planner: earlier moves stay queued
+    planner.flush = refuse
+    with pytest.raises(GCodeError, match="look-ahead"):
+        run(it, "G1 X1 F600\nM400\n")
+    assert it.motion_failed
+    it.planner = RecordingPlanner(planner.motion)
+    assert not it.motion_failed
