@@ -83,7 +83,7 @@ def session(cfg, tmp_path_factory) -> list[str]:
     """One scripted session on virtual time; each test below reads what it needs from its output."""
     con = ConsoleProcess(cfg, tmp_path_factory.mktemp("state"), fast=True)
     for text in ["HELP", "STATUS", "JOG X=+10 F=1200", "STATUS", "JOG A=+40", "STATUS", "JOG X=+400",
-                 "JOG Q=1", "G1 X1000", "M115", "JOG Y=-5 Z=+5", "STATUS", "QUIT"]:
+                 "JOG Q=1", "G1 X1000", "G1 A40", "M115", "JOG Y=-5 Z=+5", "STATUS", "QUIT"]:
         con.send(text)
     assert con.close() == 0
     return con.text()
@@ -128,6 +128,16 @@ def test_a_jog_out_of_the_workspace_is_refused_with_the_reason_and_nothing_moves
     assert poses[2] == poses[1]
     assert any(line.startswith("error: JOG X=+400 refused") and "printing box on X" in line for line in session)
     assert any(line.startswith("error: JOG: unknown parameter Q") for line in session)
+
+
+def test_a_move_the_planner_refuses_is_dropped_and_the_next_jog_starts_where_the_platform_is(session):
+    refused = [line for line in session if line.startswith("error: pose ")]
+    assert len(refused) == 1 and "is not feasible" in refused[0]
+    tilt = float(re.search(r" A([0-9.]+) ", refused[0]).group(1))
+    assert 0.0 < tilt <= 40.0  # the first pose on the way to A40 that the model refuses
+    # had the refused G1 A40 stayed queued (or in the G-code position), this jog would start tilted by 40 deg
+    last = [pose_of(line) for line in session if POSE.match(line)][-1]
+    assert last == pytest.approx([10.0, -5.0, -45.0, 0.0, 0.0, 0.0], abs=1e-3)
 
 
 def test_errors_are_printed_and_the_console_goes_on(session):
