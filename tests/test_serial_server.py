@@ -16,6 +16,7 @@ import pytest
 import serial
 from machines import machine_text, modified
 
+from cdpr_printer.errors import GCodeError, GCodeErrorKind
 from cdpr_printer.frontends.serial import LineFramer, SerialServer
 from cdpr_printer.gcode.parser import checksum, command_word
 
@@ -137,6 +138,24 @@ def test_m112_acts_while_another_command_runs():
     assert out[0] == "ok" and out[1].startswith("echo:emergency stop:")
     assert out[2].startswith("!! emergency stop (M112 from the print host)")
     assert out[3] == "Error:Printer halted: M112 from the print host; ENABLE to recover" and out[4:] == ["ok"]
+
+
+def test_refusals_are_answered_from_the_errors_fields_not_their_text():
+    out: list[str] = []
+    host = SlowHost(0.0)
+    host.gcode = types.SimpleNamespace(motion_failed=False)
+    errors = iter([GCodeError("whatever the message says", 1, command="FOO", kind=GCodeErrorKind.UNKNOWN_COMMAND),
+                   GCodeError("unknown command BAR, says a host command", 2, command="BAR")])
+
+    def refuse(text, line_no):
+        raise next(errors)
+
+    host.run_line = refuse
+    server = SerialServer(host, out.append)
+    server.receive("FOO")
+    server.receive("BAR")
+    server.close()
+    assert out == ['echo:Unknown command: "FOO"', "ok", "!! unknown command BAR, says a host command", "ok"]
 
 
 def test_m112_with_a_corrupted_checksum_still_stops_and_asks_for_the_resend():
