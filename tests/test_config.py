@@ -151,3 +151,48 @@ def test_command_reference_matches_the_parsers():
     spec.loader.exec_module(gen)
     assert (ROOT / "docs" / "commands.md").read_text() == gen.render(), \
         "docs/commands.md is out of date: python tools/gen_commands_doc.py"
+
+
+def test_machine_to_dict_has_every_field_of_the_machine():
+    """The run log promises the whole resolved configuration: every dataclass field under machine.py's name
+    (tension under the contract's short names), and the values machine.cfg states, in SI."""
+    from dataclasses import fields
+
+    from cdpr_printer.config.export import machine_to_dict
+    from cdpr_printer.config.machine import Machine
+
+    m = load_machine(ROOT / "machine.cfg")
+    d = json.loads(json.dumps(machine_to_dict(m)))  # JSON-able all the way down
+    sections = {"platform": (m.platform, d["platform"]), "cable": (m.material, d["cable"]),
+                "tension": (m.tension, d["tension_n"]), "motor": (m.motor, d["motor"]),
+                "servo": (m.servo, d["servo"]), "volume": (m.volume, d["print_volume"]),
+                "motion": (m.motion, d["motion"]), "extruder": (m.extruder, d["extruder"]),
+                "bus": (m.bus, d["bus"]), "channel": (m.bus.channels[0], d["bus"]["channels"][0]),
+                "axis": (m.bus.axes[0], d["bus"]["axes"][0]), "pulley": (m.cables[0].pulley, d["cables"][0]["pulley"]),
+                "winch": (m.cables[0].winch, d["cables"][0]["winch"])}
+    short = {"min_n": "min", "max_n": "max", "reference_n": "reference", "margin_n": "margin"}
+    for what, (obj, out) in sections.items():
+        missing = [f.name for f in fields(obj) if short.get(f.name, f.name) not in out]
+        assert not missing, f"{what}: {missing} not exported"
+    for name, h in m.heaters.items():
+        assert sorted(d["heaters"][name]) == sorted(f.name for f in fields(h))
+    cable_keys = {"name", "anchor_index", "pulley", "const_length_m", "winch", "cut_length_m"}
+    assert cable_keys - {"anchor_index"} | {"anchor"} <= set(d["cables"][0])
+    top = {f.name for f in fields(Machine)} - {"raw", "material", "volume", "tension"}
+    assert top | {"cable", "print_volume", "tension_n"} <= set(d)
+    # values as machine.cfg writes them: 280 °C, 120 °C, 3 N, 8 cables, the first on anchor 1
+    assert d["heaters"]["extruder"]["max_temp_c"] == 280 and d["heaters"]["bed"]["max_temp_c"] == 120
+    assert d["tension_n"]["preload_force_tolerance_n"] == 3
+    assert len(d["cables"]) == 8 and d["cables"][0]["anchor"] == 1
+    assert d["bus"]["period_s"] == pytest.approx(m.bus.period_s)
+
+
+def test_a_long_bad_value_is_quoted_short():
+    long = "x" * 500
+    text = machine_text().replace("  max_jerk: 50000\n", f"  max_jerk: {long}\n")
+    with pytest.raises(ConfigError) as e:
+        parse_machine(text, "m.cfg")
+    msg = str(e.value)
+    assert msg.startswith(f"m.cfg:{_line_of(text, 'max_jerk')}: motion.max_jerk: expected ")
+    quoted = msg.split(", got ", 1)[1]
+    assert quoted.startswith("'xxxx") and quoted.endswith("…") and len(quoted) <= 80

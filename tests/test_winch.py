@@ -9,7 +9,14 @@ from hypothesis import strategies as st
 from machines import THETA_END, THETA_START, make_machine
 from scipy.integrate import quad
 
-from cdpr_printer.model.winch import algorithm_1_radius, layer_index, radius_profile, winch_points, winch_span
+from cdpr_printer.model.winch import (
+    algorithm_1_radius,
+    layer_index,
+    max_winding_angle,
+    radius_profile,
+    winch_points,
+    winch_span,
+)
 
 MACHINE = make_machine()
 WINCHES = [c.winch for c in MACHINE.cables]
@@ -31,7 +38,7 @@ def test_radius_reproduces_algorithm_1_at_table_4_boundaries(i):
         assert prof.radius_at(s) == pytest.approx(r0 + n * d)
         assert prof.radius_at(e) == pytest.approx(r0 + (n + 1) * d)
     rng = np.random.default_rng(i)
-    for th in rng.uniform(prof.theta_clamp, w.max_angle_rad, 200):
+    for th in rng.uniform(prof.theta_clamp, max_winding_angle(w), 200):
         assert prof.radius_at(th) == pytest.approx(algorithm_1_radius(th, w.theta_start_rad, w.theta_end_rad, r0, d),
                                                    abs=1e-12)
     assert layer_index(w, w.theta_end_rad + 1e-9) == 1 and layer_index(w, w.theta_start_rad - 1e-9) == 0
@@ -57,8 +64,19 @@ def test_wound_length_is_the_integral_continuous_and_strictly_monotone(kind):
 @given(frac=st.floats(0, 1), i=st.integers(0, 7))
 def test_wound_length_inverse_is_exact(frac, i):
     prof = radius_profile(WINCHES[i])
-    th = prof.theta_clamp + frac * (WINCHES[i].max_angle_rad - prof.theta_clamp)
+    th = prof.theta_clamp + frac * (max_winding_angle(WINCHES[i]) - prof.theta_clamp)
     assert prof.angle_for_wound(prof.wound_length(th)) == pytest.approx(th, abs=1e-12)
+
+
+def test_max_winding_angle_holds_the_capacity():
+    # a drum winds r·Δθ: full after capacity / r from the clamp, one turn before θ_start
+    drum = replace(WINCHES[2], kind="drum")
+    clamp = drum.theta_start_rad - 2 * np.pi
+    assert max_winding_angle(drum) == pytest.approx(clamp + drum.capacity_m / drum.r_init_m, abs=1e-12)
+    # a layered disk winds more per turn on its upper layers, so it is full sooner than a drum of r_init
+    w = WINCHES[2]
+    assert clamp < max_winding_angle(w) < clamp + w.capacity_m / w.r_init_m
+    assert radius_profile(w).wound_length(max_winding_angle(w)) == pytest.approx(w.capacity_m, abs=1e-12)
 
 
 def test_exact_inverse_differs_from_constant_radius_estimate():

@@ -8,12 +8,12 @@ import sys
 
 import numpy as np
 
+from cdpr_printer.config.export import machine_to_dict
 from cdpr_printer.config.loader import load_machine
 from cdpr_printer.errors import ConfigError
 from cdpr_printer.model.robot import CableRobot, format_pose
 from cdpr_printer.model.workspace import analyse
-
-MM = 1e-3
+from cdpr_printer.units import GPA, MM, UM
 
 
 def add_parsers(sub) -> None:
@@ -55,56 +55,16 @@ def _v(a, digits: int | None = None) -> list:
     return (np.round(a, digits) if digits is not None else a).tolist()
 
 
-def machine_json(machine) -> dict:
-    """The resolved model as JSON-able data, SI units. A contract: keys are added, never renamed."""
-    p = machine.platform
-    return {
-        "source": machine.source,
-        "platform": {"name": p.name, "mass_kg": p.mass_kg, "cog_m": _v(p.cog_m), "inertia_kg_m2": _v(p.inertia_kg_m2),
-                     "anchors_m": _v(p.anchors_m), "tool_offset_m": _v(p.tool_offset_m)},
-        "platforms": sorted(machine.platforms),
-        "cables": [{
-            "name": c.name, "anchor": c.anchor_index + 1,
-            "pulley": {"position_m": _v(c.pulley.position_m), "rotation": _v(c.pulley.rotation),
-                       "radius_m": c.pulley.radius_m},
-            "const_length_m": c.const_length_m, "cut_length_m": c.cut_length_m,
-            "winch": {"kind": c.winch.kind, "disk_radius_m": c.winch.disk_radius_m,
-                      "r_init_m": c.winch.r_init_m, "cable_diameter_m": c.winch.cable_diameter_m,
-                      "slot_width_m": c.winch.slot_width_m, "layer_pitch_m": c.winch.layer_pitch_m,
-                      "theta_start_rad": c.winch.theta_start_rad, "theta_end_rad": c.winch.theta_end_rad,
-                      "configuration": c.winch.configuration, "pulley_radius_m": c.winch.pulley_radius_m,
-                      "disk_centre_m": _v(c.winch.disk_centre_m), "capacity_m": c.winch.capacity_m,
-                      "max_angle_rad": c.winch.max_angle_rad, "spiral_pitch_m_per_rad": c.winch.spiral_pitch_m_per_rad,
-                      "encoder_counts_per_rev": c.winch.encoder_counts_per_rev,
-                      "encoder_direction": c.winch.encoder_direction},
-        } for c in machine.cables],
-        "cable": {"youngs_modulus_pa": machine.material.youngs_modulus_pa, "area_m2": machine.material.area_m2,
-                  "diameter_m": machine.material.diameter_m, "breaking_load_n": machine.material.breaking_load_n,
-                  "linear_mass_kg_m": machine.material.linear_mass_kg_m},
-        "tension_n": {"min": machine.tension.min_n, "max": machine.tension.max_n,
-                      "reference": machine.tension.reference_n, "margin": machine.tension.margin_n,
-                      "method": machine.tension.method},
-        "motor": vars(machine.motor),
-        "servo": vars(machine.servo),
-        "print_volume": {k: _v(v) for k, v in vars(machine.volume).items()},
-        "motion": vars(machine.motion),
-        "extruder": vars(machine.extruder),
-        "bus": {"period_s": machine.bus.period_s, "channels": [vars(c) for c in machine.bus.channels],
-                "axes": [vars(a) for a in machine.bus.axes],
-                **{k: v for k, v in vars(machine.bus).items() if k not in ("period_s", "channels", "axes")}},
-    }
-
-
 def run_config(args) -> int:
     m = load_machine(args.config, getattr(args, "platform", None))
-    data = machine_json(m)
+    data = machine_to_dict(m)
     if args.json:
         json.dump(data, sys.stdout, indent=1)
         print()
         return 0
     p = m.platform
     print(f"machine: {m.source}   platform: {p.name} ({p.mass_kg:.4f} kg, weight {p.weight_n:.2f} N)")
-    print(f"cable: E = {m.material.youngs_modulus_pa / 1e9:.2f} GPa, Ø {m.material.diameter_m / MM:.2f} mm, "
+    print(f"cable: E = {m.material.youngs_modulus_pa / GPA:.2f} GPa, Ø {m.material.diameter_m / MM:.2f} mm, "
           f"ES = {m.material.axial_stiffness_n:.0f} N; tensions [{m.tension.min_n}, {m.tension.max_n}] N, "
           f"margin {m.tension.margin_n} N, method {m.tension.method}")
     print(f"{'cable':8} {'anchor mm':>24} {'pulley P mm':>24} {'r_p mm':>7} {'winch':>8} {'cfg':>3} "
@@ -197,7 +157,7 @@ def run_fk(args) -> int:
         json.dump(data, sys.stdout, indent=1)
         print()
     else:
-        print(f"pose {format_pose(pose)}  (rms cable residual {rms * 1e6:.3g} µm)")
+        print(f"pose {format_pose(pose)}  (rms cable residual {rms / UM:.3g} µm)")
     return 0
 
 
@@ -210,7 +170,7 @@ def run_workspace(args) -> int:
     n_ok = int(rep.feasible.sum())
     data = {
         "platform": robot.machine.platform.name, "step_mm": args.step, "extent_mm": args.extent,
-        "orientation_deg": list(args.orientation), "margin_n": robot.margin,
+        "orientation_deg": list(args.orientation), "margin_n": robot.margin_n,
         "grid_points": total, "feasible_points": n_ok, "feasible_fraction": n_ok / total,
         "reasons": dict(rep.reasons),
         "printing_box": {"min_mm": _v(rep.box_min_m / MM, 3), "max_mm": _v(rep.box_max_m / MM, 3),
@@ -223,7 +183,7 @@ def run_workspace(args) -> int:
         print()
     else:
         print(f"platform {data['platform']}, nozzle grid {2 * args.extent:.0f} mm cube at {args.step:g} mm, "
-              f"orientation {args.orientation} deg, tension margin {robot.margin} N")
+              f"orientation {args.orientation} deg, tension margin {robot.margin_n} N")
         print(f"  feasible: {n_ok}/{total} = {100 * n_ok / total:.1f} %")
         for why, count in rep.reasons.most_common():
             print(f"  not feasible, {why}: {count}")

@@ -1,18 +1,19 @@
-"""machine.cfg (YAML) → the immutable `Machine` of machine.py, in SI units.
+"""machine.cfg (YAML) → the immutable `Machine` of machine.py, in SI units: one builder per section.
 
-Millimetres, degrees, rpm, ms, GPa and the other units a person writes are converted here, once.
-Every error names the file, the line, the key path and what was expected, e.g.
-`machine.cfg:42: cables[3].winch.disk_radius: expected a positive length in mm, got -60`.
+`load_machine(path, platform=None)` reads the file, `parse_machine(text, src, platform=None)` the text; both
+return a `Machine`. Millimetres, degrees, rpm, ms, GPa and the other units a person writes are converted
+here, once, by the converters of `section.py`. Every error names the file, the line, the key path and what
+was expected, e.g. `machine.cfg:42: cables[3].winch.disk_radius: expected a positive length in mm, got -60`.
 Unknown keys (typos) and missing required keys are errors. `docs/config.md` documents every option.
+The configuration stores what the user wrote; what follows from it (the angle at which a winch is full,
+radius profiles) is the model's (`model/winch.py`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from cdpr_printer.config.machine import (
     Bus,
@@ -33,209 +34,24 @@ from cdpr_printer.config.machine import (
     Winch,
     _frozen_array,
 )
+from cdpr_printer.config.section import (
+    NONNEG_MM,
+    POS_MM,
+    VEC3_MM,
+    Section,
+    boolean,
+    choice,
+    integer,
+    pose,
+    scaled,
+    text,
+    vector,
+)
+from cdpr_printer.config.yaml_lines import parse_yaml, to_plain
 from cdpr_printer.errors import ConfigError
+from cdpr_printer.units import DEG, G_PER_M, GPA, KG_MM2, MM, MM3, MS, RPM, TWO_PI
 
-MM = 1e-3
-DEG = np.pi / 180.0
-MS = 1e-3
-RPM = 2.0 * np.pi / 60.0
 N_CABLES = 8
-
-
-# --- YAML with line numbers -------------------------------------------------------------------------
-
-class _Map(dict):
-    """A YAML mapping that remembers the line of every key (1-based) and of itself."""
-
-    line: int
-    key_lines: dict
-
-
-class _List(list):
-    line: int
-    item_lines: list
-
-
-class _Scalar:
-    __slots__ = ("value", "line")
-
-
-def _convert(node, loader, src: str):
-    if isinstance(node, yaml.MappingNode):
-        out = _Map()
-        out.line = node.start_mark.line + 1
-        out.key_lines = {}
-        for k_node, v_node in node.value:
-            key = loader.construct_object(k_node, deep=True)
-            if key in out:
-                raise ConfigError(f"{src}:{k_node.start_mark.line + 1}: duplicate key {key!r}")
-            out[key] = _convert(v_node, loader, src)
-            # a scalar's line is its value's; a section's is its key's (block style puts them apart)
-            at = v_node if isinstance(v_node, yaml.ScalarNode) else k_node
-            out.key_lines[key] = at.start_mark.line + 1
-        return out
-    if isinstance(node, yaml.SequenceNode):
-        out = _List(_convert(n, loader, src) for n in node.value)
-        out.line = node.start_mark.line + 1
-        out.item_lines = [n.start_mark.line + 1 for n in node.value]
-        return out
-    return loader.construct_object(node, deep=True)
-
-
-def parse_yaml(text: str, src: str):
-    """YAML text → nested _Map/_List/scalars with line numbers; YAML syntax errors become ConfigError."""
-    loader = yaml.SafeLoader(text)
-    try:
-        node = loader.get_single_node()
-        if node is None:
-            raise ConfigError(f"{src}: the file is empty")
-        return _convert(node, loader, src)
-    except yaml.MarkedYAMLError as e:
-        mark = e.problem_mark
-        line = mark.line + 1 if mark is not None else "?"
-        raise ConfigError(f"{src}:{line}: not valid YAML: {e.problem}") from None
-    finally:
-        loader.dispose()
-
-
-def to_plain(value):
-    """_Map/_List → dict/list (for reports and JSON)."""
-    if isinstance(value, dict):
-        return {k: to_plain(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [to_plain(v) for v in value]
-    return value
-
-
-class Section:
-    """Reads one mapping of the file: required and optional keys, each checked and converted.
-
-    Call `done()` after reading: any key not read is reported as unknown.
-    """
-
-    def __init__(self, src: str, mapping, path: str, line: int):
-        if not isinstance(mapping, dict):
-            raise ConfigError(f"{src}:{line}: {path or 'top level'}: expected a mapping of keys, "
-                              f"got {_show(mapping)}")
-        self.src = src
-        self.map = mapping
-        self.path = path
-        self.line = line
-        self.read: set = set()
-
-    def _key_path(self, key) -> str:
-        return f"{self.path}.{key}" if self.path else str(key)
-
-    def where(self, key) -> str:
-        line = self.map.key_lines.get(key, self.line) if hasattr(self.map, "key_lines") else self.line
-        return f"{self.src}:{line}: {self._key_path(key)}"
-
-    def has(self, key) -> bool:
-        return key in self.map
-
-    def get(self, key, conv: Callable, default=...):
-        self.read.add(key)
-        if key not in self.map:
-            if default is ...:
-                raise ConfigError(f"{self.src}:{self.line}: {self._key_path(key)}: required key is missing")
-            return default
-        return conv(self.map[key], self.where(key))
-
-    def section(self, key, default=...) -> Section:
-        self.read.add(key)
-        if key not in self.map:
-            if default is ...:
-                raise ConfigError(f"{self.src}:{self.line}: {self._key_path(key)}: required section is missing")
-            empty = _Map()
-            empty.line, empty.key_lines = self.line, {}
-            return Section(self.src, empty, self._key_path(key), self.line)
-        line = self.map.key_lines.get(key, self.line)
-        return Section(self.src, self.map[key], self._key_path(key), line)
-
-    def items(self, key) -> list:
-        """A list value: [(item, path, line)] for each element."""
-        self.read.add(key)
-        if key not in self.map:
-            raise ConfigError(f"{self.src}:{self.line}: {self._key_path(key)}: required key is missing")
-        value = self.map[key]
-        if not isinstance(value, list):
-            raise ConfigError(f"{self.where(key)}: expected a list, got {_show(value)}")
-        return [(v, f"{self._key_path(key)}[{i}]", value.item_lines[i]) for i, v in enumerate(value)]
-
-    def done(self) -> None:
-        unknown = [k for k in self.map if k not in self.read]
-        if unknown:
-            k = unknown[0]
-            known = ", ".join(sorted(str(x) for x in self.read))
-            raise ConfigError(f"{self.where(k)}: unknown key (known keys here: {known})")
-
-
-def _show(v) -> str:
-    if isinstance(v, dict):
-        return "a mapping"
-    if isinstance(v, list):
-        return f"a list of {len(v)}"
-    return repr(v) if isinstance(v, str) else str(v)
-
-
-# --- value checks: each returns the SI value or raises with the place ----------------------------
-
-def _number(v, where, what):
-    if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
-        raise ConfigError(f"{where}: expected {what}, got {_show(v)}")
-    return float(v)
-
-
-def scaled(scale: float, what: str, positive=False, nonneg=False, lo=None, hi=None):
-    def conv(v, where):
-        x = _number(v, where, what)
-        if positive and x <= 0 or nonneg and x < 0 or lo is not None and x < lo or hi is not None and x > hi:
-            raise ConfigError(f"{where}: expected {what}, got {_show(v)}")
-        return x * scale
-    return conv
-
-
-def vector(n: int, scale: float, what: str):
-    def conv(v, where):
-        if not isinstance(v, list) or len(v) != n:
-            raise ConfigError(f"{where}: expected {what} (a list of {n} numbers), got {_show(v)}")
-        return np.array([_number(x, where, what) for x in v]) * scale
-    return conv
-
-
-def integer(what: str, lo=None, hi=None, choices=None):
-    def conv(v, where):
-        if isinstance(v, bool) or not isinstance(v, int) or (lo is not None and v < lo) \
-                or (hi is not None and v > hi) or (choices is not None and v not in choices):
-            raise ConfigError(f"{where}: expected {what}, got {_show(v)}")
-        return int(v)
-    return conv
-
-
-def choice(*options: str):
-    def conv(v, where):
-        if v not in options:
-            raise ConfigError(f"{where}: expected one of {', '.join(options)}, got {_show(v)}")
-        return v
-    return conv
-
-
-def boolean(v, where):
-    if not isinstance(v, bool):
-        raise ConfigError(f"{where}: expected true or false, got {_show(v)}")
-    return v
-
-
-def text(v, where):
-    if not isinstance(v, str) or not v:
-        raise ConfigError(f"{where}: expected a non-empty text, got {_show(v)}")
-    return v
-
-
-LENGTH_MM = scaled(MM, "a length in mm")
-POS_MM = scaled(MM, "a positive length in mm", positive=True)
-NONNEG_MM = scaled(MM, "a length ≥ 0 in mm", nonneg=True)
-VEC3_MM = vector(3, MM, "a point in mm")
 
 
 # --- sections ----------------------------------------------------------------------------------------
@@ -304,7 +120,7 @@ def _winch(s: Section, defaults: dict, cable_diameter_m: float) -> Winch:
     if kind == "layered" and not theta_e > theta_s:
         raise ConfigError(f"{s.where('theta_end')}: must be greater than theta_start "
                           f"({theta_s / DEG:.3f}°), got {theta_e / DEG:.3f}°")
-    if kind == "layered" and theta_e - theta_s >= 2 * np.pi:
+    if kind == "layered" and theta_e - theta_s >= TWO_PI:
         raise ConfigError(f"{s.where('theta_end')}: the transition must span less than a turn")
     centre = val("disk_centre", vector(2, MM, "the disk centre [x, z] in mm in the winch pulley's plane"))
     pulley_r = val("pulley_radius", POS_MM) + 0.5 * cable_diameter_m
@@ -321,23 +137,16 @@ def _winch(s: Section, defaults: dict, cable_diameter_m: float) -> Winch:
         pulley_radius_m=pulley_r,
         disk_centre_m=_frozen_array(centre),
         capacity_m=capacity,
-        max_angle_rad=0.0,
         encoder_counts_per_rev=val("encoder_counts_per_rev", integer("a positive count", lo=1)),
         encoder_direction=val("encoder_direction", integer("1 or -1", choices=(1, -1))),
-        spiral_pitch_m_per_rad=val("spiral_pitch", scaled(MM / (2 * np.pi), "mm per turn ≥ 0", nonneg=True),
-                                   cable_diameter_m / (2 * np.pi)),
+        spiral_pitch_m_per_rad=val("spiral_pitch", scaled(MM / TWO_PI, "mm per turn ≥ 0", nonneg=True),
+                                   cable_diameter_m / TWO_PI),
     )
     d_me = np.hypot(centre[0] - pulley_r, centre[1])
     if d_me <= w.r_init_m + pulley_r + 0.01:
         raise ConfigError(f"{s.where('disk_centre')}: the disk (radius {disk_r / MM} mm) overlaps its pulley")
     s.done()
-    from dataclasses import replace
-
-    from cdpr_printer.model.winch import radius_profile
-
-    prof = radius_profile(w)
-    max_angle = float(prof.angle_for_wound(capacity))
-    return replace(w, max_angle_rad=max_angle)
+    return w
 
 
 def _cable(s: Section, index: int, defaults: dict, cable_d: float) -> Cable:
@@ -467,10 +276,10 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
     cs = top.section("cable")
     cable_d = cs.get("diameter", POS_MM)
     material = CableMaterial(
-        youngs_modulus_pa=cs.get("youngs_modulus", scaled(1e9, "a Young's modulus in GPa", positive=True)),
+        youngs_modulus_pa=cs.get("youngs_modulus", scaled(GPA, "a Young's modulus in GPa", positive=True)),
         diameter_m=cable_d,
         breaking_load_n=cs.get("breaking_load", scaled(1.0, "a force in N > 0", positive=True)),
-        linear_mass_kg_m=cs.get("linear_mass", scaled(1e-3, "a linear mass in g/m ≥ 0", nonneg=True)),
+        linear_mass_kg_m=cs.get("linear_mass", scaled(G_PER_M, "a linear mass in g/m ≥ 0", nonneg=True)),
     )
     cs.done()
 
@@ -516,7 +325,7 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
         peak_torque_nm=ms.get("peak_torque", scaled(1.0, "a torque in N·m > 0", positive=True)),
         current_at_torque_max_a=ms.get("current_at_torque_max", scaled(1.0, "a current in A > 0",
                                                                        positive=True)),
-        rotor_inertia_kg_m2=ms.get("rotor_inertia", scaled(1e-6, "an inertia in kg·mm² > 0", positive=True)),
+        rotor_inertia_kg_m2=ms.get("rotor_inertia", scaled(KG_MM2, "an inertia in kg·mm² > 0", positive=True)),
     )
     ms.done()
 
@@ -549,7 +358,6 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
                           f"{[a + 1 for a in anchors]}")
 
     vs = top.section("print_volume")
-    pose_conv = _pose_conv()
     box_min = vs.get("box_min", VEC3_MM)
     box_max = vs.get("box_max", VEC3_MM)
     if np.any(box_max <= box_min):
@@ -558,8 +366,8 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
         origin_m=_frozen_array(vs.get("origin", VEC3_MM)),
         box_min_m=_frozen_array(box_min),
         box_max_m=_frozen_array(box_max),
-        home_pose=_frozen_array(vs.get("home_pose", pose_conv)),
-        park_pose=_frozen_array(vs.get("park_pose", pose_conv)),
+        home_pose=_frozen_array(vs.get("home_pose", pose)),
+        park_pose=_frozen_array(vs.get("park_pose", pose)),
     )
     vs.done()
 
@@ -597,7 +405,7 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
         rotation_distance_m=es.get("rotation_distance", POS_MM),
         max_velocity_m_s=es.get("max_velocity", vel),
         max_accel_m_s2=es.get("max_accel", scaled(MM, "an acceleration in mm/s² > 0", positive=True)),
-        max_volumetric_m3_s=es.get("max_volumetric", scaled(1e-9, "a rate in mm³/s > 0", positive=True)),
+        max_volumetric_m3_s=es.get("max_volumetric", scaled(MM3, "a rate in mm³/s > 0", positive=True)),
         min_extrude_temp_c=es.get("min_extrude_temp", scaled(1.0, "a temperature in °C", lo=0, hi=500)),
         retract_length_m=es.get("retract_length", NONNEG_MM),
         retract_speed_m_s=es.get("retract_speed", vel),
@@ -631,14 +439,3 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
         heaters=heaters,
         raw=to_plain(data),
     )
-
-
-def _pose_conv():
-    v6 = vector(6, 1.0, "a pose [x, y, z] mm + [a, b, c] degrees")
-
-    def conv(v, where):
-        p = v6(v, where)
-        p[:3] *= MM
-        p[3:] *= DEG
-        return p
-    return conv

@@ -1,7 +1,7 @@
 """The machine as loaded from machine.cfg: immutable objects in SI units (m, rad, N, s, kg).
 
-`config.load_machine` builds these from the YAML file; tests build them in code. Nothing here computes
-kinematics: see `pulley.py`, `winch.py`, `tension.py` and `kinematics.py` for that.
+`config.loader.load_machine` builds these from the YAML file; tests build them in code. Nothing here
+computes the model: see `model/pulley.py`, `model/winch.py`, `model/tension.py` and `model/robot.py`.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ class Winch:
     theta_start + 2πn). layer_pitch_m: radius added per layer (the cable diameter).
     capacity_m: the most cable the disk can hold (< 2 m on the prototype).
     encoder_counts_per_rev and encoder_direction (+1/-1) map the winding angle to drive counts.
-    max_angle_rad: the most the disk may wind (slot depth).
+    The angle at which the disk is full is derived by the model (`model.winch.max_winding_angle`).
     """
 
     kind: str
@@ -60,7 +60,6 @@ class Winch:
     pulley_radius_m: float
     disk_centre_m: np.ndarray
     capacity_m: float
-    max_angle_rad: float
     encoder_counts_per_rev: int
     encoder_direction: int
     spiral_pitch_m_per_rad: float = 0.0

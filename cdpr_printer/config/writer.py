@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from cdpr_printer.config.loader import load_machine, parse_yaml, to_plain
+from cdpr_printer.config.loader import load_machine
+from cdpr_printer.config.yaml_lines import parse_yaml, to_plain
 from cdpr_printer.errors import ConfigError
 
 _PART = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)")

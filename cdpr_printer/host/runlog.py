@@ -18,7 +18,7 @@ def start_run_log(path: str | Path | None, machine, argv: list[str] | None = Non
     """Open the run log (None: no file) and write its header; later `LOG` records go to it too."""
     if path is None:
         return None
-    from cdpr_printer.cli.model import machine_json
+    from cdpr_printer.config.export import machine_to_dict
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -35,7 +35,7 @@ def start_run_log(path: str | Path | None, machine, argv: list[str] | None = Non
         f.write(f"# python {sys.version.split()[0]} on {platform.platform()}\n")
         f.write(f"# command: {' '.join(argv if argv is not None else sys.argv)}\n")
         f.write("# resolved machine configuration (SI units):\n")
-        for line in json.dumps(machine_json(machine), indent=1).splitlines():
+        for line in json.dumps(machine_to_dict(machine), indent=1).splitlines():
             f.write(f"#   {line}\n")
     handler.stream.close()
     handler.stream = open(path, "a", encoding="utf-8")  # noqa: SIM115 - owned by the handler

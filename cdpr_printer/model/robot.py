@@ -28,7 +28,8 @@ from cdpr_printer.errors import WorkspaceError
 from cdpr_printer.model import tension as tension_mod
 from cdpr_printer.model.pose import angular_velocity, as_poses, rotation_components
 from cdpr_printer.model.pulley import pulley_geometry
-from cdpr_printer.model.winch import layer_index, radius_profile, winch_span
+from cdpr_printer.model.winch import layer_index, max_winding_angle, radius_profile, winch_span
+from cdpr_printer.units import DEG, MM
 
 _THETA_TOL_RAD = 1e-12
 _MAX_FIXED_POINT = 30
@@ -51,7 +52,6 @@ class InverseResult:
     feasible: np.ndarray  # (N,) bool: tensions, capacity, torque
     margin_n: np.ndarray  # (N,) tension margin
     reason: np.ndarray  # (N,) object: '' or why not feasible
-    limiting_cable: np.ndarray  # (N,) int, -1 if feasible
 
 
 @dataclass
@@ -70,7 +70,6 @@ class PoseCheck:
 
 
 LIMIT_KINDS = np.array(["", "tension", "unwound", "capacity", "torque"], dtype=object)
-LIMIT_UNITS = {"tension": "N", "unwound": "mm", "capacity": "mm", "torque": "N·m"}
 
 
 @dataclass
@@ -78,9 +77,9 @@ class PoseEvaluation:
     """The machine model's limits at N poses, with amounts (`CableRobot.evaluate`).
 
     kind (N,) object: '' (feasible) or the first failing of 'tension', 'unwound', 'capacity', 'torque';
-    cable (N,) 0-based or -1; amount (N,) in LIMIT_UNITS[kind] (N short of the margin, mm past the clamp or
-    the capacity, N·m over the motor); margin_n (N,) distance of the tensions to [t_min, t_max];
-    tension_n, torque_nm (N, 8); winch_rate_rad_s (N, 8) or None without velocities.
+    cable (N,) 0-based or -1; amount (N,) in the unit of its kind: N short of the margin ('tension'), mm past
+    the clamp ('unwound') or the capacity ('capacity'), N·m over the motor ('torque'); margin_n (N,) distance
+    of the tensions to [t_min, t_max]; tension_n, torque_nm (N, 8); winch_rate_rad_s (N, 8) or None without velocities.
     """
 
     kind: np.ndarray
@@ -92,8 +91,26 @@ class PoseEvaluation:
     winch_rate_rad_s: np.ndarray | None
 
 
+def anchor_velocity(pose_rates: np.ndarray, omega: np.ndarray, rx, ry, rz):
+    """Velocity of each platform anchor, v + ω × r_i: three (8, N) arrays in m/s.
+
+    pose_rates (N, 6) (only the first three columns, v, are used); omega (N, 3) the angular velocity in rad/s;
+    rx, ry, rz (8, N) the lever arms r_i = R a_i in m.
+    """
+    vx = pose_rates[:, 0] + omega[:, 1] * rz - omega[:, 2] * ry
+    vy = pose_rates[:, 1] + omega[:, 2] * rx - omega[:, 0] * rz
+    vz = pose_rates[:, 2] + omega[:, 0] * ry - omega[:, 1] * rx
+    return vx, vy, vz
+
+
 class CableRobot:
-    """The machine model built from a `Machine` (machine.cfg)."""
+    """The machine model built from a `Machine` (machine.cfg).
+
+    Per cable, as (8, 1) columns for the pulley model: px, py, pz the frame pulley points P_i (m), r_p the
+    effective pulley radii (m) — the paper's symbols. Per cable (8,): const_length_m, cut_length_m,
+    max_angle_rad (the winding angle at which the winch is full). Limits: t_min_n, t_max_n, t_ref_n (the
+    reference tension of the distribution, changed by SET_PRELOAD), margin_n (N), torque_max_nm.
+    """
 
     def __init__(self, machine: Machine):
         self.machine = machine
@@ -107,20 +124,60 @@ class CableRobot:
         self.r_p = col([c.pulley.radius_m for c in cables])
         anchors = machine.platform.anchors_m[[c.anchor_index for c in cables]]
         self.anchors = anchors  # (8, 3) platform frame, in cable order
-        self.const_length = np.array([c.const_length_m for c in cables])
-        self.cut_length = np.array([c.cut_length_m for c in cables])
+        self.const_length_m = np.array([c.const_length_m for c in cables])
+        self.cut_length_m = np.array([c.cut_length_m for c in cables])
         self.profiles = [radius_profile(c.winch) for c in cables]
         self.winch_r_p = np.array([c.winch.pulley_radius_m for c in cables])
         self.disk_centre = np.array([c.winch.disk_centre_m for c in cables])
         self.configuration = [c.winch.configuration for c in cables]
-        self.max_angle = np.array([c.winch.max_angle_rad for c in cables])
-        self.clamp_angle = np.array([p.theta_clamp for p in self.profiles])
+        self.capacity_m = np.array([c.winch.capacity_m for c in cables])
+        self.max_angle_rad = np.array([max_winding_angle(c.winch, p) for c, p in zip(cables, self.profiles,
+                                                                                       strict=True)])
         self.es_n = machine.material.axial_stiffness_n
         lim = machine.tension
-        self.t_min, self.t_max, self.t_ref = lim.min_n, lim.max_n, lim.reference_n
-        self.margin = lim.margin_n
+        self.t_min_n, self.t_max_n, self.t_ref_n = lim.min_n, lim.max_n, lim.reference_n
+        self.margin_n = lim.margin_n
         self.method = lim.method
-        self.torque_max = machine.motor.torque_max_nm
+        self.torque_max_nm = machine.motor.torque_max_nm
+
+    # The names before units were spelled out (review §2.6), for the callers outside model/ until they switch:
+    # host/host.py (t_min, t_max, margin, and SET_PRELOAD writes t_ref), host/preflight.py, motion/planner.py
+    # (margin), twin/ (t_min, t_max, const_length, cut_length).
+    t_min = property(lambda self: self.t_min_n)
+    t_max = property(lambda self: self.t_max_n)
+    margin = property(lambda self: self.margin_n)
+    torque_max = property(lambda self: self.torque_max_nm)
+    const_length = property(lambda self: self.const_length_m)
+    cut_length = property(lambda self: self.cut_length_m)
+
+    @property
+    def t_ref(self) -> float:
+        return self.t_ref_n
+
+    @t_ref.setter
+    def t_ref(self, value: float) -> None:
+        self.t_ref_n = value
+
+    # --- winding radius and tension from torque ------------------------------------------------------
+
+    def winding_radius(self, angles_rad) -> np.ndarray:
+        """r_e(θ) in m at winding angles (8,) or (N, 8) rad (the model's angles: encoder + home offset)."""
+        a = np.asarray(angles_rad, dtype=float)
+        if a.shape[-1] != self.n:
+            raise ValueError(f"winding_radius: expected {self.n} angles per row, got shape {a.shape}")
+        out = np.empty_like(a)
+        for i, prof in enumerate(self.profiles):
+            out[..., i] = prof.radius_at(a[..., i])
+        return out
+
+    def tension_from_torque(self, torque_nm, angles_rad) -> np.ndarray:
+        """Cable tensions t = τ / r_e(θ) in N from motor torques (8,) or (N, 8) N·m at winding angles (same
+        shape, rad); §3.3.3. A cable only pulls: a negative torque gives a negative tension, not an error."""
+        q = np.asarray(torque_nm, dtype=float)
+        r = self.winding_radius(angles_rad)
+        if q.shape != r.shape:
+            raise ValueError(f"tension_from_torque: torques {q.shape} and angles {r.shape} differ in shape")
+        return q / r
 
     # --- geometry -----------------------------------------------------------------------------------
 
@@ -178,10 +235,10 @@ class CableRobot:
         g, (rx, ry, rz) = geometry
         w = tension_mod.wrench_matrix(g.ux, g.uy, g.uz, rx, ry, rz)
         w_ext = self.external_wrench(poses, accel, extra_wrench)
-        lo, hi = self.t_min + margin_n, self.t_max - margin_n
+        lo, hi = self.t_min_n + margin_n, self.t_max_n - margin_n
         if (method or self.method) == "closed_form":
             return tension_mod.closed_form(w, w_ext, lo, hi)
-        return tension_mod.exact(w, w_ext, lo, hi, float(np.clip(self.t_ref, lo, hi)))
+        return tension_mod.exact(w, w_ext, lo, hi, float(np.clip(self.t_ref_n, lo, hi)))
 
     # --- winch --------------------------------------------------------------------------------------
 
@@ -200,7 +257,7 @@ class CableRobot:
         for i, prof in enumerate(self.profiles):
             ex, ez = self.disk_centre[i]
             rp, cfg = self.winch_r_p[i], self.configuration[i]
-            target = self.cut_length[i] - stretch_free_m[i]
+            target = self.cut_length_m[i] - stretch_free_m[i]
             s = scale[i]
             # two passes over all poses put every pose on its layer; poses on a transition ramp then
             # iterate alone until θ stops moving
@@ -224,6 +281,14 @@ class CableRobot:
 
     # --- the inverse model --------------------------------------------------------------------------
 
+    def _cable_chain(self, l_robot_m: np.ndarray, tension_t: np.ndarray, elastic: bool = True):
+        """Eqs. 19–22 and the winding inverse for (8, N) l_robot and tensions: the elastic factor ES/(t+ES)
+        (1.0 rigid), l_const + l_robot, and the winch solution θ, r_e, l_winch, wound (each (8, N))."""
+        scale = self.es_n / (tension_t + self.es_n) if elastic else 1.0
+        outer = self.const_length_m[:, None] + l_robot_m
+        theta, radius, l_w, wound = self.solve_winches(outer * scale, scale)
+        return scale, outer, theta, radius, l_w, wound
+
     def inverse(self, poses, elastic: bool = True, accel=None, extra_wrench=None,
                 tensions_n: np.ndarray | None = None) -> InverseResult:
         """The whole chain for N poses. tensions_n (N, 8) overrides the distribution."""
@@ -235,22 +300,21 @@ class CableRobot:
             t, feasible, margin, limiting = tr.tension_n, tr.feasible, tr.margin_n, tr.limiting
         else:
             t = np.asarray(tensions_n, dtype=float)
-            feasible = np.all((t >= self.t_min) & (t <= self.t_max), axis=1)
-            margin = np.minimum(t - self.t_min, self.t_max - t).min(axis=1)
-            limiting = (t <= self.t_min) | (t >= self.t_max)
+            feasible = np.all((t >= self.t_min_n) & (t <= self.t_max_n), axis=1)
+            margin = np.minimum(t - self.t_min_n, self.t_max_n - t).min(axis=1)
+            limiting = (t <= self.t_min_n) | (t >= self.t_max_n)
         tt = t.T  # (8, N)
-        scale = self.es_n / (tt + self.es_n) if elastic else 1.0
-        outer = self.const_length[:, None] + g.l_robot_m
-        theta, radius, l_w, wound = self.solve_winches(outer * scale, scale)
+        scale, outer, theta, radius, l_w, wound = self._cable_chain(g.l_robot_m, tt, elastic)
         length = l_w + outer
         free = length * scale if elastic else length
         torque = tt * radius
         layer = np.stack([layer_index(c.winch, theta[i]) for i, c in enumerate(self.machine.cables)])
-        reason, cable = self._reasons(feasible, limiting, wound, torque)
+        kind, _cable, _amount = self._classify(feasible, limiting, np.zeros(len(p)), wound, torque)
+        reason = self._reason_texts(kind)
         return InverseResult(
             l_robot_m=g.l_robot_m.T, l_winch_m=l_w.T, length_m=length.T, free_length_m=np.asarray(free).T,
             tension_n=t, motor_angle_rad=theta.T, radius_m=radius.T, layer=layer.T, torque_nm=torque.T,
-            wound_m=wound.T, feasible=reason == "", margin_n=margin, reason=reason, limiting_cable=cable)
+            wound_m=wound.T, feasible=reason == "", margin_n=margin, reason=reason)
 
     def _classify(self, tension_ok, limiting, margin_n, wound, torque):
         """The first limit each pose breaks, in the order tension, unwound, capacity, torque: kind code
@@ -266,54 +330,38 @@ class CableRobot:
             kind[idx] = 1
             cable[idx] = np.where(flagged.any(axis=1), np.argmax(flagged, axis=1), -1)
             amount[idx] = np.maximum(-margin_n[idx], 0.0)  # how far the best tensions miss the bounds
-        capacity = np.array([c.winch.capacity_m for c in self.machine.cables])[:, None]
-        for code, excess, to_unit in ((2, -wound, 1e3), (3, wound - capacity, 1e3),
-                                      (4, torque - self.torque_max, 1.0)):
+        capacity = self.capacity_m[:, None]
+        for code, excess, unit in ((2, -wound, MM), (3, wound - capacity, MM),
+                                   (4, torque - self.torque_max_nm, 1.0)):
             hit = (excess > 0).any(axis=0) & (kind == 0)
             if hit.any():
                 idx = np.flatnonzero(hit)
                 worst = np.argmax(excess[:, idx], axis=0)
-                kind[idx], cable[idx], amount[idx] = code, worst, excess[worst, idx] * to_unit
+                kind[idx], cable[idx], amount[idx] = code, worst, excess[worst, idx] / unit
         return kind, cable, amount
 
     def _reason_texts(self, kind: np.ndarray) -> np.ndarray:
         texts = np.array(["", "no tension distribution within limits", "cable fully unwound (past its clamp)",
                           "winch full (more than its capacity wound)",
-                          f"motor torque above {self.torque_max} N·m"], dtype=object)
+                          f"motor torque above {self.torque_max_nm} N·m"], dtype=object)
         return texts[kind]
-
-    def _reasons(self, tension_ok, limiting, wound, torque, margin_n=None):
-        """Why each pose fails (text, '' if feasible) and its limiting cable (0 when none is singled out)."""
-        margin = np.zeros(wound.shape[1]) if margin_n is None else margin_n
-        kind, cable, _ = self._classify(tension_ok, limiting, margin, wound, torque)
-        cable = np.where((kind != 0) & (cable < 0), 0, cable)
-        return self._reason_texts(kind), cable
-
-    def motor_angles(self, poses, elastic: bool = True, accel=None) -> np.ndarray:
-        """(N, 8) motor angles in rad: the streaming path."""
-        return self.inverse(poses, elastic=elastic, accel=accel).motor_angle_rad
 
     def _evaluate(self, poses, velocities, margin_n):
         """One geometry, one tension distribution (bounds shrunk by the margin) and one winch solution per
         pose; returns the limit codes, cables, amounts, the margin used, tensions, torques and winch rates."""
         p = as_poses(poses)
-        m = self.margin if margin_n is None else margin_n
+        m = self.margin_n if margin_n is None else margin_n
         geo = self.geometry(p)
         g, (rx, ry, rz) = geo
         tr = self.tensions(p, margin_n=m, geometry=geo)
         tt = tr.tension_n.T
-        scale = self.es_n / (tt + self.es_n)
-        outer = self.const_length[:, None] + g.l_robot_m
-        _theta, radius, _lw, wound = self.solve_winches(outer * scale, scale)
+        _scale, _outer, _theta, radius, _lw, wound = self._cable_chain(g.l_robot_m, tt)
         torque = tt * radius
         kind, cable, amount = self._classify(tr.feasible, tr.limiting, tr.margin_n, wound, torque)
         rates = None
         if velocities is not None:
             q = as_poses(velocities)
-            w = angular_velocity(p, q)
-            vx = q[:, 0] + w[:, 1] * rz - w[:, 2] * ry
-            vy = q[:, 1] + w[:, 2] * rx - w[:, 0] * rz
-            vz = q[:, 2] + w[:, 0] * ry - w[:, 1] * rx
+            vx, vy, vz = anchor_velocity(q, angular_velocity(p, q), rx, ry, rz)
             rates = ((g.ux * vx + g.uy * vy + g.uz * vz) / radius).T  # winding in at −dl/dt / r_e
         return kind, cable, amount, tr.margin_n + m, tr.tension_n, torque.T, rates
 
@@ -346,10 +394,7 @@ class CableRobot:
         p = as_poses(poses)
         q = as_poses(pose_rates)
         g, (rx, ry, rz) = self.geometry(p) if geometry is None else geometry
-        w = angular_velocity(p, q)
-        vx = q[:, 0] + w[:, 1] * rz - w[:, 2] * ry
-        vy = q[:, 1] + w[:, 2] * rx - w[:, 0] * rz
-        vz = q[:, 2] + w[:, 0] * ry - w[:, 1] * rx
+        vx, vy, vz = anchor_velocity(q, angular_velocity(p, q), rx, ry, rz)
         return -(g.ux * vx + g.uy * vy + g.uz * vz).T
 
     def winch_rates(self, poses, pose_rates) -> np.ndarray:
@@ -359,8 +404,7 @@ class CableRobot:
         p = as_poses(poses)
         geo = self.geometry(p)
         rates = self.length_rates(p, pose_rates, geometry=geo)
-        outer = self.const_length[:, None] + geo[0].l_robot_m
-        radius = self.solve_winches(outer)[1]
+        radius = self._cable_chain(geo[0].l_robot_m, None, elastic=False)[3]
         return -rates / radius.T
 
     # --- forward model ------------------------------------------------------------------------------
@@ -374,7 +418,7 @@ class CableRobot:
         target = np.asarray(motor_angles_rad, dtype=float).reshape(-1)
         x0 = np.array(self.machine.volume.park_pose if guess is None else guess, dtype=float)
 
-        fixed = np.full((1, self.n), self.t_ref)
+        fixed = np.full((1, self.n), self.t_ref_n)
 
         def residual(x, elastic_now):
             # the rigid stage holds tensions fixed: a smooth problem whose basin is wide; the elastic stage
@@ -396,5 +440,5 @@ class CableRobot:
 def format_pose(pose) -> str:
     """A pose for people: X Y Z in mm and A B C in degrees."""
     p = np.asarray(pose, dtype=float)
-    return (f"X{p[0] * 1e3:.3f} Y{p[1] * 1e3:.3f} Z{p[2] * 1e3:.3f} "
-            f"A{np.degrees(p[3]):.3f} B{np.degrees(p[4]):.3f} C{np.degrees(p[5]):.3f}")
+    return (f"X{p[0] / MM:.3f} Y{p[1] / MM:.3f} Z{p[2] / MM:.3f} "
+            f"A{p[3] / DEG:.3f} B{p[4] / DEG:.3f} C{p[5] / DEG:.3f}")

@@ -25,8 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cdpr_printer.config.machine import Winch
-
-TWO_PI = 2.0 * np.pi
+from cdpr_printer.units import TWO_PI
 
 
 @dataclass(frozen=True)
@@ -94,13 +93,22 @@ def radius_profile(w: Winch, turns: int | None = None) -> RadiusProfile:
             pts_r += [r0 + n * w.layer_pitch_m, r0 + (n + 1) * w.layer_pitch_m]
         theta = np.array(pts_t)
         radius = np.array(pts_r)
-    else:  # config.py rejects other kinds; a hand-built Winch may not
+    else:  # config/loader.py rejects other kinds; a hand-built Winch may not
         raise ValueError(f"unknown winch kind {w.kind!r}")
     dt = np.diff(theta)
     wound = np.concatenate([[0.0], np.cumsum(0.5 * (radius[:-1] + radius[1:]) * dt)])
     for a in (theta, radius, wound):
         a.setflags(write=False)
     return RadiusProfile(theta, radius, wound)
+
+
+def max_winding_angle(w: Winch, profile: RadiusProfile | None = None) -> float:
+    """The winding angle θ (rad) at which the disk holds its capacity: W(θ) = capacity_m.
+
+    Derived here from what machine.cfg says (capacity, disk, layers), not stored in the configuration;
+    `profile` is `radius_profile(w)` when the caller already has it."""
+    prof = radius_profile(w) if profile is None else profile
+    return float(prof.angle_for_wound(w.capacity_m))
 
 
 def algorithm_1_radius(theta: float, theta_start: float, theta_end: float, r_init: float,
