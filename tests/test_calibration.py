@@ -17,7 +17,12 @@ from machines import make_machine
 from scipy.spatial.transform import Rotation
 from test_cfg_writer import CFG
 
-from cdpr_printer.calibration import steps as cal
+from cdpr_printer.calibration import frame as cal_frame
+from cdpr_printer.calibration import platform_pose as cal_pose
+from cdpr_printer.calibration import preload as cal_preload
+from cdpr_printer.calibration import pulley as cal_pulley
+from cdpr_printer.calibration import tables
+from cdpr_printer.calibration import winding as cal_winding
 from cdpr_printer.calibration.fitting import fit_circle, fit_plane, fit_rigid
 from cdpr_printer.cli.calibrate import main
 from cdpr_printer.config.loader import load_machine
@@ -62,7 +67,7 @@ def test_frame_registration_recovers_the_tracker_transform_within_tracker_noise(
         t = rng.uniform(-2, 2, 3)
         # tracker coordinates of the points: robot = R·tracker + t
         tracker = (FRAME_POINTS - t) @ rot + rng.normal(0, TRACKER_M, FRAME_POINTS.shape)
-        reg = cal.register_frame([f"F{i}" for i in range(6)], tracker, FRAME_POINTS)
+        reg = cal_frame.register_frame([f"F{i}" for i in range(6)], tracker, FRAME_POINTS)
         corners = np.array(np.meshgrid([-0.5, 0.5], [-0.5, 0.5], [-0.5, 0.5])).reshape(3, -1).T
         true_tracker = (corners - t) @ rot
         worst_t = max(worst_t, np.max(np.linalg.norm(reg.transform.apply(true_tracker) - corners, axis=1)))
@@ -106,7 +111,7 @@ def test_pulley_centre_within_50_um_and_axis_within_0_2_deg():
         centre = np.array([0.5, -0.5, 0.5]) + rng.normal(0, 0.005, 3)
         axis = np.array([0, 0, 1.0]) + rng.normal(0, 0.02, 3)
         pts = circle_points(centre, axis, 0.025, np.linspace(0, 300, 12) + rng.uniform(0, 360), rng)
-        p = cal.calibrate_pulley(1, pts, axis_hint=[0, 0, 1], x_direction_hint=[-1, 1, 0])
+        p = cal_pulley.calibrate_pulley(1, pts, axis_hint=[0, 0, 1], x_direction_hint=[-1, 1, 0])
         worst_c = max(worst_c, np.linalg.norm(p.position_m - centre))
         worst_a = max(worst_a, angle_between_deg(p.axis, axis))
         assert p.circle.rms_m < 3 * TRACKER_M
@@ -118,7 +123,7 @@ def test_pulley_centre_within_50_um_and_axis_within_0_2_deg():
 def test_pulley_axis_sign_follows_the_hint_and_the_adapter_offset_moves_P_along_it():
     rng = np.random.default_rng(5)
     pts = circle_points([0.5, 0.5, -0.5], [0, 0, 1], 0.02, np.arange(0, 360, 30), rng, noise=0.0)
-    down = cal.calibrate_pulley(4, pts, axis_hint=[0, 0, -1], axis_offset_m=0.01)
+    down = cal_pulley.calibrate_pulley(4, pts, axis_hint=[0, 0, -1], axis_offset_m=0.01)
     assert np.allclose(down.axis, [0, 0, -1], atol=1e-9)
     assert np.allclose(down.position_m, [0.5, 0.5, -0.51], atol=1e-9)
     assert down.config_updates() == {"cables[4].pulley.position": [500.0, 500.0, -510.0],
@@ -143,7 +148,7 @@ def test_winch_axis_from_four_disk_points():
         centre = np.array([0.7, 0.6, 0.4])
         axis = np.array([1.0, -1.0, 0.0])
         pts = circle_points(centre, axis, 0.055, np.array([0, 90, 180, 270.0]) + 17, rng)
-        w = cal.calibrate_winch_axis(0, pts, axis_hint=axis)
+        w = cal_pulley.calibrate_winch_axis(0, pts, axis_hint=axis)
         worst = max(worst, np.linalg.norm(w.centre_m - centre))
         assert angle_between_deg(w.axis, axis) < 0.2
         assert angle_between_deg(w.zero_direction, pts[0] - centre) < 0.2
@@ -161,7 +166,7 @@ def test_winch_axis_from_four_disk_points():
 ])
 def test_circle_fit_rejects_degenerate_points(points, message):
     with pytest.raises(CalibrationError, match=message):
-        cal.calibrate_pulley(0, points, axis_hint=[0, 0, 1])
+        cal_pulley.calibrate_pulley(0, points, axis_hint=[0, 0, 1])
 
 
 def test_a_plane_needs_three_points_off_a_line():
@@ -198,7 +203,7 @@ def test_winding_fit_recovers_table_4_exactly_without_noise():
     m = make_machine()
     for i, c in enumerate(m.cables):
         th, y, ph = draw_wire(c.winch, None, noise_m=0.0, resolution_m=0.0)
-        fit = cal.fit_winding(i, shifted(c.winch, 37.0), th, y, ph)  # start far off: the scan finds it
+        fit = cal_winding.fit_winding(i, shifted(c.winch, 37.0), th, y, ph)  # start far off: the scan finds it
         assert abs(fit.winch.theta_start_rad - c.winch.theta_start_rad) < 1e-3 * DEG
         assert abs(fit.winch.theta_end_rad - c.winch.theta_end_rad) < 1e-3 * DEG
         assert np.sqrt(np.mean(fit.layer_residual_m**2)) < 1e-9
@@ -210,7 +215,7 @@ def test_winding_fit_with_sensor_noise_recovers_theta_start_within_4_deg():
     worst = 0.0
     for i, c in enumerate(m.cables):
         th, y, ph = draw_wire(c.winch, rng)
-        fit = cal.fit_winding(i, shifted(c.winch, -150.0), th, y, ph)
+        fit = cal_winding.fit_winding(i, shifted(c.winch, -150.0), th, y, ph)
         d = fit.to_json()
         err = abs(fit.winch.theta_start_rad - c.winch.theta_start_rad) / DEG
         worst = max(worst, err)
@@ -226,7 +231,7 @@ def test_winding_fit_picks_the_right_turn_for_a_transition_past_360_deg():
     w = m.cables[4].winch  # Table 4: θ_start 385.11°, first overlap after a full turn
     th, y, ph = draw_wire(w, np.random.default_rng(3))
     for start in (-360.0, 360.0, 180.0):
-        fit = cal.fit_winding(4, shifted(w, start), th, y, ph)
+        fit = cal_winding.fit_winding(4, shifted(w, start), th, y, ph)
         assert abs(fit.winch.theta_start_rad / DEG - 385.11) < 4.0
 
 
@@ -234,7 +239,7 @@ def test_winding_fit_with_free_radius_recovers_the_layer_0_radius():
     m = make_machine()
     truth = replace(m.cables[2].winch, disk_radius_m=m.cables[2].winch.disk_radius_m + 0.05 * MM)
     th, y, ph = draw_wire(truth, np.random.default_rng(9), noise_m=0.05e-3)
-    fit = cal.fit_winding(2, m.cables[2].winch, th, y, ph, fit_radius=True)
+    fit = cal_winding.fit_winding(2, m.cables[2].winch, th, y, ph, fit_radius=True)
     assert abs(fit.winch.r_init_m - truth.r_init_m) < 5e-6  # measured: 1.5 µm (1-σ 3 µm)
     assert abs(fit.winch.theta_start_rad - truth.theta_start_rad) < 4 * DEG
     updates = fit.config_updates()
@@ -246,19 +251,19 @@ def test_winding_fit_rejects_what_cannot_show_a_transition():
     th, y, ph = draw_wire(w, None, noise_m=0.0)
     short = th < 300 * DEG
     with pytest.raises(CalibrationError, match="at least 360° is needed"):
-        cal.fit_winding(0, w, th[short], y[short], ph[short])
+        cal_winding.fit_winding(0, w, th[short], y[short], ph[short])
     with pytest.raises(CalibrationError, match="at least 20"):
-        cal.fit_winding(0, w, th[:10], y[:10])
+        cal_winding.fit_winding(0, w, th[:10], y[:10])
     y2 = y.copy()
     y2[5] = np.nan
     with pytest.raises(CalibrationError, match="NaN"):
-        cal.fit_winding(0, w, th, y2, ph)
+        cal_winding.fit_winding(0, w, th, y2, ph)
     ph2 = ph.copy()
     ph2[0] = "x"
     with pytest.raises(CalibrationError, match="phase 'x' has only 1"):
-        cal.fit_winding(0, w, th, y, ph2)
+        cal_winding.fit_winding(0, w, th, y, ph2)
     with pytest.raises(CalibrationError, match="layered"):
-        cal.fit_winding(0, replace(w, kind="drum"), th, y, ph)
+        cal_winding.fit_winding(0, replace(w, kind="drum"), th, y, ph)
 
 
 # --- preload and Table 6 (§3.3.3) --------------------------------------------------------------------
@@ -270,11 +275,11 @@ def test_preload_tensions_and_equilibrium_from_torques_at_rest():
     t = robot.tensions(pose[None, :]).tension_n
     inv = robot.inverse(pose[None, :], tensions_n=t)
     torque = inv.tension_n[0] * inv.radius_m[0]
-    rep = cal.preload_report(m, inv.motor_angle_rad[0], torque, pose)
+    rep = cal_preload.measure_preload(m, inv.motor_angle_rad[0], torque, pose)
     assert np.allclose(rep.tension_n, t[0], rtol=1e-9)
     assert np.allclose(rep.theoretical_n[:3], [0, 0, m.platform.weight_n])
     assert np.max(np.abs(rep.discrepancy_n)) < 1e-6
-    d = rep.to_json()
+    d = cal_preload.preload_json(rep)
     assert list(d["table_6"]["cables"]) == ["Fx_N", "Fy_N", "Fz_N", "Mx_Nm", "My_Nm", "Mz_Nm"]
 
 
@@ -289,7 +294,7 @@ def test_preload_discrepancy_is_cables_minus_weight_as_in_table_6():
         pose[None, :])[0])
     angles = np.full(8, 400 * DEG)
     radius = np.array([radius_profile(c.winch).radius_at(400 * DEG) for c in m.cables])
-    rep = cal.preload_report(m, angles, t * radius, pose)
+    rep = cal_preload.measure_preload(m, angles, t * radius, pose)
     assert np.allclose(rep.wrench_n, wanted, atol=1e-9)
     assert np.isclose(rep.theoretical_n[2], 25.49, atol=0.005)
     assert np.isclose(rep.discrepancy_n[2], 27.94 - 25.49, atol=0.005)
@@ -298,9 +303,9 @@ def test_preload_discrepancy_is_cables_minus_weight_as_in_table_6():
 def test_preload_rejects_pushing_cables_and_missing_ones():
     m = make_machine()
     with pytest.raises(CalibrationError, match="c3 has a negative torque"):
-        cal.preload_report(m, np.zeros(8), [1, 1, -1, 1, 1, 1, 1, 1], np.zeros(6))
+        cal_preload.measure_preload(m, np.zeros(8), [1, 1, -1, 1, 1, 1, 1, 1], np.zeros(6))
     with pytest.raises(CalibrationError, match="each of the 8 cables"):
-        cal.preload_report(m, np.zeros(7), np.ones(7), np.zeros(6))
+        cal_preload.measure_preload(m, np.zeros(7), np.ones(7), np.zeros(6))
 
 
 # --- platform pose (§4.1) ----------------------------------------------------------------------------
@@ -315,7 +320,7 @@ def test_platform_pose_from_tracker_points(platform, anchors):
         rot = rotation_matrices(pose[None, :])[0]
         local = m.platform.anchors_m[np.array(anchors) - 1]
         meas = local @ rot.T + pose[:3] + rng.normal(0, TRACKER_M, local.shape)
-        res = cal.fit_platform_pose([str(a) for a in anchors], local, meas)
+        res = cal_pose.fit_platform_pose([str(a) for a in anchors], local, meas)
         worst_p = max(worst_p, np.linalg.norm(res.pose[:3] - pose[:3]))
         worst_a = max(worst_a, np.max(np.abs(res.pose[3:] - pose[3:])) / DEG)
     assert worst_p < 60e-6  # measured: optim 40 µm from 3 points, init_x 25 µm from 6
@@ -326,10 +331,10 @@ def test_platform_pose_needs_three_points_off_a_line():
     m = make_machine("optim")
     local = m.platform.anchors_m[[1, 2]]
     with pytest.raises(CalibrationError, match="at least 3"):
-        cal.fit_platform_pose(["2", "3"], local, local)
+        cal_pose.fit_platform_pose(["2", "3"], local, local)
     line = np.array([[0, 0, 0], [0.1, 0, 0], [0.2, 0, 0.0]])
     with pytest.raises(CalibrationError, match="collinear"):
-        cal.fit_platform_pose(["a", "b", "c"], line, line)
+        cal_pose.fit_platform_pose(["a", "b", "c"], line, line)
 
 
 # --- CSV readers -------------------------------------------------------------------------------------
@@ -352,11 +357,11 @@ def _csv(tmp_path, name, text):
 ])
 def test_csv_errors_name_the_file_and_line(tmp_path, text, message):
     with pytest.raises(ConfigError, match=message):
-        cal.read_points(_csv(tmp_path, "pts.csv", text), require_names=True)
+        tables.read_points(_csv(tmp_path, "pts.csv", text), require_names=True)
 
 
 def test_csv_header_is_case_insensitive_and_converts_units(tmp_path):
-    t = cal.read_preload(_csv(tmp_path, "t.csv", "Cable,Angle_deg,Torque_Nm\n1,90,0.5\n"))
+    t = tables.read_preload(_csv(tmp_path, "t.csv", "Cable,Angle_deg,Torque_Nm\n1,90,0.5\n"))
     assert t.numbers["angle_deg"][0] == 90 and t.numbers["torque_nm"][0] == 0.5 and t.texts["cable"] == ["1"]
 
 

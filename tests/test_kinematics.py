@@ -195,3 +195,50 @@ def test_winch_rates_match_motor_angle_differences():
     ap = robot.inverse(pose + h * rate, elastic=False, tensions_n=fixed).motor_angle_rad
     am = robot.inverse(pose - h * rate, elastic=False, tensions_n=fixed).motor_angle_rad
     assert np.allclose(robot.winch_rates(pose, rate), (ap - am) / (2 * h), rtol=2e-3, atol=1e-6)
+
+
+# --- tension from motor torque, and the preload equilibrium (§3.3.3) ------------------------------------
+
+def test_tension_from_torque_divides_by_the_layer_radius():
+    """machines.py: 60 mm disks and a 0.54 mm cable, so layer 0 winds at 60.27 mm and layer 1 at 60.81 mm."""
+    from machines import THETA_END, THETA_START
+
+    robot = ROBOTS["optim"]
+    layer0 = np.radians(np.array(THETA_START)) - 1.0  # a radian before the first transition
+    layer1 = np.radians(np.array(THETA_END)) + 0.5  # past it, before the second
+    assert np.allclose(robot.winding_radius(layer0), 0.06027, atol=1e-12)
+    assert np.allclose(robot.winding_radius(layer1), 0.06081, atol=1e-12)
+    torque = np.full(8, 0.6027)
+    assert np.allclose(robot.tension_from_torque(torque, layer0), 10.0, atol=1e-9)
+    both = robot.tension_from_torque(np.stack([torque, torque]), np.stack([layer0, layer1]))
+    assert both.shape == (2, 8) and np.allclose(both[1], 0.6027 / 0.06081, atol=1e-9)
+    with pytest.raises(ValueError, match="8 angles"):
+        robot.winding_radius(layer0[:7])
+
+
+def test_preload_check_balances_the_weight_and_names_what_is_off():
+    from cdpr_printer.model.preload import check_preload, format_preload
+
+    robot = ROBOTS["init_x"]
+    pose = np.array([0.02, 0.01, -0.05, 0.0, 0.01, 0.0])
+    inv = robot.inverse(pose)
+    torque = inv.tension_n[0] * inv.radius_m[0]
+    extruder = np.append(torque, 0.3)  # the bus feedback's ninth drive is the extruder: ignored
+    eq = check_preload(robot, pose, extruder, inv.motor_angle_rad[0])
+    assert eq.ok, eq.problems
+    assert np.allclose(eq.tension_n, inv.tension_n[0], rtol=1e-9)
+    weight = robot.machine.platform.mass_kg * 9.81
+    assert np.allclose(eq.theoretical_n[:3], [0, 0, weight], atol=1e-9)  # the cables hold the platform up
+    assert np.abs(eq.discrepancy_n).max() < 1e-6
+    assert (eq.force_tolerance_n, eq.moment_tolerance_nm) == (3.0, 0.3)  # machine.cfg's defaults
+    # one cable 120 N: over t_max = 100 N, and its pull upsets the force sum by far more than 3 N
+    hi = torque.copy()
+    hi[2] = 120.0 * inv.radius_m[0, 2]
+    bad = check_preload(robot, pose, hi, inv.motor_angle_rad[0], 3.0, 0.3)
+    assert not bad.ok
+    assert bad.problems[0].startswith("c3: tension 120.00 N outside [5, 100] N")
+    assert any(p.startswith("force sum differs") for p in bad.problems)
+    text = format_preload(bad)
+    assert "c3: 120.00" in text and text.splitlines()[-1].startswith("preload NOT OK: c3: tension")
+    with pytest.raises(ValueError, match="each of the 8 cables"):
+        check_preload(robot, pose, torque[:7], inv.motor_angle_rad[0])

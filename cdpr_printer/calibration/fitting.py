@@ -64,9 +64,6 @@ class RigidTransform:
         p = np.asarray(points, dtype=float)
         return p @ self.rotation.T + self.translation_m
 
-    def apply_direction(self, vectors) -> np.ndarray:
-        return np.asarray(vectors, dtype=float) @ self.rotation.T
-
     def inverse(self) -> RigidTransform:
         rt = self.rotation.T
         return RigidTransform(rt, -rt @ self.translation_m)

@@ -23,10 +23,16 @@ from pathlib import Path
 import numpy as np
 
 from cdpr_printer import plots
-from cdpr_printer.calibration import steps as cal
+from cdpr_printer.calibration import frame as cal_frame
+from cdpr_printer.calibration import platform_pose as cal_pose
+from cdpr_printer.calibration import preload as cal_preload
+from cdpr_printer.calibration import pulley as cal_pulley
+from cdpr_printer.calibration import tables
+from cdpr_printer.calibration import winding as cal_winding
 from cdpr_printer.config.loader import load_machine
 from cdpr_printer.config.writer import write_config
 from cdpr_printer.errors import CdprError, ConfigError
+from cdpr_printer.units import DEG, MM
 
 HELP = "Turn laser-tracker and sensor measurements into machine.cfg values (§3.3)"
 
@@ -89,7 +95,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     s.add_argument("--fit-span", action="store_true", help="fit θ_end freely too (default: keep the span)")
     s.add_argument("--fit-radius", action="store_true", help="fit the layer-0 radius too (writes disk_radius)")
     s.add_argument("--fit-pitch", action="store_true", help="fit the layer pitch too (reported only)")
-    s.add_argument("--resolution", type=float, default=cal.DRAW_WIRE_RESOLUTION_M / cal.MM, metavar="MM",
+    s.add_argument("--resolution", type=float, default=cal_winding.DRAW_WIRE_RESOLUTION_M / MM, metavar="MM",
                    help="draw-wire sensor resolution (default 0.2 mm)")
     s.add_argument("--plot", metavar="DIR", help="write Figures 19 and 20 per winch as PNGs into DIR")
     _common(s, write=True)
@@ -138,18 +144,18 @@ def _write(args, updates: dict, summary: list[str]) -> None:
     (print(msg, file=sys.stderr) if args.json == "-" else summary.append(msg))
 
 
-def _points(args, table: cal.Table) -> np.ndarray:
+def _points(args, table: tables.Table) -> np.ndarray:
     pts = table.numbers["points_m"]
     if getattr(args, "transform", None):
-        pts = cal.load_transform(args.transform).apply(pts)
+        pts = tables.load_transform(args.transform).apply(pts)
     return pts
 
 
 def _frame(args) -> int:
-    measured = cal.read_points(args.measured, require_names=True, what="measured frame points")
-    nominal = cal.read_points(args.nominal, require_names=True, what="nominal frame points")
-    names, a, b = cal.match_points(measured, nominal)
-    reg = cal.register_frame(names, a, b)
+    measured = tables.read_points(args.measured, require_names=True, what="measured frame points")
+    nominal = tables.read_points(args.nominal, require_names=True, what="nominal frame points")
+    names, a, b = tables.match_points(measured, nominal)
+    reg = cal_frame.register_frame(names, a, b)
     d = reg.to_json()
     lines = [f"frame registration from {len(names)} points: rms {d['rms_mm']:.4f} mm, max {d['max_mm']:.4f} mm "
              f"(tracker accuracy {d['tracker_accuracy_mm']} mm)",
@@ -163,28 +169,28 @@ def _frame(args) -> int:
 def _pulley(args, winch_axis: bool = False) -> int:
     m = load_machine(_config_path(args))
     names = [c.name for c in m.cables]
-    table = cal.read_points(args.points, what="winch points" if winch_axis else "pulley points")
+    table = tables.read_points(args.points, what="winch points" if winch_axis else "pulley points")
     results, lines, updates = [], [], {}
-    for k, t in cal.group_by_cable(table, args.cable, names).items():
+    for k, t in tables.group_by_cable(table, args.cable, names).items():
         pts = _points(args, t)
         hint = args.axis_hint
         if winch_axis:
-            r = cal.calibrate_winch_axis(k, pts, hint)
-            lines.append(f"{names[k]} winch: centre [{', '.join(f'{v:.3f}' for v in r.centre_m / cal.MM)}] mm, "
-                         f"axis [{', '.join(f'{v:.5f}' for v in r.axis)}], radius {r.circle.radius_m / cal.MM:.3f} mm, "
-                         f"rms {r.circle.rms_m / cal.MM:.4f} mm")
+            r = cal_pulley.calibrate_winch_axis(k, pts, hint)
+            lines.append(f"{names[k]} winch: centre [{', '.join(f'{v:.3f}' for v in r.centre_m / MM)}] mm, "
+                         f"axis [{', '.join(f'{v:.5f}' for v in r.axis)}], radius {r.circle.radius_m / MM:.3f} mm, "
+                         f"rms {r.circle.rms_m / MM:.4f} mm")
         else:
             rot = m.cables[k].pulley.rotation
-            r = cal.calibrate_pulley(k, pts, hint if hint is not None else rot[2], rot[0],
-                                     args.axis_offset * cal.MM)
+            r = cal_pulley.calibrate_pulley(k, pts, hint if hint is not None else rot[2], rot[0],
+                                            args.axis_offset * MM)
             updates.update(r.config_updates())
             old = m.cables[k].pulley.position_m
-            lines.append(f"{names[k]} pulley: P [{', '.join(f'{v:.3f}' for v in r.position_m / cal.MM)}] mm "
-                         f"(moved {np.linalg.norm(r.position_m - old) / cal.MM:.3f} mm), axis "
+            lines.append(f"{names[k]} pulley: P [{', '.join(f'{v:.3f}' for v in r.position_m / MM)}] mm "
+                         f"(moved {np.linalg.norm(r.position_m - old) / MM:.3f} mm), axis "
                          f"[{', '.join(f'{v:.5f}' for v in r.axis)}], circle radius "
-                         f"{r.circle.radius_m / cal.MM:.3f} mm over {r.circle.arc_deg:.0f}°, rms "
-                         f"{r.circle.rms_m / cal.MM:.4f} mm, centre σ "
-                         f"{np.linalg.norm(r.circle.centre_sigma_m) / cal.MM:.4f} mm")
+                         f"{r.circle.radius_m / MM:.3f} mm over {r.circle.arc_deg:.0f}°, rms "
+                         f"{r.circle.rms_m / MM:.4f} mm, centre σ "
+                         f"{np.linalg.norm(r.circle.centre_sigma_m) / MM:.4f} mm")
         results.append(r.to_json())
     _write(args, updates, lines)
     _emit(args, {"kind": "winch_axis" if winch_axis else "pulley", "cables": results}, lines)
@@ -194,12 +200,13 @@ def _pulley(args, winch_axis: bool = False) -> int:
 def _winding(args) -> int:
     m = load_machine(_config_path(args))
     names = [c.name for c in m.cables]
-    table = cal.read_winding(args.samples)
+    table = tables.read_winding(args.samples)
     results, lines, updates = [], [], {}
-    for k, t in cal.group_by_cable(table, args.cable, names).items():
-        fit = cal.fit_winding(k, m.cables[k].winch, t.numbers["angle_deg"] * cal.DEG, t.numbers["length_mm"] * cal.MM,
-                              t.texts.get("phase"), fit_span=args.fit_span, fit_radius=args.fit_radius,
-                              fit_pitch=args.fit_pitch, resolution_m=args.resolution * cal.MM)
+    for k, t in tables.group_by_cable(table, args.cable, names).items():
+        fit = cal_winding.fit_winding(k, m.cables[k].winch, t.numbers["angle_deg"] * DEG,
+                                      t.numbers["length_mm"] * MM, t.texts.get("phase"), fit_span=args.fit_span,
+                                      fit_radius=args.fit_radius, fit_pitch=args.fit_pitch,
+                                      resolution_m=args.resolution * MM)
         d = fit.to_json()
         if args.plot:
             d["plots"] = [str(p) for p in plots.winding_figures(fit, args.plot)]
@@ -231,14 +238,14 @@ def _read_pose_json(path) -> list:
 
 def _si_pose(pose_mm_deg) -> np.ndarray:
     p = np.asarray(pose_mm_deg, dtype=float)
-    return np.concatenate([p[:3] * cal.MM, p[3:] * cal.DEG])
+    return np.concatenate([p[:3] * MM, p[3:] * DEG])
 
 
 def _preload(args) -> int:
     m = load_machine(_config_path(args), getattr(args, "platform", None))
     pose = _si_pose(args.pose if args.pose is not None else _read_pose_json(args.pose_json))
-    rep = cal.preload_from_table(m, cal.read_preload(args.torques), pose)
-    d = rep.to_json()
+    rep = cal_preload.preload_from_table(m, tables.read_preload(args.torques), pose)
+    d = cal_preload.preload_json(rep)
     t6 = d["table_6"]
     head = "            " + " ".join(f"{k:>8}" for k in t6["cables"])
     row = lambda name, w: f"{name:<12}" + " ".join(f"{v:8.2f}" for v in w.values())  # noqa: E731
@@ -253,16 +260,16 @@ def _preload(args) -> int:
 
 def _platform_pose(args) -> int:
     m = load_machine(_config_path(args), getattr(args, "platform", None))
-    measured = cal.read_points(args.points, require_names=True, what="platform points")
+    measured = tables.read_points(args.points, require_names=True, what="platform points")
     if args.platform_points:
-        ref = cal.read_points(args.platform_points, require_names=True, what="platform-frame points")
-        names, _meas, plat = cal.match_points(measured, ref)
+        ref = tables.read_points(args.platform_points, require_names=True, what="platform-frame points")
+        names, _meas, plat = tables.match_points(measured, ref)
     else:
-        names, plat = cal.platform_points_from_anchors(m, measured)
+        names, plat = cal_pose.platform_points_from_anchors(m, measured)
     meas = measured.numbers["points_m"]
     if args.transform:
-        meas = cal.load_transform(args.transform).apply(meas)
-    res = cal.fit_platform_pose(names, plat, meas)
+        meas = tables.load_transform(args.transform).apply(meas)
+    res = cal_pose.fit_platform_pose(names, plat, meas)
     d = res.to_json()
     lines = [f"platform {m.platform.name} pose from {len(names)} points: X Y Z {d['pose'][:3]} mm, "
              f"A B C {d['pose'][3:]} deg; rms {d['rms_mm']:.4f} mm, max {d['max_mm']:.4f} mm"]
