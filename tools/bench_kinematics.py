@@ -20,6 +20,7 @@ import numpy as np  # noqa: E402
 
 from cdpr_printer.config.loader import load_machine  # noqa: E402
 from cdpr_printer.model.robot import CableRobot  # noqa: E402
+from cdpr_printer.units import MS  # noqa: E402
 
 
 def best_of(fn, repeat: int) -> float:
@@ -54,7 +55,7 @@ def main() -> None:
         t = best_of(fn, args.repeat)
         rate = n / t
         goal = f"(target ≥ {target:,})" if target else ""
-        print(f"  {name:42s} {rate:12,.0f} poses/s  {t * 1e3:8.1f} ms {goal}")
+        print(f"  {name:42s} {rate:12,.0f} poses/s  {t / MS:8.1f} ms {goal}")
 
 
 if __name__ == "__main__":

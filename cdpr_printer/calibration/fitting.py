@@ -13,6 +13,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from cdpr_printer.errors import CalibrationError
+from cdpr_printer.units import TWO_PI
 
 # in-plane spread of the second principal direction over the first below which points count as collinear
 _COLLINEAR_RATIO = 1e-3
@@ -175,9 +176,9 @@ def _basis(n: np.ndarray):
 
 
 def _covered_arc_deg(angles: np.ndarray) -> float:
-    a = np.sort(np.mod(angles, 2 * np.pi))
-    gaps = np.diff(np.concatenate([a, [a[0] + 2 * np.pi]]))
-    return float(np.degrees(2 * np.pi - gaps.max()))
+    a = np.sort(np.mod(angles, TWO_PI))
+    gaps = np.diff(np.concatenate([a, [a[0] + TWO_PI]]))
+    return float(np.degrees(TWO_PI - gaps.max()))
 
 
 def fit_circle(points, what: str = "points", min_points: int = 4, min_arc_deg: float = 10.0,

@@ -158,8 +158,8 @@ def fit_winding(cable: int, winch: Winch, angle_rad, length_m, phase=None, fit_s
         # more of θ_start and a pitch less of radius fit alike, so keep the turn nearest the nominal radius.
         for j, ts in enumerate(grid):
             w1 = _phase_demean(_wound(winch, th, ts, span0, r_init, pitch0), ph_idx, n_ph)
-            dw = _phase_demean(_wound(winch, th, ts, span0, r_init + 1e-3, pitch0), ph_idx, n_ph) - w1
-            r_start[j] = r_init + 1e-3 * float(np.dot(dw, wy - w1) / np.dot(dw, dw))
+            dw = _phase_demean(_wound(winch, th, ts, span0, r_init + MM, pitch0), ph_idx, n_ph) - w1
+            r_start[j] = r_init + MM * float(np.dot(dw, wy - w1) / np.dot(dw, dw))
     costs = np.array([np.sum(residual_for(ts, span0, r, pitch0) ** 2) for ts, r in zip(grid, r_start, strict=True)])
     if fit_radius:
         costs[np.abs(r_start - r_init) > 0.5 * pitch0] = np.inf

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cdpr_printer.units import MM
+
 _EDGE_M = 1e-9
 
 
@@ -47,7 +49,7 @@ class HeightMap:
         self.top_m = -np.inf  # highest printed z
 
     @classmethod
-    def over_box(cls, box_min_m, box_max_m, cell_m: float = 1e-3) -> HeightMap:
+    def over_box(cls, box_min_m, box_max_m, cell_m: float = MM) -> HeightMap:
         """A map over the xy extents of a printing box (robot frame, m), its bed at the box's bottom."""
         lo, hi = np.asarray(box_min_m, dtype=float), np.asarray(box_max_m, dtype=float)
         n = np.maximum(np.ceil((hi[:2] - lo[:2]) / cell_m - 1e-9).astype(int), 1)

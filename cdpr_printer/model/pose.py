@@ -1,7 +1,8 @@
 """Platform poses: position (m) and orientation A, B, C (rad) about x, y, z, R_0E = Rz(C)·Ry(B)·Rx(A).
 
 A pose array has shape (N, 6): [x, y, z, a, b, c]. Rotations are returned as the nine components
-r[i][j] (each (N,)) so that callers can work in structure-of-arrays layout, or as (N, 3, 3).
+r[i][j] (each (N,)) so that callers can work in structure-of-arrays layout (`rotation_components`), or as
+(N, 3, 3): `rotation_matrices(poses (N, 6))`, `rotation_from_angles(abc (N, 3))`.
 """
 
 from __future__ import annotations
@@ -31,11 +32,16 @@ def rotation_components(a: np.ndarray, b: np.ndarray, c: np.ndarray):
     )
 
 
-def rotation_matrices(poses) -> np.ndarray:
-    """(N, 6) poses -> (N, 3, 3) rotation matrices R_0E."""
-    p = as_poses(poses)
-    r = rotation_components(p[:, 3], p[:, 4], p[:, 5])
+def rotation_from_angles(abc) -> np.ndarray:
+    """(N, 3) angles [a, b, c] in rad -> (N, 3, 3) rotation matrices Rz(c)·Ry(b)·Rx(a)."""
+    abc = np.asarray(abc, dtype=float)
+    r = rotation_components(abc[:, 0], abc[:, 1], abc[:, 2])
     return np.stack([np.stack(row, axis=-1) for row in r], axis=-2)
+
+
+def rotation_matrices(poses) -> np.ndarray:
+    """(N, 6) poses -> (N, 3, 3) rotation matrices R_0E (`rotation_from_angles` of their last three columns)."""
+    return rotation_from_angles(as_poses(poses)[:, 3:])
 
 
 def angular_velocity(poses, pose_rates) -> np.ndarray:
