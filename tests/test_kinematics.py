@@ -116,7 +116,7 @@ def test_equilibrium_and_bounds_held_by_exact_method():
     assert 0.2 < ok.mean() < 1.0  # the sample has both kinds
     resid = np.einsum("nij,nj->ni", w[ok], tr.tension_n[ok]) + w_ext[ok]
     assert np.abs(resid).max() < 1e-6
-    assert tr.tension_n[ok].min() >= robot.t_min - 1e-9 and tr.tension_n[ok].max() <= robot.t_max + 1e-9
+    assert tr.tension_n[ok].min() >= robot.t_min_n - 1e-9 and tr.tension_n[ok].max() <= robot.t_max_n + 1e-9
     # the exact method finds solutions where the paper's clipped closed form does not balance
     cf = robot.tensions(poses, method="closed_form")
     assert ok.sum() >= cf.feasible.sum()
@@ -130,7 +130,7 @@ def test_equilibrium_and_bounds_held_by_exact_method():
     lam = np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2)
     for k in range(len(bad)):
         t = t_p[k][None, :] + lam @ h[k].T
-        assert not np.any(np.all((t >= robot.t_min) & (t <= robot.t_max), axis=1))
+        assert not np.any(np.all((t >= robot.t_min_n) & (t <= robot.t_max_n), axis=1))
 
 
 def test_exact_tensions_are_continuous_along_a_path():
@@ -191,7 +191,7 @@ def test_winch_rates_match_motor_angle_differences():
     pose = np.array([0.02, 0.05, -0.05, 0.03, -0.02, 0.1])
     rate = np.array([0.1, -0.05, 0.02, 0.2, 0.1, -0.3])
     h = 1e-6
-    fixed = np.full((1, 8), robot.t_ref)
+    fixed = np.full((1, 8), robot.t_ref_n)
     ap = robot.inverse(pose + h * rate, elastic=False, tensions_n=fixed).motor_angle_rad
     am = robot.inverse(pose - h * rate, elastic=False, tensions_n=fixed).motor_angle_rad
     assert np.allclose(robot.winch_rates(pose, rate), (ap - am) / (2 * h), rtol=2e-3, atol=1e-6)
@@ -242,3 +242,24 @@ def test_preload_check_balances_the_weight_and_names_what_is_off():
     assert "c3: 120.00" in text and text.splitlines()[-1].startswith("preload NOT OK: c3: tension")
     with pytest.raises(ValueError, match="each of the 8 cables"):
         check_preload(robot, pose, torque[:7], inv.motor_angle_rad[0])
+
+
+def test_cable_ends_span_the_straight_part_of_eq_11():
+    # l_robot = r_p·β + |A_i B_i|: the straight part is what the wrap on the pulley leaves
+    robot = ROBOTS["init_x"]
+    poses = np.array([[0.03, -0.02, -0.08, 0.02, -0.01, 0.05], [-0.1, 0.1, 0.05, 0.0, 0.0, 0.0]])
+    (ax, ay, az), (bx, by, bz) = robot.cable_ends(poses)
+    g, _ = robot.geometry(poses)
+    span = np.sqrt((bx - ax) ** 2 + (by - ay) ** 2 + (bz - az) ** 2)
+    assert np.allclose(span, g.l_robot_m - robot.r_p * g.beta, atol=1e-12)
+    assert np.allclose(robot.pulley_points_m[:, 2], robot.pz[:, 0])
+
+
+def test_limit_names_without_units_still_read_and_write_the_same_values():
+    # host.py's SET_PRELOAD writes robot.t_ref; machines.py: tension min 5, max 100, reference 30, margin 5 N
+    robot = CableRobot(make_machine())
+    assert (robot.t_min, robot.t_max, robot.t_ref, robot.margin) == (5.0, 100.0, 30.0, 5.0)
+    assert (robot.t_min_n, robot.t_max_n, robot.t_ref_n, robot.margin_n) == (5.0, 100.0, 30.0, 5.0)
+    robot.t_ref = 42.0
+    assert robot.t_ref_n == 42.0
+    assert robot.torque_max == robot.torque_max_nm == robot.machine.motor.torque_max_nm

@@ -14,6 +14,12 @@ The chain for one pose (per cable i):
   W(θ) = cut length − l_0                           wound length, exact inverse for θ
 Because l_winch depends on r_e(θ), θ is found by a fixed point that contracts by about
 (dr_e/dθ) / r_e ≈ 0.06 per step at a layer transition and is exact elsewhere.
+
+The API: `inverse(poses) -> InverseResult`, `forward(angles (8,)) -> (pose (6,), rms m)`, `tensions`,
+`wrench_matrix (N, 6, 8)`, `external_wrench (N, 6)`, `check_poses -> PoseCheck`, `evaluate -> PoseEvaluation`,
+`require_feasible`, `length_rates` and `winch_rates (N, 8)`, `cable_ends` (A_i, B_i for interference checks);
+at the motors, `winding_radius(angles (8,) or (N, 8) rad) -> r_e m` and `tension_from_torque(torque N·m,
+angles rad) -> N` (t = τ / r_e(θ), §3.3.3). `anchor_velocity` is v + ω × r_i for N poses.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from cdpr_printer.config.machine import GRAVITY_M_S2, Machine
 from cdpr_printer.errors import WorkspaceError
 from cdpr_printer.model import tension as tension_mod
 from cdpr_printer.model.pose import angular_velocity, as_poses, rotation_components
-from cdpr_printer.model.pulley import pulley_geometry
+from cdpr_printer.model.pulley import pulley_geometry, tangent_points
 from cdpr_printer.model.winch import layer_index, max_winding_angle, radius_profile, winch_span
 from cdpr_printer.units import DEG, MM
 
@@ -107,9 +113,10 @@ class CableRobot:
     """The machine model built from a `Machine` (machine.cfg).
 
     Per cable, as (8, 1) columns for the pulley model: px, py, pz the frame pulley points P_i (m), r_p the
-    effective pulley radii (m) — the paper's symbols. Per cable (8,): const_length_m, cut_length_m,
-    max_angle_rad (the winding angle at which the winch is full). Limits: t_min_n, t_max_n, t_ref_n (the
-    reference tension of the distribution, changed by SET_PRELOAD), margin_n (N), torque_max_nm.
+    effective pulley radii (m), the paper's symbols; pulley_points_m (8, 3) the same P_i as rows. Per cable
+    (8,): const_length_m, cut_length_m, capacity_m, max_angle_rad (the winding angle at which the winch is
+    full). Limits: t_min_n, t_max_n, t_ref_n (the distribution's reference tension, which SET_PRELOAD
+    changes), margin_n in N, torque_max_nm.
     """
 
     def __init__(self, machine: Machine):
@@ -122,6 +129,7 @@ class CableRobot:
         self.pz = col([c.pulley.position_m[2] for c in cables])
         self.rot = np.array([c.pulley.rotation for c in cables])
         self.r_p = col([c.pulley.radius_m for c in cables])
+        self.pulley_points_m = np.hstack([self.px, self.py, self.pz])  # (8, 3) P_i
         anchors = machine.platform.anchors_m[[c.anchor_index for c in cables]]
         self.anchors = anchors  # (8, 3) platform frame, in cable order
         self.const_length_m = np.array([c.const_length_m for c in cables])
@@ -196,6 +204,13 @@ class CableRobot:
         rx, ry, rz, bx, by, bz = self.anchors_world(poses)
         g = pulley_geometry(bx, by, bz, self.px, self.py, self.pz, self.rot, self.r_p)
         return g, (rx, ry, rz)
+
+    def cable_ends(self, poses):
+        """The straight part of each cable for N poses: ((ax, ay, az), (bx, by, bz)), each (8, N) in m, from the
+        frame pulley's tangent point A_i (eq. 9) to the platform anchor B_i (eq. 1). For interference checks."""
+        _rx, _ry, _rz, bx, by, bz = self.anchors_world(poses)
+        a, _centre = tangent_points(bx, by, bz, self.px, self.py, self.pz, self.rot, self.r_p)
+        return a, (bx, by, bz)
 
     def wrench_matrix(self, poses) -> np.ndarray:
         """(N, 6, 8) eq. 24, u_i from the pulley tangent point A_i."""

@@ -8,7 +8,8 @@ Winding radius. Every winch type has a radius r_e(θ) that is piecewise linear i
 - "drum" — constant r_init.
 The cable is clamped at θ_clamp = θ_start − 2π (one turn before its first overlap), so the wound length
 W(θ) = ∫ r_e dθ from θ_clamp is exact: quadratic on each piece, and inverted exactly (it is strictly
-monotone) instead of the paper's Δθ = Δl / r.
+monotone) instead of the paper's Δθ = Δl / r. `radius_profile(winch)` builds it; `max_winding_angle(winch)` is
+the angle at which the disk holds its capacity.
 
 Winch-side pulley (eqs. 12–18). In the plane of the disk and its intermediate pulley: the pulley's entry
 point is the origin, its centre M at (r_p, 0), the disk centre E at (x_E, z_E). A = M − r_p·n and
