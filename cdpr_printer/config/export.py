@@ -59,5 +59,5 @@ def machine_to_dict(machine: Machine) -> dict:
         "extruder": _fields(m.extruder),
         "bus": {**_fields(m.bus, skip=("channels", "axes")),
                 "channels": [_fields(c) for c in m.bus.channels], "axes": [_fields(a) for a in m.bus.axes]},
-        "heaters": {name: _fields(h) for name, h in (m.heaters or {}).items()},
+        "heaters": {name: _fields(h) for name, h in m.heaters.items()},
     }

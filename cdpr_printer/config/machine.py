@@ -6,9 +6,11 @@ computes the model: see `model/pulley.py`, `model/winch.py`, `model/tension.py` 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+
+from cdpr_printer.errors import ConfigError
 
 GRAVITY_M_S2 = 9.81
 
@@ -261,15 +263,15 @@ class Machine:
     material: CableMaterial
     platform: Platform
     platforms: dict = field(hash=False, compare=False)  # name -> Platform, all of Table 1
-    tension: TensionLimits = None
-    motor: Motor = None
-    servo: Servo = None
-    volume: PrintVolume = None
-    motion: Motion = None
-    extruder: Extruder = None
-    bus: Bus = None
-    heaters: dict = field(default=None, hash=False, compare=False)  # "extruder", "bed" -> HeaterConfig
-    raw: dict = field(default=None, hash=False, compare=False)  # the parsed YAML, for reports
+    tension: TensionLimits
+    motor: Motor
+    servo: Servo
+    volume: PrintVolume
+    motion: Motion
+    extruder: Extruder
+    bus: Bus
+    heaters: dict = field(hash=False, compare=False)  # "extruder", "bed" -> HeaterConfig
+    raw: dict = field(hash=False, compare=False)  # the parsed YAML, for reports
 
     @property
     def n_cables(self) -> int:
@@ -277,10 +279,6 @@ class Machine:
 
     def with_platform(self, name: str) -> Machine:
         """The same machine carrying another of its platforms (Table 1)."""
-        from dataclasses import replace
-
-        from cdpr_printer.errors import ConfigError
-
         if name not in self.platforms:
             raise ConfigError(f"unknown platform {name!r}; machine.cfg defines {sorted(self.platforms)}")
         return replace(self, platform=self.platforms[name])

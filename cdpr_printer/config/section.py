@@ -153,15 +153,12 @@ NONNEG_MM = scaled(MM, "a length ≥ 0 in mm", nonneg=True)
 VEC3_MM = vector(3, MM, "a point in mm")
 
 
-def _pose_conv():
-    v6 = vector(6, 1.0, "a pose [x, y, z] mm + [a, b, c] degrees")
-
-    def conv(v, where):
-        p = v6(v, where)
-        p[:3] *= MM
-        p[3:] *= DEG
-        return p
-    return conv
+_SIX_NUMBERS = vector(6, 1.0, "a pose [x, y, z] mm + [a, b, c] degrees")
 
 
-pose = _pose_conv()  # [x, y, z] mm + [a, b, c] degrees → (6,) m, rad
+def pose(v, where) -> np.ndarray:
+    """[x, y, z] mm + [a, b, c] degrees → (6,) m, rad."""
+    p = _SIX_NUMBERS(v, where)
+    p[:3] *= MM
+    p[3:] *= DEG
+    return p
