@@ -116,7 +116,7 @@ def test_equilibrium_and_bounds_held_by_exact_method():
     assert 0.2 < ok.mean() < 1.0  # the sample has both kinds
     resid = np.einsum("nij,nj->ni", w[ok], tr.tension_n[ok]) + w_ext[ok]
     assert np.abs(resid).max() < 1e-6
-    assert tr.tension_n[ok].min() >= robot.t_min - 1e-9 and tr.tension_n[ok].max() <= robot.t_max + 1e-9
+    assert tr.tension_n[ok].min() >= robot.t_min_n - 1e-9 and tr.tension_n[ok].max() <= robot.t_max_n + 1e-9
     # the exact method finds solutions where the paper's clipped closed form does not balance
     cf = robot.tensions(poses, method="closed_form")
     assert ok.sum() >= cf.feasible.sum()
@@ -130,7 +130,7 @@ def test_equilibrium_and_bounds_held_by_exact_method():
     lam = np.stack(np.meshgrid(grid, grid), -1).reshape(-1, 2)
     for k in range(len(bad)):
         t = t_p[k][None, :] + lam @ h[k].T
-        assert not np.any(np.all((t >= robot.t_min) & (t <= robot.t_max), axis=1))
+        assert not np.any(np.all((t >= robot.t_min_n) & (t <= robot.t_max_n), axis=1))
 
 
 def test_exact_tensions_are_continuous_along_a_path():
@@ -191,7 +191,75 @@ def test_winch_rates_match_motor_angle_differences():
     pose = np.array([0.02, 0.05, -0.05, 0.03, -0.02, 0.1])
     rate = np.array([0.1, -0.05, 0.02, 0.2, 0.1, -0.3])
     h = 1e-6
-    fixed = np.full((1, 8), robot.t_ref)
+    fixed = np.full((1, 8), robot.t_ref_n)
     ap = robot.inverse(pose + h * rate, elastic=False, tensions_n=fixed).motor_angle_rad
     am = robot.inverse(pose - h * rate, elastic=False, tensions_n=fixed).motor_angle_rad
     assert np.allclose(robot.winch_rates(pose, rate), (ap - am) / (2 * h), rtol=2e-3, atol=1e-6)
+
+
+# --- tension from motor torque, and the preload equilibrium (§3.3.3) ------------------------------------
+
+def test_tension_from_torque_divides_by_the_layer_radius():
+    """machines.py: 60 mm disks and a 0.54 mm cable, so layer 0 winds at 60.27 mm and layer 1 at 60.81 mm."""
+    from machines import THETA_END, THETA_START
+
+    robot = ROBOTS["optim"]
+    layer0 = np.radians(np.array(THETA_START)) - 1.0  # a radian before the first transition
+    layer1 = np.radians(np.array(THETA_END)) + 0.5  # past it, before the second
+    assert np.allclose(robot.winding_radius(layer0), 0.06027, atol=1e-12)
+    assert np.allclose(robot.winding_radius(layer1), 0.06081, atol=1e-12)
+    torque = np.full(8, 0.6027)
+    assert np.allclose(robot.tension_from_torque(torque, layer0), 10.0, atol=1e-9)
+    both = robot.tension_from_torque(np.stack([torque, torque]), np.stack([layer0, layer1]))
+    assert both.shape == (2, 8) and np.allclose(both[1], 0.6027 / 0.06081, atol=1e-9)
+    with pytest.raises(ValueError, match="8 angles"):
+        robot.winding_radius(layer0[:7])
+
+
+def test_preload_check_balances_the_weight_and_names_what_is_off():
+    from cdpr_printer.model.preload import check_preload, format_preload
+
+    robot = ROBOTS["init_x"]
+    pose = np.array([0.02, 0.01, -0.05, 0.0, 0.01, 0.0])
+    inv = robot.inverse(pose)
+    torque = inv.tension_n[0] * inv.radius_m[0]
+    extruder = np.append(torque, 0.3)  # the bus feedback's ninth drive is the extruder: ignored
+    eq = check_preload(robot, pose, extruder, inv.motor_angle_rad[0])
+    assert eq.ok, eq.problems
+    assert np.allclose(eq.tension_n, inv.tension_n[0], rtol=1e-9)
+    weight = robot.machine.platform.mass_kg * 9.81
+    assert np.allclose(eq.theoretical_n[:3], [0, 0, weight], atol=1e-9)  # the cables hold the platform up
+    assert np.abs(eq.discrepancy_n).max() < 1e-6
+    assert (eq.force_tolerance_n, eq.moment_tolerance_nm) == (3.0, 0.3)  # machine.cfg's defaults
+    # one cable 120 N: over t_max = 100 N, and its pull upsets the force sum by far more than 3 N
+    hi = torque.copy()
+    hi[2] = 120.0 * inv.radius_m[0, 2]
+    bad = check_preload(robot, pose, hi, inv.motor_angle_rad[0], 3.0, 0.3)
+    assert not bad.ok
+    assert bad.problems[0].startswith("c3: tension 120.00 N outside [5, 100] N")
+    assert any(p.startswith("force sum differs") for p in bad.problems)
+    text = format_preload(bad)
+    assert "c3: 120.00" in text and text.splitlines()[-1].startswith("preload NOT OK: c3: tension")
+    with pytest.raises(ValueError, match="each of the 8 cables"):
+        check_preload(robot, pose, torque[:7], inv.motor_angle_rad[0])
+
+
+def test_cable_ends_span_the_straight_part_of_eq_11():
+    # l_robot = r_p·β + |A_i B_i|: the straight part is what the wrap on the pulley leaves
+    robot = ROBOTS["init_x"]
+    poses = np.array([[0.03, -0.02, -0.08, 0.02, -0.01, 0.05], [-0.1, 0.1, 0.05, 0.0, 0.0, 0.0]])
+    (ax, ay, az), (bx, by, bz) = robot.cable_ends(poses)
+    g, _ = robot.geometry(poses)
+    span = np.sqrt((bx - ax) ** 2 + (by - ay) ** 2 + (bz - az) ** 2)
+    assert np.allclose(span, g.l_robot_m - robot.r_p * g.beta, atol=1e-12)
+    assert np.allclose(robot.pulley_points_m[:, 2], robot.pz[:, 0])
+
+
+def test_limit_names_without_units_still_read_and_write_the_same_values():
+    # host.py's SET_PRELOAD writes robot.t_ref; machines.py: tension min 5, max 100, reference 30, margin 5 N
+    robot = CableRobot(make_machine())
+    assert (robot.t_min, robot.t_max, robot.t_ref, robot.margin) == (5.0, 100.0, 30.0, 5.0)
+    assert (robot.t_min_n, robot.t_max_n, robot.t_ref_n, robot.margin_n) == (5.0, 100.0, 30.0, 5.0)
+    robot.t_ref = 42.0
+    assert robot.t_ref_n == 42.0
+    assert robot.torque_max == robot.torque_max_nm == robot.machine.motor.torque_max_nm

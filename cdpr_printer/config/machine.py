@@ -1,14 +1,16 @@
 """The machine as loaded from machine.cfg: immutable objects in SI units (m, rad, N, s, kg).
 
-`config.load_machine` builds these from the YAML file; tests build them in code. Nothing here computes
-kinematics: see `pulley.py`, `winch.py`, `tension.py` and `kinematics.py` for that.
+`config.loader.load_machine` builds these from the YAML file; tests build them in code. Nothing here
+computes the model: see `model/pulley.py`, `model/winch.py`, `model/tension.py` and `model/robot.py`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+
+from cdpr_printer.errors import ConfigError
 
 GRAVITY_M_S2 = 9.81
 
@@ -46,7 +48,7 @@ class Winch:
     theta_start + 2πn). layer_pitch_m: radius added per layer (the cable diameter).
     capacity_m: the most cable the disk can hold (< 2 m on the prototype).
     encoder_counts_per_rev and encoder_direction (+1/-1) map the winding angle to drive counts.
-    max_angle_rad: the most the disk may wind (slot depth).
+    The angle at which the disk is full is derived by the model (`model.winch.max_winding_angle`).
     """
 
     kind: str
@@ -60,7 +62,6 @@ class Winch:
     pulley_radius_m: float
     disk_centre_m: np.ndarray
     capacity_m: float
-    max_angle_rad: float
     encoder_counts_per_rev: int
     encoder_direction: int
     spiral_pitch_m_per_rad: float = 0.0
@@ -262,15 +263,15 @@ class Machine:
     material: CableMaterial
     platform: Platform
     platforms: dict = field(hash=False, compare=False)  # name -> Platform, all of Table 1
-    tension: TensionLimits = None
-    motor: Motor = None
-    servo: Servo = None
-    volume: PrintVolume = None
-    motion: Motion = None
-    extruder: Extruder = None
-    bus: Bus = None
-    heaters: dict = field(default=None, hash=False, compare=False)  # "extruder", "bed" -> HeaterConfig
-    raw: dict = field(default=None, hash=False, compare=False)  # the parsed YAML, for reports
+    tension: TensionLimits
+    motor: Motor
+    servo: Servo
+    volume: PrintVolume
+    motion: Motion
+    extruder: Extruder
+    bus: Bus
+    heaters: dict = field(hash=False, compare=False)  # "extruder", "bed" -> HeaterConfig
+    raw: dict = field(hash=False, compare=False)  # the parsed YAML, for reports
 
     @property
     def n_cables(self) -> int:
@@ -278,10 +279,6 @@ class Machine:
 
     def with_platform(self, name: str) -> Machine:
         """The same machine carrying another of its platforms (Table 1)."""
-        from dataclasses import replace
-
-        from cdpr_printer.errors import ConfigError
-
         if name not in self.platforms:
             raise ConfigError(f"unknown platform {name!r}; machine.cfg defines {sorted(self.platforms)}")
         return replace(self, platform=self.platforms[name])
