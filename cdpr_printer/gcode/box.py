@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from cdpr_printer.gcode.units import MM
+from cdpr_printer.units import MM
 
 BOX_EPS_M = 1e-9  # far below any G-code resolution, far above the rounding of mm → m
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from cdpr_printer.gcode.dispatch import GCodeDispatch
 from cdpr_printer.gcode.parser import GCodeLine
-from cdpr_printer.gcode.units import MM
+from cdpr_printer.units import MM
 
 # SET_VELOCITY_LIMIT parameter → MotionQueue.set_limits keyword
 LIMITS = {"VELOCITY": "velocity_m_s", "ACCEL": "accel_m_s2", "JERK": "jerk_m_s3",

@@ -24,8 +24,9 @@ from cdpr_printer.gcode import arcs
 from cdpr_printer.gcode.box import PrintingBox
 from cdpr_printer.gcode.dispatch import GCodeDispatch
 from cdpr_printer.gcode.parser import GCodeLine
-from cdpr_printer.gcode.units import DEG, MM, tip_from_gcode
+from cdpr_printer.gcode.position import tip_from_gcode
 from cdpr_printer.motion.trajectory import platform_to_tip
+from cdpr_printer.units import DEG, MM
 
 MOVE_HELP = "Move in a straight line: X Y Z (mm), E (mm), F (mm/min), A B C (platform tilt, deg)"
 _OFFSET_WORDS = {17: "IJ", 18: "KI", 19: "JK"}  # arc centre offsets along the plane's (first, second) axes

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from cdpr_printer.gcode.dispatch import GCodeDispatch
 from cdpr_printer.gcode.move import GCodeMove
 from cdpr_printer.gcode.parser import GCodeLine
-from cdpr_printer.gcode.units import MM
+from cdpr_printer.units import MM
 
 
 @dataclass

@@ -18,10 +18,11 @@ from cdpr_printer.bus.cia402 import state_from_statusword
 from cdpr_printer.errors import CdprError, GCodeError, GCodeErrorKind, WorkspaceError
 from cdpr_printer.gcode.box import PrintingBox
 from cdpr_printer.gcode.parser import GCodeLine
-from cdpr_printer.gcode.units import DEG, MM, tip_from_gcode
+from cdpr_printer.gcode.position import tip_from_gcode
 from cdpr_printer.host.host import Host
 from cdpr_printer.model.robot import format_pose
 from cdpr_printer.motion.trajectory import tip_to_platform
+from cdpr_printer.units import DEG, MM
 
 JOG_FEED_MM_MIN = 600.0
 JOG_CHECK_SPACING_M = 0.001

@@ -1,6 +1,5 @@
-"""The G-code edge's units and the one conversion from a G-code position to the robot-frame tip.
+"""The one conversion from a G-code position to the robot-frame tip.
 
-  MM, DEG                                 1 mm in m, 1 degree in rad
   tip_from_gcode(origin_m (3,), position_mm (≥3,), orientation_deg (3,)) -> (6,) m, rad
 
 G-code XYZ are mm from volume.origin_m (G92 offsets already applied); A B C are the platform tilt in degrees.
@@ -8,12 +7,9 @@ G-code XYZ are mm from volume.origin_m (G92 offsets already applied); A B C are 
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-MM = 1e-3
-DEG = math.pi / 180.0
+from cdpr_printer.units import DEG, MM
 
 
 def tip_from_gcode(origin_m, position_mm, orientation_deg) -> np.ndarray:
