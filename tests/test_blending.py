@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+from machines import make_motion, make_platform, make_volume, run_gcode
 
 from cdpr_printer.motion import blending
 from cdpr_printer.motion.trajectory import BLEND, platform_to_tip
@@ -102,8 +103,6 @@ def test_constant_speed_on_a_blend_keeps_acceleration_and_jerk_within_limits():
 
 
 def test_planner_blends_keep_speed_and_stay_within_tolerance():
-    from test_planner import make_motion, make_platform, make_volume, run_gcode
-
     tol = 1e-4
     # A 24-gon of radius 20 mm at 60 mm/s: 15° corners, all blended.
     text = "G1 Z1 X20 Y0 F3600\n" + "".join(
@@ -121,4 +120,4 @@ def test_planner_blends_keep_speed_and_stay_within_tolerance():
     # 35 mm/s at 15° without blends): blends keep it at the 60 mm/s feed rate.
     inside = (b.line_no >= 5) & (b.line_no <= 22)
     assert b.path_rate[inside].min() > 0.055
-    assert BLEND == 1
+    assert (b.kind[inside] == BLEND).any()  # the samples run through the blends, not only along the lines

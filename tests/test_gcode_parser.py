@@ -167,7 +167,7 @@ class RecordingPlanner:
 
 @pytest.fixture
 def interp():
-    from test_planner import make_extruder, make_motion, make_platform, make_volume
+    from machines import make_extruder, make_motion, make_platform, make_volume
 
     planner = RecordingPlanner(make_motion())
     hooks = RecordingHooks()

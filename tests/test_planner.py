@@ -1,123 +1,36 @@
 """Planner: limits on the sampled output, continuity, exact end poses, E per path length, joint limits,
-workspace rejection before release, bounded memory, and the bundled slicer files."""
+workspace rejection before release, bounded memory, and the bundled slicer files (on the small parts and
+the fake model of tests/machines.py, and once on machine.cfg's model)."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+from machines import FakeModel, make_extruder, make_motion, make_planner, make_platform, make_volume, run_gcode
 
-from cdpr_printer.config.machine import Extruder, Motion, Platform, PrintVolume
+from cdpr_printer.config.loader import load_machine
 from cdpr_printer.errors import GCodeError
 from cdpr_printer.gcode.interpreter import GCodeInterpreter, RecordingHooks
 from cdpr_printer.gcode.parser import parse_lines, read_file
-from cdpr_printer.motion.planner import Planner, max_reachable_speed
+from cdpr_printer.model.motion_limits import CableRobotLimits
+from cdpr_printer.model.robot import CableRobot
+from cdpr_printer.motion.junctions import max_reachable_speed
+from cdpr_printer.motion.planner import Planner
 from cdpr_printer.motion.trajectory import (
     BLEND,
     SetpointBlock,
     platform_rates,
     platform_to_tip,
-    rotation_matrices,
     rotation_rates,
     tip_to_platform,
 )
 
 GCODE_DIR = Path(__file__).resolve().parent.parent / "gcode"
 REL = 1e-6
-
-
-# --- small machine built in code ------------------------------------------------------------------------
-
-def make_motion(**kw) -> Motion:
-    d = dict(max_velocity_m_s=0.2, max_accel_m_s2=3.0, max_jerk_m_s3=100.0, square_corner_velocity_m_s=0.005,
-             max_angular_velocity_rad_s=1.0, max_angular_accel_rad_s2=10.0, max_angular_jerk_rad_s3=200.0,
-             blend_tolerance_m=5e-5, arc_tolerance_m=1e-5, lookahead_moves=16, control_period_s=0.004,
-             winch_max_accel_rad_s2=400.0)
-    d.update(kw)
-    return Motion(**d)
-
-
-def make_extruder(**kw) -> Extruder:
-    d = dict(filament_diameter_m=1.75e-3, rotation_distance_m=0.02, max_velocity_m_s=0.05, max_accel_m_s2=2.0,
-             max_volumetric_m3_s=15e-9, min_extrude_temp_c=170.0, retract_length_m=0.8e-3,
-             retract_speed_m_s=0.035, unretract_extra_m=0.0, unretract_speed_m_s=0.02, pressure_advance_s=0.0,
-             pressure_advance_smooth_s=0.04, encoder_counts_per_rev=4096, encoder_direction=1)
-    d.update(kw)
-    return Extruder(**d)
-
-
-def make_volume() -> PrintVolume:
-    """G-code origin at the bed centre, bottom of a 300 mm box."""
-    return PrintVolume(origin_m=np.array([0.0, 0.0, 0.1]), box_min_m=np.array([-0.15, -0.15, 0.1]),
-                       box_max_m=np.array([0.15, 0.15, 0.4]), home_pose=np.array([0.0, 0.0, 0.3, 0, 0, 0]),
-                       park_pose=np.array([0.0, 0.0, 0.35, 0, 0, 0]))
-
-
-def make_platform(offset=(0.0, 0.0, -0.05)) -> Platform:
-    b = 0.05
-    anchors = np.array([[sx * b, sy * b, sz * b] for sz in (-1, 1) for sy in (-1, 1) for sx in (-1, 1)])
-    return Platform(name="test", mass_kg=1.0, cog_m=np.zeros(3), inertia_kg_m2=np.eye(3) * 0.01,
-                    anchors_m=anchors, tool_offset_m=np.array(offset, dtype=float))
-
-
-@dataclass
-class FakeCheck:
-    ok: np.ndarray
-    cable: np.ndarray
-    reason: np.ndarray
-
-
-class FakeRobot:
-    """Eight cables from the corners of a 1 m frame to the platform anchors, 20 mm drums.
-
-    check_poses rejects platform origins with x beyond forbid_x_m (cable 3, "tension"); winch_rates is
-    the exact cable-length rate over the drum radius.
-    """
-
-    def __init__(self, platform: Platform, forbid_x_m: float = math.inf, drum_radius_m: float = 0.02):
-        h = 0.5
-        self.frame = np.array([[sx * h, sy * h, z] for z in (0.0, 0.9) for sy in (-1, 1) for sx in (-1, 1)])
-        self.anchors = platform.anchors_m
-        self.forbid_x_m = forbid_x_m
-        self.drum = drum_radius_m
-        self.checked = 0
-
-    def check_poses(self, poses):
-        self.checked += len(poses)
-        bad = poses[:, 0] > self.forbid_x_m
-        return FakeCheck(~bad, np.where(bad, 2, -1), np.array(["tension" if b else "" for b in bad], object))
-
-    def winch_rates(self, poses, pose_rates):
-        r = rotation_matrices(poses[:, 3:])
-        rdot = rotation_rates(poses[:, 3:], pose_rates[:, 3:])
-        anchor = poses[:, None, :3] + np.einsum("nij,kj->nki", r, self.anchors)
-        anchor_rate = pose_rates[:, None, :3] + np.einsum("nij,kj->nki", rdot, self.anchors)
-        cable = anchor - self.frame[None]
-        unit = cable / np.linalg.norm(cable, axis=2, keepdims=True)
-        return (unit * anchor_rate).sum(axis=2) / self.drum
-
-
-def make_planner(robot="fake", motion=None, extruder=None, sink=True, winch_speed=10.5, **kw):
-    motion = motion or make_motion()
-    extruder = extruder or make_extruder()
-    platform = make_platform()
-    if robot == "fake":
-        robot = FakeRobot(platform)
-    blocks: list[SetpointBlock] = []
-    planner = Planner(motion, extruder, platform, make_volume(), robot=robot, winch_speed_max_rad_s=winch_speed,
-                      sink=blocks.append if sink else None, **kw)
-    return planner, blocks
-
-
-def run_gcode(text: str, **kw):
-    planner, blocks = make_planner(**kw)
-    hooks = RecordingHooks()
-    interp = GCodeInterpreter(planner, make_volume(), make_platform(), planner.extruder, hooks)
-    interp.run(parse_lines(text.splitlines(True)))
-    return planner, SetpointBlock.concatenate(blocks), interp, hooks
 
 
 SQUARE = """G28
@@ -277,16 +190,15 @@ def test_winch_speed_limit_slows_moves_and_counts_them():
     assert fast.stats.slowed_by_joints == 0
     assert slow.stats.slowed_by_joints >= 2
     assert slow.stats.print_time_s > fast.stats.print_time_s
-    robot = FakeRobot(make_platform())
-    rates = robot.winch_rates(sb.poses, sb.velocities)
+    rates = FakeModel(make_platform()).winch_rates(sb.poses, sb.velocities)
     assert np.abs(rates).max() <= 2.0 * (1 + 1e-6)
 
 
 def test_infeasible_pose_is_rejected_before_any_sample_of_it_is_released():
     platform = make_platform()
-    robot = FakeRobot(platform, forbid_x_m=0.05)
+    model = FakeModel(platform, forbid_x_m=0.05)
     text = "G1 Z1 F3000\nG1 X10 F3000\nG1 X20\nG1 X40\nG1 X60\nG1 X0\n"
-    planner, blocks = make_planner(robot=robot)
+    planner, blocks = make_planner(model=model)
     interp = GCodeInterpreter(planner, make_volume(), platform, planner.extruder, RecordingHooks())
     with pytest.raises(GCodeError) as err:
         interp.run(parse_lines(text.splitlines(True)))
@@ -334,7 +246,7 @@ def test_dwell_holds_the_pose_for_its_duration():
 _MEMORY_SCRIPT = """
 import math, resource, sys
 sys.path.insert(0, {tests!r})
-from test_planner import make_planner, make_motion, make_volume, make_platform
+from machines import make_planner, make_motion, make_volume, make_platform
 from cdpr_printer.gcode.interpreter import GCodeInterpreter, RecordingHooks
 from cdpr_printer.gcode.parser import parse_lines
 
@@ -343,7 +255,7 @@ def lines(n):
     for k in range(n):
         yield f"G1 X{{10 * math.sin(k * 0.37):.3f}} Y{{10 * math.cos(k * 0.21):.3f}} E{{k * 0.01:.4f}}\\n"
 
-planner, _ = make_planner(robot=None, sink=False, motion=make_motion(lookahead_moves=64))
+planner, _ = make_planner(model=None, sink=False, motion=make_motion(lookahead_moves=64))
 interp = GCodeInterpreter(planner, make_volume(), make_platform(), planner.extruder, RecordingHooks())
 interp.run(parse_lines(lines(int(sys.argv[1]))))
 print(planner.stats.moves, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
@@ -393,63 +305,18 @@ def test_sampled_slicer_file_stays_within_limits():
     interp.run(line for line in lines if line.line_no < 1500)
     b = SetpointBlock.concatenate(blocks)
     assert np.all(np.abs(b.path_accel) <= 200.0 * (1 + REL))
-    seg_is_blend = np.isin(b.segment, [])  # blends are constant speed: no path acceleration there
-    assert not seg_is_blend.any() or np.all(b.path_accel[seg_is_blend] == 0)
+    on_blend = b.kind == BLEND  # blends are constant speed: no path acceleration or jerk there
+    assert planner.stats.blends > 0 and on_blend.sum() > 10
+    assert np.all(b.path_accel[on_blend] == 0) and np.all(b.path_jerk[on_blend] == 0)
     assert np.all(np.abs(b.path_jerk) <= 200.0 * (1 + REL)) and np.all(b.path_rate >= -1e-12)
-    assert planner.stats.blends > 0 and BLEND == 1
 
 
-def test_real_machine_model_plans_a_slicer_file_if_available():
-    config = pytest.importorskip("cdpr_printer.config.loader")
-    kinematics = pytest.importorskip("cdpr_printer.model.robot")
-    cfg = Path(__file__).resolve().parent.parent / "machine.cfg"
-    if not cfg.exists() or not hasattr(kinematics, "CableRobot"):
-        pytest.skip("machine.cfg or CableRobot not there yet")
-    try:
-        machine = config.load_machine(str(cfg))
-        robot = kinematics.CableRobot(machine)
-    except Exception as e:  # the machine model is being written in parallel
-        pytest.skip(f"machine model not loadable yet: {e}")
+def test_real_machine_model_plans_a_slicer_file():
+    machine = load_machine(str(Path(__file__).resolve().parent.parent / "machine.cfg"))
+    model = CableRobotLimits.of(CableRobot(machine))
     motion = replace(machine.motion, lookahead_moves=max(machine.motion.lookahead_moves, 32))
-    planner = Planner(motion, machine.extruder, machine.platform, machine.volume, robot=robot,
-                      winch_speed_max_rad_s=machine.motor.speed_max_rad_s)
+    planner = Planner(motion, machine.extruder, machine.platform, machine.volume, model)
     interp = GCodeInterpreter(planner, machine.volume, machine.platform, machine.extruder, RecordingHooks())
     interp.run(line for line in read_file(GCODE_DIR / "disc_short.gcode") if line.line_no < 600)
     assert planner.stats.moves > 50
-
-
-class MarginRobot(FakeRobot):
-    """FakeRobot whose check reports a tension margin (N) and has a configured one, as CableRobot does."""
-
-    margin = 5.0
-
-    def __init__(self, platform, margin_n: float, **kw):
-        super().__init__(platform, **kw)
-        self.margin_n = margin_n
-
-    def check_poses(self, poses):
-        c = super().check_poses(poses)
-        c.margin_n = np.full(len(poses), self.margin_n)
-        return c
-
-
-def test_poses_in_cells_passed_with_room_to_spare_are_not_checked_again():
-    text = "G1 Z1 F3000\n" + "G1 X8 Y3 F6000\nG1 X2 Y3\n" * 200
-    roomy = MarginRobot(make_platform(), margin_n=50.0)
-    tight = MarginRobot(make_platform(), margin_n=6.0)  # passes, but with less room than a cell needs
-    fast, _, _, _ = run_gcode(text, robot=roomy)
-    exact, _, _, _ = run_gcode(text, robot=tight)
-    assert roomy.checked < 50 and tight.checked >= 400  # only the first batches of the roomy run
-    # the cached Jacobians give the same speed caps, raised by at most the cell's rate factor
-    assert fast.stats.print_time_s == pytest.approx(exact.stats.print_time_s, rel=0.05)
-
-
-def test_an_infeasible_pose_is_rejected_even_after_its_neighbours_were_cached():
-    platform = make_platform()
-    robot = MarginRobot(platform, margin_n=50.0, forbid_x_m=0.05)
-    text = "G1 Z1 F3000\n" + "G1 X40 F6000\nG1 X0\n" * 5 + "G1 X49\nG1 X51\n"
-    planner, _ = make_planner(robot=robot)
-    interp = GCodeInterpreter(planner, make_volume(), platform, planner.extruder, RecordingHooks())
-    with pytest.raises(GCodeError) as err:
-        interp.run(parse_lines(text.splitlines(True)))
-    assert err.value.line_no == 13
+    assert model.checked_poses > 50  # the model saw the poses

@@ -121,7 +121,7 @@ def test_a_winch_faster_than_the_motor_is_reported_once_per_line_with_the_worst_
     z = np.zeros(n)
     checker(SetpointBlock(t_s=np.arange(n) * 0.004, poses=home, velocities=vel, e_m=z, e_velocity_m_s=z,
                           line_no=lines, offset=z.astype(int), path_rate=z, path_accel=z, path_jerk=z,
-                          segment=z.astype(int)))
+                          segment=z.astype(int), kind=z.astype(int)))
     found = [v for v in checker.sorted_violations() if v.kind == "winch_speed"]
     assert {v.line_no for v in found} == {7, 8}
     speed = robot.winch_rates(home, vel)

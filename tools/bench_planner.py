@@ -19,6 +19,7 @@ sys.path.insert(0, str(ROOT))
 
 from cdpr_printer.gcode.interpreter import GCodeInterpreter, RecordingHooks  # noqa: E402
 from cdpr_printer.gcode.parser import read_file  # noqa: E402
+from cdpr_printer.model.motion_limits import CableRobotLimits  # noqa: E402
 from cdpr_printer.motion.planner import Planner  # noqa: E402
 
 PARSE_TARGET = 300_000
@@ -42,8 +43,8 @@ def bench_plan(path: Path, machine, robot, sample: bool, repeat: int):
     best = None
     for _ in range(repeat):
         sink = (lambda block: None) if sample else None
-        planner = Planner(machine.motion, machine.extruder, machine.platform, machine.volume, robot=robot,
-                          winch_speed_max_rad_s=machine.motor.speed_max_rad_s, sink=sink)
+        model = CableRobotLimits.of(robot) if robot is not None else None
+        planner = Planner(machine.motion, machine.extruder, machine.platform, machine.volume, model, sink=sink)
         interp = GCodeInterpreter(planner, machine.volume, machine.platform, machine.extruder, RecordingHooks())
         lines = list(read_file(path))  # parse outside the timing: this measures planning
         start = time.perf_counter()

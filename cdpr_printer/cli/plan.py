@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass
 
 from cdpr_printer.gcode.interpreter import GCodeInterpreter, RecordingHooks
 from cdpr_printer.gcode.parser import read_file
+from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.motion.planner import Planner
 
 
@@ -37,9 +38,8 @@ class PlanReport:
 def plan_file(path, machine, robot=None, sample: bool = False) -> PlanReport:
     """Plan a G-code file on machine (machine.py objects) with robot (the machine model, or None)."""
     sink = (lambda block: None) if sample else None
-    planner = Planner(machine.motion, machine.extruder, machine.platform, machine.volume, robot=robot,
-                      winch_speed_max_rad_s=machine.motor.speed_max_rad_s if machine.motor else None,
-                      sink=sink, source=str(path))
+    planner = Planner(machine.motion, machine.extruder, machine.platform, machine.volume,
+                      CableRobotLimits.of(robot) if robot is not None else None, sink=sink, source=str(path))
     interp = GCodeInterpreter(planner, machine.volume, machine.platform, machine.extruder, RecordingHooks(),
                               source=str(path))
     start = time.perf_counter()

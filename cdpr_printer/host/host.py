@@ -47,6 +47,7 @@ from cdpr_printer.host.homing import (
 )
 from cdpr_printer.host.runlog import LOG
 from cdpr_printer.host.state_files import read_checked, write_atomic
+from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.robot import CableRobot, format_pose
 from cdpr_printer.motion.planner import Planner
 from cdpr_printer.motion.trajectory import SetpointBlock, platform_to_tip, tip_to_platform
@@ -153,8 +154,8 @@ class Host(HostHooks):
 
     def _make_planner(self, source: str | None = None) -> Planner:
         m = self.machine
-        return Planner(m.motion, m.extruder, m.platform, m.volume, self.robot,
-                       winch_speed_max_rad_s=m.motor.speed_max_rad_s, sink=self._on_block, source=source)
+        return Planner(m.motion, m.extruder, m.platform, m.volume, CableRobotLimits.of(self.robot),
+                       sink=self._on_block, source=source)
 
     def reset_motion(self) -> None:
         """Forget queued motion; planner and G-code position restart at the platform's last streamed pose.

@@ -1,9 +1,10 @@
 """The pre-flight check of issue 4: a whole G-code file planned and verified offline before anything moves.
 
 The file is planned by the real `Planner` (so its speeds are the ones the printer would run, slowed by the
-winch limits) but with a machine model that never rejects a pose (`_NeverRejects`): the planner then plans
-to the end instead of stopping at the first infeasible pose, and `Checker`, the planner's sink, verifies the
-sampled `SetpointBlock`s as they are released, block by block in constant memory:
+winch limits) but with a machine model that never rejects a pose (`CableRobotLimits` with
+reject_infeasible=False, the winch rates exact at every pose): the planner then plans to the end instead of
+stopping at the first infeasible pose, and `Checker`, the planner's sink, verifies the sampled
+`SetpointBlock`s as they are released, block by block in constant memory:
 
 - box: the nozzle tip of every sample inside the printing box (mm past the face);
 - tension / unwound / capacity / torque: the machine model at the sampled poses, with the configured
@@ -31,8 +32,9 @@ import numpy as np
 from cdpr_printer.gcode.interpreter import GCodeInterpreter, HostHooks
 from cdpr_printer.gcode.parser import read_file
 from cdpr_printer.model.interference import HeightMap, clip_to_box, penetration
+from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.pulley import tangent_points
-from cdpr_printer.model.robot import CableRobot, PoseCheck, PoseEvaluation
+from cdpr_printer.model.robot import CableRobot, PoseEvaluation
 from cdpr_printer.motion.planner import Planner
 from cdpr_printer.motion.trajectory import platform_to_tip
 
@@ -140,21 +142,6 @@ def evaluate_poses(robot: CableRobot, poses: np.ndarray, velocities: np.ndarray,
                    margin_n: float | None = None) -> PoseEvaluation:
     """The model's limits with their amounts and the winch rates at N sampled poses (`CableRobot.evaluate`)."""
     return robot.evaluate(poses, velocities, margin_n)
-
-
-class _NeverRejects:
-    """The machine model as the planner sees it during a check: every pose passes `check_poses`, so the
-    planner plans the whole file; `winch_rates` is the real one, so the speeds are the real ones."""
-
-    def __init__(self, robot: CableRobot):
-        self.robot = robot
-
-    def check_poses(self, poses, margin_n=None) -> PoseCheck:
-        n = len(poses)
-        return PoseCheck(np.ones(n, dtype=bool), np.full(n, -1), np.full(n, "", dtype=object), np.full(n, np.inf))
-
-    def winch_rates(self, poses, pose_rates):
-        return self.robot.winch_rates(poses, pose_rates)
 
 
 # --- the sink that verifies ---------------------------------------------------------------------------
@@ -438,9 +425,9 @@ def check_file(machine, path, robot: CableRobot | None = None, *, spacing_m: flo
     robot = robot if robot is not None else CableRobot(machine)
     checker = Checker(machine, robot, spacing_m=spacing_m, cell_m=cell_m, tolerance_m=tolerance_m,
                       layer_allowance_m=layer_allowance_m)
-    planner = Planner(machine.motion, machine.extruder, machine.platform, machine.volume, robot=_NeverRejects(robot),
-                      winch_speed_max_rad_s=machine.motor.speed_max_rad_s if machine.motor else None,
-                      sink=checker, source=str(path))
+    # The checker verifies every limit on the sampled output, so the planner's model only slows the moves.
+    planner = Planner(machine.motion, machine.extruder, machine.platform, machine.volume,
+                      CableRobotLimits.of(robot, reject_infeasible=False), sink=checker, source=str(path))
     interp = GCodeInterpreter(planner, machine.volume, machine.platform, machine.extruder, HostHooks(),
                               source=str(path), on_box_violation=checker.box_target)
     interp.run(read_file(path))

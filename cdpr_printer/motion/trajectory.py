@@ -12,16 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdpr_printer.model.pose import rotation_components
+from cdpr_printer.model.pose import rotation_matrices
 from cdpr_printer.motion import blending
 
 LINE, BLEND, DWELL = 0, 1, 2
-
-
-def rotation_matrices(abc: np.ndarray) -> np.ndarray:
-    """R = Rz(c)·Ry(b)·Rx(a) (N, 3, 3) for angles abc (N, 3) in rad."""
-    r = rotation_components(abc[:, 0], abc[:, 1], abc[:, 2])
-    return np.stack([np.stack(row, axis=-1) for row in r], axis=-2)
 
 
 def rotation_rates(abc: np.ndarray, abc_rate: np.ndarray) -> np.ndarray:
@@ -47,7 +41,7 @@ def tip_to_platform(tips: np.ndarray, tool_offset_m: np.ndarray) -> np.ndarray:
     poses = np.array(tips, dtype=float)
     if np.any(tool_offset_m):
         if np.any(tips[:, 3:]):
-            poses[:, :3] -= rotation_matrices(tips[:, 3:]) @ tool_offset_m
+            poses[:, :3] -= rotation_matrices(tips) @ tool_offset_m
         else:
             poses[:, :3] -= tool_offset_m
     return poses
@@ -57,7 +51,7 @@ def platform_to_tip(poses: np.ndarray, tool_offset_m: np.ndarray) -> np.ndarray:
     """Nozzle-tip poses (N, 6) for platform poses (N, 6)."""
     tips = np.array(poses, dtype=float)
     if np.any(tool_offset_m):
-        tips[:, :3] += rotation_matrices(poses[:, 3:]) @ tool_offset_m
+        tips[:, :3] += rotation_matrices(poses) @ tool_offset_m
     return tips
 
 
@@ -80,7 +74,8 @@ class SetpointBlock:
     velocities (N, 6) their time derivatives (m/s, rad/s); e_m (N,) filament position m, e_velocity_m_s (N,);
     line_no (N,) and offset (N,) of the G-code line each sample belongs to. path_rate/path_accel/path_jerk
     (N,) are ṡ, s̈, s⃛ of the path parameter (m for moves with XYZ travel, rad for pure turns, filament m
-    for extrude-only moves, 0 in dwells).
+    for extrude-only moves, 0 in dwells). segment (N,) is the global index of the segment each sample lies in,
+    kind (N,) its kind (LINE, BLEND or DWELL).
     """
 
     t_s: np.ndarray
@@ -93,7 +88,8 @@ class SetpointBlock:
     path_rate: np.ndarray
     path_accel: np.ndarray
     path_jerk: np.ndarray
-    segment: np.ndarray  # index of the segment (global count) each sample lies in
+    segment: np.ndarray
+    kind: np.ndarray
 
     def __len__(self) -> int:
         return self.t_s.shape[0]
@@ -204,4 +200,5 @@ def sample(seg: Segments, times: np.ndarray, tool_offset_m: np.ndarray) -> Setpo
         path_accel=sdd,
         path_jerk=j,
         segment=idx + seg.first_index,
+        kind=kind,
     )

@@ -41,6 +41,7 @@ from cdpr_printer.bus.clock import VirtualClock
 from cdpr_printer.config.machine import Machine
 from cdpr_printer.gcode.interpreter import GCodeInterpreter, HostHooks
 from cdpr_printer.gcode.parser import read_file
+from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.pose import angular_velocity
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.motion.planner import Planner
@@ -447,8 +448,8 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec()) -
         layers = _Layers()
         ctrl = _Controller(robot, spec, drives, offsets, layers, tool, period, theta_enc)
         hooks = InstantHeaters()
-        planner = Planner(machine.motion, machine.extruder, machine.platform, machine.volume, robot=robot,
-                          winch_speed_max_rad_s=machine.motor.speed_max_rad_s, sink=ctrl, source=str(path))
+        planner = Planner(machine.motion, machine.extruder, machine.platform, machine.volume,
+                          CableRobotLimits.of(robot), sink=ctrl, source=str(path))
         interp = GCodeInterpreter(planner, machine.volume, machine.platform, machine.extruder, hooks=hooks,
                                   source=str(path))
         t0 = twin.time_s
