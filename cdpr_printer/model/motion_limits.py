@@ -66,10 +66,11 @@ class CableRobotLimits:
         speed = np.full(samples.moves, math.inf)
         accel = np.full(samples.moves, math.inf)
         moving = worst > 0.0
-        if self.speed_max_rad_s is not None:
-            speed[moving] = self.speed_max_rad_s / worst[moving]
-        if self.accel_max_rad_s2 is not None:
-            accel[moving] = self.accel_max_rad_s2 / worst[moving]
+        with np.errstate(over="ignore"):  # a rate of a few 1e-308 rad per path unit is no cap (inf)
+            if self.speed_max_rad_s is not None:
+                speed[moving] = self.speed_max_rad_s / worst[moving]
+            if self.accel_max_rad_s2 is not None:
+                accel[moving] = self.accel_max_rad_s2 / worst[moving]
         return MoveLimits(speed, accel, failure)
 
     def _limits_now(self) -> tuple:

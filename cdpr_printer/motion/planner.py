@@ -12,6 +12,7 @@ then ruckig computes the time-optimal 1-D profile of each segment (`profiles.py`
 
     Planner(motion, extruder, platform, volume=None, model=None, sink=None, ...)   (see the class)
     add_move(target (6,), e_m, feed_m_s, line_no, offset); dwell(seconds); flush(); set_position(tip (6,), e_m)
+    InfeasibleMoveError(GCodeError): raised by add_move/flush when the model rejects a pose; .failure
     set_limits(...), limits() -> dict; position -> (6,); stats: PlanStats
 """
 
@@ -42,6 +43,14 @@ from cdpr_printer.motion.trajectory import (
 _EPS_M = 1e-12
 _REACH_MARGIN = 1.0 - 1e-9  # plan speed changes over a hair less than the distance ruckig gets
 BLEND_SHARE = 0.25  # the most of a line a blend may take at each end
+
+
+class InfeasibleMoveError(GCodeError):
+    """The machine model rejected a pose along a move: failure says where (the sample), what and how far."""
+
+    def __init__(self, message: str, failure: MoveFailure, line_no: int | None = None, source: str | None = None):
+        super().__init__(message, line_no, source)
+        self.failure = failure
 
 
 @dataclass
@@ -313,7 +322,8 @@ class Planner:
         limits = self.model.limit_moves(samples)
         if limits.failure is not None:
             f = limits.failure
-            raise GCodeError(self._pose_message(tips[f.sample], f), moves[todo[f.move]].line_no, self.source)
+            raise InfeasibleMoveError(self._pose_message(tips[f.sample], f), f, moves[todo[f.move]].line_no,
+                                      self.source)
         for i, speed, accel in zip(todo.tolist(), limits.speed.tolist(), limits.accel.tolist(), strict=True):
             m = moves[i]
             slowed = False
