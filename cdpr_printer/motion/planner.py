@@ -217,6 +217,9 @@ class Planner:
         self.stats.moves += 1
         if len(queue) >= self.lookahead:
             self._plan(final=False)
+
+    # --- stopping -------------------------------------------------------------------------------------
+
     def dwell(self, seconds: float, line_no: int = 0, offset: int = 0) -> None:
         """Stop, then hold the pose for seconds."""
         self.flush()
