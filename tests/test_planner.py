@@ -18,7 +18,7 @@ from cdpr_printer.gcode.interpreter import GCodeInterpreter, RecordingHooks
 from cdpr_printer.gcode.parser import parse_lines, read_file
 from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.robot import CableRobot
-from cdpr_printer.motion.junctions import max_reachable_speed
+from cdpr_printer.motion.junctions import corner_speeds, max_reachable_speed
 from cdpr_printer.motion.planner import Planner
 from cdpr_printer.motion.trajectory import (
     BLEND,
@@ -69,6 +69,32 @@ def test_reachable_speed_matches_the_distance_of_a_jerk_limited_speed_change():
             dv = v1 - v0
             t = dv / a + a / j if dv >= a * a / j else 2.0 * math.sqrt(dv / j)
             assert 0.5 * (v0 + v1) * t == pytest.approx(length, rel=1e-9)
+
+
+def test_corner_speeds_follow_the_square_corner_rule_and_the_rate_jumps():
+    # Klipper's square_corner_velocity is by definition the speed through a 90° corner of long moves.
+    x, y = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    diag = np.array([math.sqrt(0.5), math.sqrt(0.5), 0.0])
+    u0 = np.array([x, x, x, x, x])
+    u1 = np.array([y, x, -x, y, diag])
+    long = np.full(5, 1.0)
+    accel = np.full(5, 3.0)
+    d_ang = np.array([0.0, 0.0, 0.0, 0.0, 0.0])
+    d_e = np.array([0.0, 0.0, 0.0, 0.4, 0.0])  # 0.4 mm of filament per mm more after the corner
+    v = corner_speeds(u0, u1, long, accel, long, accel, d_ang, d_e, 0.005, 0.1, 0.001)
+    assert v[0] == pytest.approx(0.005, rel=1e-12)
+    assert v[1] == math.inf and v[2] == 0.0  # straight on; a full reversal stops
+    assert v[3] == pytest.approx(0.001 / 0.4, rel=1e-12)  # the extruder's allowed rate jump binds first
+    # 45°: v² = scv²·(√2 − 1)·sin(θ/2)/(1 − sin(θ/2)), θ = 135° between the reversed in and the out direction
+    s = math.sin(math.radians(135.0) / 2)
+    assert v[4] == pytest.approx(0.005 * math.sqrt((math.sqrt(2) - 1) * s / (1 - s)), rel=1e-12)
+    # a short move limits the corner: v² ≤ 2·l·a·tan(θ/2)/4 ... at 90°, tan(45°) = 1
+    short = corner_speeds(u0[:1], u1[:1], np.array([1e-6]), accel[:1], long[:1], accel[:1], d_ang[:1], d_e[:1],
+                          0.005, 0.1, 0.001)
+    assert short[0] == pytest.approx(math.sqrt(2 * 1e-6 * 3.0 * 0.25), rel=1e-12)
+    turning = corner_speeds(u0[:1], u1[:1], long[:1], accel[:1], long[:1], accel[:1], np.array([2.0]), d_e[:1],
+                            0.005, 0.002, 0.001)
+    assert turning[0] == pytest.approx(0.002 / 2.0, rel=1e-12)
 
 
 def test_sampled_path_respects_velocity_acceleration_and_jerk_limits(square_run):
@@ -181,6 +207,14 @@ def test_junction_speeds_stay_within_the_square_corner_rule():
         near = np.hypot(tip[:, 0] - corner[0], tip[:, 1] - corner[1]) < 0.05
         assert near.any()
         assert np.all(b.path_rate[near] <= 0.005 * (1 + 1e-6) + planner.motion.max_accel_m_s2 * 0.004)
+
+
+def test_collinear_moves_run_through_their_junction_at_the_feed_rate():
+    # Straight on there is no corner (Klipper: no junction limit); the tip must not stop at X10.
+    planner, b, _, _ = run_gcode("G1 Z1 F3000\nG1 X10 F6000\nG1 X20\n", motion=make_motion(blend_tolerance_m=0.0))
+    x = (platform_to_tip(b.poses, make_platform().tool_offset_m)[:, 0] - make_volume().origin_m[0]) * 1e3
+    near = np.abs(x - 10.0) < 1.0
+    assert near.any() and b.path_rate[near].min() == pytest.approx(0.1, rel=1e-9)
 
 
 def test_winch_speed_limit_slows_moves_and_counts_them():

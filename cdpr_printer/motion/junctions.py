@@ -66,7 +66,9 @@ def corner_speeds(u0: np.ndarray, u1: np.ndarray, l0: np.ndarray, a0: np.ndarray
     quarter_tan = 0.25 * sin_d2[bend] / cos_d2[bend]
     v2[bend] = np.minimum(v2[bend], 2.0 * l0[bend] * a0[bend] * quarter_tan)
     v2[bend] = np.minimum(v2[bend], 2.0 * l1[bend] * a1[bend] * quarter_tan)
-    v2[cos_d2 <= 1e-12] = 0.0  # a full reversal stops
+    # A full reversal stops; straight on (cos_d2 = 0, one_minus = 0) has no corner. Until issue 12 this line
+    # tested cos_d2, which stopped the tip between collinear moves and let reversals through to the formula.
+    v2[sin_d2 <= 1e-12] = 0.0
     v = np.sqrt(v2)
     with np.errstate(divide="ignore"):
         v = np.minimum(v, np.where(d_ang > 0, angular_corner_rad_s / np.where(d_ang > 0, d_ang, 1.0), np.inf))
