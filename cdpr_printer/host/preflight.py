@@ -34,7 +34,7 @@ from cdpr_printer.gcode.parser import read_file
 from cdpr_printer.model.interference import HeightMap, clip_to_box, penetration
 from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.pulley import tangent_points
-from cdpr_printer.model.robot import CableRobot, PoseEvaluation
+from cdpr_printer.model.robot import LIMIT_UNITS, CableRobot, PoseEvaluation
 from cdpr_printer.motion.planner import Planner
 from cdpr_printer.motion.trajectory import platform_to_tip
 
@@ -42,8 +42,7 @@ MM = 1e-3
 RAD_S_TO_RPM = 60.0 / (2.0 * math.pi)
 ANGLE_LENGTH_M = 0.1  # a radian of platform turn counts as this much travel when spacing the checked samples
 KINDS = ("box", "tension", "unwound", "capacity", "torque", "winch_speed", "interference", "bed")
-UNITS = {"box": "mm", "tension": "N", "unwound": "mm", "capacity": "mm", "torque": "N·m", "winch_speed": "rpm",
-         "interference": "mm", "bed": "mm"}
+UNITS = {"box": "mm", **LIMIT_UNITS, "winch_speed": "rpm", "interference": "mm", "bed": "mm"}
 _BOX_EPS_M = 1e-9
 TEXT_LIMIT = 50  # violations listed in the text output; to_dict (--json) has all
 

@@ -76,6 +76,8 @@ class PoseCheck:
 
 
 LIMIT_KINDS = np.array(["", "tension", "unwound", "capacity", "torque"], dtype=object)
+# the unit a limit's amount is reported in (N short of the margin, mm past the clamp or the capacity, N·m over)
+LIMIT_UNITS = {"tension": "N", "unwound": "mm", "capacity": "mm", "torque": "N·m"}
 
 
 @dataclass
