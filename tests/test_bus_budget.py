@@ -7,7 +7,7 @@ import pytest
 from machines import machine_dict, machine_text
 
 from cdpr_printer.bus import budget as bus_budget
-from cdpr_printer.bus.master import bus_loads, cyclic_frames
+from cdpr_printer.bus.budget import bus_loads, cyclic_frames
 from cdpr_printer.cli.main import main
 from cdpr_printer.config.machine import Bus, BusChannel, DriveAxis
 from cdpr_printer.errors import ConfigError

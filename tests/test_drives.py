@@ -14,7 +14,8 @@ import pytest
 
 from cdpr_printer.bus.cia402 import State
 from cdpr_printer.bus.clock import RealClock, VirtualClock
-from cdpr_printer.bus.master import DriveBus, cable_tension_n, interpolation_period
+from cdpr_printer.bus.master import DriveBus
+from cdpr_printer.bus.od import interpolation_period
 from cdpr_printer.config.machine import Bus, BusChannel, DriveAxis, Motor, Servo
 from cdpr_printer.errors import ConfigError, DriveFault
 from cdpr_printer.sim.drives import TL, SimulatedDrives
@@ -101,12 +102,10 @@ def test_axis_direction_flips_the_counts_on_the_wire(rig):
     assert rpdo[0x202] == (0x0F, -round(rig.start_rad[1] * counts_per_rad))  # direction -1
 
 
-def test_steady_load_gives_tension_through_the_winding_radius(rig):
+def test_steady_load_comes_back_as_the_torque_feedback(rig):
     rig.hold(0.5)
     fb = rig.master.feedback
     np.testing.assert_allclose(fb.torque_nm, 0.5, atol=0.007)  # 1 ‰ of 6 N·m resolution
-    np.testing.assert_allclose(fb.tension_n(np.full(8, 0.025)), 20.0, atol=0.3)
-    assert cable_tension_n(fb.torque_nm, np.full(8, 0.05)).shape == (8,)
 
 
 def _record_load(sim):
@@ -266,7 +265,7 @@ def test_velocity_feedforward_over_pdo_maps_rpdo2_and_tracks():
 
 def test_open_refuses_an_overloaded_bus():
     with pytest.raises(ConfigError, match="fastest feasible period"):
-        DriveBus.open(make_bus(period_s=0.002), VirtualClock(), None)
+        DriveBus.open(make_bus(period_s=0.002), VirtualClock(), None, motor=MOTOR)
 
 
 def test_interpolation_period_encoding():

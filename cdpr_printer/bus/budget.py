@@ -12,6 +12,9 @@ every heartbeat period: a steady share of the channel's time, added to the load.
     frame_time_s(n_bytes, channel: BusChannel) -> float
     channel_loads(bus: Bus, frames_per_node: [(label, n_bytes)]) -> [ChannelLoad]
     check_budget(loads, ceiling) -> None, raises ConfigError naming load, fastest period and the options
+    rpdo_layouts(bus) -> {RPDO number: ((index, subindex), ...)}   for this bus's feed-forward choice
+    cyclic_frames(bus) -> [(label, n_bytes)]   every cyclic frame one node exchanges per period
+    bus_loads(bus) -> [ChannelLoad]            channel_loads of those frames
 """
 
 from __future__ import annotations
@@ -19,6 +22,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from cdpr_printer.bus.od import (
+    FEEDFORWARD_CHOICES,
+    OBJECT_BITS,
+    RPDO1_OBJECTS,
+    RPDO2_FEEDFORWARD_OBJECTS,
+    TPDO1_OBJECTS,
+)
 from cdpr_printer.config.machine import Bus, BusChannel
 from cdpr_printer.errors import ConfigError
 
@@ -145,3 +155,27 @@ def check_budget(loads: list[ChannelLoad], ceiling: float) -> None:
             f"nodes at this period); CAN FD with a data bitrate"
         )
     raise ConfigError("; ".join(lines))
+
+
+def rpdo_layouts(bus_cfg: Bus) -> dict[int, tuple[tuple[int, int], ...]]:
+    """RPDO number -> mapped objects, for this bus's feed-forward choice."""
+    if bus_cfg.velocity_feedforward not in FEEDFORWARD_CHOICES:
+        raise ValueError(f"bus.velocity_feedforward {bus_cfg.velocity_feedforward!r}: expected one of "
+                         f"{', '.join(FEEDFORWARD_CHOICES)}")
+    layouts = {1: RPDO1_OBJECTS}
+    if bus_cfg.velocity_feedforward == "pdo":
+        layouts[2] = RPDO2_FEEDFORWARD_OBJECTS
+    return layouts
+
+
+def cyclic_frames(bus_cfg: Bus) -> list[tuple[str, int]]:
+    """(label, data bytes) of every cyclic frame one node exchanges per period."""
+    frames = [(f"RPDO{k}", sum(OBJECT_BITS[i] for i, _ in objs) // 8)
+              for k, objs in rpdo_layouts(bus_cfg).items()]
+    frames.append(("TPDO1", sum(OBJECT_BITS[i] for i, _ in TPDO1_OBJECTS) // 8))
+    return frames
+
+
+def bus_loads(bus_cfg: Bus) -> list[ChannelLoad]:
+    """The worst-case load of every channel of `bus_cfg`."""
+    return channel_loads(bus_cfg, cyclic_frames(bus_cfg))

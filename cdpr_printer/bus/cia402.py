@@ -87,15 +87,12 @@ _STATE_BITS = {
     State.FAULT: 0x08,
 }
 
-UNKNOWN_STATE = None
-
-
 def state_from_statusword(sw: int) -> State | None:
     """The CiA-402 state coded in statusword bits 0-3, 5 and 6; None for a reserved coding."""
     for mask, value, state in _STATE_CODING:
         if sw & mask == value:
             return state
-    return UNKNOWN_STATE
+    return None
 
 
 def statusword_for(state: State, extra: int = 0) -> int:

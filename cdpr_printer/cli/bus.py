@@ -11,8 +11,7 @@ import json
 import math
 import sys
 
-from cdpr_printer.bus.budget import check_budget
-from cdpr_printer.bus.master import bus_loads, cyclic_frames
+from cdpr_printer.bus.budget import bus_loads, check_budget, cyclic_frames
 from cdpr_printer.config.machine import Machine
 from cdpr_printer.errors import ConfigError
 

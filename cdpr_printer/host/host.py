@@ -236,8 +236,7 @@ class Host(HostHooks):
         in_process = None if self.sim_process else self.sim
         factory = self.sim.bus_factory if self.sim_process else None
         self.bus = DriveBus.open(self.machine.bus, self.clock, in_process, motor=self.machine.motor,
-                                 effective_radius_fn=self._radius_of_encoders, max_speed_rad_s=speed,
-                                 bus_factory=factory)
+                                 max_speed_rad_s=speed, bus_factory=factory)
         self.bus.start()
         enc = self.bus.feedback.position_rad
         self._last_targets = enc.copy()

@@ -53,14 +53,30 @@ from scipy.linalg import expm
 from cdpr_printer.bus import cia402
 from cdpr_printer.bus.cia402 import State
 from cdpr_printer.bus.frames import Frame
-from cdpr_printer.bus.master import EDS_PATH, object_dictionary, pdo_struct
+from cdpr_printer.bus.od import (
+    CSP_MODE,
+    EDS_PATH,
+    FOLLOWING_ERROR_EMCY,
+    HEARTBEAT_COB_BASE,
+    HEARTBEAT_EMCY,
+    NMT_COB_ID,
+    NMT_ENTER_PRE_OPERATIONAL,
+    NMT_INITIALISING,
+    NMT_OPERATIONAL,
+    NMT_PRE_OPERATIONAL,
+    NMT_RESET_COMMUNICATION,
+    NMT_RESET_NODE,
+    NMT_START,
+    NMT_STOP,
+    NMT_STOPPED,
+    PARAMETER_ERROR_EMCY,
+    SYNC_COB_ID,
+    TWO_PI,
+    object_dictionary,
+    pdo_struct,
+)
 from cdpr_printer.config.machine import Bus, Motor, Servo
 from cdpr_printer.sim.faults import FAULT_EMCY_CODE, SDO_ABORT_CODE, FaultInjector
-
-TWO_PI = 2.0 * math.pi
-FOLLOWING_ERROR_EMCY = 0x8611
-HEARTBEAT_EMCY = 0x8130
-CSP_MODE = 8
 
 # state vector of one axis, motor side
 # setpoint, angle, speed, velocity-PI integral (A), current, current-PI integral (V)
@@ -193,7 +209,7 @@ class SimulatedDrives:
         self.feedforward = bus_cfg.velocity_feedforward
         # drive-side data, per axis
         self.cia_state = [State.NOT_READY_TO_SWITCH_ON] * n
-        self.nmt_state = [0] * n
+        self.nmt_state = [NMT_INITIALISING] * n
         self.controlword = np.zeros(n, dtype=np.int64)
         self._cw_applied = [0] * n
         self.target_counts = np.zeros(n, dtype=np.int64)
@@ -202,7 +218,8 @@ class SimulatedDrives:
         self.mode = [0] * n
         self.following_window_counts = np.full(n, np.inf)
         self.following_error_flag = np.zeros(n, dtype=bool)
-        self.rated_torque_nm = np.full(n, 6.0)
+        # 0x6076 as the master writes it at start-up (read again on NMT start); until then the motor's own
+        self.rated_torque_nm = np.full(n, motor.torque_max_nm)
         self.quick_stop_decel = np.full(n, np.inf)  # rad/s², motor side
         self.heartbeat_s = [0.0] * n
         self._next_heartbeat = [math.inf] * n
@@ -233,18 +250,18 @@ class SimulatedDrives:
                 node_id = axes[i].node_id
                 node = canopen.LocalNode(node_id, object_dictionary(node_id, str(eds)))
                 network.add_node(node)
-                network.unsubscribe(0, node.nmt.on_command)
+                network.unsubscribe(NMT_COB_ID, node.nmt.on_command)
                 # canopen's NmtSlave starts a periodic-send thread on a 0x1017 write: heartbeats are ours
                 node._write_callbacks.clear()
                 node.add_write_callback(self._make_write_callback(i))
                 node.add_read_callback(self._make_read_callback(i))
                 self.nodes[i] = node
-            network.subscribe(0, self._make_nmt_handler(idx))
+            network.subscribe(NMT_COB_ID, self._make_nmt_handler(idx))
             self._channels.append((bus, network, idx))
         self._network_of = {ch.name: nw for ch, (_, nw, _) in zip(bus_cfg.channels, self._channels, strict=True)}
         for i in range(n):
             self._reset_application(i)
-            self.nmt_state[i] = 127  # powered up: boot-up done, pre-operational
+            self.nmt_state[i] = NMT_PRE_OPERATIONAL  # powered up: boot-up done, pre-operational
         self._closed = False
 
     # -- public -----------------------------------------------------------------------------------------
@@ -302,7 +319,7 @@ class SimulatedDrives:
             networks = self._network_of
             for name, msg in frames:
                 self._handle(networks[name], msg, now)
-                if msg.arbitration_id == 0x80:
+                if msg.arbitration_id == SYNC_COB_ID:
                     self._step()
                     self._synced[:] = False
         if self._synced.any():
@@ -314,13 +331,13 @@ class SimulatedDrives:
         slot = self._rpdo_slots.get(cid)
         if slot is not None:
             i, st, arrays = slot
-            if self.nmt_state[i] == 5:
+            if self.nmt_state[i] == NMT_OPERATIONAL:
                 for arr, v in zip(arrays, st.unpack_from(msg.data), strict=True):
                     arr[i] = v
-        elif cid == 0x80:
+        elif cid == SYNC_COB_ID:
             self._on_sync(network, now)
-        elif 0x701 <= cid <= 0x77F and not msg.is_remote_frame:
-            self._heard[cid - 0x700] = now
+        elif HEARTBEAT_COB_BASE + 1 <= cid <= HEARTBEAT_COB_BASE + 0x7F and not msg.is_remote_frame:
+            self._heard[cid - HEARTBEAT_COB_BASE] = now
         elif not (msg.is_error_frame or msg.is_remote_frame):
             network.notify(cid, msg.data, now)
 
@@ -370,7 +387,7 @@ class SimulatedDrives:
             if i in idx:
                 self._enter_fault(i, FAULT_EMCY_CODE, now)
         for i in idx:
-            if self.nmt_state[i] != 5:
+            if self.nmt_state[i] != NMT_OPERATIONAL:
                 continue
             cw = int(self.controlword[i])
             state = self.cia_state[i]
@@ -408,7 +425,7 @@ class SimulatedDrives:
             0x6061: self.mode,
         }
         for i in idx:
-            if self.nmt_state[i] != 5:
+            if self.nmt_state[i] != NMT_OPERATIONAL:
                 continue
             late = self.faults.active("late-tpdo", self.node_ids[i], now)
             held = self._held_tpdos[i]
@@ -514,25 +531,25 @@ class SimulatedDrives:
 
     def _nmt_command(self, i: int, cmd: int) -> None:
         node = self.nodes[i]
-        if cmd in (0x81, 0x82):
-            if cmd == 0x81:
+        if cmd in (NMT_RESET_NODE, NMT_RESET_COMMUNICATION):
+            if cmd == NMT_RESET_NODE:
                 self._reset_application(i)
             else:
                 for key in [k for k in node.data_store if 0x1000 <= k < 0x2000]:
                     del node.data_store[key]
                 self._drop_pdos(i)
-            self.nmt_state[i] = 0
-            self._bus_of(i).send(can.Message(arbitration_id=0x700 + self.node_ids[i], data=b"\x00",
-                                             is_extended_id=False))
-            self.nmt_state[i] = 127  # canopen's slave would stay INITIALISING
+            self.nmt_state[i] = NMT_INITIALISING
+            self._bus_of(i).send(can.Message(arbitration_id=HEARTBEAT_COB_BASE + self.node_ids[i],
+                                             data=bytes([NMT_INITIALISING]), is_extended_id=False))  # boot-up
+            self.nmt_state[i] = NMT_PRE_OPERATIONAL  # canopen's slave would stay INITIALISING
             self._schedule_heartbeat(i)
-        elif cmd == 0x01:
+        elif cmd == NMT_START:
             self._load_parameters(i)
-            self.nmt_state[i] = 5
-        elif cmd == 0x02:
-            self.nmt_state[i] = 4
-        elif cmd == 0x80:
-            self.nmt_state[i] = 127
+            self.nmt_state[i] = NMT_OPERATIONAL
+        elif cmd == NMT_STOP:
+            self.nmt_state[i] = NMT_STOPPED
+        elif cmd == NMT_ENTER_PRE_OPERATIONAL:
+            self.nmt_state[i] = NMT_PRE_OPERATIONAL
 
     def _load_parameters(self, i: int) -> None:
         """Re-read what the master configured: PDO maps and the CiA-402 parameters (on NMT start)."""
@@ -561,7 +578,7 @@ class SimulatedDrives:
         period = value * 10.0 ** index
         if abs(period - self.period_s) > 1e-9:
             # the vectorised model has one period for all drives: a different one is a parameter error
-            self._enter_fault(i, 0x6320, self.clock.now())
+            self._enter_fault(i, PARAMETER_ERROR_EMCY, self.clock.now())
 
     def _schedule_heartbeat(self, i: int) -> None:
         period = self.heartbeat_s[i]
@@ -573,7 +590,7 @@ class SimulatedDrives:
             if state is State.FAULT_REACTION_ACTIVE and now - self._fault_at[i] >= self.period_s:
                 self.cia_state[i] = State.FAULT
         for i, (producer, timeout_s) in enumerate(self.consumer):
-            if producer and self.nmt_state[i] == 5:
+            if producer and self.nmt_state[i] == NMT_OPERATIONAL:
                 heard = self._heard.get(producer)
                 if heard is not None and now - heard > timeout_s:
                     self._enter_fault(i, HEARTBEAT_EMCY, now)
@@ -585,7 +602,7 @@ class SimulatedDrives:
                     self._next_heartbeat[i] += period
                 if self.faults.active("heartbeat", self.node_ids[i], now):
                     continue
-                self._bus_of(i).send(can.Message(arbitration_id=0x700 + self.node_ids[i],
+                self._bus_of(i).send(can.Message(arbitration_id=HEARTBEAT_COB_BASE + self.node_ids[i],
                                                  data=bytes([self.nmt_state[i]]), is_extended_id=False))
 
     def _bus_of(self, i: int):
