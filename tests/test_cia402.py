@@ -66,3 +66,30 @@ def test_disable_operation_and_shutdown_from_operation_enabled():
     assert cia402.next_state(State.OPERATION_ENABLED, Command.SWITCH_ON) is State.SWITCHED_ON
     assert cia402.next_state(State.OPERATION_ENABLED, Command.SHUTDOWN) is State.READY_TO_SWITCH_ON
     assert cia402.next_state(State.SWITCH_ON_DISABLED, Command.ENABLE_OPERATION) is State.SWITCH_ON_DISABLED
+
+
+# -- against python-canopen's own CiA-402 tables (an independent reading of the standard) -------------------
+def test_every_transition_of_canopens_state402_table_matches_next_state():
+    from canopen.profiles.p402 import State402
+
+    checked = 0
+    for (before, after), cw in State402.TRANSITIONTABLE.items():
+        if before == "START":
+            continue  # power-on, not a state of ours
+        command = cia402.command_from_controlword(cw, previous_cw=0)
+        assert cia402.next_state(State(before), command) is State(after), (before, after, hex(cw))
+        checked += 1
+    assert checked == 15
+
+
+def test_statusword_decoding_agrees_with_canopens_sw_mask_for_every_coding():
+    from canopen.profiles.p402 import State402
+
+    assert set(State402.SW_MASK) == {s.value for s in State}
+    for sw in range(0x80):  # bits 0-6 carry the state; the others are checked above not to matter
+        theirs = [name for name, (mask, value) in State402.SW_MASK.items() if sw & mask == value]
+        ours = cia402.state_from_statusword(sw)
+        assert ([ours.value] if ours else []) == theirs, hex(sw)
+    for state in State:
+        mask, value = State402.SW_MASK[state.value]
+        assert cia402.statusword_for(state) & mask == value

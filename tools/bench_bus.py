@@ -24,8 +24,9 @@ from dataclasses import replace
 
 import numpy as np
 
+from cdpr_printer.bus.budget import bus_loads
 from cdpr_printer.bus.clock import RealClock, VirtualClock
-from cdpr_printer.bus.master import DriveBus, bus_loads
+from cdpr_printer.bus.master import DriveBus
 from cdpr_printer.config.machine import Bus, BusChannel, DriveAxis, Motor, Servo
 from cdpr_printer.errors import DriveFault
 from cdpr_printer.sim.drives import SimulatedDrives
@@ -51,6 +52,22 @@ def make_bus(n: int, period_s: float) -> Bus:
     return bus
 
 
+class TimedPeer:
+    """The simulated drives as the master's in-process peer, with the CPU time of their process() summed."""
+
+    def __init__(self, sim: SimulatedDrives):
+        self.sim = sim
+        self.time_s = 0.0
+
+    def channel_id(self, name: str) -> str:
+        return self.sim.channel_id(name)
+
+    def process(self) -> None:
+        t = time.perf_counter()
+        self.sim.process()
+        self.time_s += time.perf_counter() - t
+
+
 def block(start: np.ndarray, k0: int, k: int, period_s: float) -> np.ndarray:
     t = (np.arange(k0, k0 + k)[:, None] + 1) * period_s
     return start + 0.5 * (1 - np.cos(2.0 * t))  # 1 rad/s peak
@@ -60,16 +77,17 @@ def run_virtual(n: int, period_s: float, cycles: int) -> dict:
     bus = make_bus(n, period_s)
     clock = VirtualClock()
     sim = SimulatedDrives(bus, MOTOR, SERVO, clock)
-    master = DriveBus.open(bus, clock, sim, motor=MOTOR)
+    peer = TimedPeer(sim)
+    master = DriveBus.open(bus, clock, peer, motor=MOTOR)
     try:
         master.start()
         start = master.feedback.position_rad
         master.stream(block(start, 0, 200, period_s))  # warm-up
-        sim_before = master.sim_time_s
+        sim_before = peer.time_s
         wall, cpu = time.perf_counter(), time.process_time()
         master.stream(block(start, 200, cycles, period_s))
         wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-        sim_s = master.sim_time_s - sim_before
+        sim_s = peer.time_s - sim_before
         return {
             "mode": "virtual clock, host + simulated drives in one process",
             "nodes": n, "period_ms": period_s * 1e3, "cycles": cycles,

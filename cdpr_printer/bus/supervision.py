@@ -84,7 +84,7 @@ class Limits:
                    period_s=bus_cfg.period_s)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: built every cycle, and a frozen __init__ costs ~2 µs more
 class Snapshot:
     """What the master knows at the start of cycle `cycle`: the feedback that came in since the last SYNC."""
 
