@@ -411,3 +411,25 @@ def test_real_clock_quick_stop_all_is_sent_by_the_cycle_loop():
         assert [r.sim.state_of(n) for n in range(1, 10)] == [State.QUICK_STOP_ACTIVE] * 9
     finally:
         r.close()
+
+
+def test_two_threaded_buses_share_the_process_tuning_and_the_last_one_restores_it():
+    import sys
+
+    before = sys.getswitchinterval()
+    a = ThreadedRig()
+    try:
+        b = ThreadedRig()
+        try:
+            tuned = sys.getswitchinterval()
+            assert tuned <= 0.1 * PERIOD + 1e-12 < before
+        finally:
+            b.close()
+        # the other bus still runs its cycle loop: its switch interval and frozen objects stay
+        assert sys.getswitchinterval() == tuned
+        assert gc.get_freeze_count() > 0
+        a.master.stream(np.tile(a.master.feedback.position_rad, (10, 1)))
+    finally:
+        a.close()
+    assert sys.getswitchinterval() == before
+    assert gc.get_freeze_count() == 0
