@@ -6,7 +6,8 @@
         .on_step                 optional callable(position_rad (n,), velocity_rad_s (n,), dt_s) -> load (n,)
         .initial_position_rad    (n_axes,) rad, settable before start: absolute encoder positions
         .channel_id(name) -> the virtual channel id the master must open for bus channel `name`
-        .process(frames=None)    handle every frame waiting on the simulated side (called by the master), or
+        .process(frames=None)    handle every frame waiting on the simulated side (called by the master's
+                                 transport after each send), or
                                  the given [(channel name, can.Message)] (drives in their own process)
         .set_cable_load(torque_nm (m,) or (K, m), delay_s=None)   the load torque of the first m axes, one
                                  row per period from delay_s on (the host's queue ahead of the drives)
@@ -16,8 +17,9 @@
 Axis order and coordinates are the master's (`Bus.axes`, rad of winch angle after `direction`).
 
 One python-can `virtual` Bus per channel carries all the simulated drives of that channel; the master uses
-another Bus on the same channel. Nothing here runs a thread: the master's cycle loop calls `process()`
-after it has sent its frames, the drives answer at once, so a run on a `VirtualClock` is deterministic.
+another Bus on the same channel. Nothing here runs a thread: the master's transport (`PumpedTransport`, to
+which this is an `InProcessPeer`) calls `process()` after it has sent its frames, the drives answer at once,
+so a run on a `VirtualClock` is deterministic. Object dictionary, PDO layouts and NMT names: `bus/od.py`.
 Per SYNC every drive samples its state into its TPDO, latches the RPDO values it received before the SYNC,
 and all axes are stepped together by one vectorised `CascadeModel` over the interpolation period.
 
