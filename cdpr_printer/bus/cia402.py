@@ -1,10 +1,10 @@
 """The CiA-402 drive state machine: states, controlword commands and statusword decoding.
 
-Pure functions shared by the master (`drives.py`), which decodes statuswords and picks the next
-controlword on the way to OPERATION ENABLED, and the simulated drive (`sim_drive.py`), which applies
-controlwords to its state and encodes its statusword. Names follow CiA 402-2 (Figure "state machine").
+Pure functions shared by the master (`bus/master.py`, `bus/supervision.py`), which decodes statuswords
+and picks the next controlword on the way to OPERATION ENABLED, and the simulated drive (`sim/drives.py`),
+which applies controlwords to its state and encodes its statusword. Names follow CiA 402-2 (Figure "state machine").
 
-    state_from_statusword(sw: int) -> State
+    state_from_statusword(sw: int) -> State | None   (None: a reserved coding)
     statusword_for(state: State, extra: int = 0) -> int
     command_from_controlword(cw: int, previous_cw: int) -> Command | None
     next_state(state: State, command: Command | None, quick_stop_option: int = 6) -> State
@@ -44,7 +44,7 @@ class Controlword(IntEnum):
     SWITCH_ON = 0x0007
     DISABLE_VOLTAGE = 0x0000
     QUICK_STOP = 0x0002
-    DISABLE_OPERATION = 0x0007
+    DISABLE_OPERATION = 0x0007  # the same word as SWITCH ON (CiA 402): from OPERATION ENABLED it disables
     ENABLE_OPERATION = 0x000F
     FAULT_RESET = 0x0080
 

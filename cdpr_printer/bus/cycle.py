@@ -5,6 +5,8 @@
         .buffer: SetpointBuffer          the look-ahead of rows (K, n) rad, emptied by a stop
         .next_slot() -> late_s           wait for the next period on the clock; the master's heartbeat
         .send_cyclic() -> None           every RPDO of every channel, then each channel's SYNC; transport.exchange()
+        .send_heartbeat() -> None        the master's heartbeat on every channel
+        .snapshot(late_s, targets_rad (n,) | None) -> Snapshot   what supervision judges (bus/supervision.py)
         .cycle_once(targets_rad (n,))    supervise, then write the targets; raises the DriveFault of a stop
         .stop(problem: Problem) -> DriveFault   quick stop on every axis in this cycle, then nothing more
         .feedback -> Feedback            the last SYNC's answer, in rad and N·m

@@ -223,6 +223,7 @@ class DriveBus:
     def start(self, fault_reset: bool = True) -> None:
         """NMT reset, SDO configuration of every node, NMT start, CiA-402 enable; raises DriveFault."""
         core = self._core
+        self._streamer.prepare()
         core.booted[:] = False
         for node in self.nodes:
             node.nmt.send_command(NMT_RESET_NODE)

@@ -2,6 +2,7 @@
 
     Streamer (Protocol), what DriveBus delegates to; both implementations run CycleCore.cycle_once per row:
         .threaded -> bool
+        .prepare() -> None                           before start-up (the process tuning below)
         .begin() -> None                             after the drives are enabled
         .cycle(row_rad (n,)) -> None                 one period with these targets
         .feed(block_rad (K, n)); .run(max_cycles=None) -> StreamResult   the look-ahead buffer and its consumer
@@ -44,6 +45,8 @@ LOG = logging.getLogger(__name__)
 class Streamer(Protocol):
     threaded: bool
 
+    def prepare(self) -> None: ...
+
     def begin(self) -> None: ...
 
     def cycle(self, row_rad: np.ndarray) -> None: ...
@@ -81,6 +84,9 @@ class InlineStreamer:
     def __init__(self, core: CycleCore):
         self.core = core
         self._completed: deque[tuple[object, StreamResult]] = deque()
+
+    def prepare(self) -> None:
+        """Nothing to tune on a virtual clock."""
 
     def begin(self) -> None:
         """Nothing runs between calls on a virtual clock."""
@@ -193,10 +199,16 @@ class ThreadedStreamer:
         self._open: list[BlockRecorder] = []  # blocks whose rows are not all answered yet
         self._completed: deque[tuple[object, StreamResult]] = deque()
 
+    def prepare(self) -> None:
+        # before start-up, not between the enable and the first cycle of the loop: the collection takes
+        # 10-100 ms, and drives answered by an in-process peer are only heard while frames are exchanged
+        if not self._tuned:
+            _acquire_tuning(self.core.period_s)
+            self._tuned = True
+
     def begin(self) -> None:
         self.core.capture_answer = True
-        _acquire_tuning(self.core.period_s)
-        self._tuned = True
+        self.prepare()
         self._thread = threading.Thread(target=self._loop, name="cdpr-cycle-loop", daemon=True)
         self._thread.start()
 
