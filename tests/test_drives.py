@@ -433,3 +433,38 @@ def test_two_threaded_buses_share_the_process_tuning_and_the_last_one_restores_i
         a.close()
     assert sys.getswitchinterval() == before
     assert gc.get_freeze_count() == 0
+
+
+class CountingPeer:
+    """Any in-process peer will do: the master knows only channel_id() and process()."""
+
+    def __init__(self, sim):
+        self.sim = sim
+        self.calls = 0
+
+    def channel_id(self, name):
+        return self.sim.channel_id(name)
+
+    def process(self):
+        self.calls += 1
+        self.sim.process()
+
+
+def test_the_constructor_takes_any_transport_and_the_peer_is_pumped_after_every_send():
+    from cdpr_printer.bus.transport import PumpedTransport
+
+    cfg, clock = make_bus(n_axes=2), VirtualClock()
+    sim = SimulatedDrives(cfg, MOTOR, SERVO, clock)
+    peer = CountingPeer(sim)
+    master = DriveBus(cfg, clock, PumpedTransport(peer), motor=MOTOR)
+    try:
+        master.start()
+        before = peer.calls
+        res = master.stream(np.tile(master.feedback.position_rad, (25, 1)))
+        assert len(res.cycle) == 25 and res.fresh().all()
+        assert peer.calls - before == 25  # one exchange per SYNC: 2 RPDOs and the SYNC, then the answers
+    finally:
+        master.close()
+        sim.close()
+    with pytest.raises(ValueError, match="not both"):
+        DriveBus.open(cfg, clock, peer, motor=MOTOR, bus_factory=lambda ch: None)
