@@ -14,7 +14,8 @@ import pytest
 
 from cdpr_printer.bus.cia402 import State
 from cdpr_printer.bus.clock import RealClock, VirtualClock
-from cdpr_printer.bus.master import DriveBus, cable_tension_n, interpolation_period
+from cdpr_printer.bus.master import DriveBus
+from cdpr_printer.bus.od import interpolation_period
 from cdpr_printer.config.machine import Bus, BusChannel, DriveAxis, Motor, Servo
 from cdpr_printer.errors import ConfigError, DriveFault
 from cdpr_printer.sim.drives import TL, SimulatedDrives
@@ -101,12 +102,10 @@ def test_axis_direction_flips_the_counts_on_the_wire(rig):
     assert rpdo[0x202] == (0x0F, -round(rig.start_rad[1] * counts_per_rad))  # direction -1
 
 
-def test_steady_load_gives_tension_through_the_winding_radius(rig):
+def test_steady_load_comes_back_as_the_torque_feedback(rig):
     rig.hold(0.5)
     fb = rig.master.feedback
     np.testing.assert_allclose(fb.torque_nm, 0.5, atol=0.007)  # 1 ‰ of 6 N·m resolution
-    np.testing.assert_allclose(fb.tension_n(np.full(8, 0.025)), 20.0, atol=0.3)
-    assert cable_tension_n(fb.torque_nm, np.full(8, 0.05)).shape == (8,)
 
 
 def _record_load(sim):
@@ -266,7 +265,7 @@ def test_velocity_feedforward_over_pdo_maps_rpdo2_and_tracks():
 
 def test_open_refuses_an_overloaded_bus():
     with pytest.raises(ConfigError, match="fastest feasible period"):
-        DriveBus.open(make_bus(period_s=0.002), VirtualClock(), None)
+        DriveBus.open(make_bus(period_s=0.002), VirtualClock(), None, motor=MOTOR)
 
 
 def test_interpolation_period_encoding():
@@ -412,3 +411,60 @@ def test_real_clock_quick_stop_all_is_sent_by_the_cycle_loop():
         assert [r.sim.state_of(n) for n in range(1, 10)] == [State.QUICK_STOP_ACTIVE] * 9
     finally:
         r.close()
+
+
+def test_two_threaded_buses_share_the_process_tuning_and_the_last_one_restores_it():
+    import sys
+
+    before = sys.getswitchinterval()
+    a = ThreadedRig()
+    try:
+        b = ThreadedRig()
+        try:
+            tuned = sys.getswitchinterval()
+            assert tuned <= 0.1 * PERIOD + 1e-12 < before
+        finally:
+            b.close()
+        # the other bus still runs its cycle loop: its switch interval and frozen objects stay
+        assert sys.getswitchinterval() == tuned
+        assert gc.get_freeze_count() > 0
+        a.master.stream(np.tile(a.master.feedback.position_rad, (10, 1)))
+    finally:
+        a.close()
+    assert sys.getswitchinterval() == before
+    assert gc.get_freeze_count() == 0
+
+
+class CountingPeer:
+    """Any in-process peer will do: the master knows only channel_id() and process()."""
+
+    def __init__(self, sim):
+        self.sim = sim
+        self.calls = 0
+
+    def channel_id(self, name):
+        return self.sim.channel_id(name)
+
+    def process(self):
+        self.calls += 1
+        self.sim.process()
+
+
+def test_the_constructor_takes_any_transport_and_the_peer_is_pumped_after_every_send():
+    from cdpr_printer.bus.transport import PumpedTransport
+
+    cfg, clock = make_bus(n_axes=2), VirtualClock()
+    sim = SimulatedDrives(cfg, MOTOR, SERVO, clock)
+    peer = CountingPeer(sim)
+    master = DriveBus(cfg, clock, PumpedTransport(peer), motor=MOTOR)
+    try:
+        master.start()
+        before = peer.calls
+        res = master.stream(np.tile(master.feedback.position_rad, (25, 1)))
+        assert len(res.cycle) == 25 and res.fresh().all()
+        assert peer.calls - before == 25  # one exchange per SYNC: 2 RPDOs and the SYNC, then the answers
+    finally:
+        master.close()
+        sim.close()
+    with pytest.raises(ValueError, match="not both"):
+        DriveBus.open(cfg, clock, peer, motor=MOTOR, bus_factory=lambda ch: None)
