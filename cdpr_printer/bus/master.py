@@ -69,7 +69,6 @@ from cdpr_printer.bus.od import (
     NMT_START,
     QUICK_STOP_OPTION_HOLD,
     TPDO1_OBJECTS,
-    TWO_PI,
     interpolation_period,
     object_dictionary,
     pdo_struct,
@@ -79,6 +78,7 @@ from cdpr_printer.bus.supervision import Limits
 from cdpr_printer.bus.transport import CanTransport, Channel, InProcessPeer, PumpedTransport, Transport
 from cdpr_printer.config.machine import Bus, BusChannel, Motor
 from cdpr_printer.errors import DriveFault
+from cdpr_printer.units import TWO_PI
 
 if TYPE_CHECKING:
     from cdpr_printer.bus.clock import Clock

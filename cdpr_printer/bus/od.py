@@ -19,7 +19,6 @@ standard, so neither end writes a raw 0x81 or 127.
 from __future__ import annotations
 
 import functools
-import math
 import struct
 from pathlib import Path
 
@@ -28,7 +27,6 @@ from canopen.nmt import NMT_COMMANDS, NMT_STATES
 from canopen.objectdictionary import datatypes
 
 EDS_PATH = Path(__file__).parent.parent / "data" / "cdpr_drive.eds"
-TWO_PI = 2.0 * math.pi
 CSP_MODE = 8  # 0x6060 modes of operation: cyclic synchronous position
 QUICK_STOP_OPTION_HOLD = 6  # 0x605A: quick-stop ramp, then stay in QUICK STOP ACTIVE, holding
 

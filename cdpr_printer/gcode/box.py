@@ -3,6 +3,8 @@
   PrintingBox(volume)
     .contains_mm(x, y, z) -> bool            a G-code position (mm, G92 offsets not applied: the machine's)
     .outside_axes(tip_m (3,)) -> str          "XZ": the axes on which a robot-frame tip (m) leaves the box
+    .excess_m(tips_m (N, 3)) -> (N, 3)        how far each tip is past the box on each axis (m, ≤ 0 inside)
+    .face(tip_m (3,), axis) -> str            "X min" / "Z max": the face a tip past the box crosses on axis
     .describe_mm() -> str                     "X -100.000..100.000, Y …" in G-code mm, for messages
     .tip_m(pos_mm (3,)) -> (3,)               robot-frame tip of a G-code position
 
@@ -42,6 +44,13 @@ class PrintingBox:
         t = np.asarray(tip_m, dtype=float)
         return "".join(a for i, a in enumerate("XYZ")
                        if not self.lo_m[i] - BOX_EPS_M <= t[i] <= self.hi_m[i] + BOX_EPS_M)
+
+    def excess_m(self, tips_m) -> np.ndarray:
+        t = np.asarray(tips_m, dtype=float)
+        return np.maximum(self.lo_m - t, t - self.hi_m)
+
+    def face(self, tip_m, axis: int) -> str:
+        return "XYZ"[axis] + (" min" if tip_m[axis] < self.lo_m[axis] else " max")
 
     def describe_mm(self, decimals: int = 3) -> str:
         lo = (self.lo_m - self.origin_m) / MM

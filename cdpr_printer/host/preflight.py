@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from cdpr_printer.gcode.box import BOX_EPS_M, PrintingBox
 from cdpr_printer.gcode.interpreter import GCodeInterpreter, NullHooks
 from cdpr_printer.gcode.parser import read_file
 from cdpr_printer.model.interference import HeightMap, clip_to_box, penetration
@@ -37,13 +38,11 @@ from cdpr_printer.model.pulley import tangent_points
 from cdpr_printer.model.robot import LIMIT_UNITS, CableRobot, PoseEvaluation
 from cdpr_printer.motion.planner import Planner
 from cdpr_printer.motion.trajectory import platform_to_tip
+from cdpr_printer.units import MM, RPM
 
-MM = 1e-3
-RAD_S_TO_RPM = 60.0 / (2.0 * math.pi)
 ANGLE_LENGTH_M = 0.1  # a radian of platform turn counts as this much travel when spacing the checked samples
 KINDS = ("box", "tension", "unwound", "capacity", "torque", "winch_speed", "interference", "bed")
 UNITS = {"box": "mm", **LIMIT_UNITS, "winch_speed": "rpm", "interference": "mm", "bed": "mm"}
-_BOX_EPS_M = 1e-9
 TEXT_LIMIT = 50  # violations listed in the text output; to_dict (--json) has all
 
 
@@ -103,7 +102,7 @@ class CheckReport:
         result = "OK" if self.ok else f"{len(self.violations)} violations"
         return (f"{self.file}: {self.lines} lines, {int(minutes)} min {seconds:.0f} s of print, {result}; tension "
                 f"{self.tension_min_n:.1f}..{self.tension_max_n:.1f} N (least margin {self.margin_min_n:.1f} N), "
-                f"winch ≤ {self.winch_speed_max_rad_s * RAD_S_TO_RPM:.1f} rpm, torque ≤ {self.torque_max_nm:.2f} N·m")
+                f"winch ≤ {self.winch_speed_max_rad_s / RPM:.1f} rpm, torque ≤ {self.torque_max_nm:.2f} N·m")
 
     def text(self, limit: int = TEXT_LIMIT) -> str:
         """The report for people: statistics, then the first `limit` violations."""
@@ -117,7 +116,7 @@ class CheckReport:
             f"samples:             {self.samples} ({self.checked_poses} checked against the model and the part)",
             f"tension:             {self.tension_min_n:.1f} .. {self.tension_max_n:.1f} N, "
             f"least margin {self.margin_min_n:.1f} N",
-            f"max winch speed:     {self.winch_speed_max_rad_s * RAD_S_TO_RPM:.1f} rpm",
+            f"max winch speed:     {self.winch_speed_max_rad_s / RPM:.1f} rpm",
             f"max motor torque:    {self.torque_max_nm:.2f} N·m",
             f"part height:         {self.part_height_m * 1e3:.1f} mm",
             f"check wall time:     {self.wall_s:.2f} s ({self.print_time_s / max(self.wall_s, 1e-9):.0f}× real time)",
@@ -162,6 +161,7 @@ class Checker:
         self.origin_m = np.asarray(vol.origin_m, dtype=float)
         self.box_min_m = np.asarray(vol.box_min_m, dtype=float)
         self.box_max_m = np.asarray(vol.box_max_m, dtype=float)
+        self.box = PrintingBox(vol)
         self.tool_offset_m = np.asarray(machine.platform.tool_offset_m, dtype=float)
         self.speed_max_rad_s = machine.motor.speed_max_rad_s if machine.motor is not None else math.inf
         self.margin_n = robot.margin
@@ -215,11 +215,11 @@ class Checker:
 
     def box_target(self, line_no: int, tip_m: np.ndarray, message: str = "") -> None:
         """A target the interpreter rejected as outside the box (robot-frame tip (3,)); planned all the same."""
-        excess = np.maximum(self.box_min_m - tip_m, tip_m - self.box_max_m)
+        excess = self.box.excess_m(tip_m)
         axis = int(np.argmax(excess))
-        face = "XYZ"[axis] + (" min" if tip_m[axis] < self.box_min_m[axis] else " max")
         self._record("box", line_no, None, float(excess[axis]) / MM,
-                     f"past the {face} face of the printing box: target {self._gcode(tip_m)} (G-code mm)")
+                     f"past the {self.box.face(tip_m, axis)} face of the printing box: target {self._gcode(tip_m)} "
+                     "(G-code mm)")
 
     # --- the sink ----------------------------------------------------------------------------------------
 
@@ -240,9 +240,9 @@ class Checker:
         self._last_e = float(block.e_m[-1])
 
     def _check_box(self, tips, lines) -> None:
-        excess = np.maximum(self.box_min_m - tips[:, :3], tips[:, :3] - self.box_max_m)
+        excess = self.box.excess_m(tips[:, :3])
         worst = excess.max(axis=1)
-        bad = np.flatnonzero(worst > _BOX_EPS_M)
+        bad = np.flatnonzero(worst > BOX_EPS_M)
         if bad.size == 0:
             return
         axis = np.argmax(excess[bad], axis=1)
@@ -250,8 +250,7 @@ class Checker:
         def describe(k):
             i = bad[k]
             a = int(axis[k])
-            face = "XYZ"[a] + (" min" if tips[i, a] < self.box_min_m[a] else " max")
-            return f"past the {face} face of the printing box: tip at {self._gcode(tips[i])}"
+            return f"past the {self.box.face(tips[i], a)} face of the printing box: tip at {self._gcode(tips[i])}"
 
         self._runs("box", lines[bad], np.full(bad.size, -1), worst[bad] / MM, describe)
 
@@ -301,12 +300,12 @@ class Checker:
         fast = speed > self.speed_max_rad_s * (1.0 + 1e-6)
         if fast.any():
             rows, cols = np.nonzero(fast)
-            excess = (speed[rows, cols] - self.speed_max_rad_s) * RAD_S_TO_RPM
+            excess = (speed[rows, cols] - self.speed_max_rad_s) / RPM
 
             def describe_fast(k):
-                rpm = speed[rows[k], cols[k]] * RAD_S_TO_RPM
+                rpm = speed[rows[k], cols[k]] / RPM
                 return (f"over the motor speed: winch at {rpm:.1f} rpm (limit "
-                        f"{self.speed_max_rad_s * RAD_S_TO_RPM:.1f}) at {self._gcode(tips[pick[rows[k]]])}; "
+                        f"{self.speed_max_rad_s / RPM:.1f}) at {self._gcode(tips[pick[rows[k]]])}; "
                         "the planner should have slowed this move")
 
             self._runs("winch_speed", lines[pick[rows]], cols, excess, describe_fast)

@@ -73,12 +73,12 @@ from cdpr_printer.bus.od import (
     NMT_STOPPED,
     PARAMETER_ERROR_EMCY,
     SYNC_COB_ID,
-    TWO_PI,
     object_dictionary,
     pdo_struct,
 )
 from cdpr_printer.config.machine import Bus, Motor, Servo
 from cdpr_printer.sim.faults import FAULT_EMCY_CODE, SDO_ABORT_CODE, FaultInjector
+from cdpr_printer.units import TWO_PI
 
 # state vector of one axis, motor side
 # setpoint, angle, speed, velocity-PI integral (A), current, current-PI integral (V)
