@@ -1,0 +1,52 @@
+"""Plan a G-code file offline: the interpreter and the planner on the machine model, no drives.
+
+  plan_file(path, machine, robot=None, sample=False) -> PlanReport
+
+`cdpr-printer plan` prints the report; a line the planner rejects (unknown command, outside the box,
+infeasible pose) raises its GCodeError.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from cdpr_printer.gcode.interpreter import GCodeInterpreter, RecordingHooks
+from cdpr_printer.gcode.parser import read_file
+from cdpr_printer.model.motion_limits import CableRobotLimits
+from cdpr_printer.motion.planner import Planner
+
+
+@dataclass
+class PlanReport:
+    """What `plan` prints; SI inside, the text output converts to mm and minutes."""
+
+    file: str
+    lines: int
+    moves: int
+    segments: int
+    blends: int
+    layers: int
+    print_time_s: float
+    filament_m: float
+    max_speed_m_s: float
+    slowed_by_joints: int
+    samples: int
+    planning_wall_s: float
+
+
+def plan_file(path, machine, robot=None, sample: bool = False) -> PlanReport:
+    """Plan a G-code file on machine (machine.py objects) with robot (the machine model, or None)."""
+    sink = (lambda block: None) if sample else None
+    planner = Planner(machine.motion, machine.extruder, machine.platform, machine.volume,
+                      CableRobotLimits.of(robot) if robot is not None else None, sink=sink, source=str(path))
+    interp = GCodeInterpreter(planner, machine.volume, machine.platform, machine.extruder, RecordingHooks(),
+                              source=str(path))
+    start = time.perf_counter()
+    interp.run(read_file(path))
+    wall = time.perf_counter() - start
+    st = planner.stats
+    return PlanReport(file=str(path), lines=interp.lines, moves=st.moves, segments=st.segments,
+                      blends=st.blends, layers=interp.state.layers, print_time_s=st.print_time_s,
+                      filament_m=st.filament_m, max_speed_m_s=st.max_speed_m_s,
+                      slowed_by_joints=st.slowed_by_joints, samples=st.samples, planning_wall_s=wall)
