@@ -10,9 +10,12 @@ import pytest
 from cdpr_printer.cli.main import main
 from cdpr_printer.config.loader import load_machine
 from cdpr_printer.errors import CdprError, GCodeError
+from cdpr_printer.host.factory import make_host
 from cdpr_printer.host.heaters import HeaterFault
 from cdpr_printer.host.homing import PreloadError
 from cdpr_printer.host.host import Host, StopRequested
+from cdpr_printer.host.state_files import write_atomic
+from cdpr_printer.sim.world import SIM_KIND, SIM_VERSION
 
 ROOT = Path(__file__).resolve().parent.parent
 MACHINE = load_machine(ROOT / "machine.cfg")
@@ -38,7 +41,7 @@ def square_layers(path: Path, layers: int = 4, side: float = 20.0, relative_e: b
 
 
 def new_host(state_dir, **kw) -> Host:
-    h = Host(MACHINE, state_dir, **kw)
+    h = make_host(MACHINE, state_dir, **kw)
     h.start()
     return h
 
@@ -64,15 +67,11 @@ def test_home_calibration_round_trips_through_a_restart(tmp_path):
 
 
 def test_motion_refused_until_the_pose_is_known(tmp_path):
-    h = Host(MACHINE, tmp_path)
-    (tmp_path / "sim_world.json").parent.mkdir(parents=True, exist_ok=True)
+    h = make_host(MACHINE, tmp_path)
     # a world that has run before but lost its home calibration
-    h._save_sim_world = lambda: None
-    from cdpr_printer.host.state_files import write_atomic
-
     enc = np.zeros(9)
-    enc[:8] = h.robot.inverse(MACHINE.volume.home_pose).motor_angle_rad[0] - h._sim_encoder_offsets()[:8]
-    write_atomic(tmp_path / "sim_world.json", "cdpr-printer simulated world", 1, {"encoder_rad": enc.tolist()})
+    enc[:8] = h.robot.inverse(MACHINE.volume.home_pose).motor_angle_rad[0] - h.world.encoder_zeros()[:8]
+    write_atomic(tmp_path / "sim_world.json", SIM_KIND, SIM_VERSION, {"encoder_rad": enc.tolist()})
     h.start()
     try:
         with pytest.raises(CdprError, match="motion refused: the pose is not known"):
@@ -86,13 +85,14 @@ def test_motion_refused_until_the_pose_is_known(tmp_path):
 
 
 def test_preload_outside_limits_blocks_motion_with_table_6_report(tmp_path):
-    h = Host(MACHINE, tmp_path)
-    original = h._sim_load_for_pose
+    h = make_host(MACHINE, tmp_path)
+    original = h.world.load_at_encoders
 
-    def slack_cable(pose, enc):
-        original(pose, enc)
-        h.sim.load_torque_nm[6] = 0.05  # cable 7 nearly slack: 0.8 N
-    h._sim_load_for_pose = slack_cable
+    def slack_cable(enc):
+        load = original(enc)
+        load[6] = 0.05  # cable 7 nearly slack: 0.8 N
+        return load
+    h.world.load_at_encoders = slack_cable
     with pytest.raises(PreloadError) as e:
         h.start()
     msg = str(e.value)
@@ -171,7 +171,7 @@ def test_stop_mid_print_and_resume_gives_same_total_e_and_final_pose(tmp_path, r
 
 def test_drive_fault_mid_print_stops_all_axes_and_saves_the_job(tmp_path):
     g = square_layers(tmp_path / "part.gcode", layers=2, temp=180)
-    h = Host(MACHINE, tmp_path / "s", sim_faults=["fault:3@40"])
+    h = make_host(MACHINE, tmp_path / "s", sim_faults=["fault:3@40"])
     h.start()
     try:
         with pytest.raises(CdprError, match="node 3"):
@@ -210,7 +210,7 @@ def test_bundled_file_prints_end_to_end_and_summary_matches_the_plan(tmp_path, c
 def test_simulator_starts_afresh_when_another_platform_was_calibrated(tmp_path):
     h = new_host(tmp_path)
     h.close()
-    optim = Host(load_machine(ROOT / "machine.cfg", platform="optim"), tmp_path)
+    optim = make_host(load_machine(ROOT / "machine.cfg", platform="optim"), tmp_path)
     try:
         optim.start()  # the home file says init_x: on the simulator the platform is re-mounted and calibrated
         assert optim.enabled and np.allclose(optim.pose, MACHINE.volume.home_pose, atol=1e-6)

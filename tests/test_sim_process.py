@@ -29,8 +29,9 @@ from cdpr_printer.bus.master import DriveBus
 from cdpr_printer.cli.main import main
 from cdpr_printer.config.loader import load_machine
 from cdpr_printer.errors import DriveFault
+from cdpr_printer.host.factory import make_host
 from cdpr_printer.host.homing import pose_from_encoders
-from cdpr_printer.host.host import Host, tips_to_poses
+from cdpr_printer.motion.trajectory import tip_to_platform
 from cdpr_printer.sim.drives import HEARTBEAT_EMCY
 from cdpr_printer.sim.faults import FAULT_EMCY_CODE
 from cdpr_printer.sim.process import SimulatedDrivesProcess
@@ -316,9 +317,9 @@ def test_host_prints_travel_moves_through_the_process(tmp_path, capsys):
     plan = json.loads(capsys.readouterr().out)
     assert plan["moves"] == 4 and plan["filament_m"] == 0.0
 
-    host = Host(machine, tmp_path / "state")
+    host = make_host(machine, tmp_path / "state")
     try:
-        assert isinstance(host.sim, SimulatedDrivesProcess) and isinstance(host.clock, RealClock)
+        assert isinstance(host.world.drives, SimulatedDrivesProcess) and isinstance(host.clock, RealClock)
         host.start()
         assert host.enabled and host.bus.threaded
         stats = host.run_file(gcode)
@@ -333,11 +334,11 @@ def test_host_prints_travel_moves_through_the_process(tmp_path, capsys):
         # the platform is where the G-code left it, from the absolute encoders and the home offsets
         tip = np.zeros(6)
         tip[:3] = machine.volume.origin_m + np.array(final_mm) * 1e-3
-        commanded = tips_to_poses(tip[None, :], machine)[0]
+        commanded = tip_to_platform(tip[None, :], machine.platform.tool_offset_m)[0]
         np.testing.assert_allclose(host.pose, commanded, atol=1e-9)
         host.hold(0.1)
         measured, _ = pose_from_encoders(host.robot, host.bus.feedback.position_rad, host.offsets, host.pose)
         np.testing.assert_allclose(measured, commanded, atol=1e-5)
-        assert host.sim.stats()["states"] == [State.OPERATION_ENABLED.value] * N
+        assert host.world.drives.stats()["states"] == [State.OPERATION_ENABLED.value] * N
     finally:
         host.close()

@@ -15,7 +15,7 @@ import time
 import tracemalloc
 
 from cdpr_printer.config.loader import load_machine
-from cdpr_printer.host.host import Host
+from cdpr_printer.host.factory import make_host
 
 
 def main() -> None:
@@ -36,7 +36,7 @@ def main() -> None:
     except ImportError:
         print("check: preflight module not available")
     with tempfile.TemporaryDirectory() as state:
-        host = Host(machine, state)
+        host = make_host(machine, state)
         host.start()
         heat = {"t": 0.0}
         hold = host.hold

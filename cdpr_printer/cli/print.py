@@ -4,21 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
-from cdpr_printer.config.loader import load_machine
-from cdpr_printer.errors import CdprError
-from cdpr_printer.host.host import Host, StopRequested
-from cdpr_printer.host.runlog import LOG, start_run_log
-from cdpr_printer.sim.faults import parse_sim_fault
-
-
-def default_state_dir() -> Path:
-    base = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
-    return Path(base) / "cdpr-printer"
+from cdpr_printer.host.factory import open_host
+from cdpr_printer.host.preflight import check_file
+from cdpr_printer.host.runlog import LOG
+from cdpr_printer.host.stream import StopRequested
 
 
 def add_state_args(p) -> None:
@@ -46,19 +39,6 @@ def add_parser(sub) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add_state_args(p)
     p.set_defaults(func=run)
-
-
-def open_host(args, command: str, respond=None, realtime=None) -> Host:
-    machine = load_machine(args.config, getattr(args, "platform", None))
-    state_dir = args.state_dir or default_state_dir()
-    log = args.log or state_dir / "logs" / f"{command}-{time.strftime('%Y%m%d-%H%M%S')}.log"
-    start_run_log(log, machine)
-    faults = [parse_sim_fault(s) for s in args.sim_fault]
-    if faults and not machine.bus.simulated:
-        raise CdprError("--sim-fault needs the simulated bus (bus.simulated: true)")
-    host = Host(machine, state_dir, sim_faults=faults, respond=respond, realtime=realtime)
-    host.log_path = log
-    return host
 
 
 class ProgressBar:
@@ -93,8 +73,6 @@ def run(args) -> int:
     report = None
     try:
         if not args.no_check:
-            from cdpr_printer.host.preflight import check_file
-
             report = check_file(host.machine, args.file, host.robot)
             if not report.ok:
                 print(report.text(), file=sys.stderr)
@@ -116,18 +94,7 @@ def run(args) -> int:
         if bar:
             bar.done()
         wall = time.monotonic() - t0
-        summary = {
-            "file": str(args.file), "print_time_s": stats.machine_time_s, "motion_time_s": stats.motion_time_s,
-            "heating_wait_s": stats.wait_time_s, "wall_time_s": wall,
-            "speed_vs_real_time": stats.machine_time_s / wall if wall > 0 else None,
-            "filament_mm": stats.filament_m * 1e3, "tension_min_n": stats.tension_min_n,
-            "tension_max_n": stats.tension_max_n, "tension_margin_min_n": stats.margin_min_n,
-            "torque_max_nm": stats.torque_max_nm, "following_error_max_um": stats.following_error_max_m * 1e6,
-            "warnings": stats.warnings, "log": str(host.log_path), "resumed": job is not None,
-            # how well this host kept the control period (no overruns, no lateness on the virtual clock)
-            "bus_cycles": host.bus.cycle_count, "bus_overruns": host.bus.overruns,
-            "bus_max_lateness_ms": host.bus.max_lateness_s * 1e3,
-        }
+        summary = stats.summary(args.file, wall, host.bus, host.log_path, resumed=job is not None)
         LOG.info("summary: %s", json.dumps(summary))
         if args.json:
             json.dump(summary, sys.stdout, indent=1)

@@ -15,6 +15,7 @@ import numpy as np
 import yaml
 
 from cdpr_printer.config.machine import (
+    HEATER_BACKENDS,
     Bus,
     BusChannel,
     Cable,
@@ -613,6 +614,7 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
 
     hs = top.section("heaters")
     heaters = {name: _heater(hs.section(name), name) for name in ("extruder", "bed")}
+    heater_backend = hs.get("backend", choice(*HEATER_BACKENDS), "simulated")
     hs.done()
     top.done()
     return Machine(
@@ -629,6 +631,7 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
         extruder=extruder,
         bus=bus,
         heaters=heaters,
+        heater_backend=heater_backend,
         raw=to_plain(data),
     )
 

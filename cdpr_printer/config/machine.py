@@ -270,6 +270,7 @@ class Machine:
     extruder: Extruder = None
     bus: Bus = None
     heaters: dict = field(default=None, hash=False, compare=False)  # "extruder", "bed" -> HeaterConfig
+    heater_backend: str = "simulated"  # heaters.backend, one of HEATER_BACKENDS: what reads and drives them
     raw: dict = field(default=None, hash=False, compare=False)  # the parsed YAML, for reports
 
     @property
@@ -285,6 +286,9 @@ class Machine:
         if name not in self.platforms:
             raise ConfigError(f"unknown platform {name!r}; machine.cfg defines {sorted(self.platforms)}")
         return replace(self, platform=self.platforms[name])
+
+
+HEATER_BACKENDS = ("simulated",)  # heaters.backend: the first-order thermal model (a heater board: add it here)
 
 
 @dataclass(frozen=True)

@@ -17,9 +17,10 @@ import sys
 import threading
 from pathlib import Path
 
-from cdpr_printer.cli.print import add_state_args, default_state_dir, open_host
+from cdpr_printer.cli.print import add_state_args
 from cdpr_printer.errors import CdprError, DriveFault, GCodeError
 from cdpr_printer.host import commands as console_commands
+from cdpr_printer.host.factory import default_state_dir, open_host
 from cdpr_printer.host.heaters import HeaterFault
 from cdpr_printer.host.host import Host, StopRequested
 from cdpr_printer.host.runlog import LOG

@@ -1,9 +1,12 @@
 """Hotend and bed heaters: PID control, thermal-runaway protection, and a simulated thermal backend.
 
+    heaters_for(machine) -> Heaters     the hotend and the bed on the backend `heaters.backend` names
+    Heaters(configs, backends: {name: ThermalBackend}) ; Heater(cfg, backend) ; ThermalBackend (Protocol)
+
 A `Heater` owns the control; a backend owns the physics or the hardware. `SimulatedThermal` is a first-
 order model, C·dT/dt = P − h·(T − T_ambient); a real heater board implements `ThermalBackend` (read the
-temperature, apply a power fraction). Heaters step on the host's clock, so virtual-bus runs are
-deterministic.
+temperature, apply a power fraction) and gets a `heaters.backend` value. Heaters step on the host's clock,
+so virtual-bus runs are deterministic.
 
 Runaway protection (as Marlin's and Klipper's verify_heater): while heating towards a target the
 temperature must rise by `runaway_gain` within every `runaway_period`; once at the target it must not fall
@@ -17,8 +20,8 @@ from typing import Protocol
 
 import numpy as np
 
-from cdpr_printer.config.machine import HeaterConfig
-from cdpr_printer.errors import CdprError
+from cdpr_printer.config.machine import HeaterConfig, Machine
+from cdpr_printer.errors import CdprError, ConfigError
 
 
 class HeaterFault(CdprError):
@@ -26,6 +29,8 @@ class HeaterFault(CdprError):
 
 
 class ThermalBackend(Protocol):
+    """A heater's sensor and power stage: °C read, a power fraction 0..1 applied for dt_s."""
+
     def read_temperature(self) -> float: ...
 
     def apply(self, power_fraction: float, dt_s: float) -> None: ...
@@ -184,3 +189,10 @@ class Heaters:
         e, b = self.by_name["extruder"], self.by_name["bed"]
         return (f"T:{e.temperature_c:.1f} /{e.target_c:.1f} B:{b.temperature_c:.1f} /{b.target_c:.1f} "
                 f"@:{int(round(e.power * 127))} B@:{int(round(b.power * 127))}")
+
+
+def heaters_for(machine: Machine) -> Heaters:
+    """The heaters of `machine` on the backend its `heaters.backend` names."""
+    if machine.heater_backend == "simulated":
+        return Heaters(machine.heaters, {name: SimulatedThermal(cfg) for name, cfg in machine.heaters.items()})
+    raise ConfigError(f"{machine.source}: heaters.backend {machine.heater_backend!r} has no implementation")

@@ -1,0 +1,32 @@
+"""Klipper-style pressure advance on the extruder axis.
+
+    PressureAdvance(k_s, smooth_s, period_s).apply(e_m (N,), e_velocity_m_s (N,), printing (N,) bool) -> (N,) m
+
+E + K·Ė, the advance term averaged over a trailing window of n = round(smooth_s / period_s) samples that
+carries over from one call to the next (the stream is cut into chunks); K = 0 returns E unchanged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class PressureAdvance:
+    """Klipper-style pressure advance: E + K·Ė, the advance term averaged over a trailing window."""
+
+    def __init__(self, k_s: float, smooth_s: float, period_s: float):
+        self.k_s = k_s
+        self.n = max(1, int(round(smooth_s / period_s)))
+        self._tail = np.zeros(self.n - 1)
+
+    def apply(self, e_m: np.ndarray, e_velocity_m_s: np.ndarray, printing: np.ndarray) -> np.ndarray:
+        """printing (N,) bool: the nozzle moves while extruding; as Klipper, retracts and extrude-only
+        moves get no advance."""
+        if self.k_s == 0.0:
+            return e_m
+        adv = self.k_s * e_velocity_m_s * printing
+        ext = np.concatenate([self._tail, adv])
+        c = np.cumsum(np.concatenate([[0.0], ext]))
+        smooth = (c[self.n:] - c[:-self.n]) / self.n
+        self._tail = ext[len(ext) - (self.n - 1):] if self.n > 1 else self._tail
+        return e_m + smooth
