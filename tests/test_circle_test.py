@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from machines import make_machine
 
-from cdpr_printer.twin import circle as circle_test
+from cdpr_printer.cli import circle as circle_cli
 from cdpr_printer.twin.body import Mismatch
 from cdpr_printer.twin.circle import CircleSpec, circle_path, format_table, quintic, run_circle
 
@@ -79,10 +79,10 @@ def test_dynamic_compensation_needs_the_elastic_model(machine):
 def test_command_prints_table_7_json_and_writes_the_figures(machine, tmp_path, capsys):
     pytest.importorskip("matplotlib")
     parser = argparse.ArgumentParser()
-    circle_test.add_parser(parser.add_subparsers(dest="command"))
+    circle_cli.add_parser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["circle-test", "--platform", "optim", "--elastic", "--direct", "--duration", "0.5",
                               "--json", "--plot", str(tmp_path)])
-    assert circle_test.run(args, machine) == 0
+    assert circle_cli.run(args, machine) == 0
     out = json.loads(capsys.readouterr().out)
     assert set(out["circular_um"]) == {"min", "max", "rms"} and set(out["height_um"]) == {"min", "max", "rms"}
     assert out["elastic"] and not out["dynamic"] and out["samples"] == 101

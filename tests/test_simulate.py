@@ -11,7 +11,8 @@ from machines import machine_text, make_machine, modified
 from cdpr_printer.cli import main as cli
 from cdpr_printer.config.loader import parse_machine
 from cdpr_printer.twin.body import Mismatch
-from cdpr_printer.twin.simulate import SimulateSpec, contour_errors, format_report, simulate_file
+from cdpr_printer.twin.metrics import contour_errors
+from cdpr_printer.twin.simulate import SimulateSpec, format_report, simulate_file
 
 # Bounds for the nominal twin (its machine = the controller's), init_x platform, elastic + dynamic targets.
 # Measured on this file (docs/simulate.md): distance to the path 13.8 / 12.0 µm RMS, 38 / 32 µm max in layers
@@ -55,7 +56,7 @@ def gcode_file(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def nominal(machine, gcode_file):
-    return simulate_file(machine, gcode_file, SimulateSpec(dynamic=True, drives="direct"))
+    return simulate_file(machine, gcode_file, SimulateSpec(dynamic=True))
 
 
 def test_a_two_layer_square_gives_a_row_per_layer_with_small_finite_errors(nominal):
@@ -90,7 +91,7 @@ def test_the_same_time_error_is_the_csp_delay_along_the_path(nominal):
 
 
 def test_a_calibration_error_makes_the_print_less_accurate(machine, gcode_file, nominal):
-    run = simulate_file(machine, gcode_file, SimulateSpec(dynamic=True, drives="direct", mismatch=Mismatch(2, 5e-4)))
+    run = simulate_file(machine, gcode_file, SimulateSpec(dynamic=True, mismatch=Mismatch(2, 5e-4)))
     mis, nom = run.summary(), nominal.summary()
     # 0.5 mm on every platform anchor (seed 2): measured 20.3 against 14.1 µm RMS over the run with the
     # 200 mm nozzle stalk (the platform's dynamics take a larger share of the nominal error there)
@@ -104,9 +105,9 @@ def test_a_calibration_error_makes_the_print_less_accurate(machine, gcode_file, 
 
 
 def test_layers_and_max_time_stop_the_print_early(machine, gcode_file):
-    one = simulate_file(machine, gcode_file, SimulateSpec(drives="direct", layers=1))
+    one = simulate_file(machine, gcode_file, SimulateSpec(layers=1))
     assert one.stopped_by == "layers" and [r["layer"] for r in one.layers()] == ["start", "1"]
-    short = simulate_file(machine, gcode_file, SimulateSpec(drives="direct", max_time_s=1.0))
+    short = simulate_file(machine, gcode_file, SimulateSpec(max_time_s=1.0))
     assert short.stopped_by == "max-time" and short.print_time_s == pytest.approx(1.0, abs=0.005)
     assert short.time_s[-1] <= 1.0 + 1e-9
 
@@ -114,7 +115,7 @@ def test_layers_and_max_time_stop_the_print_early(machine, gcode_file):
 def test_without_markers_the_layers_come_from_the_z_of_the_extruding_moves(machine, tmp_path):
     p = tmp_path / "plain.gcode"
     p.write_text(square_layers(markers=False))
-    run = simulate_file(machine, p, SimulateSpec(drives="direct"))
+    run = simulate_file(machine, p, SimulateSpec())
     assert [r["layer"] for r in run.layers()] == ["start", "Z0.200", "Z0.400"]
 
 
@@ -151,7 +152,7 @@ def optim_machine(servo: dict | None = None):
 def test_the_report_warns_when_the_closed_loop_is_unstable_in_a_layer(gcode_file):
     """optim with Table 3's gains: its 9.5 Hz roll mode grows at ≈ 0.23 /s at every printing pose
     (docs/twin.md). Too slow to show in a 2 s layer, so the report must say it."""
-    run = simulate_file(optim_machine(), gcode_file, SimulateSpec(dynamic=True, drives="direct", layers=1))
+    run = simulate_file(optim_machine(), gcode_file, SimulateSpec(dynamic=True, layers=1))
     row = {r["layer"]: r for r in run.layers()}["1"]
     assert row["statically_stable"] and row["closed_loop_stable"] is False
     assert row["closed_loop_growth_per_s"] > 0.1 and 9.0 < row["closed_loop_hz"] < 10.0
@@ -160,7 +161,7 @@ def test_the_report_warns_when_the_closed_loop_is_unstable_in_a_layer(gcode_file
 
 def test_with_the_proposed_velocity_loop_gains_an_optim_print_is_stable_and_accurate(gcode_file):
     run = simulate_file(optim_machine({"kv": 0.96, "tv": 0.5}), gcode_file,
-                        SimulateSpec(dynamic=True, drives="direct"))
+                        SimulateSpec(dynamic=True))
     s = run.summary()
     print()
     print(format_report(run))
@@ -168,3 +169,72 @@ def test_with_the_proposed_velocity_loop_gains_an_optim_print_is_stable_and_accu
     assert s["slack_events"] == 0 and s["tension_within_limits"]
     for r in s["layers"][1:]:
         assert r["contour_3d_rms_um"] < CONTOUR_RMS_UM and r["contour_3d_max_um"] < CONTOUR_MAX_UM
+
+
+def _streamed_targets(monkeypatch):
+    """Record what every Host streams: (host, [(chunk targets (K, 9), block t_s (K,))]) per host started."""
+    from cdpr_printer.bus.master import DriveBus
+    from cdpr_printer.host.host import Host
+    from cdpr_printer.host.stream import StreamChunk
+
+    runs = []
+    start, submit = Host.start, DriveBus.submit
+
+    def recording_start(self):
+        runs.append((self, []))
+        start(self)
+
+    def recording_submit(self, block_rad, tag=None):
+        if isinstance(tag, StreamChunk):  # a chunk of the print, not a hold
+            runs[-1][1].append((np.array(block_rad), tag.block.t_s[tag.start:tag.stop].copy()))
+        submit(self, block_rad, tag)
+
+    monkeypatch.setattr(Host, "start", recording_start)
+    monkeypatch.setattr(DriveBus, "submit", recording_submit)
+    return runs
+
+
+def test_simulate_streams_the_targets_print_streams_for_a_bundled_file(tmp_path, monkeypatch):
+    """The same planner, model, pressure advance and chunking: the cable and extruder targets submitted to
+    the bus, taken relative to each run's home calibration (its encoders have their own zeros), agree for
+    the first 5 s of disc_short (homing, the heating waits, the retract and the first skirt)."""
+    from pathlib import Path
+
+    from cdpr_printer.config.loader import load_machine
+    from cdpr_printer.host.factory import make_host
+    from cdpr_printer.host.host import StopRequested
+
+    root = Path(__file__).resolve().parent.parent
+    gfile = root / "gcode" / "disc_short.gcode"
+    machine = load_machine(root / "machine.cfg")
+    runs = _streamed_targets(monkeypatch)
+    host = make_host(machine, tmp_path / "print")
+    try:
+        host.start()
+        host.progress_fn = lambda off, size, line, layer, t: t > 5.5 and host.request_stop("enough (test)")
+        with pytest.raises(StopRequested):
+            host.run_file(gfile)
+    finally:
+        host.close()
+    simulate_file(machine, gfile, SimulateSpec(max_time_s=5.0))
+    assert len(runs) == 2
+
+    def relative(run):
+        h, chunks = run
+        targets = np.concatenate([c for c, _ in chunks])
+        t = np.concatenate([t for _, t in chunks])
+        out = targets.copy()
+        out[:, :8] += h.offsets  # the model's winch angles
+        out[:, 8] -= h.e_motor_offset  # filament motor angle from the start of the print
+        return out, t
+
+    (printed, t_print), (simulated, t_sim) = relative(runs[0]), relative(runs[1])
+    n = int(round(5.0 / machine.bus.period_s))
+    assert len(printed) > n and len(simulated) > n
+    np.testing.assert_array_equal(t_print[:n], t_sim[:n])  # the same samples, in the same order
+    # it retracted (`G1 E-.8`: no advance on a retract) and extruded: the extruder targets were compared too
+    retract_rad = -0.8e-3 / machine.extruder.rotation_distance_m * 2 * np.pi
+    assert simulated[:n, 8].min() == pytest.approx(retract_rad, rel=1e-6) and simulated[:n, 8].max() > 0.5
+    # the encoders read the start pose to ~1e-6 rad (holding error, quantisation): the first targets differ
+    # by that much at most, and the plan from there is the same
+    np.testing.assert_allclose(simulated[:n], printed[:n], rtol=0, atol=2e-5)

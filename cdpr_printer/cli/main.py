@@ -14,7 +14,7 @@ def _subcommand_modules():
     from cdpr_printer.cli import model
 
     mods = [model]
-    for name in ("cli.plan", "cli.bus", "cli.calibrate", "twin.circle", "twin.simulate",
+    for name in ("cli.plan", "cli.bus", "cli.calibrate", "cli.circle", "cli.simulate",
                  "cli.print", "cli.check", "frontends.console", "frontends.serial"):
         try:
             mods.append(__import__(f"cdpr_printer.{name}", fromlist=["add_parser"]))

@@ -2,7 +2,8 @@
 
     run_circle(machine, CircleSpec(...)) -> CircleRun      one run; .table() the Table 7 row as a dict
     format_table(runs) -> str                               Table 7 layout, µm
-    add_parser(subparsers); run(args) -> int                the `circle-test` subcommand
+    details(run) -> str                                     lag, tensions, slack, following error, modes
+    circle_path(t_s (N,), ...) -> poses (N, 6), accelerations (N, 6) ; quintic(tau) -> s, s', s''
 
 The experiment (§3.2.2, §4.1): the platform rests at (0.1, 0, −0.2) m, orientation 0, with the initial
 preload of Table 5; the controller then drives it once round the horizontal circle of radius 0.1 m about
@@ -28,20 +29,18 @@ Modelling choices (docs/twin.md):
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from cdpr_printer.bus.clock import VirtualClock
 from cdpr_printer.config.machine import Machine
+from cdpr_printer.host.world import open_drive_bus
 from cdpr_printer.model import tension as tension_mod
 from cdpr_printer.model.robot import CableRobot
-from cdpr_printer.twin.body import DirectDrives, Mismatch, Twin, TwinDrives, TwinParams, perturb
-from cdpr_printer.twin.laser_tracker import TRACKER_ACCURACY_M, LaserTracker
+from cdpr_printer.twin.body import DirectDrives, Mismatch, Twin, TwinParams, perturb
+from cdpr_printer.twin.laser_tracker import LaserTracker
+from cdpr_printer.twin.world import PRELOAD_MIN_N, TwinWorld, preload_distribution
 
 # Table 5: initial preload levels in N of cables 1..8, estimated on the prototype from the motor torques
 TABLE_5_PRELOAD_N = {
@@ -62,7 +61,6 @@ TABLE_7_PAPER_UM = {
 CIRCLE_RADIUS_M = 0.1  # §4.1
 CIRCLE_CENTRE_M = (0.0, 0.0, -0.2)
 CIRCLE_DURATION_S = 6.28
-PRELOAD_MIN_N = 1.0  # lower bound of the initial preload distribution (Table 5 goes down to 2.05 N)
 SETTLE_S = 0.1  # held after enabling, while the controller reads the encoders and torques
 
 
@@ -171,14 +169,6 @@ def circle_path(t_s: np.ndarray, duration_s: float = CIRCLE_DURATION_S, radius_m
     return poses, acc
 
 
-def preload_distribution(robot: CableRobot, pose, reference_n) -> np.ndarray:
-    """(8,) tensions balancing the platform's weight at `pose` nearest to `reference_n` (8,) (Table 5)."""
-    p = np.asarray(pose, dtype=float)[None, :]
-    res = tension_mod.exact(robot.wrench_matrix(p), robot.external_wrench(p), PRELOAD_MIN_N, robot.t_max,
-                            np.asarray(reference_n, dtype=float))
-    return res.tension_n[0]
-
-
 # --- one run -------------------------------------------------------------------------------------------------
 
 def run_circle(machine: Machine, spec: CircleSpec = CircleSpec()) -> CircleRun:
@@ -194,22 +184,17 @@ def run_circle(machine: Machine, spec: CircleSpec = CircleSpec()) -> CircleRun:
     period = ctrl_machine.bus.period_s
     start = circle_path(np.zeros(1), spec.duration_s)[0][0]
     preload = preload_distribution(twin.robot, start, TABLE_5_PRELOAD_N[spec.platform][spec.preload])
-    theta_rest = twin.set_rest(start, preload)
-    modes = twin.modal_frequencies()
     point_b = ctrl_machine.platform.anchors_m[0]  # point 1: CB_1
     tracker = LaserTracker(point_b, noise_m=spec.tracker_noise_m, seed=0 if spec.mismatch is None else
                            spec.mismatch.seed)
-    twin.observers.append(tracker)
     n_settle = int(round(SETTLE_S / period))
     if spec.drives == "bus":
-        from cdpr_printer.bus.master import DriveBus
-
-        clock = VirtualClock()
-        sim = TwinDrives(ctrl_machine.bus, ctrl_machine.motor, ctrl_machine.servo, clock, twin)
-        sim.hold_at(theta_rest)
-        bus = DriveBus.open(ctrl_machine.bus, clock, sim, motor=ctrl_machine.motor)
-        cable_axes = sim.cable_axes
-        substeps = sim.model.substeps
+        world = TwinWorld(ctrl_machine, twin, start, preload)
+        modes = twin.modal_frequencies()
+        twin.observers.append(tracker)
+        cable_axes = world.drives.cable_axes
+        substeps = world.substeps
+        bus = open_drive_bus(ctrl_machine, world.clock, world.link())
         try:
             bus.start()
             hold = bus.feedback.position_rad.copy()
@@ -226,8 +211,11 @@ def run_circle(machine: Machine, spec: CircleSpec = CircleSpec()) -> CircleRun:
             position = res.position_rad[:, cable_axes]
         finally:
             bus.close()
-            sim.close()
+            world.close()
     elif spec.drives == "direct":
+        theta_rest = twin.set_rest(start, preload)
+        modes = twin.modal_frequencies()
+        twin.observers.append(tracker)
         drv = DirectDrives(ctrl_machine, twin)
         drv.hold_at(theta_rest)
         substeps = drv.model.substeps
@@ -314,112 +302,10 @@ def format_table(runs: list[CircleRun]) -> str:
     return "\n".join(lines)
 
 
-def _details(r: CircleRun) -> str:
+def details(r: CircleRun) -> str:
     t = r.table()
     slack = sum(t["slack_events"])
     return (f"  lag {t['lag_ms']:.2f} ms; tensions {min(t['tension_min_n']):.2f}..{max(t['tension_max_n']):.2f} N, "
             f"{slack} slack event(s); following error max {max(t['following_error_max_um']):.1f} µm of cable; "
             f"modes {', '.join(f'{f:.1f}' for f in t['modes_hz'])} Hz; "
             f"{t['substeps_per_period']} sub-steps of {t['substep_ms']:.3f} ms")
-
-
-# --- the command --------------------------------------------------------------------------------------------
-
-def add_mismatch_args(p) -> None:
-    """--mismatch SEED and the sizes of the perturbation (circle-test and simulate)."""
-    p.add_argument("--mismatch", type=int, default=None, metavar="SEED",
-                   help="perturb the twin's parameters against machine.cfg, seeded (see the *-error options)")
-    p.add_argument("--anchor-error", type=float, default=0.5, metavar="MM",
-                   help="with --mismatch: every platform anchor moves this far (default 0.5 mm)")
-    p.add_argument("--pulley-error", type=float, default=0.0, metavar="MM", help="with --mismatch: frame pulleys")
-    p.add_argument("--radius-error", type=float, default=0.0, metavar="MM",
-                   help="with --mismatch: ± this on every winch's disk radius")
-    p.add_argument("--e-error", type=float, default=0.0, metavar="PCT", help="with --mismatch: ± on E")
-    p.add_argument("--mass-error", type=float, default=0.0, metavar="PCT", help="with --mismatch: ± on the mass")
-
-
-def mismatch_from_args(args) -> Mismatch:
-    """The twin's seeded perturbation from the command line (mm and percent at this edge)."""
-    return Mismatch(seed=args.mismatch, anchor_m=args.anchor_error * 1e-3, pulley_m=args.pulley_error * 1e-3,
-                    radius_m=args.radius_error * 1e-3, youngs_rel=args.e_error / 100, mass_rel=args.mass_error / 100)
-
-
-def add_parser(subparsers):
-    p = subparsers.add_parser("circle-test", help="the paper's circle experiment (§4) on the digital twin",
-                              description="Run the §4 circle (r = 0.1 m at z = -0.2 m in 6.28 s) through "
-                                          "the drives and the platform twin; print Table 7's errors.")
-    p.add_argument("--platform", choices=("init_x", "optim"), default=None,
-                   help="platform of Table 1 (default: machine.cfg's choice)")
-    p.add_argument("--preload", type=int, choices=(1, 2, 3), default=1, help="initial preload level of Table 5")
-    p.add_argument("--elastic", action=argparse.BooleanOptionalAction, default=False,
-                   help="add the cables' elastic deformation to the trajectory generation (§4.3)")
-    p.add_argument("--dynamic", action="store_true",
-                   help="also the inertial wrench in the tension distribution (implies --elastic)")
-    add_mismatch_args(p)
-    p.add_argument("--tracker-noise", action="store_true",
-                   help=f"add the tracker's {TRACKER_ACCURACY_M * 1e6:g} µm noise to every coordinate")
-    p.add_argument("--duration", type=float, default=CIRCLE_DURATION_S, metavar="S",
-                   help="time for the circle (default 6.28 s, §4.1: 0.1 m/s on average)")
-    p.add_argument("--direct", action="store_true", help="drive models without the CAN layer (faster)")
-    p.add_argument("--compare", action="store_true",
-                   help="also run the rigid model and, with --plot, draw Figure 27 (with/without elastic)")
-    p.add_argument("--json", action="store_true", help="print the table as JSON")
-    p.add_argument("--plot", metavar="DIR", default=None, help="write Figures 23/24, 25/26 (and 27) as PNGs")
-    p.set_defaults(func=run)
-    return p
-
-
-def spec_from_args(args, machine: Machine) -> CircleSpec:
-    mismatch = None
-    if args.mismatch is not None:
-        mismatch = mismatch_from_args(args)
-    return CircleSpec(platform=args.platform or machine.platform.name, preload=args.preload,
-                      elastic=args.elastic or args.dynamic, dynamic=args.dynamic, mismatch=mismatch,
-                      tracker_noise_m=TRACKER_ACCURACY_M if args.tracker_noise else 0.0,
-                      drives="direct" if args.direct else "bus", duration_s=args.duration)
-
-
-def run(args, machine: Machine | None = None) -> int:
-    from dataclasses import replace
-
-    if machine is None:
-        from cdpr_printer.config.loader import load_machine
-
-        machine = load_machine(getattr(args, "config", "machine.cfg"))
-    spec = spec_from_args(args, machine)
-    runs = []
-    if args.compare and spec.elastic:
-        runs.append(run_circle(machine, replace(spec, elastic=False, dynamic=False)))
-    runs.append(run_circle(machine, spec))
-    if args.json:
-        print(json.dumps([r.table() for r in runs] if len(runs) > 1 else runs[0].table(), indent=2))
-    else:
-        print("Circle test (§4): r = 0.1 m at z = -0.2 m in 6.28 s, point 1, errors at the same time stamp")
-        print(format_table(runs))
-        for r in runs:
-            print(f"{r.spec.label}:")
-            print(_details(r))
-            paper = r.table()["paper_table_7_um"]
-            if paper:
-                print(f"  the prototype (Table 7): circular {paper[0]}..{paper[1]} RMS {paper[2]} µm, "
-                      f"height {paper[3]}..{paper[4]} RMS {paper[5]} µm")
-    if args.plot:
-        from cdpr_printer import plots
-
-        written = plots.circle_figures(runs, args.plot)
-        for path in written:
-            print(f"wrote {path}", file=sys.stderr)
-    return 0
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m cdpr_printer.twin.circle")
-    sub = parser.add_subparsers(dest="command", required=True)
-    p = add_parser(sub)
-    p.add_argument("--config", default="machine.cfg")
-    args = parser.parse_args(["circle-test", *(sys.argv[1:] if argv is None else argv)])
-    return run(args)
-
-
-if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())

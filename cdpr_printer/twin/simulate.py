@@ -1,91 +1,113 @@
-"""`cdpr-printer simulate FILE`: a G-code print through the digital twin, with its path errors per layer.
+"""`cdpr-printer simulate FILE`: a G-code print through the print host with the digital twin behind the bus.
 
     simulate_file(machine, path, SimulateSpec(...)) -> SimulateRun   one print; .summary() all of it as a dict
     format_report(run) -> str                                          the per-layer table and the totals
-    add_parser(subparsers); run(args) -> int                           the `simulate` subcommand
+    write_plots(run, directory) -> [Path]                              PNGs of the errors
+    instant_heaters(machine) -> Heaters                                every target reached at once
 
-The pipeline is the print host's (host.py) with the platform twin in place of the hardware:
-  read_file → GCodeInterpreter → Planner (with the CableRobot checks and winch limits) → SetpointBlock
-  → controller: robot.inverse(poses) (elastic, optionally with the inertial wrench) − home offsets,
-    the extruder as the ninth axis → DriveBus over the simulated CAN bus to `TwinDrives` (or `DirectDrives`).
-Temperatures are accepted at once (`InstantHeaters`): no heating is simulated and M109/M190 do not wait.
+The pipeline is the print host's own (`Host`, host/stream.py): read_file → GCodeInterpreter → Planner (with
+the CableRobot checks and winch limits) → SetpointBlock → robot.inverse(poses) (elastic, with the inertial
+wrench under `dynamic`) − home offsets, the extruder with pressure advance as the ninth axis → chunks of
+`DriveBus.submit` with the host's supervision → the simulated CAN bus → `TwinDrives` (twin/world.py).
+Temperatures are reached at once (`instant_heaters`): no heating is simulated, and an M109/M190 holds the
+drives for one chunk (0.2 s) while its wait sees the target.
 
 Start: the platform rests on its fixture at the home pose (machine.cfg `home_pose`), the twin holding the
-tension distribution the controller computes there (projected onto the twin's own equilibrium when its
-parameters are perturbed, as in circle_test). After SETTLE_S of holding, the controller takes its home
-offsets from the encoders there (HOME_CALIBRATE): target = θ_model(x(t)) − θ_model(x_home) + θ_encoder.
-G28 moves to `park_pose`, as on the host.
+tension distribution the model computes there (projected onto the twin's own equilibrium when its
+parameters are perturbed, as in circle-test). The host starts as on a first start of the simulated bus:
+HOME_CALIBRATE from the encoders there (target = θ_model(x(t)) − θ_model(x_home) + θ_encoder), then 0.5 s
+of holding and the preload check. G28 moves to `park_pose`, as on the host.
 
 Measured: the twin's nozzle tip (platform pose → tip through the tool offset) sampled at the control rate,
-against the commanded tip at the same time stamp (planner time = twin time since the first streamed target;
-like circle_test, the CSP interpolation's one-period delay is part of the error, see docs/simulate.md).
-Also the distance to the commanded path (the contour error, which ignores that delay). Each error is split
-into its horizontal (xy) and vertical (z) parts; statistics per layer (`;LAYER` markers, or new Z of the
-extruding moves when a file has none), and over the run: tension extremes and slack events of the twin's
-cables, the master's following error, print and wall time.
+against the commanded tip at the same time stamp (print time = the planner's; a sample's target reaches the
+twin at the SYNC of its cycle, so the CSP interpolation's one-period delay is part of the error, see
+docs/simulate.md). Tracker samples while the drives hold (heating waits) are left out. Also the distance to
+the commanded path (the contour error, which ignores that delay). Each error is split into its horizontal
+(xy) and vertical (z) parts; statistics per layer (`;LAYER` markers, or new Z of the extruding moves when a
+file has none), and over the run: tension extremes and slack events of the twin's cables, the master's
+following error, print and wall time.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from cdpr_printer.bus.clock import VirtualClock
 from cdpr_printer.config.machine import Machine
-from cdpr_printer.gcode.interpreter import GCodeInterpreter, HostHooks
+from cdpr_printer.gcode.interpreter import GCodeInterpreter
 from cdpr_printer.gcode.parser import read_file
-from cdpr_printer.model.pose import angular_velocity
+from cdpr_printer.host.heaters import Heaters
+from cdpr_printer.host.host import Host
+from cdpr_printer.host.stream import StreamChunk
 from cdpr_printer.model.robot import CableRobot
-from cdpr_printer.motion.planner import Planner
-from cdpr_printer.motion.trajectory import SetpointBlock, platform_to_tip
-from cdpr_printer.twin.body import DirectDrives, Mismatch, Twin, TwinDrives, TwinParams, closed_loop_modes, perturb
-from cdpr_printer.twin.circle import SETTLE_S, add_mismatch_args, mismatch_from_args, preload_distribution
+from cdpr_printer.motion.trajectory import platform_to_tip
+from cdpr_printer.twin.body import Mismatch, Twin, TwinParams, closed_loop_modes, perturb
 from cdpr_printer.twin.laser_tracker import LaserTracker
+from cdpr_printer.twin.metrics import contour_errors, error_stats, extruding_of, lag_s, layer_z_mm
+from cdpr_printer.twin.world import TwinWorld, preload_distribution
 
-CONTOUR_WINDOW = 25  # commanded samples either side searched for the nearest path point (±100 ms at 4 ms)
 BEFORE_FIRST_LAYER = "start"  # label of what runs before the first layer (homing, the move to Z)
 
 
 @dataclass(frozen=True)
 class SimulateSpec:
-    """One simulated print. drives: "bus" (DriveBus over the simulated CAN bus) or "direct" (no CAN).
-    max_time_s: stop after this much print time; layers: stop at the end of this many layers."""
+    """One simulated print. elastic must stay on (the host's targets are elastic; circle-test compares the
+    rigid model); dynamic adds the inertial wrench. max_time_s: stop after this much print time; layers: stop
+    at the end of this many layers."""
 
     elastic: bool = True
     dynamic: bool = False
     mismatch: Mismatch | None = None
-    drives: str = "bus"
     max_time_s: float | None = None
     layers: int | None = None
     params: TwinParams = field(default_factory=TwinParams)
 
     @property
     def label(self) -> str:
-        comp = "elastic+dynamic" if self.dynamic else ("elastic" if self.elastic else "rigid")
+        comp = "elastic+dynamic" if self.dynamic else "elastic"
         mis = f", mismatch {self.mismatch.describe()}" if self.mismatch else ""
-        return f"{comp}, {self.drives}{mis}"
+        return f"{comp}, bus{mis}"
 
 
-class InstantHeaters(HostHooks):
-    """HostHooks for the simulation: every temperature is reached at once (no heating model), fans and the
-    display are ignored; the set temperatures and the messages are kept for the report."""
+class InstantThermal:
+    """ThermalBackend of `simulate`: the sensor reads its heater's target at once (ambient when off)."""
 
-    def __init__(self):
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.heater = None  # set by instant_heaters
+
+    def read_temperature(self) -> float:
+        h = self.heater
+        return h.target_c if h is not None and h.target_c > 0 else self.cfg.ambient_c
+
+    def apply(self, power_fraction: float, dt_s: float) -> None:
+        pass  # no heating model
+
+
+def instant_heaters(machine: Machine) -> Heaters:
+    """The machine's heaters on `InstantThermal`: every temperature is reached at once."""
+    backends = {name: InstantThermal(cfg) for name, cfg in machine.heaters.items()}
+    heaters = Heaters(machine.heaters, backends)
+    for name, b in backends.items():
+        b.heater = heaters[name]
+    return heaters
+
+
+class _SimulatingHost(Host):
+    """The print host, keeping the temperatures set for the report."""
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
         self.temperatures_set: list[tuple[str, float, bool]] = []
-        self.messages: list[str] = []
 
     def set_temperature(self, heater, celsius, wait, tolerance_c=None):
         self.temperatures_set.append((heater, float(celsius), bool(wait)))
-
-    def respond(self, message):
-        self.messages.append(message)
+        super().set_temperature(heater, celsius, wait, tolerance_c)
 
 
 class _Done(Exception):
@@ -112,7 +134,7 @@ class SimulateRun:
     tension_max_n: np.ndarray
     tension_limits_n: tuple[float, float]
     slack_events: np.ndarray  # (8,)
-    following_error_max_m: np.ndarray  # (8,) previous target − encoder, × r_e
+    following_error_max_m: np.ndarray  # (8,) previous target − encoder, × r_e (the host's check, per cable)
     preload_n: np.ndarray  # (8,) the twin's tensions at rest at the start
     print_time_s: float  # streamed
     planned_time_s: float  # the planner's print time (meaningful for a whole file)
@@ -133,7 +155,7 @@ class SimulateRun:
 
     def lag_s(self) -> float:
         """Delay (s) of the tip along the path behind the commanded one, where the tip moves fast."""
-        return _lag(self.time_s, self.commanded_m, self.error_m)
+        return lag_s(self.time_s, self.commanded_m, self.error_m)
 
     def layers(self) -> list[dict]:
         """Per layer with samples: label, first line, samples, z (G-code mm), error statistics (µm)."""
@@ -145,7 +167,7 @@ class SimulateRun:
             row = {"layer": label, "first_line": self.layer_lines[i], "samples": int(sel.sum()),
                    "extruding_samples": int((sel & self.extruding).sum()),
                    "time_s": [float(self.time_s[sel][0]), float(self.time_s[sel][-1])],
-                   "z_mm": _layer_z(self.commanded_m[sel], self.extruding[sel], self.origin_m[2])}
+                   "z_mm": layer_z_mm(self.commanded_m[sel], self.extruding[sel], self.origin_m[2])}
             chk = self.pose_checks[i] or {}
             row["stiffness_min"] = chk.get("stiffness_min")
             row["statically_stable"] = None if not chk else chk["stiffness_min"] > 0
@@ -168,7 +190,7 @@ class SimulateRun:
             ext.update(error_stats(self.contour_m[self.extruding], "contour"))
         lo, hi = self.tension_limits_n
         return {
-            "file": self.file, "platform": self.platform, "drives": s.drives, "elastic": s.elastic,
+            "file": self.file, "platform": self.platform, "drives": "bus", "elastic": s.elastic,
             "dynamic": s.dynamic, "mismatch": s.mismatch.describe() if s.mismatch else None,
             "heating": "not simulated: temperatures are accepted at once",
             "temperatures_set": [{"heater": h, "celsius": c, "wait": w} for h, c, w in self.temperatures_set],
@@ -192,128 +214,6 @@ class SimulateRun:
             "preload_n": self.preload_n.round(3).tolist(),
             "substeps_per_period": self.substeps, "period_ms": self.period_s * 1e3,
         }
-
-
-def error_stats(err_m: np.ndarray, name: str) -> dict:
-    """RMS and max (µm) of the 3-D error (K, 3), of its horizontal (xy) norm and of its vertical part."""
-    if len(err_m) == 0:
-        nan = float("nan")
-        return {f"{name}_{p}_{s}_um": nan for p in ("3d", "horizontal", "vertical") for s in ("rms", "max")}
-    e = np.asarray(err_m) * 1e6
-    parts = {"3d": np.linalg.norm(e, axis=1), "horizontal": np.hypot(e[:, 0], e[:, 1]), "vertical": np.abs(e[:, 2])}
-    out = {}
-    for p, v in parts.items():
-        out[f"{name}_{p}_rms_um"] = float(np.sqrt(np.mean(v * v)))
-        out[f"{name}_{p}_max_um"] = float(v.max())
-    return out
-
-
-def _layer_z(tips_m: np.ndarray, extruding: np.ndarray, origin_z_m: float) -> float | None:
-    """G-code Z (mm) of a layer: the median commanded tip height of its extruding samples (or of all)."""
-    sel = tips_m[extruding] if extruding.any() else tips_m
-    return float(np.median(sel[:, 2]) - origin_z_m) * 1e3 if len(sel) else None
-
-
-def _lag(time_s, commanded_m, error_m) -> float:
-    """Along-path error / speed, averaged where the commanded speed is above half its maximum."""
-    if len(time_s) < 3:
-        return 0.0
-    vel = np.gradient(commanded_m, time_s, axis=0)
-    speed = np.linalg.norm(vel, axis=1)
-    fast = speed > 0.5 * speed.max()
-    if not fast.any() or speed.max() <= 0:
-        return 0.0
-    along = np.einsum("ij,ij->i", error_m[fast], vel[fast]) / speed[fast]
-    return float(-np.mean(along / speed[fast]))
-
-
-def contour_errors(points_m: np.ndarray, index: np.ndarray, path_m: np.ndarray,
-                   window: int = CONTOUR_WINDOW) -> np.ndarray:
-    """(K, 3) points (K, 3) − their nearest point on the polyline path (M, 3), searched over the segments
-    within `window` samples of index (K,) (each point's same-time sample)."""
-    m = len(path_m)
-    if m < 2:
-        return points_m - path_m[np.clip(index, 0, m - 1)] if m else np.zeros_like(points_m)
-    best = np.full(len(points_m), np.inf)
-    out = np.zeros_like(points_m)
-    for o in range(-window, window):
-        j = np.clip(index + o, 0, m - 2)
-        a, b = path_m[j], path_m[j + 1]
-        ab = b - a
-        den = np.einsum("ij,ij->i", ab, ab)
-        u = np.where(den > 0, np.einsum("ij,ij->i", points_m - a, ab) / np.where(den > 0, den, 1.0), 0.0)
-        d = points_m - (a + np.clip(u, 0.0, 1.0)[:, None] * ab)
-        dist = np.einsum("ij,ij->i", d, d)
-        closer = dist < best
-        best[closer] = dist[closer]
-        out[closer] = d[closer]
-    return out
-
-
-# --- the drives ------------------------------------------------------------------------------------------
-
-class _BusDrives:
-    """DriveBus over the simulated CAN bus to TwinDrives; cable targets in, encoder angles at each SYNC out."""
-
-    def __init__(self, machine: Machine, twin: Twin, theta_rest):
-        from cdpr_printer.bus.master import DriveBus
-
-        self.clock = VirtualClock()
-        self.sim = TwinDrives(machine.bus, machine.motor, machine.servo, self.clock, twin)
-        self.sim.hold_at(theta_rest)
-        self.cable_axes = self.sim.cable_axes
-        self.substeps = self.sim.model.substeps
-        names = [a.axis for a in machine.bus.axes]
-        self.extruder_axis = names.index("extruder") if "extruder" in names else None
-        speed = np.full(len(names), machine.motor.speed_max_rad_s)
-        ext = machine.extruder
-        self.e_rad_per_m = 2 * math.pi / ext.rotation_distance_m
-        if self.extruder_axis is not None:  # the host's limit: the extruder's own, doubled for pressure advance
-            speed[self.extruder_axis] = 2.0 * ext.max_velocity_m_s * self.e_rad_per_m
-        self.bus = DriveBus.open(machine.bus, self.clock, self.sim, motor=machine.motor, max_speed_rad_s=speed)
-        try:
-            self.bus.start()
-        except BaseException:
-            self.close()
-            raise
-        self.hold = self.bus.feedback.position_rad.copy()
-
-    def stream(self, theta_rad: np.ndarray, e_m: np.ndarray):
-        """(encoder angles (K, 8), torques (K, 8)) at the SYNC of each of the K cycles."""
-        block = np.tile(self.hold, (len(theta_rad), 1))
-        block[:, self.cable_axes] = theta_rad
-        if self.extruder_axis is not None:
-            block[:, self.extruder_axis] = self.hold[self.extruder_axis] + e_m * self.e_rad_per_m
-        res = self.bus.stream(block)
-        return res.position_rad[:, self.cable_axes], res.torque_nm[:, self.cable_axes]
-
-    def close(self) -> None:
-        try:
-            self.bus.close() if hasattr(self, "bus") else None
-        finally:
-            self.sim.close()
-
-
-class _DirectDrives:
-    """DirectDrives (the same motor model without CAN), the same interface as _BusDrives."""
-
-    def __init__(self, machine: Machine, twin: Twin, theta_rest):
-        self.drv = DirectDrives(machine, twin)
-        self.drv.hold_at(theta_rest)
-        self.substeps = self.drv.model.substeps
-
-    def stream(self, theta_rad: np.ndarray, e_m: np.ndarray):
-        pos = np.empty_like(theta_rad)
-        torque = np.empty_like(theta_rad)
-        drv = self.drv
-        for k, row in enumerate(theta_rad):
-            pos[k] = drv.position_rad  # what the SYNC of cycle k samples, as on the bus
-            torque[k] = drv.torque_nm
-            drv.cycle(row)
-        return pos, torque
-
-    def close(self) -> None:
-        pass
 
 
 # --- the print ------------------------------------------------------------------------------------------
@@ -347,139 +247,130 @@ class _Layers:
         return np.searchsorted(np.asarray(self.lines), line_no, side="right") - 1
 
 
-class _Controller:
-    """Planner blocks → motor targets through the controller's model, streamed to the drives; records
-    the commanded tips."""
+class _Recorder:
+    """The host's chunk observer: the commanded samples as the drives ran them, with the twin time at which
+    each target reached the drives, cut at --max-time / --layers."""
 
-    def __init__(self, robot: CableRobot, spec: SimulateSpec, drives, offsets, layers: _Layers, tool_offset_m,
-                 period_s: float, theta_start):
-        self.robot = robot
-        self.spec = spec
-        self.drives = drives
-        self.offsets = offsets
-        self.layers = layers
-        self.tool_offset_m = tool_offset_m
-        self.period_s = period_s
-        self.t: list[np.ndarray] = []
+    def __init__(self, spec: SimulateSpec, layers: _Layers, twin: Twin, tool_offset_m, period_s: float, n: int):
+        self.spec, self.layers, self.twin = spec, layers, twin
+        self.tool_offset_m, self.period_s, self.n = tool_offset_m, period_s, n
+        self.t: list[np.ndarray] = []  # print time (the planner's)
+        self.twin_t: list[np.ndarray] = []
         self.tips: list[np.ndarray] = []
         self.poses: list[np.ndarray] = []
         self.e: list[np.ndarray] = []
         self.layer: list[np.ndarray] = []
-        self.fe_max_m = np.zeros(robot.n)
-        self._last_target = np.asarray(theta_start, dtype=float)
-        self._last_velocity: np.ndarray | None = None
-        self._last_e = 0.0
+        self.fe_max_m = np.zeros(n)
+        self._last_target: np.ndarray | None = None
         self.stopped_by: str | None = None
         self.samples = 0
 
-    def _accelerations(self, block: SetpointBlock, k: int) -> np.ndarray:
-        """(k, 6) platform acceleration and angular acceleration: central differences of the planned
-        velocities (the previous block's last sample on the left, one-sided at the block's end)."""
-        v = np.empty((k, 6))
-        v[:, :3] = block.velocities[:k, :3]
-        v[:, 3:] = angular_velocity(block.poses[:k], block.velocities[:k])
-        prev = self._last_velocity if self._last_velocity is not None else v[:1]
-        padded = np.concatenate([prev, v])
-        acc = np.gradient(padded, self.period_s, axis=0)[1:] if len(padded) > 1 else np.zeros((k, 6))
-        self._last_velocity = v[-1:].copy()
-        return acc
-
-    def __call__(self, block: SetpointBlock) -> None:
-        k = len(block)
-        layer = self.layers.of_lines(block.line_no)
+    def __call__(self, chunk: StreamChunk, res) -> None:
+        block, sl = chunk.block, slice(chunk.start, chunk.stop)
+        k_all = len(chunk)
+        # on the virtual clock the chunk has just run: its K targets reached the drives one period apart,
+        # the last one a period before now
+        twin_t = self.twin.time_s - (k_all - np.arange(k_all)) * self.period_s
+        t = block.t_s[sl]
+        layer = self.layers.of_lines(block.line_no[sl])
+        k = k_all
         spec = self.spec
         if spec.max_time_s is not None:
-            over = np.flatnonzero(block.t_s > spec.max_time_s + 1e-9)
+            over = np.flatnonzero(t > spec.max_time_s + 1e-9)
             if over.size and over[0] < k:
-                k = int(over[0])
-                self.stopped_by = "max-time"
+                k, self.stopped_by = int(over[0]), "max-time"
         if spec.layers is not None:
             over = np.flatnonzero(layer > spec.layers)
             if over.size and over[0] < k:
-                k = int(over[0])
-                self.stopped_by = "layers"
+                k, self.stopped_by = int(over[0]), "layers"
         if k:
-            poses = block.poses[:k]
-            acc = self._accelerations(block, k) if spec.dynamic else None
-            inv = self.robot.inverse(poses, elastic=spec.elastic, accel=acc)
-            targets = inv.motor_angle_rad - self.offsets
-            pos, _ = self.drives.stream(targets, block.e_m[:k])
+            n = self.n
+            targets = chunk.targets[:k, :n]
+            prev = targets[:1] if self._last_target is None else self._last_target[None, :]
+            prev = np.concatenate([prev, targets[:-1]])
             # the master's check: the previous target against the encoder at this SYNC
-            prev = np.concatenate([self._last_target[None, :], targets[:-1]])
-            fe = np.abs(prev - pos) * inv.radius_m
+            fe = np.abs(prev - res.position_rad[:k, :n]) * chunk.inverse.radius_m[:k]
             np.maximum(self.fe_max_m, fe.max(axis=0), out=self.fe_max_m)
             self._last_target = targets[-1].copy()
-            self.t.append(block.t_s[:k].copy())
+            poses = block.poses[sl][:k]
+            self.t.append(t[:k].copy())
+            self.twin_t.append(twin_t[:k])
             self.tips.append(platform_to_tip(poses, self.tool_offset_m)[:, :3])
             self.poses.append(poses.copy())
-            self.e.append(block.e_m[:k].copy())
+            self.e.append(block.e_m[sl][:k].copy())
             self.layer.append(layer[:k])
             self.samples += k
         if self.stopped_by:
             raise _Done(self.stopped_by)
 
+    def arrays(self, name: str, shape_tail=()) -> np.ndarray:
+        parts = getattr(self, name)
+        return np.concatenate(parts) if parts else np.zeros((0, *shape_tail))
+
+
+def _on_print_time(t_twin: np.ndarray, twin_cmd: np.ndarray, t_cmd: np.ndarray, period_s: float):
+    """(keep (K,) bool, print time (kept,)) of tracker samples at twin times t_twin (K,): those while a
+    streamed target (reaching the drives at twin_cmd (M,), print time t_cmd (M,)) is the latest, not the
+    drives holding between moves."""
+    if not len(twin_cmd):
+        return np.zeros(len(t_twin), dtype=bool), np.zeros(0)
+    j = np.searchsorted(twin_cmd, t_twin + 1e-9, side="right") - 1
+    jc = np.clip(j, 0, None)
+    since = t_twin - twin_cmd[jc]
+    keep = (j >= 0) & (since < period_s - 1e-9) & (t_twin <= twin_cmd[-1] + 1e-9)
+    return keep, t_cmd[jc[keep]] + since[keep]
+
 
 def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec()) -> SimulateRun:
-    """Print G-code file `path` through the twin of `machine` (with its platform); see the module docstring."""
-    if spec.dynamic and not spec.elastic:
-        raise ValueError("dynamic compensation acts through the elastic model: it needs elastic=True")
-    if spec.drives not in ("bus", "direct"):
-        raise ValueError(f"drives must be 'bus' or 'direct', got {spec.drives!r}")
+    """Print G-code file `path` through the host and the twin of `machine`; see the module docstring."""
+    if not spec.elastic:
+        raise ValueError("simulate runs the print host, whose targets are elastic (circle-test compares the rigid "
+                         "model)")
     wall0 = time.perf_counter()
     robot = CableRobot(machine)
     twin = Twin(perturb(machine, spec.mismatch), spec.params)
     period = machine.bus.period_s
     tool = np.asarray(machine.platform.tool_offset_m, dtype=float)
     start = np.asarray(machine.volume.home_pose, dtype=float)
-    inv0 = robot.inverse(start[None, :], elastic=spec.elastic)
-    preload = preload_distribution(twin.robot, start, inv0.tension_n[0])
-    theta_rest = twin.set_rest(start, preload)
+    preload = preload_distribution(twin.robot, start, robot.inverse(start[None, :]).tension_n[0])
+    world = TwinWorld(machine, twin, start, preload)
     tracker = LaserTracker(tool, rate_hz=1.0 / period)
     twin.observers.append(tracker)
-    drives = _BusDrives(machine, twin, theta_rest) if spec.drives == "bus" else _DirectDrives(machine, twin,
-                                                                                               theta_rest)
-    try:
-        n_settle = int(round(SETTLE_S / period))
-        hold = np.tile(theta_rest, (n_settle, 1))
-        pos, _ = drives.stream(hold, np.zeros(n_settle))
-        theta_enc = drives.stream(pos[-1:], np.zeros(1))[0][0]  # the encoders after settling
-        offsets = inv0.motor_angle_rad[0] - theta_enc  # HOME_CALIBRATE at the home pose
-        layers = _Layers()
-        ctrl = _Controller(robot, spec, drives, offsets, layers, tool, period, theta_enc)
-        hooks = InstantHeaters()
-        planner = Planner(machine.motion, machine.extruder, machine.platform, machine.volume, robot=robot,
-                          winch_speed_max_rad_s=machine.motor.speed_max_rad_s, sink=ctrl, source=str(path))
-        interp = GCodeInterpreter(planner, machine.volume, machine.platform, machine.extruder, hooks=hooks,
-                                  source=str(path))
-        t0 = twin.time_s
-        tracker.restart(t0)
-        twin.reset_stats()
+    layers = _Layers()
+    rec = _Recorder(spec, layers, twin, tool, period, robot.n)
+    with tempfile.TemporaryDirectory(prefix="cdpr-simulate-") as state:
+        host = _SimulatingHost(machine, state, world=world, heaters=instant_heaters(machine), robot=robot,
+                               inertial=spec.dynamic)
         try:
-            for line in read_file(path):
-                layers.before(line, interp)
-                e_before = interp.e_m
-                interp.execute(line)
-                layers.after(line, interp, e_before)
-            planner.flush()
-        except _Done:
-            pass
-    finally:
-        drives.close()
+            host.start()
+            host.begin_job(path)
+            host.chunk_observer = rec
+            tracker.restart(twin.time_s)
+            twin.reset_stats()
+            try:
+                for line in read_file(path):
+                    layers.before(line, host.gcode)
+                    e_before = host.gcode.e_m
+                    host.execute(line)
+                    layers.after(line, host.gcode, e_before)
+                host.flush()
+            except _Done:
+                pass
+        finally:
+            host.close()
     wall = time.perf_counter() - wall0
-    t_cmd = np.concatenate(ctrl.t) if ctrl.t else np.zeros(0)
-    tips = np.concatenate(ctrl.tips) if ctrl.tips else np.zeros((0, 3))
-    e_cmd = np.concatenate(ctrl.e) if ctrl.e else np.zeros(0)
-    layer_cmd = np.concatenate(ctrl.layer) if ctrl.layer else np.zeros(0, dtype=int)
+    t_cmd, twin_cmd = rec.arrays("t"), rec.arrays("twin_t")
+    tips, e_cmd = rec.arrays("tips", (3,)), rec.arrays("e")
+    layer_cmd = rec.arrays("layer").astype(int)
     t_abs, measured = tracker.samples()
-    time_s = t_abs - t0
-    keep = time_s <= (t_cmd[-1] if len(t_cmd) else -1.0) + 1e-9
-    time_s, measured = time_s[keep], measured[keep]
+    keep, time_s = _on_print_time(t_abs, twin_cmd, t_cmd, period)
+    measured = measured[keep]
     commanded = np.stack([np.interp(time_s, t_cmd, tips[:, j]) for j in range(3)], axis=1) if len(t_cmd) \
         else np.zeros((0, 3))
     idx = np.clip(np.searchsorted(t_cmd, time_s - 0.5 * period), 0, max(len(t_cmd) - 1, 0))
     extruding_cmd = extruding_of(e_cmd)
-    poses_cmd = np.concatenate(ctrl.poses) if ctrl.poses else np.zeros((0, 6))
-    checks = [_pose_checks(twin.machine, robot, poses_cmd, layer_cmd == i, extruding_of(e_cmd), spec.params)
+    poses_cmd = rec.arrays("poses", (6,))
+    checks = [_pose_checks(twin.machine, robot, poses_cmd, layer_cmd == i, extruding_cmd, spec.params)
               for i in range(len(layers.labels))]
     s_cmd = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(tips, axis=0), axis=1))]) if len(tips) \
         else np.zeros(0)
@@ -492,15 +383,10 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec()) -
         layer_labels=list(layers.labels), layer_lines=list(layers.lines),
         tension_min_n=twin.t_min_seen.copy(), tension_max_n=twin.t_max_seen.copy(),
         tension_limits_n=(float(robot.t_min), float(robot.t_max)), slack_events=twin.slack_events.copy(),
-        following_error_max_m=ctrl.fe_max_m.copy(), preload_n=preload, print_time_s=ctrl.samples * period,
-        planned_time_s=planner.stats.print_time_s, wall_time_s=wall, stopped_by=ctrl.stopped_by,
-        lines=interp.lines, temperatures_set=list(hooks.temperatures_set), substeps=drives.substeps,
+        following_error_max_m=rec.fe_max_m.copy(), preload_n=preload, print_time_s=rec.samples * period,
+        planned_time_s=host.planner.stats.print_time_s, wall_time_s=wall, stopped_by=rec.stopped_by,
+        lines=host.gcode.lines, temperatures_set=list(host.temperatures_set), substeps=world.substeps,
         period_s=period, origin_m=np.asarray(machine.volume.origin_m, dtype=float), pose_checks=checks)
-
-
-def extruding_of(e_m: np.ndarray) -> np.ndarray:
-    """(K,) bool: the filament position rises at that sample."""
-    return np.diff(np.concatenate([e_m[:1], e_m])) > 0 if len(e_m) else np.zeros(0, dtype=bool)
 
 
 def _pose_checks(twin_machine: Machine, robot: CableRobot, poses, in_layer, extruding, params) -> dict | None:
@@ -600,56 +486,3 @@ def write_plots(run: SimulateRun, directory) -> list[Path]:
     out.append(plots.layer_errors(run.layers(), d / f"{stem}_layers.png",
                                   title=f"Tip error per layer, {run.spec.label}"))
     return out
-
-
-# --- the command --------------------------------------------------------------------------------------------
-
-def add_parser(subparsers):
-    p = subparsers.add_parser("simulate", help="print a G-code file through the digital twin: path errors per layer",
-                              description="Plan FILE as `print` does and stream it through the drives and the "
-                                          "platform twin; report the nozzle tip's error per layer, tensions, "
-                                          "slack and following errors. Heating is not simulated.")
-    p.add_argument("file", metavar="FILE", type=Path, help="G-code file")
-    p.add_argument("--elastic", action=argparse.BooleanOptionalAction, default=True,
-                   help="the cables' elastic deformation in the motor targets (default on, as the host)")
-    p.add_argument("--dynamic", action="store_true",
-                   help="also the inertial wrench in the tension distribution (needs --elastic)")
-    add_mismatch_args(p)
-    p.add_argument("--direct", action="store_true", help="drive models without the CAN layer (faster)")
-    p.add_argument("--max-time", type=float, default=None, metavar="SECONDS",
-                   help="stop after this much print time and report what ran")
-    p.add_argument("--layers", type=int, default=None, metavar="N", help="stop after the first N layers")
-    p.add_argument("--json", action="store_true", help="print everything as JSON (µm, N, s)")
-    p.add_argument("--plot", metavar="DIR", default=None,
-                   help="write PNGs of the error along the path, against time and per layer")
-    p.set_defaults(func=run)
-    return p
-
-
-def spec_from_args(args) -> SimulateSpec:
-    mismatch = None
-    if args.mismatch is not None:
-        mismatch = mismatch_from_args(args)
-    if args.max_time is not None and not args.max_time > 0:
-        raise SystemExit("simulate: --max-time must be positive")
-    if args.layers is not None and args.layers < 1:
-        raise SystemExit("simulate: --layers must be at least 1")
-    return SimulateSpec(elastic=args.elastic or args.dynamic, dynamic=args.dynamic, mismatch=mismatch,
-                        drives="direct" if args.direct else "bus", max_time_s=args.max_time, layers=args.layers)
-
-
-def run(args, machine: Machine | None = None) -> int:
-    if machine is None:
-        from cdpr_printer.config.loader import load_machine
-
-        machine = load_machine(getattr(args, "config", "machine.cfg"), getattr(args, "platform", None))
-    spec = spec_from_args(args)
-    result = simulate_file(machine, args.file, spec)
-    if args.json:
-        print(json.dumps(result.summary(), indent=1))
-    else:
-        print(format_report(result))
-    if args.plot:
-        for p in write_plots(result, args.plot):
-            print(f"wrote {p}", file=sys.stderr)
-    return 0

@@ -1,0 +1,63 @@
+"""`cdpr-printer simulate FILE`: a G-code print through the print host and the digital twin (twin/simulate.py).
+
+    add_parser(subparsers); spec_from_args(args) -> SimulateSpec; run(args, machine=None) -> int
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from cdpr_printer.cli.circle import add_mismatch_args, mismatch_from_args
+from cdpr_printer.config.machine import Machine
+from cdpr_printer.twin.simulate import SimulateSpec, format_report, simulate_file, write_plots
+
+
+def add_parser(subparsers):
+    p = subparsers.add_parser("simulate", help="print a G-code file through the digital twin: path errors per layer",
+                              description="Print FILE with the print host (planner, model, pressure advance, "
+                                          "drive streaming and supervision as `print`) with the platform twin "
+                                          "behind the simulated CAN bus; report the nozzle tip's error per "
+                                          "layer, tensions, slack and following errors. Heating is not "
+                                          "simulated.")
+    p.add_argument("file", metavar="FILE", type=Path, help="G-code file")
+    p.add_argument("--dynamic", action="store_true",
+                   help="also the platform's inertial wrench in the tension distribution")
+    add_mismatch_args(p)
+    p.add_argument("--max-time", type=float, default=None, metavar="SECONDS",
+                   help="stop after this much print time and report what ran")
+    p.add_argument("--layers", type=int, default=None, metavar="N", help="stop after the first N layers")
+    p.add_argument("--json", action="store_true", help="print everything as JSON (µm, N, s)")
+    p.add_argument("--plot", metavar="DIR", default=None,
+                   help="write PNGs of the error along the path, against time and per layer")
+    p.set_defaults(func=run)
+    return p
+
+
+def spec_from_args(args) -> SimulateSpec:
+    mismatch = None
+    if args.mismatch is not None:
+        mismatch = mismatch_from_args(args)
+    if args.max_time is not None and not args.max_time > 0:
+        raise SystemExit("simulate: --max-time must be positive")
+    if args.layers is not None and args.layers < 1:
+        raise SystemExit("simulate: --layers must be at least 1")
+    return SimulateSpec(dynamic=args.dynamic, mismatch=mismatch, max_time_s=args.max_time, layers=args.layers)
+
+
+def run(args, machine: Machine | None = None) -> int:
+    if machine is None:
+        from cdpr_printer.config.loader import load_machine
+
+        machine = load_machine(getattr(args, "config", "machine.cfg"), getattr(args, "platform", None))
+    spec = spec_from_args(args)
+    result = simulate_file(machine, args.file, spec)
+    if args.json:
+        print(json.dumps(result.summary(), indent=1))
+    else:
+        print(format_report(result))
+    if args.plot:
+        for p in write_plots(result, args.plot):
+            print(f"wrote {p}", file=sys.stderr)
+    return 0

@@ -1,0 +1,65 @@
+"""The platform twin as the world behind the bus: one bring-up of the twin's drives for `simulate` and
+`circle-test`.
+
+    TwinWorld(machine, twin: Twin, rest_pose (6,), tensions_n (8,))   implements host.world.World
+        .drives: TwinDrives (SimulatedDrives co-stepped with the twin) on .clock (a VirtualClock)
+        .theta_rest (8,) rad   the motor angles that hold the twin at rest at rest_pose with tensions_n
+        .substeps              twin sub-steps per bus period
+    preload_distribution(robot, pose (6,), reference_n (8,)) -> (8,) N   tensions balancing the platform's
+        weight at pose, nearest to reference_n, within [PRELOAD_MIN_N, t_max]
+
+`machine` is the controller's (its bus, motor and servo); `twin` carries its own, possibly perturbed, copy.
+The twin's cables load its motors (`TwinCascade`), so the model's load torques the host hands a world are not
+needed here; the twin always starts on its fixture at the home pose and remembers nothing between runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from cdpr_printer.bus.clock import VirtualClock
+from cdpr_printer.config.machine import Machine
+from cdpr_printer.host.world import BusLink
+from cdpr_printer.model import tension as tension_mod
+from cdpr_printer.model.robot import CableRobot
+from cdpr_printer.twin.body import Twin, TwinDrives
+
+PRELOAD_MIN_N = 1.0  # lower bound of the initial preload distribution (Table 5 goes down to 2.05 N)
+
+
+def preload_distribution(robot: CableRobot, pose, reference_n) -> np.ndarray:
+    """(8,) tensions balancing the platform's weight at `pose` nearest to `reference_n` (8,) (Table 5)."""
+    p = np.asarray(pose, dtype=float)[None, :]
+    res = tension_mod.exact(robot.wrench_matrix(p), robot.external_wrench(p), PRELOAD_MIN_N, robot.t_max,
+                            np.asarray(reference_n, dtype=float))
+    return res.tension_n[0]
+
+
+class TwinWorld:
+    """The twin on its drives, at rest; see the module docstring."""
+
+    def __init__(self, machine: Machine, twin: Twin, rest_pose, tensions_n):
+        self.twin = twin
+        self.clock = VirtualClock()
+        self.theta_rest = twin.set_rest(np.asarray(rest_pose, dtype=float), tensions_n)
+        self.drives = TwinDrives(machine.bus, machine.motor, machine.servo, self.clock, twin)
+        self.drives.hold_at(self.theta_rest)
+        self.substeps = self.drives.model.substeps
+
+    def place(self, home_file: Path, respond: Callable[[str], None]) -> bool:
+        return True  # on its fixture at the home pose, every run
+
+    def link(self) -> BusLink:
+        return BusLink(in_process=self.drives)
+
+    def set_cable_load(self, torque_nm: np.ndarray, delay_s: float | None) -> None:
+        pass  # the twin's own cables load the motors
+
+    def save(self, encoder_rad: np.ndarray) -> None:
+        pass  # nothing to remember: the next run starts on the fixture again
+
+    def close(self) -> None:
+        self.drives.close()
