@@ -10,8 +10,8 @@ import pytest
 from machines import make_machine
 
 from cdpr_printer.cli import circle as circle_cli
-from cdpr_printer.twin.body import Mismatch
 from cdpr_printer.twin.circle import CircleSpec, circle_path, format_table, quintic, run_circle
+from cdpr_printer.twin.mismatch import Mismatch
 
 
 @pytest.fixture(scope="module")

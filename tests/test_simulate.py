@@ -10,8 +10,8 @@ from machines import machine_text, make_machine, modified
 
 from cdpr_printer.cli import main as cli
 from cdpr_printer.config.loader import parse_machine
-from cdpr_printer.twin.body import Mismatch
 from cdpr_printer.twin.metrics import contour_errors
+from cdpr_printer.twin.mismatch import Mismatch
 from cdpr_printer.twin.simulate import SimulateSpec, format_report, simulate_file
 
 # Bounds for the nominal twin (its machine = the controller's), init_x platform, elastic + dynamic targets.

@@ -11,18 +11,11 @@ from machines import machine_text, make_machine, modified
 from cdpr_printer.bus.clock import VirtualClock
 from cdpr_printer.bus.master import DriveBus
 from cdpr_printer.config.loader import parse_machine
-from cdpr_printer.twin.body import (
-    OMEGA_H_TARGET,
-    DirectDrives,
-    Mismatch,
-    Twin,
-    TwinDrives,
-    TwinParams,
-    choose_substeps,
-    closed_loop_modes,
-    perturb,
-)
+from cdpr_printer.twin.body import OMEGA_H_TARGET, Twin, TwinParams, choose_substeps
+from cdpr_printer.twin.coupling import DirectDrives, TwinDrives
 from cdpr_printer.twin.laser_tracker import LaserTracker
+from cdpr_printer.twin.mismatch import Mismatch, perturb
+from cdpr_printer.twin.stability import closed_loop_modes
 
 START = np.array([0.1, 0.0, -0.2, 0.0, 0.0, 0.0])
 

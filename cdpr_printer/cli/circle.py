@@ -12,9 +12,9 @@ import sys
 from dataclasses import replace
 
 from cdpr_printer.config.machine import Machine
-from cdpr_printer.twin.body import Mismatch
 from cdpr_printer.twin.circle import CIRCLE_DURATION_S, CircleSpec, details, format_table, run_circle
 from cdpr_printer.twin.laser_tracker import TRACKER_ACCURACY_M
+from cdpr_printer.twin.mismatch import Mismatch
 
 
 def add_mismatch_args(p) -> None:

@@ -6,10 +6,11 @@
         .step(theta_rad (8,), theta_dot_rad_s (8,), dt_s)  one sub-step with these motor angles
         .tension_n (8,), .load_torque_nm (8,) = t · r_e, .pose (6,), .point(p_b (3,)) -> (3,)
         .energy_j() total mechanical energy; .slack_events (8,) counts taut → slack transitions
-    perturb(machine, Mismatch(seed, anchor_m=..)) -> Machine       seeded calibration error
-    TwinDrives(bus_cfg, motor, servo, clock, twin)  SimulatedDrives whose motors and the twin are co-stepped
-    modal_frequencies(twin) -> (6,) Hz              small-oscillation modes at the current pose, motors locked
-    closed_loop_modes(machine, pose) -> ClosedLoopModes   the linearised platform + cables + servo loop at rest
+        .state_vector(r_ref) -> (20,); .set_state(x (20,), r_ref, θ, θ̇)   the state a sub-step reads
+        .modal_frequencies() -> (6,) Hz           small-oscillation modes at the current pose, motors locked
+    choose_substeps(twin, period_s, rotor_inertia) -> sub-steps per bus period
+Elsewhere in twin/: mismatch.py (Mismatch, perturb), coupling.py (TwinCascade, TwinDrives, DirectDrives: the
+motors), stability.py (closed_loop_modes), world.py (the twin behind the host's bus).
 
 The model (per cable i, the same chain as `CableRobot`, eq. 19, but at the platform's *actual* pose and with
 the twin's own parameters):
@@ -42,7 +43,7 @@ the CSP hold) by finite differences and returns its eigenvalues, so that can be 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -50,15 +51,13 @@ from cdpr_printer.config.machine import GRAVITY_M_S2, Machine
 from cdpr_printer.model.pose import pose_from_matrix, rotation_matrices
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.model.winch import radius_profile
-from cdpr_printer.sim.drives import TH, TL, ZI, ZV, CascadeModel, I, MotorElectrical, S, SimulatedDrives
 
-W_STATE = 2  # speed index in the cascade state (sim_drive's W; named here so it does not shadow a wrench)
 # substep counts per bus period that keep 5 ms (the 200 Hz tracker) a whole number of sub-steps at 4 ms
 _SUBSTEP_CHOICES = (8, 16, 20, 40, 80, 160)
 OMEGA_H_TARGET = 0.1  # ω_max · h: accuracy target (stability limit of the leapfrog is 2)
 
 
-# --- parameters and calibration error -------------------------------------------------------------------
+# --- parameters -------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
 class TwinParams:
@@ -73,68 +72,6 @@ class TwinParams:
     @property
     def beta_s(self) -> float:
         return 2.0 * self.damping_ratio / (2.0 * math.pi * self.damping_ref_hz)
-
-
-@dataclass(frozen=True)
-class Mismatch:
-    """Seeded calibration error of the twin relative to the controller's machine.cfg.
-
-    anchor_m / pulley_m: every platform anchor / frame pulley point moves by this distance in a random
-    direction. radius_m: every winch's disk radius changes by ± this (random sign). youngs_rel, mass_rel:
-    E and the platform mass scale by (1 ± this) (random sign, one draw each).
-    """
-
-    seed: int
-    anchor_m: float = 0.0
-    pulley_m: float = 0.0
-    radius_m: float = 0.0
-    youngs_rel: float = 0.0
-    mass_rel: float = 0.0
-
-    def describe(self) -> str:
-        parts = [f"seed {self.seed}"]
-        for name, v, unit, k in (("anchors", self.anchor_m, "mm", 1e3), ("pulleys", self.pulley_m, "mm", 1e3),
-                                 ("winding radii", self.radius_m, "mm", 1e3), ("E", self.youngs_rel, "%", 100),
-                                 ("mass", self.mass_rel, "%", 100)):
-            if v:
-                parts.append(f"{name} {v * k:g} {unit}")
-        return ", ".join(parts)
-
-
-def _random_directions(rng: np.random.Generator, n: int) -> np.ndarray:
-    v = rng.normal(size=(n, 3))
-    return v / np.linalg.norm(v, axis=1, keepdims=True)
-
-
-def perturb(machine: Machine, mismatch: Mismatch | None) -> Machine:
-    """The machine with the calibration error of `mismatch` applied (deterministic for its seed)."""
-    if mismatch is None:
-        return machine
-    rng = np.random.default_rng(mismatch.seed)
-    # always draw every variate, in a fixed order, so that one magnitude does not reshuffle the others
-    d_anchor = _random_directions(rng, len(machine.platform.anchors_m))
-    d_pulley = _random_directions(rng, machine.n_cables)
-    s_radius = rng.choice([-1.0, 1.0], size=machine.n_cables)
-    s_e, s_m = rng.choice([-1.0, 1.0], size=2)
-
-    def frozen(a):
-        a = np.array(a, dtype=float)
-        a.setflags(write=False)
-        return a
-
-    plat = machine.platform
-    plat = replace(plat, anchors_m=frozen(plat.anchors_m + mismatch.anchor_m * d_anchor),
-                   mass_kg=plat.mass_kg * (1.0 + s_m * mismatch.mass_rel))
-    cables = []
-    for i, c in enumerate(machine.cables):
-        pulley = replace(c.pulley, position_m=frozen(c.pulley.position_m + mismatch.pulley_m * d_pulley[i]))
-        winch = replace(c.winch, disk_radius_m=c.winch.disk_radius_m + s_radius[i] * mismatch.radius_m)
-        cables.append(replace(c, pulley=pulley, winch=winch))
-    material = replace(machine.material,
-                       youngs_modulus_pa=machine.material.youngs_modulus_pa * (1.0 + s_e * mismatch.youngs_rel))
-    platforms = dict(machine.platforms)
-    platforms[plat.name] = plat
-    return replace(machine, platform=plat, platforms=platforms, cables=tuple(cables), material=material)
 
 
 # --- stacked winch profiles ------------------------------------------------------------------------------
@@ -270,6 +207,26 @@ class Twin:
             self.w_b = self.R.T @ w
             self.v = vel[:3] + np.cross(w, self.R @ self.cog_b)
         self._evaluate()
+
+    def state_vector(self, r_ref: np.ndarray) -> np.ndarray:
+        """(12 + n,) what one sub-step reads of the platform: [CoG (3), rotation vector of R · r_refᵀ (3),
+        v (3), body ω (3), tensions (n)] (m, rad, m/s, rad/s, N)."""
+        return np.concatenate([self.c, rotation_vector(self.R @ r_ref.T), self.v, self.w_b, self.tension_n])
+
+    def set_state(self, x: np.ndarray, r_ref: np.ndarray, theta_rad, theta_dot_rad_s) -> None:
+        """Set the state of `state_vector` (x, about the orientation r_ref) and the motors. The tensions are
+        taken as given, not recomputed from the lengths: a linearisation perturbs them as states of their
+        own (the last sub-step's tensions set the next kick); lengths, radii and the wrench follow."""
+        n = self.n
+        self.c, self.R = x[0:3].copy(), _rotation_step(x[3:6]) @ r_ref
+        self.v, self.w_b = x[6:9].copy(), x[9:12].copy()
+        self.theta = np.array(theta_rad, dtype=float)
+        self.theta_dot = np.array(theta_dot_rad_s, dtype=float)
+        u, length, free, r_e = self.cable_state(self.c, self.R, self.theta)
+        self.tension_n, self.radius_m = x[12:12 + n].copy(), r_e
+        self.stretch_m, self.free_length_m = length - free, free
+        w = u @ self.tension_n
+        self.force, self.torque = w[:3].copy(), w[3:].copy()
 
     def set_motors(self, theta_rad, theta_dot_rad_s=None) -> None:
         self.theta = np.array(theta_rad, dtype=float)
@@ -458,240 +415,10 @@ def choose_substeps(twin: Twin, period_s: float, rotor_inertia_kg_m2: float | No
     return int(math.ceil(need))
 
 
-# --- the twin and the motors, stepped together ---------------------------------------------------------
-
-class TwinCascade(CascadeModel):
-    """`CascadeModel` whose period is split into sub-steps, the twin advancing with the motors in each.
-
-    The load torque of each cable axis is the twin's t · r_e at the start of every sub-step (instead of the
-    value held over the period), so the cable–rotor coupling (≈ 50 Hz) is resolved. Axes on their brake
-    hold their angle; while held they carry the holding current in their integrators, so that enabling is
-    bumpless (a drive that pre-loads the brake-release torque), and the platform does not sag at enable.
-    """
-
-    def __init__(self, n, motor, servo, period_s, electrical: MotorElectrical, twin: Twin,
-                 cable_axes: list[int], direction: np.ndarray, substeps: int):
-        super().__init__(n, motor, servo, period_s, electrical)
-        self.twin = twin
-        self.cable_axes = np.asarray(cable_axes)
-        self.direction = np.asarray(direction, dtype=float)[self.cable_axes]
-        self.substeps = substeps
-        self.h = period_s / substeps
-        ad, bd = self._discretise(self.h)
-        self._adh_t, self._bdh_t = ad.T.copy(), bd.T.copy()
-        self.resistance_ohm = electrical.resistance_ohm
-
-    def _hold_currents(self, x, held):
-        i_hold = np.zeros(self.n)
-        i_hold[self.cable_axes] = self.direction * self.twin.load_torque_nm / self.kt
-        x[held, I] = i_hold[held]
-        x[held, ZV] = i_hold[held]
-        x[held, ZI] = self.resistance_ohm * i_hold[held]
-        x[held, W_STATE] = 0.0
-        x[held, S] = x[held, TH]
-
-    def step(self, u: np.ndarray, powered: np.ndarray) -> None:
-        x = self.state.copy()
-        u = u.copy()
-        held = ~powered
-        th_held = x[held, TH].copy()
-        ca, d, lim = self.cable_axes, self.direction, self.i_peak
-        twin, h = self.twin, self.h
-        saturated = False
-        for _ in range(self.substeps):
-            u[ca, TL] = d * twin.load_torque_nm
-            x = x @ self._adh_t + u @ self._bdh_t
-            if np.abs(x[:, I]).max() > lim:
-                saturated = True
-                np.clip(x[:, I], -lim, lim, out=x[:, I])
-                np.clip(x[:, ZV], -lim, lim, out=x[:, ZV])
-            if held.any():
-                x[held, TH] = th_held
-                self._hold_currents(x, held)
-            twin.step(d * x[ca, TH], d * x[ca, W_STATE], h)
-        self.saturated_periods += saturated
-        self.state = x
-
-
-class TwinDrives(SimulatedDrives):
-    """`SimulatedDrives` on the virtual bus whose motors are co-stepped with a `Twin` (sub-stepped).
-
-    Cable axes are matched by name (bus axis `cableN` ↔ machine cable `cableN`); other axes (the extruder)
-    carry `load_torque_nm`. The drive layer's `on_step` hook gives one load per 4 ms period, too coarse for
-    the 50 Hz rotor–cable mode; this subclass replaces the motor model instead (see `TwinCascade`).
-    """
-
-    def __init__(self, bus_cfg, motor, servo, clock, twin: Twin, *, electrical: MotorElectrical | None = None,
-                 substeps: int | None = None, **kw):
-        electrical = electrical or MotorElectrical()
-        super().__init__(bus_cfg, motor, servo, clock, electrical=electrical, **kw)
-        names = [c.name for c in twin.machine.cables]
-        axis_of = {a.axis: i for i, a in enumerate(bus_cfg.axes)}
-        missing = [nm for nm in names if nm not in axis_of]
-        if missing:
-            raise ValueError(f"bus has no axis for cable(s) {missing}")
-        self.cable_axes = [axis_of[nm] for nm in names]
-        j = motor.rotor_inertia_kg_m2 + electrical.extra_inertia_kg_m2
-        n_sub = substeps or choose_substeps(twin, bus_cfg.period_s, j)
-        self.model = TwinCascade(self.n, motor, servo, bus_cfg.period_s, electrical, twin, self.cable_axes,
-                                 self.direction, n_sub)
-        self.twin = twin
-
-    def hold_at(self, theta_rad) -> None:
-        """Initial encoder positions: the cable axes at θ (8,) (others at 0), holding the twin's load."""
-        pos = np.zeros(self.n)
-        pos[self.cable_axes] = theta_rad
-        self.initial_position_rad = pos
-        self.model._hold_currents(self.model.state, np.ones(self.n, dtype=bool))
-
-
-class DirectDrives:
-    """The same coupled motor model without CAN: CSP linear interpolation and the interpolator feed-forward
-    done here, targets and positions quantised to encoder counts and torques to 0x6077's per mille, as on
-    the bus. For fast tests and parameter sweeps. Read `position_rad` / `torque_nm` before `cycle` to get
-    what the TPDO of that cycle's SYNC carries."""
-
-    def __init__(self, machine: Machine, twin: Twin, *, electrical: MotorElectrical | None = None,
-                 substeps: int | None = None):
-        electrical = electrical or MotorElectrical()
-        self.period_s = machine.bus.period_s
-        n = machine.n_cables
-        j = machine.motor.rotor_inertia_kg_m2 + electrical.extra_inertia_kg_m2
-        n_sub = substeps or choose_substeps(twin, self.period_s, j)
-        self.direction = np.array([c.winch.encoder_direction for c in machine.cables], dtype=float)
-        self.counts_per_rad = np.array([c.winch.encoder_counts_per_rev for c in machine.cables]) / (2 * math.pi)
-        self.model = TwinCascade(n, machine.motor, machine.servo, self.period_s, electrical, twin, list(range(n)),
-                                 self.direction, n_sub)
-        self.twin = twin
-        self.n = n
-        self.rated_torque_nm = machine.motor.torque_max_nm
-        self._powered = np.ones(n, dtype=bool)
-
-    def hold_at(self, theta_rad) -> None:
-        th = self.direction * np.asarray(theta_rad, dtype=float)
-        self.model.state[:] = 0.0
-        self.model.state[:, TH] = th
-        self.model.state[:, S] = th
-        self.model._hold_currents(self.model.state, np.ones(self.n, dtype=bool))
-
-    @property
-    def position_rad(self) -> np.ndarray:
-        """Encoder reading (axis coordinates, quantised)."""
-        th = self.direction * self.model.state[:, TH]
-        return np.floor(th * self.counts_per_rad + 0.5) / self.counts_per_rad
-
-    @property
-    def torque_nm(self) -> np.ndarray:
-        """Torque actual as 0x6077 reports it: per mille of the rated torque (axis coordinates)."""
-        per_mille = np.rint(1000.0 * self.model.kt * self.model.state[:, I] / self.rated_torque_nm)
-        return self.direction * per_mille * self.rated_torque_nm / 1000.0
-
-    def cycle(self, target_rad) -> None:
-        target = np.rint(np.asarray(target_rad, dtype=float) * self.counts_per_rad) / self.counts_per_rad
-        x = self.model.state
-        u = np.zeros((self.n, 4))
-        slope = (self.direction * target - x[:, S]) / self.period_s
-        u[:, 0] = slope
-        u[:, 1] = slope
-        self.model.step(u, self._powered)
-        self.model.state[:, S] = self.direction * target
-
-
-# --- closed-loop stability at rest ------------------------------------------------------------------------
-
-def _rotation_vector(rm: np.ndarray) -> np.ndarray:
+def rotation_vector(rm: np.ndarray) -> np.ndarray:
     """log of a rotation matrix (3, 3) as a rotation vector (rad); the inverse of `_rotation_step`."""
     skew = 0.5 * np.array([rm[2, 1] - rm[1, 2], rm[0, 2] - rm[2, 0], rm[1, 0] - rm[0, 1]])
     s = float(np.linalg.norm(skew))
     c = 0.5 * (float(np.trace(rm)) - 1.0)
     a = math.atan2(s, c)
     return skew if s < 1e-12 else skew * (a / s)
-
-
-@dataclass(frozen=True)
-class ClosedLoopModes:
-    """Eigenvalues of the coupled platform / cable / servo loop, linearised at rest at a pose.
-
-    rates_per_s (M,) complex: s = ln(λ) / T of the one-period step map, the oscillatory ones (Im s > 0) and
-    the real ones, sorted by growth rate (largest Re s first). growth_per_s > 0 means a small disturbance
-    grows as exp(growth · t); frequency_hz and damping_ratio (−Re s / |s|) are those of that worst mode.
-    locked_modes_hz (6,): the platform modes with the motors locked, for comparison."""
-
-    rates_per_s: np.ndarray
-    locked_modes_hz: np.ndarray
-
-    @property
-    def growth_per_s(self) -> float:
-        return float(self.rates_per_s[0].real)
-
-    @property
-    def frequency_hz(self) -> float:
-        return float(abs(self.rates_per_s[0].imag) / (2 * math.pi))
-
-    @property
-    def damping_ratio(self) -> float:
-        s = self.rates_per_s[0]
-        return float(-s.real / abs(s)) if abs(s) > 0 else 0.0
-
-    @property
-    def stable(self) -> bool:
-        return self.growth_per_s < 0.0
-
-
-def closed_loop_modes(machine: Machine, pose, tensions_n=None, params: TwinParams = TwinParams(), *,
-                      electrical: MotorElectrical | None = None, substeps: int | None = None) -> ClosedLoopModes:
-    """The twin of `machine` at rest at `pose` (6,) with `tensions_n` (8,) (default: the machine's own
-    tension distribution there), every drive enabled and holding its angle (CSP, constant target): the
-    Jacobian of one bus period of `DirectDrives.cycle` by central differences, and its eigenvalues.
-
-    The state is the whole of what one period reads: the platform (CoG, rotation vector from the rest
-    orientation, velocities), the 8 tensions the last sub-step left (they set the next kick and the motor
-    loads) and the 8 × 6 cascade states; 68 numbers, 136 periods of the coupled model (≈ 0.3 s)."""
-    pose = np.asarray(pose, dtype=float)
-    twin = Twin(machine, params)
-    if tensions_n is None:
-        tensions_n = twin.robot.inverse(pose[None, :]).tension_n[0]
-    theta = twin.set_rest(pose, tensions_n)
-    drv = DirectDrives(machine, twin, electrical=electrical, substeps=substeps)
-    drv.hold_at(theta)
-    hold = drv.position_rad
-    drv.cycle(hold)
-    r0 = twin.R.copy()
-    model = drv.model  # its .state is a new array after every step
-    shape = model.state.shape
-
-    def get():
-        return np.concatenate([twin.c, _rotation_vector(twin.R @ r0.T), twin.v, twin.w_b, twin.tension_n,
-                               model.state.ravel()])
-
-    def period(x):
-        twin.c, twin.R = x[0:3].copy(), _rotation_step(x[3:6]) @ r0
-        twin.v, twin.w_b = x[6:9].copy(), x[9:12].copy()
-        model.state = x[20:].reshape(shape).copy()
-        twin.theta = drv.direction * model.state[:, TH]
-        twin.theta_dot = drv.direction * model.state[:, W_STATE]
-        u, length, free, r_e = twin.cable_state(twin.c, twin.R, twin.theta)
-        twin.tension_n, twin.radius_m = x[12:20].copy(), r_e
-        twin.stretch_m, twin.free_length_m = length - free, free
-        w = u @ twin.tension_n
-        twin.force, twin.torque = w[:3].copy(), w[3:].copy()
-        drv.cycle(hold)
-        return get()
-
-    x0 = get()
-    # perturbations: 0.1 µm, 1 µrad, 1 µm/s, 10 µrad/s, 0.1 mN; per axis [S, θ, ω, zv, i, zi]
-    axis_eps = np.array([1e-7, 1e-7, 1e-5, 1e-5, 1e-5, 1e-4])
-    eps = np.concatenate([np.full(3, 1e-7), np.full(3, 1e-6), np.full(3, 1e-6), np.full(3, 1e-5), np.full(8, 1e-4),
-                          np.tile(axis_eps, shape[0])])
-    jac = np.empty((len(x0), len(x0)))
-    for j, e in enumerate(eps):
-        d = np.zeros(len(x0))
-        d[j] = e
-        jac[:, j] = (period(x0 + d) - period(x0 - d)) / (2 * e)
-    lam = np.linalg.eigvals(jac)
-    lam = lam[np.abs(lam) > 1e-9]  # the setpoints, reset to the target every period, are exact zeros
-    s = np.log(lam.astype(complex)) / drv.period_s
-    s = s[s.imag >= -1e-9]
-    s = s[np.argsort(-s.real)]
-    twin.set_rest(pose, tensions_n)
-    return ClosedLoopModes(rates_per_s=s, locked_modes_hz=twin.modal_frequencies())

@@ -25,7 +25,8 @@ from cdpr_printer.config.machine import Machine
 from cdpr_printer.host.world import BusLink
 from cdpr_printer.model import tension as tension_mod
 from cdpr_printer.model.robot import CableRobot
-from cdpr_printer.twin.body import Twin, TwinDrives
+from cdpr_printer.twin.body import Twin
+from cdpr_printer.twin.coupling import TwinDrives
 
 PRELOAD_MIN_N = 1.0  # lower bound of the initial preload distribution (Table 5 goes down to 2.05 N)
 

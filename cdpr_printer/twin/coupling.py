@@ -1,0 +1,162 @@
+"""The twin and the winch motors, stepped together: the drives behind the bus, or without CAN.
+
+    TwinDrives(bus_cfg, motor, servo, clock, twin, *, electrical=None, substeps=None)   SimulatedDrives on the
+        virtual bus whose motor model is a TwinCascade; .cable_axes, .hold_at(θ (8,))
+    DirectDrives(machine, twin, *, electrical=None, substeps=None)   the same coupled model without CAN;
+        .hold_at(θ), .position_rad, .torque_nm, .cycle(target_rad (8,))
+    TwinCascade(n, motor, servo, period_s, electrical, twin, cable_axes, direction, substeps)   CascadeModel
+        whose period is split into sub-steps, the twin advancing with the motors in each
+
+The coupling (docs/twin.md): each sub-step the motors feel the twin's cable loads t · r_e at the start of
+the sub-step and the twin moves with the motors' angles and speeds, which resolves the ≈ 50 Hz cable–rotor
+mode that one load per 4 ms period would not.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cdpr_printer.config.machine import Machine
+from cdpr_printer.sim.drives import TH, TL, ZI, ZV, CascadeModel, I, MotorElectrical, S, SimulatedDrives
+from cdpr_printer.twin.body import Twin, choose_substeps
+
+W_STATE = 2  # speed index in the cascade state (sim_drive's W; named here so it does not shadow a wrench)
+
+
+class TwinCascade(CascadeModel):
+    """`CascadeModel` whose period is split into sub-steps, the twin advancing with the motors in each.
+
+    The load torque of each cable axis is the twin's t · r_e at the start of every sub-step (instead of the
+    value held over the period), so the cable–rotor coupling (≈ 50 Hz) is resolved. Axes on their brake
+    hold their angle; while held they carry the holding current in their integrators, so that enabling is
+    bumpless (a drive that pre-loads the brake-release torque), and the platform does not sag at enable.
+    """
+
+    def __init__(self, n, motor, servo, period_s, electrical: MotorElectrical, twin: Twin,
+                 cable_axes: list[int], direction: np.ndarray, substeps: int):
+        super().__init__(n, motor, servo, period_s, electrical)
+        self.twin = twin
+        self.cable_axes = np.asarray(cable_axes)
+        self.direction = np.asarray(direction, dtype=float)[self.cable_axes]
+        self.substeps = substeps
+        self.h = period_s / substeps
+        ad, bd = self._discretise(self.h)
+        self._adh_t, self._bdh_t = ad.T.copy(), bd.T.copy()
+        self.resistance_ohm = electrical.resistance_ohm
+
+    def _hold_currents(self, x, held):
+        i_hold = np.zeros(self.n)
+        i_hold[self.cable_axes] = self.direction * self.twin.load_torque_nm / self.kt
+        x[held, I] = i_hold[held]
+        x[held, ZV] = i_hold[held]
+        x[held, ZI] = self.resistance_ohm * i_hold[held]
+        x[held, W_STATE] = 0.0
+        x[held, S] = x[held, TH]
+
+    def step(self, u: np.ndarray, powered: np.ndarray) -> None:
+        x = self.state.copy()
+        u = u.copy()
+        held = ~powered
+        th_held = x[held, TH].copy()
+        ca, d, lim = self.cable_axes, self.direction, self.i_peak
+        twin, h = self.twin, self.h
+        saturated = False
+        for _ in range(self.substeps):
+            u[ca, TL] = d * twin.load_torque_nm
+            x = x @ self._adh_t + u @ self._bdh_t
+            if np.abs(x[:, I]).max() > lim:
+                saturated = True
+                np.clip(x[:, I], -lim, lim, out=x[:, I])
+                np.clip(x[:, ZV], -lim, lim, out=x[:, ZV])
+            if held.any():
+                x[held, TH] = th_held
+                self._hold_currents(x, held)
+            twin.step(d * x[ca, TH], d * x[ca, W_STATE], h)
+        self.saturated_periods += saturated
+        self.state = x
+
+
+class TwinDrives(SimulatedDrives):
+    """`SimulatedDrives` on the virtual bus whose motors are co-stepped with a `Twin` (sub-stepped).
+
+    Cable axes are matched by name (bus axis `cableN` ↔ machine cable `cableN`); other axes (the extruder)
+    carry `load_torque_nm`. The drive layer's `on_step` hook gives one load per 4 ms period, too coarse for
+    the 50 Hz rotor–cable mode; this subclass replaces the motor model instead (see `TwinCascade`).
+    """
+
+    def __init__(self, bus_cfg, motor, servo, clock, twin: Twin, *, electrical: MotorElectrical | None = None,
+                 substeps: int | None = None, **kw):
+        electrical = electrical or MotorElectrical()
+        super().__init__(bus_cfg, motor, servo, clock, electrical=electrical, **kw)
+        names = [c.name for c in twin.machine.cables]
+        axis_of = {a.axis: i for i, a in enumerate(bus_cfg.axes)}
+        missing = [nm for nm in names if nm not in axis_of]
+        if missing:
+            raise ValueError(f"bus has no axis for cable(s) {missing}")
+        self.cable_axes = [axis_of[nm] for nm in names]
+        j = motor.rotor_inertia_kg_m2 + electrical.extra_inertia_kg_m2
+        n_sub = substeps or choose_substeps(twin, bus_cfg.period_s, j)
+        self.model = TwinCascade(self.n, motor, servo, bus_cfg.period_s, electrical, twin, self.cable_axes,
+                                 self.direction, n_sub)
+        self.twin = twin
+
+    def hold_at(self, theta_rad) -> None:
+        """Initial encoder positions: the cable axes at θ (8,) (others at 0), holding the twin's load."""
+        pos = np.zeros(self.n)
+        pos[self.cable_axes] = theta_rad
+        self.initial_position_rad = pos
+        self.model._hold_currents(self.model.state, np.ones(self.n, dtype=bool))
+
+
+class DirectDrives:
+    """The same coupled motor model without CAN: CSP linear interpolation and the interpolator feed-forward
+    done here, targets and positions quantised to encoder counts and torques to 0x6077's per mille, as on
+    the bus. For fast tests and parameter sweeps. Read `position_rad` / `torque_nm` before `cycle` to get
+    what the TPDO of that cycle's SYNC carries."""
+
+    def __init__(self, machine: Machine, twin: Twin, *, electrical: MotorElectrical | None = None,
+                 substeps: int | None = None):
+        electrical = electrical or MotorElectrical()
+        self.period_s = machine.bus.period_s
+        n = machine.n_cables
+        j = machine.motor.rotor_inertia_kg_m2 + electrical.extra_inertia_kg_m2
+        n_sub = substeps or choose_substeps(twin, self.period_s, j)
+        self.direction = np.array([c.winch.encoder_direction for c in machine.cables], dtype=float)
+        self.counts_per_rad = np.array([c.winch.encoder_counts_per_rev for c in machine.cables]) / (2 * math.pi)
+        self.model = TwinCascade(n, machine.motor, machine.servo, self.period_s, electrical, twin, list(range(n)),
+                                 self.direction, n_sub)
+        self.twin = twin
+        self.n = n
+        self.rated_torque_nm = machine.motor.torque_max_nm
+        self._powered = np.ones(n, dtype=bool)
+
+    def hold_at(self, theta_rad) -> None:
+        th = self.direction * np.asarray(theta_rad, dtype=float)
+        self.model.state[:] = 0.0
+        self.model.state[:, TH] = th
+        self.model.state[:, S] = th
+        self.model._hold_currents(self.model.state, np.ones(self.n, dtype=bool))
+
+    @property
+    def position_rad(self) -> np.ndarray:
+        """Encoder reading (axis coordinates, quantised)."""
+        th = self.direction * self.model.state[:, TH]
+        return np.floor(th * self.counts_per_rad + 0.5) / self.counts_per_rad
+
+    @property
+    def torque_nm(self) -> np.ndarray:
+        """Torque actual as 0x6077 reports it: per mille of the rated torque (axis coordinates)."""
+        per_mille = np.rint(1000.0 * self.model.kt * self.model.state[:, I] / self.rated_torque_nm)
+        return self.direction * per_mille * self.rated_torque_nm / 1000.0
+
+    def cycle(self, target_rad) -> None:
+        target = np.rint(np.asarray(target_rad, dtype=float) * self.counts_per_rad) / self.counts_per_rad
+        x = self.model.state
+        u = np.zeros((self.n, 4))
+        slope = (self.direction * target - x[:, S]) / self.period_s
+        u[:, 0] = slope
+        u[:, 1] = slope
+        self.model.step(u, self._powered)
+        self.model.state[:, S] = self.direction * target
