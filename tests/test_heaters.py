@@ -81,3 +81,17 @@ def test_m105_report_form():
     hs.step(0.25, 0.25)
     text = hs.report()
     assert text.startswith("T:25.") and " /200.0 B:25.0 /0.0 " in text and "@:" in text
+
+
+def test_the_backend_comes_from_machine_cfg(tmp_path):
+    from cdpr_printer.config.loader import parse_machine
+    from cdpr_printer.errors import ConfigError
+    from cdpr_printer.host.heaters import SimulatedThermal, heaters_for
+
+    text = (Path(__file__).resolve().parent.parent / "machine.cfg").read_text()
+    assert "\nheaters:" in text
+    machine = parse_machine(text.replace("\nheaters:", "\nheaters:\n  backend: simulated"), "m.cfg")
+    assert machine.heater_backend == "simulated"
+    assert all(isinstance(h.backend, SimulatedThermal) for h in heaters_for(machine).by_name.values())
+    with pytest.raises(ConfigError, match=r"heaters\.backend: expected one of simulated, got .*board"):
+        parse_machine(text.replace("\nheaters:", "\nheaters:\n  backend: board"), "m.cfg")

@@ -230,3 +230,30 @@ def test_m400_makes_heater_changes_read_with_the_moves_take_effect(tmp_path):
         assert h.pose[0] == pytest.approx(0.01, abs=1e-6)
     finally:
         h.close()
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d.pop("pose"), r"pose is missing"),
+    (lambda d: d.update(pose=[0.0] * 5), r"pose has 5 values"),
+    (lambda d: d["gcode_state"].pop("feed_mm_s"), r"gcode_state\.feed_mm_s is missing"),
+    (lambda d: d.update(line="12"), r"line = '12' is not an integer"),
+])
+def test_a_damaged_job_state_is_refused_naming_the_key(tmp_path, edit, message):
+    from cdpr_printer.errors import ConfigError
+    from cdpr_printer.host.job import JOB_KIND, JOB_VERSION, load_job
+
+    g = square_layers(tmp_path / "part.gcode", layers=2)
+    h = new_host(tmp_path / "run")
+    try:
+        h.progress_fn = lambda off, total, line, layer, t: line > 12 and h.request_stop("test")
+        with pytest.raises(StopRequested):
+            h.run_file(g)
+    finally:
+        h.close()
+    path = tmp_path / "run" / "job.json"
+    data = json.loads(path.read_text())
+    assert load_job(path).line == data["line"]  # the saved one reads back
+    edit(data)
+    write_atomic(path, JOB_KIND, JOB_VERSION, {k: v for k, v in data.items() if k not in ("kind", "version")})
+    with pytest.raises(ConfigError, match=message):
+        load_job(path)
