@@ -243,6 +243,14 @@ class Host(Streaming, Heating, HostHooks):
 
     # --- running G-code ----------------------------------------------------------------------------------
 
+    def require_motion(self) -> None:
+        """Raise CdprError unless motion is allowed now (front-end commands such as JOG check first)."""
+        self._require_motion()
+
+    def clear_abort(self) -> None:
+        """Forget a stop request, so that motion may run again (ENABLE)."""
+        self._abort.clear()
+
     def _require_motion(self) -> None:
         self._require_bus()
         if self.offsets is None or self.pose is None:

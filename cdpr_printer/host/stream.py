@@ -6,7 +6,8 @@
         ._on_block(block)        the planner's sink: chunks of at most `chunk` rows, cold-extrusion check
         .hold(seconds, until=None) -> bool   every drive at its last target (heating waits)
         .chunk_observer          optional callable(chunk, result: StreamResult) after each accounted chunk
-    Accelerations(period_s).of(block, k) -> (k, 6)   planned platform accelerations, for the inertial wrench
+    Accelerations(period_s).of(block, start, stop) -> (stop − start, 6)   planned platform accelerations
+                                                                           (for the inertial wrench)
 
 Per chunk: robot.inverse(poses) (elastic, the exact tension distribution; with `inertial` also the
 platform's inertial wrench) − home offsets for the cables, e_motor_offset + (E + pressure advance) / rotation
@@ -48,21 +49,23 @@ class StreamChunk:
 
 class Accelerations:
     """Platform acceleration and angular acceleration (k, 6) of streamed samples: central differences of the
-    planned velocities, the previous chunk's last sample on the left (one-sided at the very start)."""
+    planned velocities, across chunk boundaries (the previous chunk's last sample on the left, the block's
+    next one on the right), one-sided only at the very start and at the end of a block."""
 
     def __init__(self, period_s: float):
         self.period_s = period_s
         self._last: np.ndarray | None = None
 
-    def of(self, poses: np.ndarray, velocities: np.ndarray) -> np.ndarray:
-        k = len(poses)
-        v = np.empty((k, 6))
-        v[:, :3] = velocities[:, :3]
-        v[:, 3:] = angular_velocity(poses, velocities)
+    def of(self, block: SetpointBlock, start: int, stop: int) -> np.ndarray:
+        k = stop - start
+        hi = min(len(block), stop + 1)
+        v = np.empty((hi - start, 6))
+        v[:, :3] = block.velocities[start:hi, :3]
+        v[:, 3:] = angular_velocity(block.poses[start:hi], block.velocities[start:hi])
         prev = self._last if self._last is not None else v[:1]
         padded = np.concatenate([prev, v])
-        acc = np.gradient(padded, self.period_s, axis=0)[1:] if len(padded) > 1 else np.zeros((k, 6))
-        self._last = v[-1:].copy()
+        acc = np.gradient(padded, self.period_s, axis=0)[1:1 + k] if len(padded) > 1 else np.zeros((k, 6))
+        self._last = v[k - 1:k].copy()
         return acc
 
 
@@ -101,7 +104,7 @@ class Streaming:
         if stop <= start:
             return
         poses = block.poses[start:stop]
-        accel = self._accelerations.of(poses, block.velocities[start:stop]) if self.inertial else None
+        accel = self._accelerations.of(block, start, stop) if self.inertial else None
         inv = self.robot.inverse(poses, accel=accel)
         targets = np.empty((stop - start, len(self.machine.bus.axes)))
         targets[:, : self.n_cables] = inv.motor_angle_rad - self.offsets
