@@ -15,12 +15,13 @@ from cdpr_printer.twin.mismatch import Mismatch
 from cdpr_printer.twin.simulate import SimulateSpec, format_report, simulate_file
 
 # Bounds for the nominal twin (its machine = the controller's), init_x platform, elastic + dynamic targets.
-# Measured on this file (docs/simulate.md): distance to the path 13.8 / 12.0 µm RMS, 38 / 32 µm max in layers
-# 1 / 2 — what is left is the platform's 15–20 Hz modes rung by the jerk-limited stops at the square's corners.
-# Bounds: 2–3 times that, room for a change of the test machine's layout without hiding a real regression
-# (the elastic-only targets give 130 µm RMS, 340 µm max). The error at the same time stamp is dominated
-# by the one-period (4 ms) CSP delay: 120 µm at the 30 mm/s print speed, up to √2 times that where the
-# commanded point turns a corner while the tip is still on the edge before (measured 160 µm max, extruding).
+# Measured on this file through the host (docs/simulate.md): distance to the path 19.5 / 16.3 µm RMS, 59 / 43 µm
+# max in layers 1 / 2 — what is left is the platform's 15–20 Hz modes rung by the jerk-limited stops at the
+# square's corners. Bounds: 1.5–1.7 times that (they were set at 2–3 times the figures with the shorter 80 mm
+# nozzle stalk), still far below what a real regression gives (the elastic-only targets: 174 µm RMS, 432 µm max
+# while printing). The error at the same time stamp is dominated by the one-period (4 ms) CSP delay: 120 µm at
+# the 30 mm/s print speed, up to √2 times that where the commanded point turns a corner while the tip is still on
+# the edge before (measured 167 µm max, extruding).
 CONTOUR_RMS_UM = 30.0
 CONTOUR_MAX_UM = 100.0
 SAME_TIME_MAX_UM = 4e-3 * 30e3 * 2.0
