@@ -70,9 +70,10 @@ class Accelerations:
 
 
 class Streaming:
-    """The stream, as part of `Host` (see the module docstring). Reads the Host's machine, robot, bus, world,
-    heaters, pa, chunk, period_s, offsets, e_motor_offset, gcode, stats and _abort; keeps _last_targets,
-    _last_sample and pose up to date as the drives run."""
+    """The stream, as part of `Host` (see the module docstring). Reads the Host's machine, robot, bus, clock,
+    heaters, pa, inertial, _accelerations, chunk, period_s, offsets, e_motor_offset, gcode, stats, realtime
+    and _abort, and hands the model's loads to its world (`_world_load`); keeps _last_targets, _last_sample
+    and pose up to date as the drives run."""
 
     chunk_observer = None
 

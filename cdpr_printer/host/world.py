@@ -12,8 +12,8 @@
     BusLink(in_process=None, bus_factory=None)
     open_drive_bus(machine, clock, link, max_speed_rad_s (n,)) -> DriveBus   opened, not started
 
-`Host`, `circle-test` and the tools open the master only through `open_drive_bus`, so a change of how the
-master reaches its drives (a transport) is made here once.
+`Host` and `circle-test` open the master only through `open_drive_bus`, so a change of how the master
+reaches its drives (a transport) is made here once.
 """
 
 from __future__ import annotations
