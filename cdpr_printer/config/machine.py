@@ -271,6 +271,7 @@ class Machine:
     extruder: Extruder
     bus: Bus
     heaters: dict = field(hash=False, compare=False)  # "extruder", "bed" -> HeaterConfig
+    heater_backend: str  # heaters.backend, one of HEATER_BACKENDS: what reads and drives them
     raw: dict = field(hash=False, compare=False)  # the parsed YAML, for reports
 
     @property
@@ -282,6 +283,9 @@ class Machine:
         if name not in self.platforms:
             raise ConfigError(f"unknown platform {name!r}; machine.cfg defines {sorted(self.platforms)}")
         return replace(self, platform=self.platforms[name])
+
+
+HEATER_BACKENDS = ("simulated",)  # heaters.backend: the first-order thermal model (a heater board: add it here)
 
 
 @dataclass(frozen=True)
