@@ -9,7 +9,7 @@ import pytest
 from machines import machine_text, make_machine, modified
 
 from cdpr_printer.config.loader import parse_machine
-from cdpr_printer.host.host import Host
+from cdpr_printer.host.factory import make_host
 from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.motion.planner import InfeasibleMoveError, Planner
@@ -92,7 +92,7 @@ def test_a_higher_preload_is_seen_by_the_next_plan_of_the_same_moves():
 
 
 def test_set_preload_on_the_host_reaches_the_planner_s_check(tmp_path):
-    host = Host(low_torque_machine(), tmp_path)
+    host = make_host(low_torque_machine(), tmp_path)
     host.start()
     try:
         moves = ["G1 X8 Y3 F6000", "G1 X2 Y3", "G1 X8 Y3", "G1 X2 Y3", "M400"]

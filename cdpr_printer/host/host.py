@@ -31,7 +31,7 @@ import numpy as np
 from cdpr_printer.bus.clock import RealClock
 from cdpr_printer.bus.master import DriveBus
 from cdpr_printer.config.machine import Machine
-from cdpr_printer.errors import CdprError, DriveFault, GCodeError
+from cdpr_printer.errors import CdprError, ConfigError, DriveFault, GCodeError
 from cdpr_printer.gcode.interpreter import GCodeInterpreter, HostHooks
 from cdpr_printer.gcode.parser import parse_line, read_file
 from cdpr_printer.host.heaters import HeaterFault, Heaters, heaters_for
@@ -66,6 +66,10 @@ class Host(Streaming, Heating, HostHooks):
     def __init__(self, machine: Machine, state_dir: str | Path, *, world: World | None = None,
                  heaters: Heaters | None = None, robot: CableRobot | None = None, realtime: bool | None = None,
                  chunk_s: float = 0.2, respond=None, inertial: bool = False):
+        if world is None and machine.bus.simulated:
+            # without a world the host would open the configured CAN interfaces of a real machine
+            raise ConfigError(f"{machine.source}: bus.simulated is true but no simulated world was given "
+                              "(host.factory.make_host builds it)")
         self.machine = machine
         self.state_dir = Path(state_dir)
         self.robot = robot if robot is not None else CableRobot(machine)
