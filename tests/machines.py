@@ -12,10 +12,10 @@ from cdpr_printer.config.loader import parse_machine
 from cdpr_printer.config.machine import Extruder, Motion, Platform, PrintVolume
 from cdpr_printer.gcode.interpreter import GCodeInterpreter, RecordingHooks
 from cdpr_printer.gcode.parser import parse_lines
-from cdpr_printer.model.pose import rotation_matrices
 from cdpr_printer.motion.planner import Planner
 from cdpr_printer.motion.protocols import MoveFailure, MoveLimits, PathSamples
 from cdpr_printer.motion.trajectory import SetpointBlock, rotation_rates
+from cdpr_printer.pose import rotation_matrices
 
 # Table 1 anchors (mm) of the two platforms, Table 4 transition angles (deg)
 INIT_X = [[48.7, -39.3, -24.8], [47.3, 41.1, -25.1], [-47.9, 39.6, -26.9], [-46.5, -40.8, -26.6],

@@ -27,9 +27,9 @@ from cdpr_printer.calibration.fitting import fit_circle, fit_plane, fit_rigid
 from cdpr_printer.cli.calibrate import main
 from cdpr_printer.config.loader import load_machine
 from cdpr_printer.errors import CalibrationError, ConfigError
-from cdpr_printer.model.pose import rotation_matrices
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.model.winch import radius_profile
+from cdpr_printer.pose import rotation_matrices
 
 MM, DEG = 1e-3, np.pi / 180
 TRACKER_M = 21e-6

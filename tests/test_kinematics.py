@@ -7,9 +7,9 @@ from hypothesis import strategies as st
 from machines import make_machine
 
 from cdpr_printer.errors import WorkspaceError
-from cdpr_printer.model.pose import rotation_matrices
 from cdpr_printer.model.pulley import pulley_geometry, tangent_points
 from cdpr_printer.model.robot import CableRobot
+from cdpr_printer.pose import rotation_matrices
 
 ROBOTS = {name: CableRobot(make_machine(name)) for name in ("init_x", "optim")}
 

@@ -9,7 +9,7 @@ import pytest
 from machines import machine_text, make_machine, modified
 
 from cdpr_printer.config.loader import parse_machine
-from cdpr_printer.host.factory import make_host
+from cdpr_printer.launch import make_host
 from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.motion.planner import InfeasibleMoveError, Planner

@@ -10,11 +10,11 @@ import pytest
 from cdpr_printer.cli.main import main
 from cdpr_printer.config.loader import load_machine
 from cdpr_printer.errors import CdprError, GCodeError
-from cdpr_printer.host.factory import make_host
 from cdpr_printer.host.heaters import HeaterFault
 from cdpr_printer.host.homing import PreloadError
 from cdpr_printer.host.host import Host, StopRequested
 from cdpr_printer.host.state_files import write_atomic
+from cdpr_printer.launch import make_host
 from cdpr_printer.sim.world import SIM_KIND, SIM_VERSION
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -29,8 +29,8 @@ from cdpr_printer.bus.master import DriveBus
 from cdpr_printer.cli.main import main
 from cdpr_printer.config.loader import load_machine
 from cdpr_printer.errors import DriveFault
-from cdpr_printer.host.factory import make_host
 from cdpr_printer.host.homing import pose_from_encoders
+from cdpr_printer.launch import make_host
 from cdpr_printer.motion.trajectory import tip_to_platform
 from cdpr_printer.sim.drives import HEARTBEAT_EMCY
 from cdpr_printer.sim.faults import FAULT_EMCY_CODE

@@ -202,8 +202,8 @@ def test_simulate_streams_the_targets_print_streams_for_a_bundled_file(tmp_path,
     from pathlib import Path
 
     from cdpr_printer.config.loader import load_machine
-    from cdpr_printer.host.factory import make_host
     from cdpr_printer.host.host import StopRequested
+    from cdpr_printer.launch import make_host
 
     root = Path(__file__).resolve().parent.parent
     gfile = root / "gcode" / "disc_short.gcode"

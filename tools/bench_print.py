@@ -15,7 +15,7 @@ import time
 import tracemalloc
 
 from cdpr_printer.config.loader import load_machine
-from cdpr_printer.host.factory import make_host
+from cdpr_printer.launch import make_host
 
 
 def main() -> None:

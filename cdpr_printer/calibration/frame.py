@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 from cdpr_printer.calibration.fitting import RigidFit, RigidTransform, fit_rigid
 from cdpr_printer.calibration.report import mm_list, pose_json, rounded
-from cdpr_printer.model.pose import pose_from_matrix
+from cdpr_printer.pose import pose_from_matrix
 from cdpr_printer.units import MM
 
 TRACKER_ACCURACY_M = 21e-6  # laser tracker, at 1 m (§3.3)

@@ -15,7 +15,7 @@ from cdpr_printer.calibration.report import mm_list, pose_json
 from cdpr_printer.calibration.tables import Table
 from cdpr_printer.config.machine import Machine
 from cdpr_printer.errors import ConfigError
-from cdpr_printer.model.pose import pose_from_matrix
+from cdpr_printer.pose import pose_from_matrix
 from cdpr_printer.units import MM
 
 

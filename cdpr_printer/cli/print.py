@@ -9,10 +9,10 @@ import time
 from pathlib import Path
 
 from cdpr_printer.frontends.options import add_state_args
-from cdpr_printer.host.factory import open_host
 from cdpr_printer.host.preflight import check_file
 from cdpr_printer.host.runlog import LOG
 from cdpr_printer.host.stream import StopRequested
+from cdpr_printer.launch import open_host
 
 
 def add_parser(sub) -> None:

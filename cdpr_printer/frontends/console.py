@@ -21,10 +21,10 @@ from cdpr_printer.errors import CdprError, GCodeError
 from cdpr_printer.frontends.options import add_fast_option, add_state_args, pace, time_base
 from cdpr_printer.gcode.parser import command_word
 from cdpr_printer.host import commands as console_commands
-from cdpr_printer.host.factory import default_state_dir, open_host
 from cdpr_printer.host.host import Host
 from cdpr_printer.host.runlog import LOG
 from cdpr_printer.host.session import Session
+from cdpr_printer.launch import default_state_dir, open_host
 
 PROMPT = "cdpr> "
 HISTORY_FILE = "console_history"

@@ -43,10 +43,10 @@ from cdpr_printer.frontends.options import add_fast_option, add_state_args, pace
 from cdpr_printer.gcode.framing import unframe
 from cdpr_printer.gcode.parser import command_word
 from cdpr_printer.host import commands as console_commands
-from cdpr_printer.host.factory import open_host
 from cdpr_printer.host.host import Host
 from cdpr_printer.host.runlog import LOG
 from cdpr_printer.host.session import Session
+from cdpr_printer.launch import open_host
 
 DEFAULT_LINK = "/tmp/cdpr-printer"
 BUSY_INTERVAL_S = 2.0

@@ -4,7 +4,7 @@
          realtime=None, chunk_s=0.2, respond=None, inertial=False)
         .start() ; .run_file(path, resume: JobState | None = None) -> RunStats ; .run_line(text)
         .request_stop(reason) (thread-safe) ; .coordinated_stop(reason) ; .status() -> dict ; .close()
-    make_host(machine, state_dir, ...) (host/factory.py) builds the world and heaters from machine.cfg.
+    make_host(machine, state_dir, ...) (launch.py) builds the world and heaters from machine.cfg.
 
 One `Host` serves `print`, `console`, `serve`, `simulate`. Its pipeline per released setpoint block
 (host/stream.py): planner samples (platform poses, E) → machine model (elastic free lengths, exact tension
@@ -69,7 +69,7 @@ class Host(Streaming, Heating, HostHooks):
         if world is None and machine.bus.simulated:
             # without a world the host would open the configured CAN interfaces of a real machine
             raise ConfigError(f"{machine.source}: bus.simulated is true but no simulated world was given "
-                              "(host.factory.make_host builds it)")
+                              "(launch.make_host builds it)")
         self.machine = machine
         self.state_dir = Path(state_dir)
         self.robot = robot if robot is not None else CableRobot(machine)

@@ -24,9 +24,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from cdpr_printer.errors import CdprError, DriveFault, GCodeError
-from cdpr_printer.model.pose import angular_velocity
 from cdpr_printer.model.robot import InverseResult
 from cdpr_printer.motion.trajectory import SetpointBlock
+from cdpr_printer.pose import angular_velocity
 
 
 class StopRequested(CdprError):

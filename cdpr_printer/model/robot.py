@@ -32,9 +32,9 @@ from scipy.optimize import least_squares
 from cdpr_printer.config.machine import GRAVITY_M_S2, Machine
 from cdpr_printer.errors import WorkspaceError
 from cdpr_printer.model import tension as tension_mod
-from cdpr_printer.model.pose import angular_velocity, as_poses, rotation_components
 from cdpr_printer.model.pulley import pulley_geometry, tangent_points
 from cdpr_printer.model.winch import layer_index, max_winding_angle, radius_profile, winch_span
+from cdpr_printer.pose import angular_velocity, as_poses, rotation_components
 from cdpr_printer.units import DEG, MM
 
 _THETA_TOL_RAD = 1e-12

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdpr_printer.model.pose import rotation_matrices
 from cdpr_printer.model.robot import CableRobot
+from cdpr_printer.pose import rotation_matrices
 
 
 @dataclass

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdpr_printer.model.pose import rotation_matrices
 from cdpr_printer.motion import blending
+from cdpr_printer.pose import rotation_matrices
 
 LINE, BLEND, DWELL = 0, 1, 2
 

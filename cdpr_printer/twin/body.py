@@ -48,9 +48,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from cdpr_printer.config.machine import GRAVITY_M_S2, Machine
-from cdpr_printer.model.pose import pose_from_matrix, rotation_matrices
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.model.winch import radius_profile
+from cdpr_printer.pose import pose_from_matrix, rotation_matrices
 
 # substep counts per bus period that keep 5 ms (the 200 Hz tracker) a whole number of sub-steps at 4 ms
 _SUBSTEP_CHOICES = (8, 16, 20, 40, 80, 160)
@@ -200,7 +200,7 @@ class Twin:
         self.v = np.zeros(3)
         self.w_b = np.zeros(3)
         if velocity is not None:
-            from cdpr_printer.model.pose import angular_velocity
+            from cdpr_printer.pose import angular_velocity
 
             vel = np.asarray(velocity, dtype=float)
             w = angular_velocity(pose, vel)[0]
