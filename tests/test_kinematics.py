@@ -255,11 +255,8 @@ def test_cable_ends_span_the_straight_part_of_eq_11():
     assert np.allclose(robot.pulley_points_m[:, 2], robot.pz[:, 0])
 
 
-def test_limit_names_without_units_still_read_and_write_the_same_values():
-    # host.py's SET_PRELOAD writes robot.t_ref; machines.py: tension min 5, max 100, reference 30, margin 5 N
+def test_the_limits_carry_their_units_and_come_from_the_machine():
+    # machines.py: tension min 5, max 100, reference 30, margin 5 N
     robot = CableRobot(make_machine())
-    assert (robot.t_min, robot.t_max, robot.t_ref, robot.margin) == (5.0, 100.0, 30.0, 5.0)
     assert (robot.t_min_n, robot.t_max_n, robot.t_ref_n, robot.margin_n) == (5.0, 100.0, 30.0, 5.0)
-    robot.t_ref = 42.0
-    assert robot.t_ref_n == 42.0
-    assert robot.torque_max == robot.torque_max_nm == robot.machine.motor.torque_max_nm
+    assert robot.torque_max_nm == robot.machine.motor.torque_max_nm

@@ -72,13 +72,13 @@ def test_an_infeasible_pose_is_rejected_after_other_cells_were_cached():
 
 
 def test_a_higher_preload_is_seen_by_the_next_plan_of_the_same_moves():
-    # SET_PRELOAD changes CableRobot.t_ref in place. At 30 N the torques stay below 3.5 N·m and the cells
+    # SET_PRELOAD changes CableRobot.t_ref_n in place. At 30 N the torques stay below 3.5 N·m and the cells
     # are cached with room to spare; at 60 N the same poses need more than 3.5 N·m.
     machine = low_torque_machine()
     robot = CableRobot(machine)
     planner = planner_on(machine, CableRobotLimits.of(robot))
     back_and_forth(planner, machine, 10, z_mm=0.0)
-    robot.t_ref = 60.0
+    robot.t_ref_n = 60.0
     with pytest.raises(InfeasibleMoveError) as err:
         back_and_forth(planner, machine, 10, z_mm=0.0)
     failure = err.value.failure
@@ -110,7 +110,7 @@ def test_set_preload_on_the_host_reaches_the_planner_s_check(tmp_path):
 def test_the_failure_names_the_limit_the_cable_and_how_far():
     machine = low_torque_machine()
     robot = CableRobot(machine)
-    robot.t_ref = 60.0
+    robot.t_ref_n = 60.0
     pose = tip_to_platform(tip(0.0, 0.0, 0.0, machine)[None, :], machine.platform.tool_offset_m)
     limits = CableRobotLimits.of(robot).limit_moves(PathSamples(pose, np.zeros((1, 6)), np.zeros(1, int), 1))
     inv = robot.inverse(pose)

@@ -102,7 +102,7 @@ def test_evaluate_poses_agrees_with_check_poses_feasible_or_not(robot):
     assert np.array_equal(ev.cable[flagged], ref.cable[flagged])
     assert np.all(ev.amount[tension] > 0) and np.all(ev.amount[ref.ok] == 0)
     # margin shortfall: the configured margin minus the margin the best tensions reach
-    assert np.allclose(ev.amount[tension], np.maximum(robot.margin - ref.margin_n[tension], 0.0))
+    assert np.allclose(ev.amount[tension], np.maximum(robot.margin_n - ref.margin_n[tension], 0.0))
     assert np.allclose(ev.margin_n, ref.margin_n)
     # winch_rates takes the winding radius at the reference tension without stretch, we at the tensions
     # found: a layer pitch (0.54 mm on 60 mm) apart at most

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from cdpr_printer.errors import ConfigError
+from cdpr_printer.units import TWO_PI
 
 GRAVITY_M_S2 = 9.81
 
@@ -207,6 +208,11 @@ class Extruder:
     pressure_advance_smooth_s: float
     encoder_counts_per_rev: int
     encoder_direction: int
+
+    @property
+    def motor_rad_per_m(self) -> float:
+        """Extruder motor angle (rad) per metre of filament: one turn per rotation_distance_m."""
+        return TWO_PI / self.rotation_distance_m
 
 
 @dataclass(frozen=True)

@@ -6,8 +6,7 @@ stores, per winch, the offset between the model's winding angle there and its ab
 angles and the forward model gives the pose.
 
 The preload check itself (tensions from the motor torques at rest, the equilibrium of Table 6) is
-`model/preload.py`; `check_preload` and `preload_report` here are the names host/host.py imports.
-`PreloadError` is what the host raises when the check fails.
+`model/preload.py`; `PreloadError` is what the host raises when it fails.
 """
 
 from __future__ import annotations
@@ -18,12 +17,10 @@ import numpy as np
 
 from cdpr_printer.errors import CdprError
 from cdpr_printer.host.state_files import read_checked, write_atomic
-from cdpr_printer.model.preload import PreloadEquilibrium, check_preload, format_preload
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.units import MM
 
-__all__ = ["HOME_KIND", "HOME_VERSION", "PreloadError", "check_preload", "load_home", "pose_from_encoders",
-           "preload_report", "save_home"]
+__all__ = ["HOME_KIND", "HOME_VERSION", "PreloadError", "load_home", "pose_from_encoders", "save_home"]
 
 HOME_KIND = "cdpr-printer home calibration"
 HOME_VERSION = 1
@@ -67,8 +64,3 @@ def pose_from_encoders(robot: CableRobot, encoder_rad: np.ndarray, offsets: np.n
         raise CdprError(f"the encoders do not match any pose (cable residual {rms / MM:.2f} mm): check the "
                         "home calibration and the cables")
     return pose, rms
-
-
-def preload_report(chk: PreloadEquilibrium, names: list[str] | None = None) -> str:
-    """host/host.py's call for `model.preload.format_preload`; the result carries the cable names itself."""
-    return format_preload(chk)

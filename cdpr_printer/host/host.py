@@ -38,10 +38,8 @@ from cdpr_printer.host.heaters import HeaterFault, Heaters, heaters_for
 from cdpr_printer.host.heating import Heating
 from cdpr_printer.host.homing import (
     PreloadError,
-    check_preload,
     load_home,
     pose_from_encoders,
-    preload_report,
     save_home,
 )
 from cdpr_printer.host.job import JobState, Snapshot, load_job, restore_gcode_state, save_job
@@ -51,9 +49,11 @@ from cdpr_printer.host.stats import RunStats
 from cdpr_printer.host.stream import Accelerations, StopRequested, Streaming
 from cdpr_printer.host.world import BusLink, World, axis_speed_limits, open_drive_bus
 from cdpr_printer.model.motion_limits import CableRobotLimits
+from cdpr_printer.model.preload import check_preload, format_preload
 from cdpr_printer.model.robot import CableRobot, format_pose
 from cdpr_printer.motion.planner import Planner
 from cdpr_printer.motion.trajectory import platform_to_tip
+from cdpr_printer.units import MM
 
 __all__ = ["Host", "RunStats", "StopRequested"]
 
@@ -148,8 +148,8 @@ class Host(Streaming, Heating, HostHooks):
         self._stopped_once = False
         self.reset_motion()
         self.start()
-        rd = self.machine.extruder.rotation_distance_m
-        self.e_motor_offset = float(self.bus.feedback.position_rad[self.n_cables]) - self.gcode.e_m / rd * 2 * np.pi
+        rad_per_m = self.machine.extruder.motor_rad_per_m
+        self.e_motor_offset = float(self.bus.feedback.position_rad[self.n_cables]) - self.gcode.e_m * rad_per_m
         self.reset_motion()
 
     def establish_pose(self) -> None:
@@ -219,7 +219,7 @@ class Host(Streaming, Heating, HostHooks):
     def _sync_gcode_position(self) -> None:
         tip = self._tip_of(self.pose)
         st = self.gcode.state
-        st.position_mm[:3] = (tip[:3] - self.machine.volume.origin_m) / 1e-3
+        st.position_mm[:3] = (tip[:3] - self.machine.volume.origin_m) / MM
         st.orientation_deg[:] = np.degrees(tip[3:])
 
     def _preload_now(self):
@@ -235,7 +235,7 @@ class Host(Streaming, Heating, HostHooks):
         if not chk.ok:
             self.enabled = False
             raise PreloadError("preload check failed, motion is disabled:\n"
-                               + preload_report(chk, [c.name for c in self.machine.cables]))
+                               + format_preload(chk))
 
     def home_calibrate(self) -> None:
         """HOME_CALIBRATE: the platform is on its fixture at the home pose; store the encoder offsets."""
@@ -383,7 +383,7 @@ class Host(Streaming, Heating, HostHooks):
         value = self.gcode.number(line, "LEVEL")
         if value is None:
             raise GCodeError("SET_PRELOAD: needs LEVEL=<tension in N>", line.line_no, self.gcode.source)
-        lo, hi = self.robot.t_min + self.robot.margin, self.robot.t_max - self.robot.margin
+        lo, hi = self.robot.t_min_n + self.robot.margin_n, self.robot.t_max_n - self.robot.margin_n
         if not lo <= value <= hi:
             raise GCodeError(f"SET_PRELOAD: LEVEL={value:g} N is outside [{lo:g}, {hi:g}] N (tension limits "
                              "less the margin)", line.line_no, self.gcode.source)
@@ -394,7 +394,7 @@ class Host(Streaming, Heating, HostHooks):
         self._require_motion()
         self.flush()
         load_before = self.robot.inverse(self.pose)
-        self.robot.t_ref = float(level_n)
+        self.robot.t_ref_n = float(level_n)
         inv = self.robot.inverse(self.pose)
         target = self._last_targets.copy()
         target[: self.n_cables] = inv.motor_angle_rad[0] - self.offsets
@@ -409,7 +409,7 @@ class Host(Streaming, Heating, HostHooks):
 
     def tension_report(self) -> str:
         self._require_bus()
-        return preload_report(self._preload_now(), [c.name for c in self.machine.cables])
+        return format_preload(self._preload_now())
 
     # --- stopping and resuming ---------------------------------------------------------------------------
 
@@ -471,8 +471,7 @@ class Host(Streaming, Heating, HostHooks):
         g.e_m = job.e_before_m
         self.planner.set_position(stop_tip, job.e_m)
         # the filament motor is where it stopped: from here on E = e_stop maps to its present angle
-        rd = self.machine.extruder.rotation_distance_m
-        self.e_motor_offset = float(self._last_targets[self.n_cables]) - job.e_m / rd * 2 * np.pi
+        self.e_motor_offset = float(self._last_targets[self.n_cables]) - job.e_m * self.machine.extruder.motor_rad_per_m
         self.pa = self._new_pressure_advance()
         self._last_sample = {"line_no": job.line, "offset": job.offset, "e_m": job.e_m, "t_s": 0.0}
         self.respond(f"resuming {job.file} at line {job.line}")

@@ -164,7 +164,7 @@ class Checker:
         self.box = PrintingBox(vol)
         self.tool_offset_m = np.asarray(machine.platform.tool_offset_m, dtype=float)
         self.speed_max_rad_s = machine.motor.speed_max_rad_s if machine.motor is not None else math.inf
-        self.margin_n = robot.margin
+        self.margin_n = robot.margin_n
         self.spacing_m = spacing_m
         self.tolerance_m = tolerance_m
         self.layer_allowance_m = layer_allowance_m
@@ -287,14 +287,14 @@ class Checker:
                         f"B{math.degrees(tips[i, 4]):.1f} C{math.degrees(tips[i, 5]):.1f}"
                 if kind == "tension":
                     return (f"short of the {self.margin_n:g} N tension margin: no tensions within "
-                            f"[{self.robot.t_min + self.margin_n:g}, {self.robot.t_max - self.margin_n:g}] N "
+                            f"[{self.robot.t_min_n + self.margin_n:g}, {self.robot.t_max_n - self.margin_n:g}] N "
                             f"{where}")
                 if kind == "unwound":
                     return f"unwound past its clamp {where}"
                 if kind == "capacity":
                     return f"wound past the winch capacity {where}"
-                return f"over the motor torque: {ev.amount[bad[k]] + self.robot.torque_max:.2f} N·m " \
-                       f"(limit {self.robot.torque_max:g}) {where}"
+                return f"over the motor torque: {ev.amount[bad[k]] + self.robot.torque_max_nm:.2f} N·m " \
+                       f"(limit {self.robot.torque_max_nm:g}) {where}"
 
             self._runs(kind, lines[pick[bad]], ev.cable[bad], ev.amount[bad], describe)
         fast = speed > self.speed_max_rad_s * (1.0 + 1e-6)

@@ -58,7 +58,7 @@ def axis_speed_limits(machine: Machine) -> np.ndarray:
     for the pressure-advance term (the extruder is the axis after the cables)."""
     ext = machine.extruder
     speed = np.full(len(machine.bus.axes), machine.motor.speed_max_rad_s)
-    speed[machine.n_cables] = 2.0 * ext.max_velocity_m_s / ext.rotation_distance_m * 2 * np.pi
+    speed[machine.n_cables] = 2.0 * ext.max_velocity_m_s * ext.motor_rad_per_m
     return speed
 
 

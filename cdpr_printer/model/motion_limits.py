@@ -15,7 +15,7 @@ stands for the cell's winch rates, raised by _CELL_RATE_FACTOR: over 17.3 mm the
 unit path changed by at most 2.7 %. Capacity and torque are taken to hold across a cell that passed (cable
 lengths change by ≤ 17 mm in it). Those verdicts depend on the tension limits and the reference tension, so
 the cache is emptied whenever one of them differs from the values it was filled with (`SET_PRELOAD` changes
-`CableRobot.t_ref` in place).
+`CableRobot.t_ref_n` in place).
 
 With reject_infeasible=False (the pre-flight check, which verifies the sampled output itself) no pose is
 rejected and nothing is cached: every pose's winch rates are its own, so the speeds are the exact ones.
@@ -75,7 +75,7 @@ class CableRobotLimits:
 
     def _limits_now(self) -> tuple:
         r = self.robot
-        return (r.t_ref, r.t_min, r.t_max, r.margin, r.torque_max, r.method)
+        return (r.t_ref_n, r.t_min_n, r.t_max_n, r.margin_n, r.torque_max_nm, r.method)
 
     def _winch_rates(self, samples: PathSamples) -> tuple[np.ndarray, MoveFailure | None]:
         """The largest winch rate per unit of path (N,) at each sample, and the first rejected sample.
@@ -114,7 +114,7 @@ class CableRobotLimits:
         safety = _CELL_SAFETY_N_PER_M * math.sqrt(3.0) * self.cell_m + \
             _CELL_SAFETY_N_PER_RAD * math.sqrt(3.0) * self.cell_rad
         seen = set()
-        for j in np.flatnonzero(check.margin_n >= robot.margin + safety).tolist():
+        for j in np.flatnonzero(check.margin_n >= robot.margin_n + safety).tolist():
             key = keys[miss[j]]
             if key not in seen and key not in cache:
                 seen.add(key)

@@ -150,24 +150,6 @@ class CableRobot:
         self.method = lim.method
         self.torque_max_nm = machine.motor.torque_max_nm
 
-    # The names before units were spelled out (review §2.6), for the callers outside model/ until they switch:
-    # host/host.py (t_min, t_max, margin, and SET_PRELOAD writes t_ref), host/preflight.py, motion/planner.py
-    # (margin), twin/ (t_min, t_max, const_length, cut_length).
-    t_min = property(lambda self: self.t_min_n)
-    t_max = property(lambda self: self.t_max_n)
-    margin = property(lambda self: self.margin_n)
-    torque_max = property(lambda self: self.torque_max_nm)
-    const_length = property(lambda self: self.const_length_m)
-    cut_length = property(lambda self: self.cut_length_m)
-
-    @property
-    def t_ref(self) -> float:
-        return self.t_ref_n
-
-    @t_ref.setter
-    def t_ref(self, value: float) -> None:
-        self.t_ref_n = value
-
     # --- winding radius and tension from torque ------------------------------------------------------
 
     def winding_radius(self, angles_rad) -> np.ndarray:

@@ -144,8 +144,8 @@ class Twin:
         self.p_t = np.stack([r.px[:, 0], r.py[:, 0], r.pz[:, 0]])  # (3, 8) frame pulley points P_i
         self.rot = np.array(r.rot)  # (8, 3, 3) R_0Pi
         self.r_p = r.r_p[:, 0]
-        self.outer_const = r.const_length
-        self.cut_length = r.cut_length
+        self.outer_const = r.const_length_m
+        self.cut_length = r.cut_length_m
         self.profiles = _Profiles([radius_profile(c.winch) for c in machine.cables])
         # winch-side pulley (eqs. 12–18): c = ±r_e − r_p, d_ME and ψ constant per winch
         self.w_rp = r.winch_r_p

@@ -267,7 +267,7 @@ def _commands(ctrl: CableRobot, spec: CircleSpec, theta0, torque0, period):
     if spec.elastic:
         w = ctrl.wrench_matrix(poses)
         w_ext = ctrl.external_wrench(poses, accel=acc if spec.dynamic else None)
-        tensions = tension_mod.exact(w, w_ext, PRELOAD_MIN_N, ctrl.t_max, measured).tension_n
+        tensions = tension_mod.exact(w, w_ext, PRELOAD_MIN_N, ctrl.t_max_n, measured).tension_n
     else:
         tensions = np.tile(measured, (len(t), 1))
     theta = ctrl.inverse(poses, elastic=spec.elastic, tensions_n=tensions).motor_angle_rad

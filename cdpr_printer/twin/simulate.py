@@ -384,7 +384,7 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec()) -
         layer=layer_cmd[idx] if len(tips) else np.zeros(0, dtype=int),
         layer_labels=list(layers.labels), layer_lines=list(layers.lines),
         tension_min_n=twin.t_min_seen.copy(), tension_max_n=twin.t_max_seen.copy(),
-        tension_limits_n=(float(robot.t_min), float(robot.t_max)), slack_events=twin.slack_events.copy(),
+        tension_limits_n=(float(robot.t_min_n), float(robot.t_max_n)), slack_events=twin.slack_events.copy(),
         following_error_max_m=rec.fe_max_m.copy(), preload_n=preload, print_time_s=rec.samples * period,
         planned_time_s=host.planner.stats.print_time_s, wall_time_s=wall, stopped_by=rec.stopped_by,
         lines=host.gcode.lines, temperatures_set=list(host.temperatures_set), substeps=world.substeps,

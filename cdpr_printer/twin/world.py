@@ -34,7 +34,7 @@ PRELOAD_MIN_N = 1.0  # lower bound of the initial preload distribution (Table 5 
 def preload_distribution(robot: CableRobot, pose, reference_n) -> np.ndarray:
     """(8,) tensions balancing the platform's weight at `pose` nearest to `reference_n` (8,) (Table 5)."""
     p = np.asarray(pose, dtype=float)[None, :]
-    res = tension_mod.exact(robot.wrench_matrix(p), robot.external_wrench(p), PRELOAD_MIN_N, robot.t_max,
+    res = tension_mod.exact(robot.wrench_matrix(p), robot.external_wrench(p), PRELOAD_MIN_N, robot.t_max_n,
                             np.asarray(reference_n, dtype=float))
     return res.tension_n[0]
 
