@@ -8,6 +8,8 @@
   [t_min, t_max], or a force or moment sum off by more than the tolerances (None: machine.cfg's
   tension.preload_force_tolerance / preload_moment_tolerance).
 `format_preload(eq) -> str`: tensions (Table 5 form) and the force and moment sums (Table 6 form).
+`preload_distribution(robot, pose (6,), reference_n (8,)) -> (8,) N`: the tensions that balance the platform's
+  weight at pose nearest to reference_n (Table 5, say) within [PRELOAD_MIN_N, t_max]: how the twin is preloaded.
 
 The host checks this at start-up and for the TENSION command; `calibrate preload` reports it from a CSV.
 """
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from cdpr_printer.model import tension as tension_mod
 from cdpr_printer.model.robot import CableRobot
 
 
@@ -95,3 +98,14 @@ def format_preload(eq: PreloadEquilibrium) -> str:
         lines.append(f"  {label:12}{v[0]:9.2f}{v[1]:9.2f}{v[2]:9.2f}{v[3]:11.3f}{v[4]:11.3f}{v[5]:11.3f}")
     lines.append("preload OK" if eq.ok else "preload NOT OK: " + "; ".join(eq.problems))
     return "\n".join(lines)
+
+
+PRELOAD_MIN_N = 1.0  # lower bound of the initial preload distribution (Table 5 goes down to 2.05 N)
+
+
+def preload_distribution(robot: CableRobot, pose, reference_n) -> np.ndarray:
+    """(8,) tensions balancing the platform's weight at `pose` nearest to `reference_n` (8,) (Table 5)."""
+    p = np.asarray(pose, dtype=float)[None, :]
+    res = tension_mod.exact(robot.wrench_matrix(p), robot.external_wrench(p), PRELOAD_MIN_N, robot.t_max_n,
+                            np.asarray(reference_n, dtype=float))
+    return res.tension_n[0]

@@ -37,12 +37,13 @@ import numpy as np
 from cdpr_printer.config.machine import Machine
 from cdpr_printer.host.world import open_drive_bus
 from cdpr_printer.model import tension as tension_mod
+from cdpr_printer.model.preload import PRELOAD_MIN_N, preload_distribution
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.twin.body import Twin, TwinParams
 from cdpr_printer.twin.coupling import DirectDrives
 from cdpr_printer.twin.laser_tracker import LaserTracker
 from cdpr_printer.twin.mismatch import Mismatch, perturb
-from cdpr_printer.twin.world import PRELOAD_MIN_N, TwinWorld, preload_distribution
+from cdpr_printer.twin.world import TwinWorld
 
 # Table 5: initial preload levels in N of cables 1..8, estimated on the prototype from the motor torques
 TABLE_5_PRELOAD_N = {

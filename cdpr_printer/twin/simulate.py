@@ -44,6 +44,7 @@ from cdpr_printer.gcode.parser import read_file
 from cdpr_printer.host.heaters import Heaters
 from cdpr_printer.host.host import Host
 from cdpr_printer.host.stream import StreamChunk
+from cdpr_printer.model.preload import preload_distribution
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.motion.trajectory import platform_to_tip
 from cdpr_printer.twin.body import Twin, TwinParams
@@ -51,7 +52,7 @@ from cdpr_printer.twin.laser_tracker import LaserTracker
 from cdpr_printer.twin.metrics import contour_errors, error_stats, extruding_of, lag_s, layer_z_mm
 from cdpr_printer.twin.mismatch import Mismatch, perturb
 from cdpr_printer.twin.stability import closed_loop_modes
-from cdpr_printer.twin.world import TwinWorld, preload_distribution
+from cdpr_printer.twin.world import TwinWorld
 
 BEFORE_FIRST_LAYER = "start"  # label of what runs before the first layer (homing, the move to Z)
 

@@ -5,8 +5,6 @@
         .drives: TwinDrives (SimulatedDrives co-stepped with the twin) on .clock (a VirtualClock)
         .theta_rest (8,) rad   the motor angles that hold the twin at rest at rest_pose with tensions_n
         .substeps              twin sub-steps per bus period
-    preload_distribution(robot, pose (6,), reference_n (8,)) -> (8,) N   tensions balancing the platform's
-        weight at pose, nearest to reference_n, within [PRELOAD_MIN_N, t_max]
 
 `machine` is the controller's (its bus, motor and servo); `twin` carries its own, possibly perturbed, copy.
 The twin's cables load its motors (`TwinCascade`), so the model's load torques the host hands a world are not
@@ -23,20 +21,8 @@ import numpy as np
 from cdpr_printer.bus.clock import VirtualClock
 from cdpr_printer.config.machine import Machine
 from cdpr_printer.host.world import BusLink
-from cdpr_printer.model import tension as tension_mod
-from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.twin.body import Twin
 from cdpr_printer.twin.coupling import TwinDrives
-
-PRELOAD_MIN_N = 1.0  # lower bound of the initial preload distribution (Table 5 goes down to 2.05 N)
-
-
-def preload_distribution(robot: CableRobot, pose, reference_n) -> np.ndarray:
-    """(8,) tensions balancing the platform's weight at `pose` nearest to `reference_n` (8,) (Table 5)."""
-    p = np.asarray(pose, dtype=float)[None, :]
-    res = tension_mod.exact(robot.wrench_matrix(p), robot.external_wrench(p), PRELOAD_MIN_N, robot.t_max_n,
-                            np.asarray(reference_n, dtype=float))
-    return res.tension_n[0]
 
 
 class TwinWorld:
