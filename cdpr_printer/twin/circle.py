@@ -263,8 +263,8 @@ def _commands(ctrl: CableRobot, spec: CircleSpec, theta0, torque0, period):
     t = np.arange(n_move + n_hold + 1) * period
     poses, acc = circle_path(t, spec.duration_s)
     # §3.3.3: preload from the torques through the controller's winding radius at the measured angles
-    radius0 = np.array([p.radius_at(th) for p, th in zip(ctrl.profiles, theta0, strict=True)])
-    measured = np.asarray(torque0, dtype=float) / radius0
+    radius0 = ctrl.winding_radius(theta0)
+    measured = ctrl.tension_from_torque(torque0, theta0)
     if spec.elastic:
         w = ctrl.wrench_matrix(poses)
         w_ext = ctrl.external_wrench(poses, accel=acc if spec.dynamic else None)
