@@ -37,7 +37,7 @@ def back_and_forth(planner: Planner, machine, times: int, z_mm: float = 10.0) ->
 
 
 def planner_on(machine, model) -> Planner:
-    return Planner(machine.motion, machine.extruder, machine.platform, machine.volume, model)
+    return Planner.of(machine, model)
 
 
 def test_poses_in_cells_passed_with_room_to_spare_are_not_checked_again():

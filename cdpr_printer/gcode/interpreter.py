@@ -3,6 +3,7 @@ firmware_retraction and the toolhead's limit commands together.
 
   GCodeInterpreter(planner: MotionQueue, volume, platform, extruder, hooks: HostHooks | None = None,
                    source=None, arc_tolerance_m=None, on_box_violation=None)
+  GCodeInterpreter.of(machine, planner, hooks, ...)   the same with a Machine's volume, platform and extruder
     .execute(line) / .run(lines, finish)     see `dispatch.GCodeDispatch`, with register, help_lines, error,
                                              number, planner and motion_failed
     .state: GCodeState, .e_m (m), .retraction: Retraction, .park_tip (6,)   the modal state
@@ -34,6 +35,11 @@ __all__ = ["GCodeInterpreter", "GCodeState", "HostHooks", "NullHooks", "Recordin
 
 class GCodeInterpreter(GCodeDispatch):
     """Runs parsed G-code lines against a planner and the host hooks; see the module docstring."""
+
+    @classmethod
+    def of(cls, machine, planner: MotionQueue, hooks: HostHooks | None = None, **options) -> GCodeInterpreter:
+        """The interpreter of a `Machine` (config/machine.py): its box, platform and extruder."""
+        return cls(planner, machine.volume, machine.platform, machine.extruder, hooks, **options)
 
     def __init__(self, planner: MotionQueue, volume, platform, extruder, hooks: HostHooks | None = None,
                  source: str | None = None, arc_tolerance_m: float | None = None,

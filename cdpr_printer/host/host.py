@@ -94,7 +94,7 @@ class Host(Streaming, Heating, HostHooks):
         self.stats = RunStats()
         self.pa = self._new_pressure_advance()
         self.planner = self._make_planner()
-        self.gcode = GCodeInterpreter(self.planner, machine.volume, machine.platform, machine.extruder, hooks=self)
+        self.gcode = GCodeInterpreter.of(machine, self.planner, self)
         self._register_host_commands()
         self._abort = threading.Event()
         self._abort_reason = ""
@@ -111,9 +111,7 @@ class Host(Streaming, Heating, HostHooks):
         self._e_at_rest = 0.0  # E where the planner was last placed, before anything streamed
 
     def _make_planner(self, source: str | None = None) -> Planner:
-        m = self.machine
-        return Planner(m.motion, m.extruder, m.platform, m.volume, CableRobotLimits.of(self.robot),
-                       sink=self._on_block, source=source)
+        return Planner.of(self.machine, CableRobotLimits.of(self.robot), sink=self._on_block, source=source)
 
     def _new_pressure_advance(self) -> PressureAdvance:
         ext = self.machine.extruder

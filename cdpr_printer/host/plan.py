@@ -38,10 +38,9 @@ class PlanReport:
 def plan_file(path, machine, robot=None, sample: bool = False) -> PlanReport:
     """Plan a G-code file on machine (machine.py objects) with robot (the machine model, or None)."""
     sink = (lambda block: None) if sample else None
-    planner = Planner(machine.motion, machine.extruder, machine.platform, machine.volume,
-                      CableRobotLimits.of(robot) if robot is not None else None, sink=sink, source=str(path))
-    interp = GCodeInterpreter(planner, machine.volume, machine.platform, machine.extruder, RecordingHooks(),
-                              source=str(path))
+    model = CableRobotLimits.of(robot) if robot is not None else None
+    planner = Planner.of(machine, model, sink=sink, source=str(path))
+    interp = GCodeInterpreter.of(machine, planner, RecordingHooks(), source=str(path))
     start = time.perf_counter()
     interp.run(read_file(path))
     wall = time.perf_counter() - start

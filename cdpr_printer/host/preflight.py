@@ -424,10 +424,9 @@ def check_file(machine, path, robot: CableRobot | None = None, *, spacing_m: flo
     checker = Checker(machine, robot, spacing_m=spacing_m, cell_m=cell_m, tolerance_m=tolerance_m,
                       layer_allowance_m=layer_allowance_m)
     # The checker verifies every limit on the sampled output, so the planner's model only slows the moves.
-    planner = Planner(machine.motion, machine.extruder, machine.platform, machine.volume,
-                      CableRobotLimits.of(robot, reject_infeasible=False), sink=checker, source=str(path))
-    interp = GCodeInterpreter(planner, machine.volume, machine.platform, machine.extruder, NullHooks(),
-                              source=str(path), on_box_violation=checker.box_target)
+    planner = Planner.of(machine, CableRobotLimits.of(robot, reject_infeasible=False), sink=checker,
+                         source=str(path))
+    interp = GCodeInterpreter.of(machine, planner, NullHooks(), source=str(path), on_box_violation=checker.box_target)
     interp.run(read_file(path))
     st = planner.stats
     finite = math.isfinite

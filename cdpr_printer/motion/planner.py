@@ -11,6 +11,7 @@ then ruckig computes the time-optimal 1-D profile of each segment (`profiles.py`
 `trajectory.sample` evaluates at the control period.
 
     Planner(motion, extruder, platform, volume=None, model=None, sink=None, ...)   (see the class)
+    Planner.of(machine, model=None, sink=None, source=None)   with a Machine's motion, extruder, platform, volume
     add_move(target (6,), e_m, feed_m_s, line_no, offset); dwell(seconds); flush(); set_position(tip (6,), e_m)
     InfeasibleMoveError(GCodeError): raised by add_move/flush when the model rejects a pose; .failure
     set_limits(...), limits() -> dict; position -> (6,); stats: PlanStats
@@ -80,6 +81,13 @@ class Planner:
     blended only where the two moves' E per mm differ by less than this fraction (the blend then spreads
     their filament evenly over its length).
     """
+
+    @classmethod
+    def of(cls, machine, model: MotionModel | None = None, sink: Callable[[SetpointBlock], None] | None = None,
+           source: str | None = None, **options) -> Planner:
+        """The planner of a `Machine` (config/machine.py): its motion limits, extruder, platform and box."""
+        return cls(machine.motion, machine.extruder, machine.platform, machine.volume, model, sink=sink,
+                   source=source, **options)
 
     def __init__(self, motion, extruder, platform, volume=None, model: MotionModel | None = None,
                  sink: Callable[[SetpointBlock], None] | None = None,
