@@ -18,7 +18,8 @@ from cdpr_printer.bus.master import DriveBus
 from cdpr_printer.bus.od import interpolation_period
 from cdpr_printer.config.machine import Bus, BusChannel, DriveAxis, Motor, Servo
 from cdpr_printer.errors import ConfigError, DriveFault
-from cdpr_printer.sim.drives import TL, SimulatedDrives
+from cdpr_printer.sim.cascade import CascadeInput
+from cdpr_printer.sim.drives import SimulatedDrives
 
 MOTOR = Motor(torque_max_nm=6.0, speed_max_rad_s=100 * 2 * np.pi / 60, peak_torque_nm=18.0,
               current_at_torque_max_a=5.6, rotor_inertia_kg_m2=4.4e-4)
@@ -113,7 +114,7 @@ def _record_load(sim):
     steps, model_step = [], sim.model.step
 
     def step(u, powered):
-        steps.append(sim.direction * u[:, TL])
+        steps.append(sim.direction * u[:, CascadeInput.LOAD_TORQUE])
         return model_step(u, powered)
 
     sim.model.step = step

@@ -11,7 +11,8 @@ from cdpr_printer.bus.clock import RealClock, VirtualClock
 from cdpr_printer.bus.master import DriveBus
 from cdpr_printer.config.machine import Bus, BusChannel, DriveAxis, Motor, Servo
 from cdpr_printer.errors import ConfigError
-from cdpr_printer.sim.drives import IFF, N_INPUTS, TH, TL, VFF, VR, CascadeModel, SimulatedDrives, W
+from cdpr_printer.sim.cascade import N_INPUTS, CascadeInput, CascadeModel, CascadeState
+from cdpr_printer.sim.drives import SimulatedDrives
 from cdpr_printer.sim.faults import FaultInjector, parse_sim_fault
 
 MOTOR = Motor(torque_max_nm=6.0, speed_max_rad_s=100 * 2 * np.pi / 60, peak_torque_nm=18.0,
@@ -36,9 +37,9 @@ def make_bus(n_axes=9, **kw) -> Bus:
 def run_ramp(model: CascadeModel, speed: float, seconds: float, feedforward: bool, load_nm=0.0):
     n = model.n
     u = np.zeros((n, N_INPUTS))
-    u[:, VR] = speed
-    u[:, VFF] = speed if feedforward else 0.0
-    u[:, TL] = load_nm
+    u[:, CascadeInput.SETPOINT_SLOPE] = speed
+    u[:, CascadeInput.VELOCITY_FEEDFORWARD] = speed if feedforward else 0.0
+    u[:, CascadeInput.LOAD_TORQUE] = load_nm
     powered = np.ones(n, dtype=bool)
     for _ in range(int(seconds / model.period_s)):
         model.step(u, powered)
@@ -49,29 +50,30 @@ def test_cascade_is_stable_and_holds_a_load_without_error():
     model = CascadeModel(2, MOTOR, SERVO, PERIOD)
     assert np.all(np.linalg.eigvals(model.a_cont)[1:].real <= 1e-9)
     x = run_ramp(model, 0.0, 1.0, True, load_nm=2.0)
-    np.testing.assert_allclose(model.kt * x[:, 4], 2.0, rtol=1e-6)  # motor torque balances the load
-    np.testing.assert_allclose(x[:, TH], 0.0, atol=1e-9)  # velocity-PI integral removes the sag
+    np.testing.assert_allclose(model.kt * x[:, CascadeState.CURRENT], 2.0, rtol=1e-6)  # torque balances the load
+    np.testing.assert_allclose(x[:, CascadeState.POSITION], 0.0, atol=1e-9)  # velocity-PI integral removes the sag
 
 
 def test_without_feedforward_the_position_loop_lags_by_v_over_kp():
     model = CascadeModel(1, MOTOR, SERVO, PERIOD)
     x = run_ramp(model, 3.0, 1.0, feedforward=False)
-    lag = x[0, 0] - x[0, TH]
+    lag = x[0, CascadeState.SETPOINT] - x[0, CascadeState.POSITION]
     assert lag == pytest.approx(3.0 / SERVO.kp_per_s, rel=0.01)  # ~0.09 rad, 6 mm of cable
 
 
 def test_with_feedforward_a_ramp_has_no_lag():
     model = CascadeModel(1, MOTOR, SERVO, PERIOD)
     x = run_ramp(model, 3.0, 1.0, feedforward=True)
-    assert abs(x[0, 0] - x[0, TH]) < 1e-6
-    assert x[0, W] == pytest.approx(3.0)
+    assert abs(x[0, CascadeState.SETPOINT] - x[0, CascadeState.POSITION]) < 1e-6
+    assert x[0, CascadeState.VELOCITY] == pytest.approx(3.0)
 
 
 def test_exact_step_matches_fine_substeps():
     coarse = CascadeModel(1, MOTOR, SERVO, PERIOD)
     fine = CascadeModel(1, MOTOR, SERVO, PERIOD / 40)
     u = np.zeros((1, N_INPUTS))
-    u[0, VR], u[0, VFF], u[0, TL], u[0, IFF] = 1.0, 1.0, 0.5, 0.1
+    u[0, CascadeInput.SETPOINT_SLOPE], u[0, CascadeInput.VELOCITY_FEEDFORWARD] = 1.0, 1.0
+    u[0, CascadeInput.LOAD_TORQUE], u[0, CascadeInput.CURRENT_FEEDFORWARD] = 0.5, 0.1
     powered = np.ones(1, dtype=bool)
     for _ in range(50):
         coarse.step(u, powered)
@@ -83,21 +85,22 @@ def test_exact_step_matches_fine_substeps():
 def test_current_saturates_at_peak_torque():
     model = CascadeModel(1, MOTOR, SERVO, PERIOD)
     u = np.zeros((1, N_INPUTS))
-    u[0, TL] = 40.0  # more than the 18 N·m peak
+    u[0, CascadeInput.LOAD_TORQUE] = 40.0  # more than the 18 N·m peak
     for _ in range(20):
         model.step(u, np.ones(1, dtype=bool))
     assert model.saturated_periods > 0
-    assert abs(model.kt * model.state[0, 4]) <= MOTOR.peak_torque_nm + 1e-9
-    assert model.state[0, W] < 0  # the load wins
+    assert abs(model.kt * model.state[0, CascadeState.CURRENT]) <= MOTOR.peak_torque_nm + 1e-9
+    assert model.state[0, CascadeState.VELOCITY] < 0  # the load wins
 
 
 def predicted_error_amplitude(model: CascadeModel, amplitude: float, omega: float,
                               feedforward: bool) -> float:
     """|s - θ| of the linear cascade for s = A sin ωt, with or without exact velocity feed-forward."""
     a, b = model.a_cont, model.b_cont
-    b_in = b[:, VR] + (b[:, VFF] if feedforward else 0.0)  # the slope drives setpoint (and feed-forward)
+    # the slope drives the setpoint (and the feed-forward)
+    b_in = b[:, CascadeInput.SETPOINT_SLOPE] + (b[:, CascadeInput.VELOCITY_FEEDFORWARD] if feedforward else 0.0)
     c = np.zeros(a.shape[0])
-    c[0], c[TH] = 1.0, -1.0
+    c[CascadeState.SETPOINT], c[CascadeState.POSITION] = 1.0, -1.0
     h = c @ np.linalg.solve(1j * omega * np.eye(a.shape[0]) - a, b_in)
     return abs(h) * amplitude * omega
 

@@ -1,7 +1,7 @@
-"""Simulated CiA-402 drives: canopen `LocalNode` slaves on python-can's virtual bus, and their motors.
+"""Simulated CiA-402 drives: canopen `LocalNode` slaves on python-can's virtual bus, driving their motors.
 
     SimulatedDrives(bus_cfg: Bus, motor: Motor, servo: Servo, clock: Clock, *, faults=(),
-                    electrical=MotorElectrical(), eds=EDS_PATH)
+                    electrical: MotorElectrical = None (its defaults), eds=EDS_PATH, bus_factory=None)
         .load_torque_nm          (n_axes,) N·m, settable: the load each winch feels (cable tension × radius)
         .on_step                 optional callable(position_rad (n,), velocity_rad_s (n,), dt_s) -> load (n,)
         .initial_position_rad    (n_axes,) rad, settable before start: absolute encoder positions
@@ -12,6 +12,8 @@
         .set_cable_load(torque_nm (m,) or (K, m), delay_s=None)   the load torque of the first m axes, one
                                  row per period from delay_s on (the host's queue ahead of the drives)
         .buses() -> [(channel name, can.BusABC)]   the drives' side
+        .model                   the axes' CascadeModel (sim/cascade.py); .model.state (n, 6) by CascadeState
+        .position_rad, .velocity_rad_s, .torque_nm   (n,) the true motor state (axis coordinates)
         .close()
 `bus_factory(channel) -> can.BusABC` replaces the virtual buses (drives in their own process, sim_process.py).
 Axis order and coordinates are the master's (`Bus.axes`, rad of winch angle after `direction`).
@@ -30,12 +32,11 @@ the heartbeat is produced on the simulated clock instead of by canopen's periodi
 consumes the master's heartbeat as configured in 0x1016 (monitoring starts with the first one received, as
 CiA 301 says) and faults with EMCY 0x8130 when it stays away longer than the consumer time.
 
-The motor (Figure 15, Table 2, Table 3): position P (kp), velocity PI (kv, tv), current PI (ki, ti), an RL
-winding with back-EMF and the rotor inertia, load torque as input. Resistance and inductance are not in
-Table 2: MotorElectrical picks L/R = ti (the PI zero cancels the electrical pole, as Table 3's gains imply).
-Velocity feed-forward (Bus.velocity_feedforward): "interpolator" derives it from successive targets (the
-slope of the linear interpolation over 0x60C2), "pdo" takes 0x60B1 from RPDO2, "none" leaves it out
-(the position loop then lags by v / kp). Disabled or faulted axes hold on their brake.
+The motor (Figure 15, Table 2, Table 3) is `sim/cascade.py`; this module fills its inputs per period: the
+setpoint slope of the CSP linear interpolation, the feed-forwards and the load torque. Velocity
+feed-forward (Bus.velocity_feedforward): "interpolator" derives it from successive targets (the slope of
+the linear interpolation over 0x60C2), "pdo" takes 0x60B1 from RPDO2, "none" leaves it out (the position
+loop then lags by v / kp). Disabled or faulted axes hold on their brake.
 """
 
 from __future__ import annotations
@@ -44,13 +45,11 @@ import itertools
 import math
 import struct
 from collections import deque
-from dataclasses import dataclass
 
 import can
 import canopen
 import numpy as np
 from canopen.sdo import SdoAbortedError
-from scipy.linalg import expm
 
 from cdpr_printer.bus import cia402
 from cdpr_printer.bus.cia402 import State
@@ -77,112 +76,11 @@ from cdpr_printer.bus.od import (
     pdo_struct,
 )
 from cdpr_printer.config.machine import Bus, Motor, Servo
+from cdpr_printer.sim.cascade import N_INPUTS, CascadeInput, CascadeModel, CascadeState, MotorElectrical
 from cdpr_printer.sim.faults import FAULT_EMCY_CODE, SDO_ABORT_CODE, FaultInjector
 from cdpr_printer.units import TWO_PI
 
-# state vector of one axis, motor side
-# setpoint, angle, speed, velocity-PI integral (A), current, current-PI integral (V)
-S, TH, W, ZV, I, ZI = range(6)
-N_STATES = 6
-# inputs held over one period
-VR, VFF, TL, IFF = range(4)  # setpoint slope, velocity feed-forward, load torque, current feed-forward
-N_INPUTS = 4
-
 _POWERED = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
-
-
-@dataclass(frozen=True)
-class MotorElectrical:
-    """What the simulation needs beyond Table 2: winding, supply, friction, inertia on the shaft."""
-
-    resistance_ohm: float = 3.0
-    inductance_h: float = 2.4e-3  # L / R = 0.8 ms = ti
-    bus_voltage_v: float = 320.0
-    viscous_friction_nm_per_rad_s: float = 0.0
-    extra_inertia_kg_m2: float = 0.0  # winch disk, reduced to the motor shaft
-
-
-class CascadeModel:
-    """Figure 15's cascade for n axes with the same gains, stepped exactly over one control period.
-
-    state: (n, 6) [setpoint, angle, speed, zv, current, zi] in rad, rad/s, A, V. step(u (n, 4), powered (n,)).
-    Linear between limits, so one period is one matrix product (zero-order hold on the inputs; the
-    setpoint ramps, which is the CSP linear interpolation). If the commanded current would pass the peak
-    current at any of `n_check` instants in the period, that period is redone in `substep_s` steps with
-    the current and the velocity integral clamped (approximate, and only under saturation).
-    """
-
-    def __init__(self, n: int, motor: Motor, servo: Servo, period_s: float,
-                 electrical: MotorElectrical = MotorElectrical(), n_check: int = 4, substep_s: float = 1e-4):
-        self.n = n
-        self.period_s = period_s
-        kt = motor.torque_constant_nm_per_a
-        self.kt = kt
-        self.i_peak = motor.peak_torque_nm / kt
-        j = motor.rotor_inertia_kg_m2 + electrical.extra_inertia_kg_m2
-        kp, kv, tv, ki, ti = servo.kp_per_s, servo.kv_a_per_rad_s, servo.tv_s, servo.ki_v_per_a, servo.ti_s
-        r, ind = electrical.resistance_ohm, electrical.inductance_h
-        b = electrical.viscous_friction_nm_per_rad_s
-        ke = kt  # SI: back-EMF constant equals the torque constant
-        a = np.zeros((N_STATES, N_STATES))
-        bm = np.zeros((N_STATES, N_INPUTS))
-        bm[S, VR] = 1.0
-        a[TH, W] = 1.0
-        a[W, I], a[W, W], bm[W, TL] = kt / j, -b / j, -1.0 / j
-        # commanded current i_cmd = kv * (kp (s - th) + v_ff - w) + zv + i_ff
-        c_icmd = np.array([kv * kp, -kv * kp, -kv, 1.0, 0.0, 0.0])
-        d_icmd = np.array([0.0, kv, 0.0, 1.0])
-        a[ZV] = kv / tv * np.array([kp, -kp, -1.0, 0.0, 0.0, 0.0])
-        bm[ZV, VFF] = kv / tv
-        e_i = c_icmd - np.eye(N_STATES)[I]
-        a[ZI], bm[ZI] = ki / ti * e_i, ki / ti * d_icmd
-        a[I] = (ki * e_i + np.eye(N_STATES)[ZI] - r * np.eye(N_STATES)[I] - ke * np.eye(N_STATES)[W]) / ind
-        bm[I] = ki * d_icmd / ind
-        self.a_cont, self.b_cont = a, bm
-        self.c_icmd, self.d_icmd = c_icmd, d_icmd
-        self.ad, self.bd = self._discretise(period_s)
-        # states at n_check instants in one product: (6, 6 m) and (4, 6 m), transposed for row vectors
-        mats = [self._discretise(period_s * (k + 1) / n_check) for k in range(n_check)]
-        self._ad_check = np.hstack([m[0].T for m in mats])
-        self._bd_check = np.hstack([m[1].T for m in mats])
-        self._n_check = n_check
-        self._n_sub = max(1, math.ceil(period_s / substep_s - 1e-9))
-        self._ad_sub, self._bd_sub = self._discretise(period_s / self._n_sub)
-        self.state = np.zeros((n, N_STATES))
-        self.saturated_periods = 0
-
-    def _discretise(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        m = np.zeros((N_STATES + N_INPUTS, N_STATES + N_INPUTS))
-        m[:N_STATES, :N_STATES] = self.a_cont * dt
-        m[:N_STATES, N_STATES:] = self.b_cont * dt
-        e = expm(m)
-        return e[:N_STATES, :N_STATES], e[:N_STATES, N_STATES:]
-
-    def commanded_current(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return x @ self.c_icmd + u @ self.d_icmd
-
-    def step(self, u: np.ndarray, powered: np.ndarray) -> None:
-        """Advance one period with inputs u (n, 4); unpowered axes stay on their brake."""
-        x = self.state
-        checks = (x @ self._ad_check + u @ self._bd_check).reshape(self.n, self._n_check, N_STATES)
-        i_cmd = checks @ self.c_icmd + (u @ self.d_icmd)[:, None]
-        if np.any(np.abs(i_cmd[powered]) > self.i_peak) or np.any(np.abs(x[powered, I]) > self.i_peak):
-            self.saturated_periods += 1
-            new = x.copy()
-            lim = self.i_peak
-            for _ in range(self._n_sub):
-                new = new @ self._ad_sub.T + u @ self._bd_sub.T
-                np.clip(new[:, I], -lim, lim, out=new[:, I])
-                np.clip(new[:, ZV], -lim, lim, out=new[:, ZV])
-        else:
-            new = checks[:, -1, :].copy()
-        held = ~powered
-        if held.any():
-            th = x[held, TH]
-            new[held] = 0.0
-            new[held, TH] = th
-            new[held, S] = th
-        self.state = new
 
 
 class SimulatedDrives:
@@ -191,7 +89,7 @@ class SimulatedDrives:
     _serial = itertools.count(1)
 
     def __init__(self, bus_cfg: Bus, motor: Motor, servo: Servo, clock, *, faults=(),
-                 electrical: MotorElectrical = MotorElectrical(), eds=EDS_PATH, bus_factory=None):
+                 electrical: MotorElectrical | None = None, eds=EDS_PATH, bus_factory=None):
         self.bus_cfg = bus_cfg
         self.motor = motor
         self.clock = clock
@@ -203,7 +101,7 @@ class SimulatedDrives:
         self._index_of = {a.node_id: i for i, a in enumerate(axes)}
         self.direction = np.array([a.direction for a in axes], dtype=float)
         self.counts_per_rad = np.array([a.counts_per_rev / TWO_PI for a in axes])
-        self.model = CascadeModel(n, motor, servo, bus_cfg.period_s, electrical)
+        self.model = CascadeModel(n, motor, servo, bus_cfg.period_s, electrical or MotorElectrical())
         self.period_s = bus_cfg.period_s
         self.load_torque_nm = np.zeros(n)
         self._load_plans: deque[list] = deque()  # [start time (clock s), rows (K, m), row index] from set_cable_load
@@ -276,28 +174,28 @@ class SimulatedDrives:
 
     @property
     def initial_position_rad(self) -> np.ndarray:
-        return self.direction * self.model.state[:, TH]
+        return self.direction * self.model.state[:, CascadeState.POSITION]
 
     @initial_position_rad.setter
     def initial_position_rad(self, value) -> None:
         th = self.direction * np.broadcast_to(np.asarray(value, dtype=float), (self.n,))
         self.model.state[:] = 0.0
-        self.model.state[:, TH] = th
-        self.model.state[:, S] = th
+        self.model.state[:, CascadeState.POSITION] = th
+        self.model.state[:, CascadeState.SETPOINT] = th
 
     @property
     def position_rad(self) -> np.ndarray:
         """True winch angle (axis coordinates), not quantised."""
-        return self.direction * self.model.state[:, TH]
+        return self.direction * self.model.state[:, CascadeState.POSITION]
 
     @property
     def velocity_rad_s(self) -> np.ndarray:
-        return self.direction * self.model.state[:, W]
+        return self.direction * self.model.state[:, CascadeState.VELOCITY]
 
     @property
     def torque_nm(self) -> np.ndarray:
         """Motor torque kt·i (axis coordinates)."""
-        return self.direction * self.model.kt * self.model.state[:, I]
+        return self.direction * self.model.kt * self.model.state[:, CascadeState.CURRENT]
 
     def state_of(self, node_id: int) -> State:
         return self.cia_state[self._index_of[node_id]]
@@ -400,13 +298,14 @@ class SimulatedDrives:
                 new = cia402.next_state(state, command)
                 if new is not state:
                     if new is State.OPERATION_ENABLED and state is not State.QUICK_STOP_ACTIVE:
-                        x[i, S] = x[i, TH]  # demand starts at the actual position
-                        self.target_counts[i] = int(round(x[i, TH] * self.counts_per_rad[i]))
+                        th = x[i, CascadeState.POSITION]
+                        x[i, CascadeState.SETPOINT] = th  # demand starts at the actual position
+                        self.target_counts[i] = int(round(th * self.counts_per_rad[i]))
                     if new is State.SWITCH_ON_DISABLED and state is State.FAULT:
                         self.following_error_flag[i] = False
                     self.cia_state[i] = new
         # drive-side following error, on the state at this SYNC
-        fe_counts = (x[idx, S] - x[idx, TH]) * self.counts_per_rad[idx]
+        fe_counts = (x[idx, CascadeState.SETPOINT] - x[idx, CascadeState.POSITION]) * self.counts_per_rad[idx]
         for k, i in enumerate(idx):
             beyond = abs(fe_counts[k]) > self.following_window_counts[i]
             if self.cia_state[i] is State.OPERATION_ENABLED and beyond:
@@ -417,13 +316,14 @@ class SimulatedDrives:
 
     def _send_tpdos(self, idx, now: float) -> None:
         x = self.model.state
+        position = x[:, CascadeState.POSITION]
         values = {
             0x6041: [self._statusword(i) for i in range(self.n)],
-            0x6064: np.floor(x[:, TH] * self.counts_per_rad + 0.5).astype(np.int64).tolist(),
-            0x606C: np.rint(x[:, W] * self.counts_per_rad).astype(np.int64).tolist(),
-            0x6077: np.clip(np.rint(1000.0 * self.model.kt * x[:, I] / self.rated_torque_nm),
+            0x6064: np.floor(position * self.counts_per_rad + 0.5).astype(np.int64).tolist(),
+            0x606C: np.rint(x[:, CascadeState.VELOCITY] * self.counts_per_rad).astype(np.int64).tolist(),
+            0x6077: np.clip(np.rint(1000.0 * self.model.kt * x[:, CascadeState.CURRENT] / self.rated_torque_nm),
                             -32768, 32767).astype(np.int64).tolist(),
-            0x60F4: np.rint((x[:, S] - x[:, TH]) * self.counts_per_rad).astype(np.int64).tolist(),
+            0x60F4: np.rint((x[:, CascadeState.SETPOINT] - position) * self.counts_per_rad).astype(np.int64).tolist(),
             0x6061: self.mode,
         }
         for i in idx:
@@ -452,27 +352,28 @@ class SimulatedDrives:
         t = self.period_s
         u = np.zeros((n, N_INPUTS))
         target = self.target_counts / self.counts_per_rad
-        slope = np.where(enabled, (target - x[:, S]) / t, 0.0)
+        slope = np.where(enabled, (target - x[:, CascadeState.SETPOINT]) / t, 0.0)
         if quick.any():
             # quick stop: the setpoint decelerates at 0x6085, then holds
-            v0 = x[:, W]
+            v0 = x[:, CascadeState.VELOCITY]
             dv = self.quick_stop_decel * t
             slowed = np.where(np.isfinite(dv), np.sign(v0) * np.maximum(np.abs(v0) - dv, 0.0), 0.0)
             slope = np.where(quick, slowed, slope)
-        u[:, VR] = slope
+        u[:, CascadeInput.SETPOINT_SLOPE] = slope
         if self.feedforward == "interpolator":
-            u[:, VFF] = slope
+            u[:, CascadeInput.VELOCITY_FEEDFORWARD] = slope
         elif self.feedforward == "pdo":
             offset = self.velocity_offset / self.counts_per_rad
-            u[:, VFF] = np.where(enabled, offset, np.where(quick, slope, 0.0))
-        u[:, IFF] = np.where(enabled, self.torque_offset * self.rated_torque_nm / 1000.0 / self.model.kt, 0.0)
+            u[:, CascadeInput.VELOCITY_FEEDFORWARD] = np.where(enabled, offset, np.where(quick, slope, 0.0))
+        torque_offset_a = self.torque_offset * self.rated_torque_nm / 1000.0 / self.model.kt
+        u[:, CascadeInput.CURRENT_FEEDFORWARD] = np.where(enabled, torque_offset_a, 0.0)
         if self.on_step is not None:
             load = np.asarray(self.on_step(self.position_rad, self.velocity_rad_s, t), dtype=float)
         else:
             if self._load_plans:
                 self._advance_load()
             load = self.load_torque_nm
-        u[:, TL] = self.direction * load
+        u[:, CascadeInput.LOAD_TORQUE] = self.direction * load
         synced = self._synced
         if synced.all():
             self.model.step(u, powered)
@@ -482,7 +383,7 @@ class SimulatedDrives:
             self.model.state[~synced] = old[~synced]
         if enabled.any():
             # the ramp ends exactly on the target (no drift from the matrix product)
-            self.model.state[enabled & synced, S] = target[enabled & synced]
+            self.model.state[enabled & synced, CascadeState.SETPOINT] = target[enabled & synced]
 
     # -- CiA-402 and NMT ---------------------------------------------------------------------------------
     def _statusword(self, i: int) -> int:
@@ -643,11 +544,11 @@ class SimulatedDrives:
             if index == 0x6061:
                 return self.mode[i]
             if index == 0x6064:
-                return int(math.floor(x[i, TH] * self.counts_per_rad[i] + 0.5))
+                return int(math.floor(x[i, CascadeState.POSITION] * self.counts_per_rad[i] + 0.5))
             if index == 0x606C:
-                return int(round(x[i, W] * self.counts_per_rad[i]))
+                return int(round(x[i, CascadeState.VELOCITY] * self.counts_per_rad[i]))
             if index == 0x6077:
-                return int(round(1000.0 * self.model.kt * x[i, I] / self.rated_torque_nm[i]))
+                return int(round(1000.0 * self.model.kt * x[i, CascadeState.CURRENT] / self.rated_torque_nm[i]))
             if index == 0x6040:
                 return int(self.controlword[i])
             if index == 0x607A:

@@ -19,10 +19,9 @@ import math
 import numpy as np
 
 from cdpr_printer.config.machine import Machine
-from cdpr_printer.sim.drives import TH, TL, ZI, ZV, CascadeModel, I, MotorElectrical, S, SimulatedDrives
+from cdpr_printer.sim.cascade import N_INPUTS, CascadeInput, CascadeModel, CascadeState, MotorElectrical
+from cdpr_printer.sim.drives import SimulatedDrives
 from cdpr_printer.twin.body import Twin, choose_substeps
-
-W_STATE = 2  # speed index in the cascade state (sim_drive's W; named here so it does not shadow a wrench)
 
 
 class TwinCascade(CascadeModel):
@@ -49,31 +48,34 @@ class TwinCascade(CascadeModel):
     def _hold_currents(self, x, held):
         i_hold = np.zeros(self.n)
         i_hold[self.cable_axes] = self.direction * self.twin.load_torque_nm / self.kt
-        x[held, I] = i_hold[held]
-        x[held, ZV] = i_hold[held]
-        x[held, ZI] = self.resistance_ohm * i_hold[held]
-        x[held, W_STATE] = 0.0
-        x[held, S] = x[held, TH]
+        x[held, CascadeState.CURRENT] = i_hold[held]
+        x[held, CascadeState.VELOCITY_INTEGRAL] = i_hold[held]
+        x[held, CascadeState.CURRENT_INTEGRAL] = self.resistance_ohm * i_hold[held]
+        x[held, CascadeState.VELOCITY] = 0.0
+        x[held, CascadeState.SETPOINT] = x[held, CascadeState.POSITION]
 
     def step(self, u: np.ndarray, powered: np.ndarray) -> None:
+        position, velocity = CascadeState.POSITION, CascadeState.VELOCITY
+        current, zv = CascadeState.CURRENT, CascadeState.VELOCITY_INTEGRAL
+        load = CascadeInput.LOAD_TORQUE
         x = self.state.copy()
         u = u.copy()
         held = ~powered
-        th_held = x[held, TH].copy()
+        th_held = x[held, position].copy()
         ca, d, lim = self.cable_axes, self.direction, self.i_peak
         twin, h = self.twin, self.h
         saturated = False
         for _ in range(self.substeps):
-            u[ca, TL] = d * twin.load_torque_nm
+            u[ca, load] = d * twin.load_torque_nm
             x = x @ self._adh_t + u @ self._bdh_t
-            if np.abs(x[:, I]).max() > lim:
+            if np.abs(x[:, current]).max() > lim:
                 saturated = True
-                np.clip(x[:, I], -lim, lim, out=x[:, I])
-                np.clip(x[:, ZV], -lim, lim, out=x[:, ZV])
+                np.clip(x[:, current], -lim, lim, out=x[:, current])
+                np.clip(x[:, zv], -lim, lim, out=x[:, zv])
             if held.any():
-                x[held, TH] = th_held
+                x[held, position] = th_held
                 self._hold_currents(x, held)
-            twin.step(d * x[ca, TH], d * x[ca, W_STATE], h)
+            twin.step(d * x[ca, position], d * x[ca, velocity], h)
         self.saturated_periods += saturated
         self.state = x
 
@@ -135,28 +137,28 @@ class DirectDrives:
     def hold_at(self, theta_rad) -> None:
         th = self.direction * np.asarray(theta_rad, dtype=float)
         self.model.state[:] = 0.0
-        self.model.state[:, TH] = th
-        self.model.state[:, S] = th
+        self.model.state[:, CascadeState.POSITION] = th
+        self.model.state[:, CascadeState.SETPOINT] = th
         self.model._hold_currents(self.model.state, np.ones(self.n, dtype=bool))
 
     @property
     def position_rad(self) -> np.ndarray:
         """Encoder reading (axis coordinates, quantised)."""
-        th = self.direction * self.model.state[:, TH]
+        th = self.direction * self.model.state[:, CascadeState.POSITION]
         return np.floor(th * self.counts_per_rad + 0.5) / self.counts_per_rad
 
     @property
     def torque_nm(self) -> np.ndarray:
         """Torque actual as 0x6077 reports it: per mille of the rated torque (axis coordinates)."""
-        per_mille = np.rint(1000.0 * self.model.kt * self.model.state[:, I] / self.rated_torque_nm)
+        per_mille = np.rint(1000.0 * self.model.kt * self.model.state[:, CascadeState.CURRENT] / self.rated_torque_nm)
         return self.direction * per_mille * self.rated_torque_nm / 1000.0
 
     def cycle(self, target_rad) -> None:
         target = np.rint(np.asarray(target_rad, dtype=float) * self.counts_per_rad) / self.counts_per_rad
         x = self.model.state
-        u = np.zeros((self.n, 4))
-        slope = (self.direction * target - x[:, S]) / self.period_s
-        u[:, 0] = slope
-        u[:, 1] = slope
+        u = np.zeros((self.n, N_INPUTS))
+        slope = (self.direction * target - x[:, CascadeState.SETPOINT]) / self.period_s
+        u[:, CascadeInput.SETPOINT_SLOPE] = slope
+        u[:, CascadeInput.VELOCITY_FEEDFORWARD] = slope  # the interpolator's feed-forward
         self.model.step(u, self._powered)
-        self.model.state[:, S] = self.direction * target
+        self.model.state[:, CascadeState.SETPOINT] = self.direction * target

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from cdpr_printer.config.machine import Machine
-from cdpr_printer.sim.drives import TH, MotorElectrical
+from cdpr_printer.sim.cascade import CascadeState, MotorElectrical
 from cdpr_printer.twin.body import Twin, TwinParams
-from cdpr_printer.twin.coupling import W_STATE, DirectDrives
+from cdpr_printer.twin.coupling import DirectDrives
 
 _NOMINAL = TwinParams()
 
@@ -82,12 +82,14 @@ def closed_loop_modes(machine: Machine, pose, tensions_n=None, params: TwinParam
 
     def period(x):
         model.state = x[n_body:].reshape(shape).copy()
-        twin.set_state(x[:n_body], r0, drv.direction * model.state[:, TH], drv.direction * model.state[:, W_STATE])
+        motor = model.state
+        twin.set_state(x[:n_body], r0, drv.direction * motor[:, CascadeState.POSITION],
+                       drv.direction * motor[:, CascadeState.VELOCITY])
         drv.cycle(hold)
         return get()
 
     x0 = get()
-    # perturbations: 0.1 µm, 1 µrad, 1 µm/s, 10 µrad/s, 0.1 mN; per axis [S, θ, ω, zv, i, zi]
+    # perturbations: 0.1 µm, 1 µrad, 1 µm/s, 10 µrad/s, 0.1 mN; per axis in CascadeState order [s, θ, ω, zv, i, zi]
     axis_eps = np.array([1e-7, 1e-7, 1e-5, 1e-5, 1e-5, 1e-4])
     eps = np.concatenate([np.full(3, 1e-7), np.full(3, 1e-6), np.full(3, 1e-6), np.full(3, 1e-5), np.full(8, 1e-4),
                           np.tile(axis_eps, shape[0])])

@@ -1,0 +1,149 @@
+"""The servo cascade of one winch drive (Figure 15, Table 2 motor, Table 3 gains), for n axes at once.
+
+    CascadeModel(n, motor: Motor, servo: Servo, period_s, electrical=MotorElectrical(), n_check=4, substep_s=1e-4)
+        .state                   (n, 6) indexed by CascadeState: setpoint, position (rad), velocity (rad/s),
+                                 velocity-PI integral (A), current (A), current-PI integral (V); motor side
+        .step(u (n, 4), powered (n,) bool)   one period; u indexed by CascadeInput; unpowered axes hold
+                                 their angle on the brake (all other states zero)
+        .kt  N·m/A, .i_peak  A (Table 2's peak torque / kt), .period_s  s, .saturated_periods  count
+        .a_cont (6, 6), .b_cont (6, 4)   the continuous-time model dx/dt = A x + B u
+        ._discretise(dt_s) -> (Ad (6, 6), Bd (6, 4))   zero-order hold over dt_s (the twin's sub-steps use it)
+    MotorElectrical(resistance_ohm, inductance_h, viscous_friction_nm_per_rad_s, extra_inertia_kg_m2)
+
+Figure 15: position P (kp), velocity PI (kv, tv), current PI (ki, ti), an RL winding with back-EMF and the
+rotor inertia, load torque as input. Resistance and inductance are not in Table 2: MotorElectrical picks
+L/R = ti (the PI zero cancels the electrical pole, as Table 3's gains imply). Who fills the inputs (CSP
+interpolation, feed-forward, the load) is the CiA-402 slave's business: `sim/drives.py`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+from scipy.linalg import expm
+
+from cdpr_printer.config.machine import Motor, Servo
+
+
+class CascadeState(IntEnum):
+    """Columns of `CascadeModel.state`, motor side (before the encoder direction)."""
+
+    SETPOINT = 0  # rad, the position demand s, ramped over the period (CSP linear interpolation)
+    POSITION = 1  # rad, rotor angle θ
+    VELOCITY = 2  # rad/s, rotor speed ω
+    VELOCITY_INTEGRAL = 3  # A, the velocity PI's integral zv
+    CURRENT = 4  # A, winding current i
+    CURRENT_INTEGRAL = 5  # V, the current PI's integral zi
+
+
+class CascadeInput(IntEnum):
+    """Columns of the input u of `CascadeModel.step`, held over one period (motor side)."""
+
+    SETPOINT_SLOPE = 0  # rad/s, ds/dt: the setpoint's ramp towards the next target
+    VELOCITY_FEEDFORWARD = 1  # rad/s, added to the velocity demand
+    LOAD_TORQUE = 2  # N·m, the load on the shaft (cable tension × winding radius)
+    CURRENT_FEEDFORWARD = 3  # A, added to the current demand (0x60B2 torque offset / kt)
+
+
+N_STATES = len(CascadeState)
+N_INPUTS = len(CascadeInput)
+
+
+@dataclass(frozen=True)
+class MotorElectrical:
+    """What the simulation needs beyond Table 2: winding, friction, inertia on the shaft."""
+
+    resistance_ohm: float = 3.0
+    inductance_h: float = 2.4e-3  # L / R = 0.8 ms = ti
+    viscous_friction_nm_per_rad_s: float = 0.0
+    extra_inertia_kg_m2: float = 0.0  # winch disk, reduced to the motor shaft
+
+
+class CascadeModel:
+    """Figure 15's cascade for n axes with the same gains, stepped exactly over one control period.
+
+    state: (n, 6) indexed by CascadeState. step(u (n, 4) indexed by CascadeInput, powered (n,)).
+    Linear between limits, so one period is one matrix product (zero-order hold on the inputs; the
+    setpoint ramps, which is the CSP linear interpolation). If the commanded current would pass the peak
+    current at any of `n_check` instants in the period, that period is redone in `substep_s` steps with
+    the current and the velocity integral clamped (approximate, and only under saturation).
+    """
+
+    def __init__(self, n: int, motor: Motor, servo: Servo, period_s: float,
+                 electrical: MotorElectrical = MotorElectrical(), n_check: int = 4, substep_s: float = 1e-4):
+        self.n = n
+        self.period_s = period_s
+        kt = motor.torque_constant_nm_per_a
+        self.kt = kt
+        self.i_peak = motor.peak_torque_nm / kt
+        j = motor.rotor_inertia_kg_m2 + electrical.extra_inertia_kg_m2
+        kp, kv, tv, ki, ti = servo.kp_per_s, servo.kv_a_per_rad_s, servo.tv_s, servo.ki_v_per_a, servo.ti_s
+        r, ind = electrical.resistance_ohm, electrical.inductance_h
+        b = electrical.viscous_friction_nm_per_rad_s
+        ke = kt  # SI: back-EMF constant equals the torque constant
+        # the figure's symbols, for the equations below: rows and columns of A are these states
+        s, th, w, zv, i, zi = CascadeState
+        inp = CascadeInput
+        unit = np.eye(N_STATES)
+        a = np.zeros((N_STATES, N_STATES))
+        bm = np.zeros((N_STATES, N_INPUTS))
+        bm[s, inp.SETPOINT_SLOPE] = 1.0
+        a[th, w] = 1.0
+        a[w, i], a[w, w], bm[w, inp.LOAD_TORQUE] = kt / j, -b / j, -1.0 / j
+        # commanded current i_cmd = kv * (kp (s - th) + v_ff - w) + zv + i_ff = c_icmd · x + d_icmd · u
+        c_icmd = kv * kp * (unit[s] - unit[th]) - kv * unit[w] + unit[zv]
+        d_icmd = np.zeros(N_INPUTS)
+        d_icmd[inp.VELOCITY_FEEDFORWARD], d_icmd[inp.CURRENT_FEEDFORWARD] = kv, 1.0
+        a[zv] = kv / tv * (kp * (unit[s] - unit[th]) - unit[w])
+        bm[zv, inp.VELOCITY_FEEDFORWARD] = kv / tv
+        e_i = c_icmd - unit[i]
+        a[zi], bm[zi] = ki / ti * e_i, ki / ti * d_icmd
+        a[i] = (ki * e_i + unit[zi] - r * unit[i] - ke * unit[w]) / ind
+        bm[i] = ki * d_icmd / ind
+        self.a_cont, self.b_cont = a, bm
+        self.c_icmd, self.d_icmd = c_icmd, d_icmd
+        self.ad, self.bd = self._discretise(period_s)
+        # states at n_check instants in one product: (6, 6 m) and (4, 6 m), transposed for row vectors
+        mats = [self._discretise(period_s * (k + 1) / n_check) for k in range(n_check)]
+        self._ad_check = np.hstack([m[0].T for m in mats])
+        self._bd_check = np.hstack([m[1].T for m in mats])
+        self._n_check = n_check
+        self._n_sub = max(1, math.ceil(period_s / substep_s - 1e-9))
+        self._ad_sub, self._bd_sub = self._discretise(period_s / self._n_sub)
+        self.state = np.zeros((n, N_STATES))
+        self.saturated_periods = 0
+
+    def _discretise(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        m = np.zeros((N_STATES + N_INPUTS, N_STATES + N_INPUTS))
+        m[:N_STATES, :N_STATES] = self.a_cont * dt
+        m[:N_STATES, N_STATES:] = self.b_cont * dt
+        e = expm(m)
+        return e[:N_STATES, :N_STATES], e[:N_STATES, N_STATES:]
+
+    def step(self, u: np.ndarray, powered: np.ndarray) -> None:
+        """Advance one period with inputs u (n, 4); unpowered axes stay on their brake."""
+        current, position = CascadeState.CURRENT, CascadeState.POSITION
+        x = self.state
+        checks = (x @ self._ad_check + u @ self._bd_check).reshape(self.n, self._n_check, N_STATES)
+        i_cmd = checks @ self.c_icmd + (u @ self.d_icmd)[:, None]
+        if np.any(np.abs(i_cmd[powered]) > self.i_peak) or np.any(np.abs(x[powered, current]) > self.i_peak):
+            self.saturated_periods += 1
+            new = x.copy()
+            lim = self.i_peak
+            zv = CascadeState.VELOCITY_INTEGRAL
+            for _ in range(self._n_sub):
+                new = new @ self._ad_sub.T + u @ self._bd_sub.T
+                np.clip(new[:, current], -lim, lim, out=new[:, current])
+                np.clip(new[:, zv], -lim, lim, out=new[:, zv])
+        else:
+            new = checks[:, -1, :].copy()
+        held = ~powered
+        if held.any():
+            th = x[held, position]
+            new[held] = 0.0
+            new[held, position] = th
+            new[held, CascadeState.SETPOINT] = th
+        self.state = new
