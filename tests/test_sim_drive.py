@@ -54,6 +54,18 @@ def test_cascade_is_stable_and_holds_a_load_without_error():
     np.testing.assert_allclose(x[:, CascadeState.POSITION], 0.0, atol=1e-9)  # velocity-PI integral removes the sag
 
 
+def test_the_integrators_hold_the_load_current_and_its_winding_voltage():
+    """At rest under a load the speed and both PI errors are zero, so the velocity PI's integral is the whole
+    current demand (A) and the current PI's integral is the whole winding voltage R·i (V): the holding state
+    the twin's bumpless enable writes into the columns of these names."""
+    model = CascadeModel(1, MOTOR, SERVO, PERIOD)
+    x = run_ramp(model, 0.0, 1.0, True, load_nm=2.0)
+    i_hold = 2.0 / MOTOR.torque_constant_nm_per_a  # 1.87 A for 6 N·m at 5.6 A
+    assert x[0, CascadeState.VELOCITY] == pytest.approx(0.0, abs=1e-9)
+    assert x[0, CascadeState.VELOCITY_INTEGRAL] == pytest.approx(i_hold, rel=1e-6)
+    assert x[0, CascadeState.CURRENT_INTEGRAL] == pytest.approx(3.0 * i_hold, rel=1e-6)  # R = 3 Ω (MotorElectrical)
+
+
 def test_without_feedforward_the_position_loop_lags_by_v_over_kp():
     model = CascadeModel(1, MOTOR, SERVO, PERIOD)
     x = run_ramp(model, 3.0, 1.0, feedforward=False)
