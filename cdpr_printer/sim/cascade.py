@@ -1,8 +1,9 @@
 """The servo cascade of one winch drive (Figure 15, Table 2 motor, Table 3 gains), for n axes at once.
 
     CascadeModel(n, motor: Motor, servo: Servo, period_s, electrical=MotorElectrical(), n_check=4, substep_s=1e-4)
-        .state                   (n, 6) indexed by CascadeState: setpoint, position (rad), velocity (rad/s),
-                                 velocity-PI integral (A), current (A), current-PI integral (V); motor side
+        .state                   (n, 6) indexed by CascadeState: setpoint and position (rad), velocity
+                                 (rad/s), velocity-PI integral (A), current (A), current-PI integral (V);
+                                 motor side (before the encoder direction)
         .step(u (n, 4), powered (n,) bool)   one period; u indexed by CascadeInput; unpowered axes hold
                                  their angle on the brake (all other states zero)
         .kt  N·m/A, .i_peak  A (Table 2's peak torque / kt), .period_s  s, .saturated_periods  count
@@ -105,7 +106,6 @@ class CascadeModel:
         bm[i] = ki * d_icmd / ind
         self.a_cont, self.b_cont = a, bm
         self.c_icmd, self.d_icmd = c_icmd, d_icmd
-        self.ad, self.bd = self._discretise(period_s)
         # states at n_check instants in one product: (6, 6 m) and (4, 6 m), transposed for row vectors
         mats = [self._discretise(period_s * (k + 1) / n_check) for k in range(n_check)]
         self._ad_check = np.hstack([m[0].T for m in mats])
