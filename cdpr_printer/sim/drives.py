@@ -80,6 +80,13 @@ from cdpr_printer.sim.cascade import N_INPUTS, CascadeInput, CascadeModel, Casca
 from cdpr_printer.sim.faults import FAULT_EMCY_CODE, SDO_ABORT_CODE, FaultInjector
 from cdpr_printer.units import TWO_PI
 
+# the cascade's columns, bound once: the per-SYNC code below uses a dozen a cycle, and looking up an IntEnum
+# member costs 70 ns against 7 ns for a module global (Python 3.11)
+_SETPOINT, _POSITION, _VELOCITY, _CURRENT = (CascadeState.SETPOINT, CascadeState.POSITION, CascadeState.VELOCITY,
+                                             CascadeState.CURRENT)
+_SETPOINT_SLOPE, _VELOCITY_FEEDFORWARD = CascadeInput.SETPOINT_SLOPE, CascadeInput.VELOCITY_FEEDFORWARD
+_LOAD_TORQUE, _CURRENT_FEEDFORWARD = CascadeInput.LOAD_TORQUE, CascadeInput.CURRENT_FEEDFORWARD
+
 _POWERED = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
 
 
@@ -174,28 +181,28 @@ class SimulatedDrives:
 
     @property
     def initial_position_rad(self) -> np.ndarray:
-        return self.direction * self.model.state[:, CascadeState.POSITION]
+        return self.direction * self.model.state[:, _POSITION]
 
     @initial_position_rad.setter
     def initial_position_rad(self, value) -> None:
         th = self.direction * np.broadcast_to(np.asarray(value, dtype=float), (self.n,))
         self.model.state[:] = 0.0
-        self.model.state[:, CascadeState.POSITION] = th
-        self.model.state[:, CascadeState.SETPOINT] = th
+        self.model.state[:, _POSITION] = th
+        self.model.state[:, _SETPOINT] = th
 
     @property
     def position_rad(self) -> np.ndarray:
         """True winch angle (axis coordinates), not quantised."""
-        return self.direction * self.model.state[:, CascadeState.POSITION]
+        return self.direction * self.model.state[:, _POSITION]
 
     @property
     def velocity_rad_s(self) -> np.ndarray:
-        return self.direction * self.model.state[:, CascadeState.VELOCITY]
+        return self.direction * self.model.state[:, _VELOCITY]
 
     @property
     def torque_nm(self) -> np.ndarray:
         """Motor torque kt·i (axis coordinates)."""
-        return self.direction * self.model.kt * self.model.state[:, CascadeState.CURRENT]
+        return self.direction * self.model.kt * self.model.state[:, _CURRENT]
 
     def state_of(self, node_id: int) -> State:
         return self.cia_state[self._index_of[node_id]]
@@ -298,14 +305,14 @@ class SimulatedDrives:
                 new = cia402.next_state(state, command)
                 if new is not state:
                     if new is State.OPERATION_ENABLED and state is not State.QUICK_STOP_ACTIVE:
-                        th = x[i, CascadeState.POSITION]
-                        x[i, CascadeState.SETPOINT] = th  # demand starts at the actual position
+                        th = x[i, _POSITION]
+                        x[i, _SETPOINT] = th  # demand starts at the actual position
                         self.target_counts[i] = int(round(th * self.counts_per_rad[i]))
                     if new is State.SWITCH_ON_DISABLED and state is State.FAULT:
                         self.following_error_flag[i] = False
                     self.cia_state[i] = new
         # drive-side following error, on the state at this SYNC
-        fe_counts = (x[idx, CascadeState.SETPOINT] - x[idx, CascadeState.POSITION]) * self.counts_per_rad[idx]
+        fe_counts = (x[idx, _SETPOINT] - x[idx, _POSITION]) * self.counts_per_rad[idx]
         for k, i in enumerate(idx):
             beyond = abs(fe_counts[k]) > self.following_window_counts[i]
             if self.cia_state[i] is State.OPERATION_ENABLED and beyond:
@@ -316,14 +323,14 @@ class SimulatedDrives:
 
     def _send_tpdos(self, idx, now: float) -> None:
         x = self.model.state
-        position = x[:, CascadeState.POSITION]
+        position = x[:, _POSITION]
         values = {
             0x6041: [self._statusword(i) for i in range(self.n)],
             0x6064: np.floor(position * self.counts_per_rad + 0.5).astype(np.int64).tolist(),
-            0x606C: np.rint(x[:, CascadeState.VELOCITY] * self.counts_per_rad).astype(np.int64).tolist(),
-            0x6077: np.clip(np.rint(1000.0 * self.model.kt * x[:, CascadeState.CURRENT] / self.rated_torque_nm),
+            0x606C: np.rint(x[:, _VELOCITY] * self.counts_per_rad).astype(np.int64).tolist(),
+            0x6077: np.clip(np.rint(1000.0 * self.model.kt * x[:, _CURRENT] / self.rated_torque_nm),
                             -32768, 32767).astype(np.int64).tolist(),
-            0x60F4: np.rint((x[:, CascadeState.SETPOINT] - position) * self.counts_per_rad).astype(np.int64).tolist(),
+            0x60F4: np.rint((x[:, _SETPOINT] - position) * self.counts_per_rad).astype(np.int64).tolist(),
             0x6061: self.mode,
         }
         for i in idx:
@@ -352,28 +359,28 @@ class SimulatedDrives:
         t = self.period_s
         u = np.zeros((n, N_INPUTS))
         target = self.target_counts / self.counts_per_rad
-        slope = np.where(enabled, (target - x[:, CascadeState.SETPOINT]) / t, 0.0)
+        slope = np.where(enabled, (target - x[:, _SETPOINT]) / t, 0.0)
         if quick.any():
             # quick stop: the setpoint decelerates at 0x6085, then holds
-            v0 = x[:, CascadeState.VELOCITY]
+            v0 = x[:, _VELOCITY]
             dv = self.quick_stop_decel * t
             slowed = np.where(np.isfinite(dv), np.sign(v0) * np.maximum(np.abs(v0) - dv, 0.0), 0.0)
             slope = np.where(quick, slowed, slope)
-        u[:, CascadeInput.SETPOINT_SLOPE] = slope
+        u[:, _SETPOINT_SLOPE] = slope
         if self.feedforward == "interpolator":
-            u[:, CascadeInput.VELOCITY_FEEDFORWARD] = slope
+            u[:, _VELOCITY_FEEDFORWARD] = slope
         elif self.feedforward == "pdo":
             offset = self.velocity_offset / self.counts_per_rad
-            u[:, CascadeInput.VELOCITY_FEEDFORWARD] = np.where(enabled, offset, np.where(quick, slope, 0.0))
+            u[:, _VELOCITY_FEEDFORWARD] = np.where(enabled, offset, np.where(quick, slope, 0.0))
         torque_offset_a = self.torque_offset * self.rated_torque_nm / 1000.0 / self.model.kt
-        u[:, CascadeInput.CURRENT_FEEDFORWARD] = np.where(enabled, torque_offset_a, 0.0)
+        u[:, _CURRENT_FEEDFORWARD] = np.where(enabled, torque_offset_a, 0.0)
         if self.on_step is not None:
             load = np.asarray(self.on_step(self.position_rad, self.velocity_rad_s, t), dtype=float)
         else:
             if self._load_plans:
                 self._advance_load()
             load = self.load_torque_nm
-        u[:, CascadeInput.LOAD_TORQUE] = self.direction * load
+        u[:, _LOAD_TORQUE] = self.direction * load
         synced = self._synced
         if synced.all():
             self.model.step(u, powered)
@@ -383,7 +390,7 @@ class SimulatedDrives:
             self.model.state[~synced] = old[~synced]
         if enabled.any():
             # the ramp ends exactly on the target (no drift from the matrix product)
-            self.model.state[enabled & synced, CascadeState.SETPOINT] = target[enabled & synced]
+            self.model.state[enabled & synced, _SETPOINT] = target[enabled & synced]
 
     # -- CiA-402 and NMT ---------------------------------------------------------------------------------
     def _statusword(self, i: int) -> int:
@@ -544,11 +551,11 @@ class SimulatedDrives:
             if index == 0x6061:
                 return self.mode[i]
             if index == 0x6064:
-                return int(math.floor(x[i, CascadeState.POSITION] * self.counts_per_rad[i] + 0.5))
+                return int(math.floor(x[i, _POSITION] * self.counts_per_rad[i] + 0.5))
             if index == 0x606C:
-                return int(round(x[i, CascadeState.VELOCITY] * self.counts_per_rad[i]))
+                return int(round(x[i, _VELOCITY] * self.counts_per_rad[i]))
             if index == 0x6077:
-                return int(round(1000.0 * self.model.kt * x[i, CascadeState.CURRENT] / self.rated_torque_nm[i]))
+                return int(round(1000.0 * self.model.kt * x[i, _CURRENT] / self.rated_torque_nm[i]))
             if index == 0x6040:
                 return int(self.controlword[i])
             if index == 0x607A:
