@@ -32,7 +32,7 @@ from cdpr_printer.errors import DriveFault
 from cdpr_printer.host.homing import pose_from_encoders
 from cdpr_printer.launch import make_host
 from cdpr_printer.motion.trajectory import tip_to_platform
-from cdpr_printer.sim.drives import HEARTBEAT_EMCY
+from cdpr_printer.bus.od import HEARTBEAT_EMCY
 from cdpr_printer.sim.faults import FAULT_EMCY_CODE
 from cdpr_printer.sim.process import SimulatedDrivesProcess
 

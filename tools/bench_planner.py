@@ -45,7 +45,7 @@ def bench_plan(path: Path, machine, robot, sample: bool, repeat: int):
         sink = (lambda block: None) if sample else None
         model = CableRobotLimits.of(robot) if robot is not None else None
         planner = Planner.of(machine, model, sink=sink)
-        interp = GCodeInterpreter(planner, machine.volume, machine.platform, machine.extruder, RecordingHooks())
+        interp = GCodeInterpreter.of(machine, planner, RecordingHooks())
         lines = list(read_file(path))  # parse outside the timing: this measures planning
         start = time.perf_counter()
         interp.run(lines)
