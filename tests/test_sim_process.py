@@ -26,13 +26,13 @@ from test_drives import MOTOR, PERIOD, SERVO, make_bus
 from cdpr_printer.bus.cia402 import Controlword, State, state_from_statusword
 from cdpr_printer.bus.clock import RealClock
 from cdpr_printer.bus.master import DriveBus
+from cdpr_printer.bus.od import HEARTBEAT_EMCY
 from cdpr_printer.cli.main import main
 from cdpr_printer.config.loader import load_machine
 from cdpr_printer.errors import DriveFault
 from cdpr_printer.host.homing import pose_from_encoders
 from cdpr_printer.launch import make_host
 from cdpr_printer.motion.trajectory import tip_to_platform
-from cdpr_printer.bus.od import HEARTBEAT_EMCY
 from cdpr_printer.sim.faults import FAULT_EMCY_CODE
 from cdpr_printer.sim.process import SimulatedDrivesProcess
 
