@@ -1,17 +1,34 @@
-"""The §4 circle experiment on the twin: the path, repeatability, the value of elastic compensation, the CLI."""
+"""The §4 circle experiment on the twin through the print host: the path, the host's targets, repeatability, the
+value of elastic compensation, the CLI."""
 
 from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from machines import make_machine
 
 from cdpr_printer.cli import circle as circle_cli
-from cdpr_printer.twin.circle import CircleSpec, circle_path, format_table, quintic, run_circle
+from cdpr_printer.errors import CdprError
+from cdpr_printer.host.host import Host
+from cdpr_printer.model.preload import preload_distribution
+from cdpr_printer.twin.body import Twin
+from cdpr_printer.twin.circle import (
+    TABLE_5_PRELOAD_N,
+    CircleSpec,
+    circle_block,
+    circle_path,
+    controller_machine,
+    format_table,
+    quintic,
+    run_circle,
+)
 from cdpr_printer.twin.mismatch import Mismatch
+from cdpr_printer.twin.simulate import instant_heaters
+from cdpr_printer.twin.world import TwinWorld
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +52,7 @@ def test_the_angle_follows_a_quintic_with_zero_speed_at_0_and_360_degrees():
 
 @pytest.fixture(scope="module")
 def rigid_and_elastic(machine):
-    return [run_circle(machine, CircleSpec(platform="optim", elastic=e, drives="direct")) for e in (False, True)]
+    return [run_circle(machine, CircleSpec(platform="optim", elastic=e)) for e in (False, True)]
 
 
 def test_elastic_compensation_reduces_the_error(rigid_and_elastic):
@@ -49,8 +66,8 @@ def test_elastic_compensation_reduces_the_error(rigid_and_elastic):
     assert sum(elastic["slack_events"]) == 0
 
 
-def test_full_loop_through_drivebus_meets_the_cabfab_goal_with_elastic_and_dynamic_compensation(machine):
-    run = run_circle(machine, CircleSpec(platform="optim", elastic=True, dynamic=True, drives="bus"))
+def test_full_loop_through_the_host_meets_the_cabfab_goal_with_elastic_and_dynamic_compensation(machine):
+    run = run_circle(machine, CircleSpec(platform="optim", elastic=True, dynamic=True))
     t = run.table()
     print()
     print(format_table([run]))
@@ -62,8 +79,9 @@ def test_full_loop_through_drivebus_meets_the_cabfab_goal_with_elastic_and_dynam
 
 
 def test_the_circle_test_is_bit_for_bit_repeatable_for_a_seed(machine):
+    # 2 s: a shorter circle asks the winches for more than the master's one-period jump limit
     spec = CircleSpec(platform="init_x", elastic=True, mismatch=Mismatch(seed=11, anchor_m=0.5e-3, radius_m=0.05e-3),
-                      tracker_noise_m=21e-6, duration_s=0.6, hold_s=0.0, drives="direct")
+                      tracker_noise_m=21e-6, duration_s=2.0, hold_s=0.0)
     a, b = run_circle(machine, spec), run_circle(machine, spec)
     assert np.array_equal(a.measured_m, b.measured_m)
     assert a.table() == b.table()
@@ -80,11 +98,42 @@ def test_command_prints_table_7_json_and_writes_the_figures(machine, tmp_path, c
     pytest.importorskip("matplotlib")
     parser = argparse.ArgumentParser()
     circle_cli.add_parser(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["circle-test", "--platform", "optim", "--elastic", "--direct", "--duration", "0.5",
+    args = parser.parse_args(["circle-test", "--platform", "optim", "--elastic", "--duration", "2",
                               "--json", "--plot", str(tmp_path)])
     assert circle_cli.run(args, machine) == 0
     out = json.loads(capsys.readouterr().out)
     assert set(out["circular_um"]) == {"min", "max", "rms"} and set(out["height_um"]) == {"min", "max", "rms"}
-    assert out["elastic"] and not out["dynamic"] and out["samples"] == 101
+    assert out["elastic"] and not out["dynamic"] and out["samples"] == 401  # 2 s at 200 Hz
     assert sorted(p.name for p in tmp_path.iterdir()) == ["circle_optim_l1_elastic_errors.png",
                                                           "circle_optim_l1_elastic_fft.png"]
+
+
+def test_the_host_streams_the_circle_from_its_own_home_calibration(machine, rigid_and_elastic):
+    _, elastic = rigid_and_elastic
+    # the poses the host streamed are the circle's at the control period (6.28 s + 0.2 s hold, both ends)
+    period = machine.bus.period_s
+    expected, _ = circle_path(np.arange(int(round(6.28 / period)) + int(round(0.2 / period)) + 1) * period)
+    assert elastic.commanded_poses.shape == expected.shape
+    assert np.allclose(elastic.commanded_poses, expected, rtol=0, atol=1e-12)
+    # the host read the preload from the torques at rest: the twin's tensions there (preload_distribution of
+    # Table 5), within what the controller's winding radius and the torque feedback resolve
+    assert np.abs(elastic.measured_preload_n - elastic.preload_n).max() < 0.5
+
+
+def test_play_refuses_without_the_drives_and_away_from_the_platform(machine, tmp_path):
+    start = circle_path(np.zeros(1))[0][0]
+    ctrl = controller_machine(machine, "optim", start)
+    twin = Twin(ctrl)
+    world = TwinWorld(ctrl, twin, start, preload_distribution(twin.robot, start, TABLE_5_PRELOAD_N["optim"][1]))
+    host = Host(ctrl, tmp_path, world=world, heaters=instant_heaters(ctrl))
+    block = circle_block(ctrl.bus.period_s, 6.28, 0.0)
+    try:
+        with pytest.raises(CdprError, match="not started"):
+            host.play(block)
+        host.start()
+        assert host.enabled
+        shifted = replace(block, poses=block.poses + np.array([1e-3, 0, 0, 0, 0, 0]))
+        with pytest.raises(CdprError, match="away from the platform"):
+            host.play(shifted)
+    finally:
+        host.close()

@@ -39,7 +39,8 @@ def mismatch_from_args(args) -> Mismatch:
 def add_parser(subparsers):
     p = subparsers.add_parser("circle-test", help="the paper's circle experiment (§4) on the digital twin",
                               description="Run the §4 circle (r = 0.1 m at z = -0.2 m in 6.28 s) through "
-                                          "the drives and the platform twin; print Table 7's errors.")
+                                          "the print host, the simulated CAN bus and the platform twin; "
+                                          "print Table 7's errors.")
     p.add_argument("--platform", choices=("init_x", "optim"), default=None,
                    help="platform of Table 1 (default: machine.cfg's choice)")
     p.add_argument("--preload", type=int, choices=(1, 2, 3), default=1, help="initial preload level of Table 5")
@@ -52,7 +53,6 @@ def add_parser(subparsers):
                    help=f"add the tracker's {TRACKER_ACCURACY_M * 1e6:g} µm noise to every coordinate")
     p.add_argument("--duration", type=float, default=CIRCLE_DURATION_S, metavar="S",
                    help="time for the circle (default 6.28 s, §4.1: 0.1 m/s on average)")
-    p.add_argument("--direct", action="store_true", help="drive models without the CAN layer (faster)")
     p.add_argument("--compare", action="store_true",
                    help="also run the rigid model and, with --plot, draw Figure 27 (with/without elastic)")
     p.add_argument("--json", action="store_true", help="print the table as JSON")
@@ -67,8 +67,7 @@ def spec_from_args(args, machine: Machine) -> CircleSpec:
         mismatch = mismatch_from_args(args)
     return CircleSpec(platform=args.platform or machine.platform.name, preload=args.preload,
                       elastic=args.elastic or args.dynamic, dynamic=args.dynamic, mismatch=mismatch,
-                      tracker_noise_m=TRACKER_ACCURACY_M if args.tracker_noise else 0.0,
-                      drives="direct" if args.direct else "bus", duration_s=args.duration)
+                      tracker_noise_m=TRACKER_ACCURACY_M if args.tracker_noise else 0.0, duration_s=args.duration)
 
 
 def run(args, machine: Machine | None = None) -> int:

@@ -3,6 +3,7 @@
     Host(machine, state_dir, *, world: World | None = None, heaters: Heaters | None = None, robot=None,
          realtime=None, chunk_s=0.2, respond=None, inertial=False)
         .start() ; .run_file(path, resume: JobState | None = None) -> RunStats ; .run_line(text)
+        .play(block: SetpointBlock)   a pre-sampled platform trajectory through the same stream (circle-test)
         .request_stop(reason) (thread-safe) ; .coordinated_stop(reason) ; .status() -> dict ; .close()
     make_host(machine, state_dir, ...) (launch.py) builds the world and heaters from machine.cfg.
 
@@ -52,7 +53,7 @@ from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.preload import check_preload, format_preload
 from cdpr_printer.model.robot import CableRobot, format_pose
 from cdpr_printer.motion.planner import Planner
-from cdpr_printer.motion.trajectory import platform_to_tip
+from cdpr_printer.motion.trajectory import SetpointBlock, platform_to_tip
 from cdpr_printer.units import MM
 
 __all__ = ["Host", "RunStats", "StopRequested"]
@@ -293,6 +294,28 @@ class Host(Streaming, Heating, HostHooks):
     def flush(self) -> None:
         self.gcode.planner.flush()
         self.motion_done()
+
+    # the start pose of `play` may differ from the host's pose by the forward model's tolerance, no more
+    PLAY_START_TOL = 1e-6  # m and rad
+
+    def play(self, block: SetpointBlock) -> None:
+        """Stream a pre-sampled platform trajectory (N samples at the control period, from the host's present
+        pose; E constant or the extruder hot) through the same model, chunks and supervision as the planner's
+        output, and return when the drives have run it; the planner then restarts at its last pose. Raises
+        CdprError when motion is not allowed or the block does not start where the platform is."""
+        self._require_motion()
+        self.flush()
+        step = np.abs(np.asarray(block.poses[0], dtype=float) - self.pose).max() if len(block) else 0.0
+        if step > self.PLAY_START_TOL:
+            raise CdprError(f"play: the trajectory starts {step:.3g} (m or rad) away from the platform's pose "
+                            f"{format_pose(self.pose)}")
+        try:
+            self._on_block(block)
+            self._finish_stream()
+        except (DriveFault, HeaterFault, StopRequested, GCodeError) as e:
+            self.coordinated_stop(str(e))
+            raise
+        self.reset_motion()
 
     def motion_done(self) -> None:
         """HostHooks: after a flush every heater and fan change read with the moves is due."""

@@ -75,7 +75,9 @@ class CableRobotLimits:
 
     def _limits_now(self) -> tuple:
         r = self.robot
-        return (r.t_ref_n, r.t_min_n, r.t_max_n, r.margin_n, r.torque_max_nm, r.method)
+        # t_ref_n may be one tension or one per cable (an array): compared as a tuple of floats
+        return (tuple(np.atleast_1d(r.t_ref_n).astype(float).tolist()), r.t_min_n, r.t_max_n, r.margin_n,
+                r.torque_max_nm, r.method)
 
     def _winch_rates(self, samples: PathSamples) -> tuple[np.ndarray, MoveFailure | None]:
         """The largest winch rate per unit of path (N,) at each sample, and the first rejected sample.

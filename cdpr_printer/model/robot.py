@@ -117,7 +117,7 @@ class CableRobot:
     Per cable, as (8, 1) columns for the pulley model: px, py, pz the frame pulley points P_i (m), r_p the
     effective pulley radii (m), the paper's symbols; pulley_points_m (8, 3) the same P_i as rows. Per cable
     (8,): const_length_m, cut_length_m, capacity_m, max_angle_rad (the winding angle at which the winch is
-    full). Limits: t_min_n, t_max_n, t_ref_n (the distribution's reference tension, which SET_PRELOAD
+    full). Limits: t_min_n, t_max_n, t_ref_n (the distribution's reference tension, one or (8,) per cable; SET_PRELOAD
     changes), margin_n in N, torque_max_nm.
     """
 
@@ -237,7 +237,7 @@ class CableRobot:
         lo, hi = self.t_min_n + margin_n, self.t_max_n - margin_n
         if (method or self.method) == "closed_form":
             return tension_mod.closed_form(w, w_ext, lo, hi)
-        return tension_mod.exact(w, w_ext, lo, hi, float(np.clip(self.t_ref_n, lo, hi)))
+        return tension_mod.exact(w, w_ext, lo, hi, np.clip(self.t_ref_n, lo, hi))  # t_ref_n: N, or (8,) per cable
 
     # --- winch --------------------------------------------------------------------------------------
 

@@ -30,19 +30,21 @@ Modelling choices (docs/twin.md):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+import tempfile
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from cdpr_printer.config.machine import Machine
-from cdpr_printer.host.world import open_drive_bus
-from cdpr_printer.model import tension as tension_mod
+from cdpr_printer.host.host import Host
+from cdpr_printer.host.stream import StreamChunk
 from cdpr_printer.model.preload import PRELOAD_MIN_N, preload_distribution
 from cdpr_printer.model.robot import CableRobot
+from cdpr_printer.motion.trajectory import LINE, SetpointBlock
 from cdpr_printer.twin.body import Twin, TwinParams
-from cdpr_printer.twin.coupling import DirectDrives
 from cdpr_printer.twin.laser_tracker import LaserTracker
 from cdpr_printer.twin.mismatch import Mismatch, perturb
+from cdpr_printer.twin.simulate import instant_heaters
 from cdpr_printer.twin.world import TwinWorld
 
 # Table 5: initial preload levels in N of cables 1..8, estimated on the prototype from the motor torques
@@ -64,12 +66,11 @@ TABLE_7_PAPER_UM = {
 CIRCLE_RADIUS_M = 0.1  # §4.1
 CIRCLE_CENTRE_M = (0.0, 0.0, -0.2)
 CIRCLE_DURATION_S = 6.28
-SETTLE_S = 0.1  # held after enabling, while the controller reads the encoders and torques
 
 
 @dataclass(frozen=True)
 class CircleSpec:
-    """One circle run. drives: "bus" (DriveBus over the simulated CAN bus) or "direct" (no CAN)."""
+    """One circle run, through the print host and the simulated CAN bus."""
 
     platform: str = "init_x"
     preload: int = 1
@@ -79,7 +80,6 @@ class CircleSpec:
     tracker_noise_m: float = 0.0
     duration_s: float = CIRCLE_DURATION_S
     hold_s: float = 0.2  # after the circle, still recorded (plots)
-    drives: str = "bus"
     params: TwinParams = field(default_factory=TwinParams)
 
     @property
@@ -110,6 +110,7 @@ class CircleRun:
     modes_hz: np.ndarray  # (6,) small-oscillation frequencies at the start pose
     substeps: int
     period_s: float
+    commanded_poses: np.ndarray  # (M, 6) the platform poses the host streamed, one per control period
 
     @property
     def on_circle(self) -> np.ndarray:
@@ -125,7 +126,7 @@ class CircleRun:
         s = self.spec
         return {
             "platform": s.platform, "preload_level": s.preload, "elastic": s.elastic, "dynamic": s.dynamic,
-            "mismatch": s.mismatch.describe() if s.mismatch else None, "drives": s.drives,
+            "mismatch": s.mismatch.describe() if s.mismatch else None, "drives": "bus",
             "tracker_noise_um": s.tracker_noise_m * 1e6, "duration_s": s.duration_s, "samples": int(m.sum()),
             "circular_um": stats(r), "height_um": stats(h),
             "lag_ms": self.lag_s * 1e3,
@@ -174,105 +175,128 @@ def circle_path(t_s: np.ndarray, duration_s: float = CIRCLE_DURATION_S, radius_m
 
 # --- one run -------------------------------------------------------------------------------------------------
 
+class RigidCableRobot(CableRobot):
+    """The controller's model without eq. 22 (Table 7's "nominal" rows): inextensible cables, the geometric
+    chain only. Injected into the `Host` as its robot, so that its streaming, home calibration and pose from
+    the encoders all use the same rigid model (the tension distribution is still computed, for the checks)."""
+
+    def inverse(self, poses, elastic: bool = False, accel=None, extra_wrench=None, tensions_n=None):
+        return super().inverse(poses, elastic=False, accel=accel, extra_wrench=extra_wrench, tensions_n=tensions_n)
+
+    def forward(self, motor_angles_rad, guess=None, elastic: bool = False, lengths: bool = False):
+        return super().forward(motor_angles_rad, guess=guess, elastic=False, lengths=lengths)
+
+
+def controller_machine(machine: Machine, platform: str, start_pose) -> Machine:
+    """The controller's machine for the experiment: `platform` mounted, the home pose at the circle's start
+    (the platform rests there when the drives are enabled, as on a fixture) and the tension distribution
+    of the paper (exact, nearest the reference; lower bound PRELOAD_MIN_N, since Table 5 goes down to
+    2.05 N and the host's preload check must accept it)."""
+    m = machine.with_platform(platform)
+    volume = replace(m.volume, home_pose=np.asarray(start_pose, dtype=float).copy())
+    return replace(m, volume=volume, tension=replace(m.tension, min_n=PRELOAD_MIN_N, method="exact"))
+
+
+def circle_block(period_s: float, duration_s: float, hold_s: float) -> SetpointBlock:
+    """The circle and the hold after it sampled at the control period, as a `SetpointBlock` for `Host.play`
+    (E constant at 0: nothing is extruded; one DWELL-free LINE segment)."""
+    n = int(round(duration_s / period_s)) + int(round(hold_s / period_s)) + 1
+    t = np.arange(n) * period_s
+    poses, vel = circle_velocities(t, duration_s)
+    zeros, zi = np.zeros(n), np.zeros(n, dtype=int)
+    return SetpointBlock(t_s=t, poses=poses, velocities=vel, e_m=zeros, e_velocity_m_s=zeros, line_no=zi,
+                         offset=zi, path_rate=np.linalg.norm(vel[:, :3], axis=1), path_accel=zeros.copy(),
+                         path_jerk=zeros.copy(), segment=zi, kind=np.full(n, LINE))
+
+
+def circle_velocities(t_s: np.ndarray, duration_s: float = CIRCLE_DURATION_S, radius_m: float = CIRCLE_RADIUS_M,
+                      centre_m=CIRCLE_CENTRE_M):
+    """Platform poses (N, 6) and velocities (N, 6) on the circle at times t_s (N,)."""
+    poses, _ = circle_path(t_s, duration_s, radius_m, centre_m)
+    s, ds, _ = quintic(np.asarray(t_s, dtype=float) / duration_s)
+    phi, dphi = 2 * math.pi * s, 2 * math.pi * ds / duration_s
+    vel = np.zeros_like(poses)
+    vel[:, 0] = -radius_m * dphi * np.sin(phi)
+    vel[:, 1] = radius_m * dphi * np.cos(phi)
+    return poses, vel
+
+
+class _Recorder:
+    """The host's chunk observer: what the drives ran of the circle (targets, encoders, winding radii) and
+    the twin time at which the first target reached the drives."""
+
+    def __init__(self, twin: Twin, period_s: float, n: int):
+        self.twin, self.period_s, self.n = twin, period_s, n
+        self.t0: float | None = None
+        self.targets: list[np.ndarray] = []
+        self.position: list[np.ndarray] = []
+        self.radius: list[np.ndarray] = []
+        self.poses: list[np.ndarray] = []
+
+    def __call__(self, chunk: StreamChunk, res) -> None:
+        if self.t0 is None:
+            # on the virtual clock the chunk has just run: its first target reached the drives k periods ago
+            self.t0 = self.twin.time_s - len(chunk) * self.period_s
+        self.targets.append(chunk.targets[:, : self.n].copy())
+        self.position.append(res.position_rad[:, : self.n].copy())
+        self.radius.append(chunk.inverse.radius_m.copy())
+        self.poses.append(chunk.block.poses[chunk.start:chunk.stop].copy())
+
+
 def run_circle(machine: Machine, spec: CircleSpec = CircleSpec()) -> CircleRun:
-    """Run the circle experiment on the twin; see the module docstring."""
+    """Run the circle experiment through the print host on the twin; see the module docstring."""
     if spec.preload not in (1, 2, 3):
         raise ValueError(f"preload level must be 1, 2 or 3 (Table 5), got {spec.preload}")
     if spec.dynamic and not spec.elastic:
         raise ValueError("dynamic compensation acts through the elastic model: it needs elastic=True")
-    ctrl_machine = machine.with_platform(spec.platform)
-    twin_machine = perturb(ctrl_machine, spec.mismatch)
-    ctrl = CableRobot(ctrl_machine)
-    twin = Twin(twin_machine, spec.params)
-    period = ctrl_machine.bus.period_s
+    period = machine.bus.period_s
     start = circle_path(np.zeros(1), spec.duration_s)[0][0]
+    ctrl_machine = controller_machine(machine, spec.platform, start)
+    twin = Twin(perturb(ctrl_machine, spec.mismatch), spec.params)
+    robot = (CableRobot if spec.elastic else RigidCableRobot)(ctrl_machine)
     preload = preload_distribution(twin.robot, start, TABLE_5_PRELOAD_N[spec.platform][spec.preload])
     point_b = ctrl_machine.platform.anchors_m[0]  # point 1: CB_1
     tracker = LaserTracker(point_b, noise_m=spec.tracker_noise_m, seed=0 if spec.mismatch is None else
                            spec.mismatch.seed)
-    n_settle = int(round(SETTLE_S / period))
-    if spec.drives == "bus":
-        world = TwinWorld(ctrl_machine, twin, start, preload)
-        modes = twin.modal_frequencies()
-        twin.observers.append(tracker)
-        cable_axes = world.drives.cable_axes
-        substeps = world.substeps
-        bus = open_drive_bus(ctrl_machine, world.clock, world.link())
+    world = TwinWorld(ctrl_machine, twin, start, preload)
+    modes = twin.modal_frequencies()
+    twin.observers.append(tracker)
+    rec = _Recorder(twin, period, robot.n)
+    with tempfile.TemporaryDirectory(prefix="cdpr-circle-") as state:
+        host = Host(ctrl_machine, state, world=world, heaters=instant_heaters(ctrl_machine), robot=robot,
+                    inertial=spec.dynamic)
         try:
-            bus.start()
-            hold = bus.feedback.position_rad.copy()
-            settle = bus.stream(np.tile(hold, (n_settle, 1)))
-            theta0 = settle.position_rad[-1][cable_axes]
-            torque0 = settle.torque_nm[-1][cable_axes]
-            targets, measured_preload, radius0 = _commands(ctrl, spec, theta0, torque0, period)
-            block = np.tile(hold, (len(targets), 1))
-            block[:, cable_axes] = targets
-            t0 = twin.time_s
-            tracker.restart(t0)
+            # first start on the fixture: HOME_CALIBRATE from the encoders, the preload read from the torques
+            host.start()
+            measured_preload = host.preload.tension_n.copy()
+            # §4.3: the measured preload is the reference of the tension distribution; calibrating again
+            # with it makes the targets θ(x) − θ(x0) + θ_encoder(x0) with one and the same θ (§3.2.2)
+            robot.t_ref_n = measured_preload
+            host.home_calibrate()
+            host.chunk_observer = rec
+            tracker.restart(twin.time_s)
             twin.reset_stats()
-            res = bus.stream(block)
-            position = res.position_rad[:, cable_axes]
+            host.play(circle_block(period, spec.duration_s, spec.hold_s))
         finally:
-            bus.close()
-            world.close()
-    elif spec.drives == "direct":
-        theta_rest = twin.set_rest(start, preload)
-        modes = twin.modal_frequencies()
-        twin.observers.append(tracker)
-        drv = DirectDrives(ctrl_machine, twin)
-        drv.hold_at(theta_rest)
-        substeps = drv.model.substeps
-        hold = drv.position_rad
-        for _ in range(n_settle):
-            drv.cycle(hold)
-        theta0, torque0 = drv.position_rad, drv.torque_nm
-        targets, measured_preload, radius0 = _commands(ctrl, spec, theta0, torque0, period)
-        t0 = twin.time_s
-        tracker.restart(t0)
-        twin.reset_stats()
-        position = np.empty_like(targets)
-        for k, row in enumerate(targets):
-            position[k] = drv.position_rad  # what the SYNC of cycle k samples, as on the bus
-            drv.cycle(row)
-    else:
-        raise ValueError(f"drives must be 'bus' or 'direct', got {spec.drives!r}")
+            host.close()
+    targets, position = np.concatenate(rec.targets), np.concatenate(rec.position)
+    radius = np.concatenate(rec.radius)
     t_abs, measured = tracker.samples()
-    time_s = t_abs - t0
+    time_s = t_abs - rec.t0
     poses, _ = circle_path(time_s, spec.duration_s)
     desired = poses[:, :3] + point_b  # orientation 0 all along
     centre = np.asarray(CIRCLE_CENTRE_M) + point_b
     radial = np.hypot(measured[:, 0] - centre[0], measured[:, 1] - centre[1]) - CIRCLE_RADIUS_M
     height = measured[:, 2] - desired[:, 2]
-    fe = targets[:-1] - position[1:]  # the master's check: previous target − actual at this SYNC
+    fe = np.abs(targets[:-1] - position[1:])  # the master's check: previous target − actual at this SYNC
     return CircleRun(
         spec=spec, time_s=time_s, measured_m=measured, desired_m=desired, radial_m=radial, height_m=height,
         preload_n=preload, measured_preload_n=measured_preload,
         tension_min_n=twin.t_min_seen.copy(), tension_max_n=twin.t_max_seen.copy(),
-        slack_events=twin.slack_events.copy(), following_error_max_rad=np.abs(fe).max(axis=0),
-        following_error_max_m=np.abs(fe).max(axis=0) * radius0,
-        lag_s=_lag(time_s, measured, desired, spec.duration_s), modes_hz=modes, substeps=substeps,
-        period_s=period)
-
-
-def _commands(ctrl: CableRobot, spec: CircleSpec, theta0, torque0, period):
-    """Motor angle targets (K, 8) of the circle plus the hold, from the encoder angles and torques read at
-    rest (§3.2.2: q = θ_init + θ(x) − θ(x_0)); also the preload read from the torques (8,) and the
-    winding radii (8,) the controller uses at rest."""
-    n_move = int(round(spec.duration_s / period))
-    n_hold = int(round(spec.hold_s / period))
-    t = np.arange(n_move + n_hold + 1) * period
-    poses, acc = circle_path(t, spec.duration_s)
-    # §3.3.3: preload from the torques through the controller's winding radius at the measured angles
-    radius0 = ctrl.winding_radius(theta0)
-    measured = ctrl.tension_from_torque(torque0, theta0)
-    if spec.elastic:
-        w = ctrl.wrench_matrix(poses)
-        w_ext = ctrl.external_wrench(poses, accel=acc if spec.dynamic else None)
-        tensions = tension_mod.exact(w, w_ext, PRELOAD_MIN_N, ctrl.t_max_n, measured).tension_n
-    else:
-        tensions = np.tile(measured, (len(t), 1))
-    theta = ctrl.inverse(poses, elastic=spec.elastic, tensions_n=tensions).motor_angle_rad
-    return theta0 + (theta - theta[0]), measured, radius0
+        slack_events=twin.slack_events.copy(), following_error_max_rad=fe.max(axis=0),
+        following_error_max_m=(fe * radius[1:]).max(axis=0),
+        lag_s=_lag(time_s, measured, desired, spec.duration_s), modes_hz=modes, substeps=world.substeps,
+        period_s=period, commanded_poses=np.concatenate(rec.poses))
 
 
 def _lag(time_s, measured, desired, duration_s) -> float:
