@@ -117,7 +117,7 @@ def test_the_host_streams_the_circle_from_its_own_home_calibration(machine, rigi
     assert np.allclose(elastic.commanded_poses, expected, rtol=0, atol=1e-12)
     # the host read the preload from the torques at rest: the twin's tensions there (preload_distribution of
     # Table 5), within what the controller's winding radius and the torque feedback resolve
-    assert np.abs(elastic.measured_preload_n - elastic.preload_n).max() < 0.5
+    assert np.abs(elastic.measured_preload_n - elastic.preload_n).max() < 0.1  # 0.04 N seen
 
 
 def test_play_refuses_without_the_drives_and_away_from_the_platform(machine, tmp_path):

@@ -1,9 +1,13 @@
 """The paper's circle experiment (§4) on the digital twin: `cdpr-printer circle-test`.
 
     run_circle(machine, CircleSpec(...)) -> CircleRun      one run; .table() the Table 7 row as a dict
+    controller_machine(machine, platform, start_pose (6,)) -> Machine    the host's machine for the run
+    circle_block(period_s, duration_s, hold_s) -> SetpointBlock          the circle for `Host.play`
+    RigidCableRobot(machine)                                 the controller's model without eq. 22
     format_table(runs) -> str                               Table 7 layout, µm
     details(run) -> str                                     lag, tensions, slack, following error, modes
-    circle_path(t_s (N,), ...) -> poses (N, 6), accelerations (N, 6) ; quintic(tau) -> s, s', s''
+    circle_path(t_s (N,), ...) -> poses (N, 6), accelerations (N, 6) ; circle_velocities -> poses, velocities
+    quintic(tau) -> s, s', s''
 
 The experiment (§3.2.2, §4.1): the platform rests at (0.1, 0, −0.2) m, orientation 0, with the initial
 preload of Table 5; the controller then drives it once round the horizontal circle of radius 0.1 m about
@@ -20,11 +24,17 @@ Modelling choices (docs/twin.md):
   leave ≈ 3 N of F_z, as Table 6 found on the prototype). The twin starts in equilibrium with the tensions
   nearest to Table 5's, in the least-squares sense, among those that balance its own weight (the kernel
   projection of `tension.exact` with Table 5 as the per-cable reference, bounds [1 N, t_max]).
-- As on the prototype, the controller reads the initial motor angles from the encoders and the preload
-  from the motor torques (t = τ / r_e(θ), §3.3.3) after the drives are enabled, and commands
-  q(t) = θ_init + θ_model(x(t)) − θ_model(x(0)) (§3.2.2). The rigid model is the geometric chain only;
-  `elastic` adds eq. 22 with tensions from the distribution nearest to the measured preload (§4.3), and
-  `dynamic` adds the platform's inertial wrench to that distribution.
+- The controller is the print host (`Host`, the same model, chunks, supervision and bus as `print` and
+  `simulate`), with the twin as the world behind its simulated CAN bus (`TwinWorld`). Its machine is the
+  controller's with the home pose at the circle's start and tension.min = PRELOAD_MIN_N (Table 5 goes down
+  to 2.05 N) (`controller_machine`). As on the prototype it reads the initial motor angles from the
+  encoders and the preload from the motor torques (t = τ / r_e(θ), §3.3.3) at its first start on the
+  fixture; the measured preload becomes the per-cable reference of its tension distribution (§4.3) and it
+  calibrates home again with it, so that the targets it streams are q(t) = θ_init + θ_model(x(t)) −
+  θ_model(x(0)) (§3.2.2) with one θ_model. The circle, sampled at the control period (`circle_block`),
+  goes through `Host.play`. The rigid model (`RigidCableRobot`, the host's robot for elastic=False) is the
+  geometric chain only; `elastic` adds eq. 22 with the host's tension distribution, and `dynamic` its
+  inertial wrench (`Host(inertial=True)`, from the sampled velocities).
 """
 
 from __future__ import annotations
@@ -199,7 +209,7 @@ def controller_machine(machine: Machine, platform: str, start_pose) -> Machine:
 
 def circle_block(period_s: float, duration_s: float, hold_s: float) -> SetpointBlock:
     """The circle and the hold after it sampled at the control period, as a `SetpointBlock` for `Host.play`
-    (E constant at 0: nothing is extruded; one DWELL-free LINE segment)."""
+    (E constant at 0: nothing is extruded; one LINE segment, G-code line 0)."""
     n = int(round(duration_s / period_s)) + int(round(hold_s / period_s)) + 1
     t = np.arange(n) * period_s
     poses, vel = circle_velocities(t, duration_s)
