@@ -115,6 +115,9 @@ def test_the_host_streams_the_circle_from_its_own_home_calibration(machine, rigi
     expected, _ = circle_path(np.arange(int(round(6.28 / period)) + int(round(0.2 / period)) + 1) * period)
     assert elastic.commanded_poses.shape == expected.shape
     assert np.allclose(elastic.commanded_poses, expected, rtol=0, atol=1e-12)
+    # §3.2.2, q = θ_init + θ(x) − θ(x0): the first target is the encoder at rest. Calibrated with the default
+    # 30 N reference instead of the measured preload it would be 0.8–2.1 mm of cable away (θ(x0) differs)
+    assert np.abs(elastic.targets_rad[0] - elastic.position_rad[0]).max() < 1e-9
     # the host read the preload from the torques at rest: the twin's tensions there (preload_distribution of
     # Table 5), within what the controller's winding radius and the torque feedback resolve
     assert np.abs(elastic.measured_preload_n - elastic.preload_n).max() < 0.1  # 0.04 N seen

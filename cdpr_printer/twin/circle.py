@@ -121,6 +121,8 @@ class CircleRun:
     substeps: int
     period_s: float
     commanded_poses: np.ndarray  # (M, 6) the platform poses the host streamed, one per control period
+    targets_rad: np.ndarray  # (M, 8) the cable targets the host streamed for them
+    position_rad: np.ndarray  # (M, 8) the encoders at the SYNC of each (the first: at rest, before the circle)
 
     @property
     def on_circle(self) -> np.ndarray:
@@ -306,7 +308,7 @@ def run_circle(machine: Machine, spec: CircleSpec = CircleSpec()) -> CircleRun:
         slack_events=twin.slack_events.copy(), following_error_max_rad=fe.max(axis=0),
         following_error_max_m=(fe * radius[1:]).max(axis=0),
         lag_s=_lag(time_s, measured, desired, spec.duration_s), modes_hz=modes, substeps=world.substeps,
-        period_s=period, commanded_poses=np.concatenate(rec.poses))
+        period_s=period, commanded_poses=np.concatenate(rec.poses), targets_rad=targets, position_rad=position)
 
 
 def _lag(time_s, measured, desired, duration_s) -> float:
