@@ -14,7 +14,10 @@ from machines import make_machine
 from cdpr_printer.cli import circle as circle_cli
 from cdpr_printer.errors import CdprError
 from cdpr_printer.host.host import Host
+from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.preload import preload_distribution
+from cdpr_printer.model.robot import CableRobot
+from cdpr_printer.motion.protocols import PathSamples
 from cdpr_printer.twin.body import Twin
 from cdpr_printer.twin.circle import (
     TABLE_5_PRELOAD_N,
@@ -140,3 +143,19 @@ def test_play_refuses_without_the_drives_and_away_from_the_platform(machine, tmp
             host.play(shifted)
     finally:
         host.close()
+
+
+def test_the_planner_limits_take_a_per_cable_reference_tension(machine):
+    # the circle sets the host robot's t_ref_n to the measured preload (8,); the planner's cache keys on it
+    start = circle_path(np.zeros(1))[0][0]
+    robot = CableRobot(controller_machine(machine, "optim", start))
+    limits = CableRobotLimits.of(robot)
+    poses = start[None, :] + np.outer(np.linspace(0, 0.02, 5), [1, 0, 0, 0, 0, 0])
+    samples = PathSamples(poses=poses, rates=np.tile([1.0, 0, 0, 0, 0, 0], (5, 1)), move=np.zeros(5, dtype=int),
+                          moves=1)
+    scalar = limits.limit_moves(samples)
+    robot.t_ref_n = preload_distribution(robot, start, TABLE_5_PRELOAD_N["optim"][1])
+    per_cable = limits.limit_moves(samples)
+    assert scalar.failure is None and per_cable.failure is None
+    # the winch rates are geometric (no elastic stretch in r_e): the same speed cap either way
+    assert per_cable.speed == pytest.approx(scalar.speed)
