@@ -247,15 +247,12 @@ class Host(Streaming, Heating, HostHooks):
 
     # --- running G-code ----------------------------------------------------------------------------------
 
-    def require_motion(self) -> None:
-        """Raise CdprError unless motion is allowed now (front-end commands such as JOG check first)."""
-        self._require_motion()
-
     def clear_abort(self) -> None:
         """Forget a stop request, so that motion may run again (ENABLE)."""
         self._abort.clear()
 
-    def _require_motion(self) -> None:
+    def require_motion(self) -> None:
+        """Raise CdprError unless motion is allowed now (front-end commands such as JOG check first)."""
         self._require_bus()
         if self.offsets is None or self.pose is None:
             raise CdprError("motion refused: the pose is not known (no home calibration; run HOME_CALIBRATE "
@@ -278,7 +275,7 @@ class Host(Streaming, Heating, HostHooks):
 
     def execute(self, line) -> None:
         if line.command in _MOVE_COMMANDS:
-            self._require_motion()
+            self.require_motion()
             self._snapshot(line.line_no, line.offset)
         try:
             self.gcode.execute(line)
@@ -303,7 +300,7 @@ class Host(Streaming, Heating, HostHooks):
         pose; E constant or the extruder hot) through the same model, chunks and supervision as the planner's
         output, and return when the drives have run it; the planner then restarts at its last pose. Raises
         CdprError when motion is not allowed or the block does not start where the platform is."""
-        self._require_motion()
+        self.require_motion()
         self.flush()
         step = np.abs(np.asarray(block.poses[0], dtype=float) - self.pose).max() if len(block) else 0.0
         if step > self.PLAY_START_TOL:
@@ -325,7 +322,7 @@ class Host(Streaming, Heating, HostHooks):
     def begin_job(self, path: str | Path, resume: JobState | None = None) -> tuple[int, int]:
         """Make `path` the current job (its first line and byte offset: 1, 0 or where `resume` stopped)."""
         path = Path(path)
-        self._require_motion()
+        self.require_motion()
         self.gcode.source = str(path)
         self.planner.source = str(path)
         self._job = {"file": str(path.resolve()), "size": path.stat().st_size}
@@ -412,7 +409,7 @@ class Host(Streaming, Heating, HostHooks):
 
     def set_preload(self, level_n: float) -> None:
         """Change the reference tension and move the winches so the free lengths match at this pose."""
-        self._require_motion()
+        self.require_motion()
         self.flush()
         load_before = self.robot.inverse(self.pose)
         self.robot.t_ref_n = float(level_n)
@@ -422,8 +419,8 @@ class Host(Streaming, Heating, HostHooks):
         steps = max(2, int(round(1.0 / self.period_s)))  # one second, smooth
         s = 0.5 - 0.5 * np.cos(np.linspace(0, np.pi, steps))[:, None]
         path = self._last_targets[None, :] + s * (target - self._last_targets)[None, :]
-        torque_before = load_before.tension_n[0] * load_before.radius_m[0]
-        self._world_load(torque_before + s * (inv.tension_n[0] * inv.radius_m[0] - torque_before))
+        torque_before = load_before.torque_nm[0]
+        self._world_load(torque_before + s * (inv.torque_nm[0] - torque_before))
         self.bus.stream(path)
         self._last_targets = target
         self.respond(f"preload reference {level_n:g} N: tensions {np.round(inv.tension_n[0], 2).tolist()} N")

@@ -112,7 +112,7 @@ class Streaming:
         printing = np.abs(block.velocities[start:stop, :3]).sum(axis=1) > 1e-9
         e = self.pa.apply(block.e_m[start:stop], block.e_velocity_m_s[start:stop], printing)
         targets[:, self.n_cables] = self.e_motor_offset + e * self.machine.extruder.motor_rad_per_m
-        self._world_load(inv.tension_n * inv.radius_m)
+        self._world_load(inv.torque_nm)
         wall0, t0 = time.monotonic(), self.clock.now()
         try:
             self.bus.submit(targets, StreamChunk(block, start, stop, inv, targets))

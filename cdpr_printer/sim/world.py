@@ -99,7 +99,7 @@ class SimWorld:
         off = self.encoder_zeros()[: self.n_cables]
         pose, _ = self.robot.forward(enc[: self.n_cables] + off, guess=self.machine.volume.home_pose)
         inv = self.robot.inverse(pose)
-        return inv.tension_n[0] * inv.radius_m[0]
+        return inv.torque_nm[0]
 
     def set_cable_load(self, torque_nm: np.ndarray, delay_s: float | None) -> None:
         """The simulated winches' load torque, (m,) or one row (K, m) per setpoint about to be queued: it
