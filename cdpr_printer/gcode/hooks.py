@@ -54,6 +54,10 @@ class HostHooks(Protocol):
         """The M105 report, `T:<now> /<target> B:<now> /<target>`."""
         ...
 
+    def break_heat_wait(self) -> bool:
+        """M108: end a running M109/M190 wait now, keeping the target; False when none runs (thread-safe)."""
+        ...
+
     def set_fan(self, speed: float) -> None: ...
 
     def motors_off(self) -> None: ...
@@ -80,6 +84,9 @@ class NullHooks:
 
     def temperatures(self) -> str:
         return "T:0.0 /0.0 B:0.0 /0.0"
+
+    def break_heat_wait(self) -> bool:
+        return False
 
     def set_fan(self, speed: float) -> None:
         pass
@@ -118,6 +125,10 @@ class RecordingHooks(NullHooks):
     def temperatures(self):
         self.calls.append(("temperatures",))
         return super().temperatures()
+
+    def break_heat_wait(self):
+        self.calls.append(("break_heat_wait",))
+        return False
 
     def set_fan(self, speed):
         self.calls.append(("set_fan", speed))

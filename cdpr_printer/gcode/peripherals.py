@@ -1,5 +1,5 @@
 """The commands that go to the host rather than the planner: heaters, fan, display, messages, progress,
-motors, emergency stop and tools (M104 M105 M106 M107 M109 M112 M117 M118 M140 M190 M18 M84 M73 T<n>).
+motors, emergency stop and tools (M104 M105 M106 M107 M108 M109 M112 M117 M118 M140 M190 M18 M84 M73 T<n>).
 
   Peripherals(gcode)   registers them; each calls the dispatcher's `HostHooks` (°C, fan 0..1, percent, s)
 
@@ -24,6 +24,7 @@ class Peripherals:
         r("M105", self._m105, "Report temperatures")
         r("M106", self._m106, "Set the part fan: S 0..255")
         r("M107", self._m107, "Turn the part fan off")
+        r("M108", self._m108, "Break a running M109/M190 heat wait now; the target is kept")
         r("M109", lambda line: self._temperature(line, "extruder", True),
           "Set the hotend temperature and wait: S (degC), after the queued moves")
         r("M112", self._m112, "Emergency stop: stop everything now")
@@ -58,6 +59,11 @@ class Peripherals:
 
     def _m107(self, line: GCodeLine) -> None:
         self.gcode.hooks.set_fan(0.0)
+
+    def _m108(self, line: GCodeLine) -> None:
+        # no flush: M108 acts on a wait running now (from the serial port's emergency parser); in a file or on
+        # the console, where no wait can be running when it is read, it does nothing
+        self.gcode.hooks.break_heat_wait()
 
     def _m112(self, line: GCodeLine) -> None:
         self.gcode.hooks.emergency_stop(f"M112 at line {line.line_no}")

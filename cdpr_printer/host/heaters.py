@@ -5,17 +5,24 @@
 
 A `Heater` owns the control; a backend owns the physics or the hardware. `SimulatedThermal` is a first-
 order model, C·dT/dt = P − h·(T − T_ambient); a real heater board implements `ThermalBackend` (read the
-temperature, apply a power fraction) and gets a `heaters.backend` value. Heaters step on the host's clock,
-so virtual-bus runs are deterministic.
+temperature, apply a power fraction) and gets a `heaters.backend` value. `Heaters.step` is one control
+step; host/heater_loop.py calls it at a fixed rate from the host's start-up to its close (a thread on wall
+time, the host's clock when virtual, so virtual-bus runs are deterministic). `Heaters.lock` guards every
+heater's state between that loop and the host's thread.
 
 Runaway protection (as Marlin's and Klipper's verify_heater): while heating towards a target the
 temperature must rise by `runaway_gain` within every `runaway_period`; once at the target it must not fall
 more than `runaway_hysteresis` below it; outside [min_temp, max_temp] is a fault at once. A fault turns
-every heater off and raises `HeaterFault`, which the host turns into a coordinated stop.
+every heater off and raises `HeaterFault`, which the host turns into a coordinated stop. A heater in fault
+stays off (power 0 at every step) until the host restarts.
+
+`power` is the fraction applied now (M105 `@:`): a target of 0, `off()` and a fault give the backend 0 at once,
+not at the next step.
 """
 
 from __future__ import annotations
 
+import threading
 from typing import Protocol
 
 import numpy as np
@@ -29,7 +36,8 @@ class HeaterFault(CdprError):
 
 
 class ThermalBackend(Protocol):
-    """A heater's sensor and power stage: °C read, a power fraction 0..1 applied for dt_s."""
+    """A heater's sensor and power stage: °C read, a power fraction 0..1 applied from now for dt_s (a heater
+    board sets its output now; dt_s = 0 is "now, until told otherwise")."""
 
     def read_temperature(self) -> float: ...
 
@@ -86,18 +94,21 @@ class Heater:
         c = self.cfg
         if target_c != 0 and not (c.ambient_c - 50 <= target_c <= c.max_temp_c):
             raise HeaterFault(f"{self.name}: target {target_c:g} °C is outside 0 or up to max_temp {c.max_temp_c:g} °C")
+        if target_c == 0:
+            self.off()  # always allowed, in fault too
+            return
         if self.fault:
             raise HeaterFault(f"{self.name}: heater is in fault ({self.fault}); restart to clear it")
         self.target_c = float(target_c)
-        self._reached = target_c > 0 and abs(self.temperature_c - target_c) <= c.tolerance_c
+        self._reached = abs(self.temperature_c - target_c) <= c.tolerance_c
         self._watch_start_s, self._watch_temp = now_s, self.temperature_c
-        if target_c == 0:
-            self._integral = 0.0
 
     def off(self) -> None:
+        """Target 0 and power 0, applied now."""
         self.target_c = 0.0
         self.power = 0.0
         self._integral = 0.0
+        self.backend.apply(0.0, 0.0)
 
     def at_target(self) -> bool:
         return self.target_c <= 0 or abs(self.temperature_c - self.target_c) <= self.cfg.tolerance_c
@@ -107,8 +118,9 @@ class Heater:
         c = self.cfg
         t = self.backend.read_temperature()
         self.temperature_c = t
-        self._protect(t, now_s)
-        if self.target_c > 0:
+        if self.fault is None:
+            self._protect(t, now_s)
+        if self.target_c > 0 and self.fault is None:
             err = self.target_c - t
             deriv = -(t - self._last_temp) / dt_s if dt_s > 0 else 0.0
             unclamped = c.kp * err + c.ki * (self._integral + err * dt_s) + c.kd * deriv
@@ -167,28 +179,34 @@ class Heaters:
         backends = backends or {}
         self.by_name = {name: Heater(cfg, backends.get(name)) for name, cfg in configs.items()}
         self.fan = Fan()
+        # the control loop's thread and the host's: hold it to read or change a heater's state
+        self.lock = threading.RLock()
 
     def __getitem__(self, name: str) -> Heater:
         return self.by_name[name]
 
     def step(self, dt_s: float, now_s: float) -> None:
-        try:
-            for h in self.by_name.values():
-                h.step(dt_s, now_s)
-        except HeaterFault:
-            self.all_off()
-            raise
+        """One control step of every heater; a fault in any switches every heater off and raises."""
+        with self.lock:
+            try:
+                for h in self.by_name.values():
+                    h.step(dt_s, now_s)
+            except HeaterFault:
+                self.all_off()
+                raise
 
     def all_off(self) -> None:
-        for h in self.by_name.values():
-            h.off()
-        self.fan.set(0.0)
+        with self.lock:
+            for h in self.by_name.values():
+                h.off()
+            self.fan.set(0.0)
 
     def report(self) -> str:
-        """M105 form: `T:210.0 /210.0 B:60.0 /60.0 @:0.42 B@:0.10`."""
+        """M105 form: `T:210.0 /210.0 B:60.0 /60.0 @:53 B@:13`, the power applied now × 127 (Marlin's scale)."""
         e, b = self.by_name["extruder"], self.by_name["bed"]
-        return (f"T:{e.temperature_c:.1f} /{e.target_c:.1f} B:{b.temperature_c:.1f} /{b.target_c:.1f} "
-                f"@:{int(round(e.power * 127))} B@:{int(round(b.power * 127))}")
+        with self.lock:
+            return (f"T:{e.temperature_c:.1f} /{e.target_c:.1f} B:{b.temperature_c:.1f} /{b.target_c:.1f} "
+                    f"@:{int(round(e.power * 127))} B@:{int(round(b.power * 127))}")
 
 
 def heaters_for(machine: Machine) -> Heaters:

@@ -1,25 +1,62 @@
-"""The host's heater and fan hooks: what M104/M109/M140/M190/M106/M105 ask, on the drives' clock.
+"""The host's heater and fan hooks: what M104/M109/M140/M190/M106/M105/M108 ask, with the heaters' own loop.
 
-    Heating      the Host's part that heats (a mixin on the Host's heaters, clock, gcode and _deferred)
+    Heating      the Host's part that heats (a mixin on the Host's heaters, clock, realtime, bus, gcode,
+                 _abort, _deferred, hold, flush, respond and request_stop)
+        ._init_heating()         the heater loop (host/heater_loop.py) and the wait's events; Host.__init__
+        .heat_loop               the loop: started by Host.start, closed by Host.close
         .set_temperature(heater, celsius, wait, tolerance_c=None)   wait: hold the drives until at target
+        .break_heat_wait() -> bool   M108 (thread-safe): end a running M109/M190 now, the target kept
         .temperatures() -> str (M105) ; .set_fan(speed 0..1)
         ._at_motion(action)      run action when the stream reaches the G-code line read now
-        ._step_heaters(now_s)    PID and protection in steps of at most 0.25 s up to now
+        ._heater_sync()          where the host's clock moves: the loop catches up (virtual) or raises a fault
+        ._heaters_off_for_stop() every heater off now (a stop request, a stop of the drives), keeping the
+                                 targets for the job state; ._targets_at_stop() -> {name: °C} takes them
 
-M104, M140 and M106 take effect where they stand in the file, not when the planner reads them ahead (as
-Klipper's lookahead callbacks); a wait (M109, M190) flushes the motion first and holds every drive.
+The heaters are under control at every moment from start-up to close, whatever the motion does: on wall
+time the loop is a thread, on the virtual clock it steps exactly with virtual time at every `_heater_sync`
+(after each streamed or held chunk, before a heater is read or set), so idle time where the host waits
+(M109, M190, G4, a hold) heats as well. M104, M140 and M106 take effect where they stand in the file, not
+when the planner reads them ahead (as Klipper's lookahead callbacks); a wait (M109, M190) flushes the motion
+first and holds every drive.
 """
 
 from __future__ import annotations
 
+import threading
+
+from cdpr_printer.host.heater_loop import HeaterLoop, heater_loop
 from cdpr_printer.host.heaters import HeaterFault
 from cdpr_printer.host.runlog import LOG
-
-HEATER_STEP_S = 0.25  # the longest PID step: the thermal time constants are tens of seconds
 
 
 class Heating:
     """See the module docstring."""
+
+    heat_loop: HeaterLoop
+
+    def _init_heating(self) -> None:
+        self.heat_loop = heater_loop(self.heaters, self.clock, self.realtime, on_fault=self.request_stop,
+                                     stopped=lambda: self.bus is not None and self.bus.stopped,
+                                     on_stop=self._heaters_off_for_stop)
+        self._stop_targets_c: dict | None = None  # what the heaters were set to when a stop switched them off
+        self._heat_waiting = threading.Event()
+        self._heat_break = threading.Event()
+
+    def _heater_sync(self) -> None:
+        self.heat_loop.sync()
+
+    def _heaters_off_for_stop(self) -> None:
+        with self.heaters.lock:
+            if self._stop_targets_c is None:
+                self._stop_targets_c = {n: h.target_c for n, h in self.heaters.by_name.items()}
+            self.heaters.all_off()
+
+    def _targets_at_stop(self) -> dict:
+        """The targets before the stop switched the heaters off (for the job state to resume with)."""
+        with self.heaters.lock:
+            temps = self._stop_targets_c or {n: h.target_c for n, h in self.heaters.by_name.items()}
+            self._stop_targets_c = None
+            return temps
 
     def _at_motion(self, action) -> None:
         """Run action when the stream reaches the G-code line being executed now."""
@@ -29,34 +66,54 @@ class Heating:
         while self._deferred and self._deferred[0][0] <= up_to_line:
             self._deferred.popleft()[1]()
 
+    def _set_target(self, name: str, celsius: float) -> None:
+        """The target now, on the loop's time; after a stop request only 0 (the stop switched them off)."""
+        if celsius > 0 and self._abort.is_set():
+            LOG.info("%s target %.1f °C ignored: a stop is pending", name, celsius)
+            return
+        with self.heaters.lock:
+            self._heater_sync()
+            self.heaters[name].set_target(celsius, self.heat_loop.now())
+        LOG.info("%s target %.1f °C", name, celsius)
+
     def set_temperature(self, heater: str, celsius: float, wait: bool, tolerance_c: float | None = None):
         name = "bed" if heater in ("bed", "heater_bed") else "extruder"
         h = self.heaters[name]
-        if h.fault:
+        if h.fault and celsius != 0:
             raise HeaterFault(f"{name}: heater is in fault ({h.fault})")
         if not wait:
-            self._at_motion(lambda: (h.set_target(celsius, self.clock.now()),
-                                     LOG.info("%s target %.1f °C", name, celsius)))
+            self._at_motion(lambda: self._set_target(name, celsius))
             return
         self.flush()
-        h.set_target(celsius, self.clock.now())
-        LOG.info("%s target %.1f °C (wait)", name, celsius)
+        self._set_target(name, celsius)
         if celsius > 0:
             timeout = h.cfg.wait_timeout_s
-            if not self.hold(timeout, until=h.at_target):
+            self._heat_break.clear()
+            self._heat_waiting.set()
+            try:
+                reached = self.hold(timeout, until=lambda: h.at_target() or self._heat_break.is_set())
+            finally:
+                self._heat_waiting.clear()
+            if self._heat_break.is_set():
+                self._heat_break.clear()
+                self.respond(f"M108: the wait for the {name} ended at {h.temperature_c:.1f} °C; its target "
+                             f"{h.target_c:g} °C is kept")
+                return
+            if not reached:
                 raise HeaterFault(f"{name}: did not reach {celsius:g} °C within {timeout:g} s "
                                   f"(at {h.temperature_c:.1f} °C)")
 
+    def break_heat_wait(self) -> bool:
+        """M108: end a running M109/M190 wait at its next held chunk, keeping the target (thread-safe: the
+        serial port's emergency parser calls it while the wait runs). False when no wait is running."""
+        if not self._heat_waiting.is_set():
+            return False
+        self._heat_break.set()
+        return True
+
     def temperatures(self) -> str:
+        self._heater_sync()
         return self.heaters.report()
 
     def set_fan(self, speed: float) -> None:
         self._at_motion(lambda: self.heaters.fan.set(speed))
-
-    def _step_heaters(self, now: float) -> None:
-        dt = now - self._t_last_heater
-        while dt > 1e-12:
-            step = min(dt, HEATER_STEP_S)
-            self._t_last_heater += step
-            self.heaters.step(step, self._t_last_heater)
-            dt -= step

@@ -5,14 +5,16 @@
         .start() ; .run_file(path, resume: JobState | None = None) -> RunStats ; .run_line(text)
         .play(block: SetpointBlock)   a pre-sampled platform trajectory through the same stream (circle-test)
         .request_stop(reason) (thread-safe) ; .coordinated_stop(reason) ; .status() -> dict ; .close()
+        .break_heat_wait() -> bool (M108, thread-safe) ; .heat_loop (host/heater_loop.py)
     make_host(machine, state_dir, ...) (launch.py) builds the world and heaters from machine.cfg.
 
 One `Host` serves `print`, `console`, `serve`, `simulate`. Its pipeline per released setpoint block
 (host/stream.py): planner samples (platform poses, E) → machine model (elastic free lengths, exact tension
 distribution) → winch angles − home offsets → CiA-402 targets, the extruder (with pressure advance) as the
-ninth axis → `DriveBus.submit` in chunks of at most `chunk_s`, heaters stepped on the same clock
-(host/heating.py). Any fault (drive, heater, E below the minimum extrusion temperature, Ctrl-C, M112) ends
-in `coordinated_stop`: every drive quick-stops in the same cycle holding its cable's tension, heaters go
+ninth axis → `DriveBus.submit` in chunks of at most `chunk_s`. The heaters have their own fixed-rate
+loop from `start` to `close`, whatever the motion does (host/heating.py, host/heater_loop.py). Any fault
+(drive, heater, E below the minimum extrusion temperature, Ctrl-C, M112) ends in `coordinated_stop`: every
+drive quick-stops in the same cycle holding its cable's tension, heaters go
 off, and the job state (host/job.py) is written atomically so that `print --resume` can finish the job.
 
 The world (host/world.py) is the simulated machine behind the bus, injected: `SimWorld` (sim/world.py) for
@@ -105,7 +107,7 @@ class Host(Streaming, Heating, HostHooks):
         self._job: dict | None = None
         self.progress_fn = None
         self.log_path: Path | None = None  # the run log, when the factory opened one
-        self._t_last_heater = 0.0
+        self._init_heating()  # after realtime, clock, heaters and _abort
         self.preload: object | None = None
         self._stopped_once = False
         self._deferred: deque = deque()
@@ -141,6 +143,7 @@ class Host(Streaming, Heating, HostHooks):
         """After a coordinated stop: restart the drives (a quick-stopped DriveBus refuses every target by
         design), re-read the pose from the encoders and re-check the preload, keeping the filament count."""
         self._abort.clear()
+        self._stop_targets_c = None
         if self.bus is not None:
             bus, self.bus = self.bus, None
             bus.close()
@@ -182,7 +185,8 @@ class Host(Streaming, Heating, HostHooks):
 
     def start(self) -> None:
         """Open the bus, enable the drives, find the pose, check the preload. Motion is refused until it
-        succeeds."""
+        succeeds. The heater loop runs from here to `close`."""
+        self.heat_loop.start()
         fresh = self.world.place(self.home_file, self.respond) if self.world is not None else False
         link = self.world.link() if self.world is not None else BusLink()  # a real machine: its interfaces
         self.bus = open_drive_bus(self.machine, self.clock, link, axis_speed_limits(self.machine))
@@ -250,6 +254,7 @@ class Host(Streaming, Heating, HostHooks):
     def clear_abort(self) -> None:
         """Forget a stop request, so that motion may run again (ENABLE)."""
         self._abort.clear()
+        self._stop_targets_c = None
 
     def require_motion(self) -> None:
         """Raise CdprError unless motion is allowed now (front-end commands such as JOG check first)."""
@@ -338,6 +343,7 @@ class Host(Streaming, Heating, HostHooks):
         path = Path(path)
         first_line, first_offset = self.begin_job(path, resume)
         self._abort.clear()
+        self._stop_targets_c = None
         t_start = self.clock.now()
         try:
             for line in read_file(path, first_line=first_line, first_offset=first_offset):
@@ -364,6 +370,7 @@ class Host(Streaming, Heating, HostHooks):
         the host waits for queued motion."""
         self._abort_reason = reason
         self._abort.set()
+        self._heaters_off_for_stop()  # power 0 now, not when the stream reaches its next chunk
         bus = self.bus
         if bus is not None and bus.threaded and not bus.stopped:
             bus.quick_stop_all(reason)
@@ -441,10 +448,10 @@ class Host(Streaming, Heating, HostHooks):
         if self.bus is not None:
             try:
                 self._collect()
-            except (DriveFault, StopRequested):
-                pass  # the stop we asked for
+            except (DriveFault, StopRequested, HeaterFault):
+                pass  # the stop we asked for (or a heater change read with the moves, refused in fault)
         self.enabled = False
-        temps = {n: h.target_c for n, h in self.heaters.by_name.items()}
+        temps = self._targets_at_stop()
         self.heaters.all_off()
         LOG.warning("coordinated stop: %s", reason)
         if self._job is not None and self._last_sample is not None:
@@ -513,6 +520,7 @@ class Host(Streaming, Heating, HostHooks):
         return out
 
     def close(self) -> None:
+        self.heat_loop.close()  # every heater off, the loop stopped
         try:
             if self.bus is not None and not self.bus.stopped:
                 self._save_world()

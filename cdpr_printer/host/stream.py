@@ -11,9 +11,10 @@
 
 Per chunk: robot.inverse(poses) (elastic, the exact tension distribution; with `inertial` also the
 platform's inertial wrench) − home offsets for the cables, e_motor_offset + (E + pressure advance) / rotation
-distance for the extruder, the model's load torque to the simulated world, `DriveBus.submit`, heaters
-stepped on the same clock. On the real clock the chunks run behind the planner (up to `bus.buffer_time`)
-and are accounted in `_collect` when their feedback is back.
+distance for the extruder, the model's load torque to the simulated world, `DriveBus.submit`, then the
+heater loop's sync (host/heating.py: on the virtual clock the heaters catch up with it). On the real
+clock the chunks run behind the planner (up to `bus.buffer_time`) and are accounted in `_collect` when
+their feedback is back.
 """
 
 from __future__ import annotations
@@ -120,7 +121,7 @@ class Streaming:
             self._collect()  # what ran, and the stop as the reason it was asked for
             raise
         self._collect()
-        self._step_heaters(self.clock.now())
+        self._heater_sync()
         self._pace(wall0, t0)
 
     def _collect(self) -> None:
@@ -201,7 +202,7 @@ class Streaming:
             if self.bus.stopped:
                 raise DriveFault(str(self.bus.fault))
             done += k
-            self._step_heaters(self.clock.now())
+            self._heater_sync()
             if until is not None and until():
                 return True
         return until() if until is not None else True
