@@ -6,6 +6,7 @@
         .heat_loop               the loop: started by Host.start, closed by Host.close
         .set_temperature(heater, celsius, wait, tolerance_c=None)   wait: hold the drives until at target
         .break_heat_wait() -> bool   M108 (thread-safe): end a running M109/M190 now, the target kept
+        .heat_waiting            threading.Event, set while an M109/M190 wait runs
         .temperatures() -> str (M105) ; .set_fan(speed 0..1)
         ._at_motion(action)      run action when the stream reaches the G-code line read now
         ._heater_sync()          where the host's clock moves: the loop catches up (virtual) or raises a fault
@@ -39,7 +40,7 @@ class Heating:
                                      stopped=lambda: self.bus is not None and self.bus.stopped,
                                      on_stop=self._heaters_off_for_stop)
         self._stop_targets_c: dict | None = None  # what the heaters were set to when a stop switched them off
-        self._heat_waiting = threading.Event()
+        self.heat_waiting = threading.Event()
         self._heat_break = threading.Event()
 
     def _heater_sync(self) -> None:
@@ -89,11 +90,11 @@ class Heating:
         if celsius > 0:
             timeout = h.cfg.wait_timeout_s
             self._heat_break.clear()
-            self._heat_waiting.set()
+            self.heat_waiting.set()
             try:
                 reached = self.hold(timeout, until=lambda: h.at_target() or self._heat_break.is_set())
             finally:
-                self._heat_waiting.clear()
+                self.heat_waiting.clear()
             if self._heat_break.is_set():
                 self._heat_break.clear()
                 self.respond(f"M108: the wait for the {name} ended at {h.temperature_c:.1f} °C; its target "
@@ -106,7 +107,7 @@ class Heating:
     def break_heat_wait(self) -> bool:
         """M108: end a running M109/M190 wait at its next held chunk, keeping the target (thread-safe: the
         serial port's emergency parser calls it while the wait runs). False when no wait is running."""
-        if not self._heat_waiting.is_set():
+        if not self.heat_waiting.is_set():
             return False
         self._heat_break.set()
         return True
