@@ -94,6 +94,7 @@ class Host(Streaming, Heating, HostHooks):
         self.enabled = False
         self.stats = RunStats()
         self.pa = self._new_pressure_advance()
+        self.planner_options: dict = {}  # Planner options of every planner made (serve bounds its look-ahead)
         self.planner = self._make_planner()
         self.gcode = GCodeInterpreter.of(machine, self.planner, self)
         self._register_host_commands()
@@ -112,7 +113,14 @@ class Host(Streaming, Heating, HostHooks):
         self._e_at_rest = 0.0  # E where the planner was last placed, before anything streamed
 
     def _make_planner(self, source: str | None = None) -> Planner:
-        return Planner.of(self.machine, CableRobotLimits.of(self.robot), sink=self._on_block, source=source)
+        return Planner.of(self.machine, CableRobotLimits.of(self.robot), sink=self._on_block, source=source,
+                          **self.planner_options)
+
+    def bound_lookahead(self, moves: int, commit_moves: int = 1) -> None:
+        """Plan with a look-ahead of `moves` that releases `commit_moves` each time it fills, from now on and
+        after every reset (serve: Marlin's block buffer, one `ok` per move as the queue frees)."""
+        self.planner_options = {"lookahead_moves": int(moves), "commit_moves": int(commit_moves)}
+        self.reset_motion()
 
     def _new_pressure_advance(self) -> PressureAdvance:
         ext = self.machine.extruder

@@ -6,7 +6,8 @@
     .stop(reason)                                    ESTOP/M112 taken from the prompt or the wire
 
 What happens to the machine after an error is decided here, once; what is said about it is the front end's
-(`Replies`: the console prints `error: …`, the serial server speaks Marlin's `!!` and `Error:`):
+(`Replies`: the console prints `error: …`, the serial server speaks Marlin's `echo:` for a refusal and
+`!!` / `Error:Printer halted` once for a halt):
 - QUIT (`commands.QuitRequested`): `replies.quit()`;
 - a stop request (StopRequested): the coordinated stop, the recovery text, `replies.stopped(reason)`;
 - a drive or heater fault: the coordinated stop (again: it also covers flush and hold), `replies.fault(e)`;

@@ -11,6 +11,8 @@ then ruckig computes the time-optimal 1-D profile of each segment (`profiles.py`
 `trajectory.sample` evaluates at the control period.
 
     Planner(motion, extruder, platform, volume=None, model=None, sink=None, ...)   (see the class)
+        lookahead_moves (default motion.lookahead_moves), commit_moves (released when the queue fills:
+        half of it by default, 1 = commit as you go); queued_moves: the queue's depth now
     Planner.of(machine, model=None, sink=None, source=None)   with a Machine's motion, extruder, platform, volume
     add_move(target (6,), e_m, feed_m_s, line_no, offset); dwell(seconds); flush(); set_position(tip (6,), e_m)
     InfeasibleMoveError(GCodeError): raised by add_move/flush when the model rejects a pose; .failure
@@ -95,7 +97,8 @@ class Planner:
                  extruder_jerk_m_s3: float | None = None,
                  extruder_corner_velocity_m_s: float = 0.001,
                  blend_e_ratio_tolerance: float = 0.05,
-                 source: str | None = None):
+                 source: str | None = None, lookahead_moves: int | None = None,
+                 commit_moves: int | None = None):
         self.motion = motion
         self.extruder = extruder
         self.platform = platform
@@ -116,7 +119,10 @@ class Planner:
         self.extruder_corner_velocity_m_s = extruder_corner_velocity_m_s
         self.blend_e_ratio_tolerance = blend_e_ratio_tolerance
         self.filament_area_m2 = math.pi * 0.25 * extruder.filament_diameter_m ** 2
-        self.lookahead = max(4, int(motion.lookahead_moves))
+        self.lookahead = max(4, int(motion.lookahead_moves if lookahead_moves is None else lookahead_moves))
+        # moves released each time the queue fills: half of it by default; 1 commits as it goes (serve)
+        self.commit_moves = self.lookahead - self.lookahead // 2 if commit_moves is None else \
+            min(self.lookahead, max(1, int(commit_moves)))
         self.period_s = motion.control_period_s
         self.stats = PlanStats()
         self._queue: list[Move] = []
@@ -161,6 +167,11 @@ class Planner:
     @property
     def position(self) -> np.ndarray:
         return np.array(self._pos)
+
+    @property
+    def queued_moves(self) -> int:
+        """Moves in the look-ahead queue, not yet released to the sink."""
+        return len(self._queue)
 
     # --- input ----------------------------------------------------------------------------------------
 
@@ -363,7 +374,7 @@ class Planner:
         self._decide_blends(moves, q)
         self._check(moves, q)
         n = len(moves)
-        n_commit = n if final else n - self.lookahead // 2
+        n_commit = n if final else n - (self.lookahead - self.commit_moves)
         if n_commit <= 0:
             return
         # Segments: [blend into move i], line of move i.
