@@ -82,28 +82,30 @@ def test_a_line_number_needs_a_checksum_and_plain_lines_need_neither():
 
 
 class SlowHost:
-    """What SerialServer needs of a Host; `run_line` of G4 takes `seconds` of wall time unless stopped."""
+    """What SerialServer needs of a Host. `run_line` of G4 or M109 blocks until `release` is set (by the test,
+    by request_stop or by break_heat_wait); every call is recorded in order."""
 
-    def __init__(self, seconds: float):
-        self.seconds = seconds
+    def __init__(self):
         self.respond_fn = None
         self.heaters = types.SimpleNamespace(report=lambda: "T:25.0 /0.0 B:25.0 /0.0 @:0 B@:0")
         self.bus = None
         self.pose = None
-        self.stop = threading.Event()
+        self.release = threading.Event()
+        self.blocked = threading.Event()  # a G4 or M109 is running
         self.calls: list[str] = []
 
     def run_line(self, text, line_no):
         self.calls.append(text)
-        if text.startswith("G4"):
-            self.stop.wait(self.seconds)
+        if text.startswith(("G4", "M109")):
+            self.blocked.set()
+            assert self.release.wait(30), f"{text} was never released"
 
     def flush(self):
         pass
 
     def request_stop(self, reason):
         self.calls.append(f"request_stop {reason}")
-        self.stop.set()
+        self.release.set()
 
     def coordinated_stop(self, reason):
         self.calls.append(f"coordinated_stop {reason}")
@@ -112,37 +114,110 @@ class SlowHost:
         self.respond_fn(message)
 
 
-def test_a_long_command_sends_busy_keepalives_before_its_ok():
-    out: list[tuple[float, str]] = []
-    server = SerialServer(SlowHost(2.6), lambda line: out.append((time.monotonic(), line)))
-    t0 = time.monotonic()
-    server.receive("G4 S2")
+class HeatWaitHost(SlowHost):
+    """A host whose heat wait M108 can break (the method the heater loop provides)."""
+
+    def break_heat_wait(self):
+        self.calls.append("break_heat_wait")
+        self.release.set()
+
+
+class Lines:
+    """What the server wrote, with a wait for a condition on it (events, not time windows)."""
+
+    def __init__(self):
+        self.lines: list[str] = []
+        self._cond = threading.Condition()
+
+    def __call__(self, line: str) -> None:
+        with self._cond:
+            self.lines.append(line)
+            self._cond.notify_all()
+
+    def wait_for(self, predicate, timeout_s: float = 30.0) -> None:
+        with self._cond:
+            assert self._cond.wait_for(lambda: predicate(self.lines), timeout_s), self.lines
+
+
+def test_busy_lines_carry_the_temperatures_and_m113_sets_their_interval():
+    out = Lines()
+    host = SlowHost()
+    server = SerialServer(host, out)
+    server.receive("M113")
+    server.receive("M113 S1")
+    server.receive("M113 S61")
+    server.receive("G4 S30")
+    out.wait_for(lambda lines: lines.count("echo:busy: processing") >= 2)
+    host.release.set()
     server.close()
-    lines = [line for _, line in out]
-    assert lines == ["echo:busy: processing", "ok"]
-    assert 1.9 < out[0][0] - t0 < 2.5
+    lines = out.lines
+    assert lines[:6] == ["echo:M113 S2", "ok", "echo:M113 S1", "ok", "echo:M113: S61 is outside 0..60 s", "ok"]
+    rest = lines[6:]
+    assert rest[-1] == "ok" and rest.count("ok") == 1  # the dwell's ok comes after its busy lines
+    busy = [i for i, line in enumerate(rest) if line == "echo:busy: processing"]
+    assert len(busy) >= 2 and all(rest[i + 1] == "T:25.0 /0.0 B:25.0 /0.0 @:0 B@:0" for i in busy)
 
 
 def test_m112_acts_while_another_command_runs():
-    out: list[str] = []
-    host = SlowHost(30.0)
-    server = SerialServer(host, out.append)
-    t0 = time.monotonic()
+    out = Lines()
+    host = SlowHost()
+    server = SerialServer(host, out)
     server.receive(numbered(1, "G4 S30"))
-    time.sleep(0.1)
+    assert host.blocked.wait(30)
     server.receive(numbered(2, "M112"))
+    out.wait_for(lambda lines: lines.count("ok") == 2)
     server.close()
-    assert time.monotonic() - t0 < 2.0
     assert host.calls[:2] == ["G4 S30", "request_stop M112 from the print host"]
     assert "coordinated_stop M112 from the print host" in host.calls
-    assert out[0] == "ok" and out[1].startswith("echo:emergency stop:")
-    assert out[2].startswith("!! emergency stop (M112 from the print host)")
-    assert out[3] == "Error:Printer halted: M112 from the print host; ENABLE to recover" and out[4:] == ["ok"]
+    lines = out.lines
+    assert lines[0] == "ok" and lines[1].startswith("echo:emergency stop:")
+    assert lines[2].startswith("!! emergency stop (M112 from the print host)")
+    assert lines[3].startswith("Error:Printer halted: emergency stop (M112 from the print host)")
+    assert lines[4:] == ["ok"]
+
+
+def test_m108_breaks_a_heat_wait_as_it_arrives_and_nothing_stops():
+    out = Lines()
+    host = HeatWaitHost()
+    server = SerialServer(host, out)
+    server.receive(numbered(1, "M109 S200"))
+    assert host.blocked.wait(30)
+    server.receive(numbered(2, "M108"))
+    out.wait_for(lambda lines: lines.count("ok") == 2)  # the wait ended without closing the server
+    server.close()
+    assert host.calls == ["M109 S200", "break_heat_wait"]  # no stop requested, M108 itself not run
+    assert out.lines == ["ok", "ok"]
+
+
+def test_m108_on_a_host_that_cannot_break_a_heat_wait_says_so_without_a_halt():
+    out = Lines()
+    host = SlowHost()
+    server = SerialServer(host, out)
+    server.receive("M108")
+    server.close()
+    assert host.calls == []
+    assert out.lines[0].startswith("echo:M108: this host cannot break a heat wait") and out.lines[1:] == ["ok"]
+
+
+def test_m410_stops_the_queue_as_it_arrives_and_is_no_halt():
+    out = Lines()
+    host = SlowHost()
+    server = SerialServer(host, out)
+    server.receive(numbered(1, "G4 S30"))
+    assert host.blocked.wait(30)
+    server.receive(numbered(2, "M410"))
+    out.wait_for(lambda lines: lines.count("ok") == 2)
+    server.close()
+    assert host.calls[:3] == ["G4 S30", "request_stop M410 quick stop from the print host",
+                              "coordinated_stop M410 quick stop from the print host"]
+    assert not [line for line in out.lines if line.startswith(("!!", "Error:"))], out.lines
+    assert any(line.startswith("echo:M410 quick stop") for line in out.lines)
+    assert out.lines.count("ok") == 2
 
 
 def test_refusals_are_answered_from_the_errors_fields_not_their_text():
     out: list[str] = []
-    host = SlowHost(0.0)
+    host = SlowHost()
     host.gcode = types.SimpleNamespace(motion_failed=False)
     errors = iter([GCodeError("whatever the message says", 1, command="FOO", kind=GCodeErrorKind.UNKNOWN_COMMAND),
                    GCodeError("unknown command BAR, says a host command", 2, command="BAR")])
@@ -155,23 +230,24 @@ def test_refusals_are_answered_from_the_errors_fields_not_their_text():
     server.receive("FOO")
     server.receive("BAR")
     server.close()
-    assert out == ['echo:Unknown command: "FOO"', "ok", "!! unknown command BAR, says a host command", "ok"]
+    # an `echo:` and the ok: print hosts take `!!` and `Error:` for a firmware fault and disconnect
+    assert out == ['echo:Unknown command: "FOO"', "ok", "echo:unknown command BAR, says a host command", "ok"]
 
 
 def test_m112_with_a_corrupted_checksum_still_stops_and_asks_for_the_resend():
-    out: list[str] = []
-    host = SlowHost(30.0)
-    server = SerialServer(host, out.append)
+    out = Lines()
+    host = SlowHost()
+    server = SerialServer(host, out)
     server.receive(numbered(1, "G4 S30"))
-    time.sleep(0.1)
-    bad = numbered(2, "M112")[:-1] + ("0" if not numbered(2, "M112").endswith("0") else "1")
-    t0 = time.monotonic()
+    assert host.blocked.wait(30)
+    good = numbered(2, "M112")
+    bad = good[:-1] + ("0" if not good.endswith("0") else "1")
     server.receive(bad)
+    out.wait_for(lambda lines: "ok" in lines and "Resend: 2" in lines)
     server.close()
-    assert time.monotonic() - t0 < 2.0  # the 30 s dwell was cut short
-    assert "request_stop M112 from the print host" in host.calls
+    assert "request_stop M112 from the print host" in host.calls  # the dwell was released by the stop
     assert "coordinated_stop M112 from the print host" in host.calls
-    assert "Resend: 2" in out
+    assert "Resend: 2" in out.lines
 
 
 # --- the server as a subprocess -------------------------------------------------------------------------
@@ -247,7 +323,7 @@ def test_the_port_answers_m105_m115_and_resends_over_the_raw_pty(cfg, tmp_path):
         assert ask(numbered(2, "G1 X5"), "ok")[1] == "Resend: 1"
         assert ask(numbered(1, "G1 X5 F600"), "ok") == ["ok"]
         assert ask("FOO", "ok") == ['echo:Unknown command: "FOO"', "ok"]
-        assert ask("G1 X500", "ok")[0].startswith("!! G1: target X505.000")  # relative: X5 was queued
+        assert ask("G1 X500", "ok")[0].startswith("echo:G1: target X505.000")  # relative: X5 was queued
         ask("M400", "ok")
         status = ask("STATUS", "ok")
         assert "echo:pose: X5.000 Y0.000 Z-50.000 A0.000 B0.000 C0.000 (platform, mm and deg)" in status
