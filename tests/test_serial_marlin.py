@@ -181,10 +181,11 @@ def test_m115_m113_and_m155_as_marlin(port):
 
 @pytest.fixture(scope="module")
 def weak_heater_cfg(tmp_path_factory) -> Path:
-    """A hotend too weak to reach 200 °C: M109 S200 waits until its timeout unless M108 breaks it."""
+    """A hotend too weak to reach 200 °C (1 W settles 7 K above the room), with a wait timeout and a runaway
+    period of 10 h: M109 S200 keeps waiting, without a fault, until M108 breaks it."""
 
     def weak(d):
-        d["heaters"]["extruder"]["max_power"] = 1
+        d["heaters"]["extruder"].update(max_power=1, wait_timeout=36000, runaway_period=36000)
 
     path = tmp_path_factory.mktemp("weak") / "machine.cfg"
     path.write_text(machine_text(modified(weak)))
@@ -196,9 +197,13 @@ def test_m108_breaks_a_heat_wait_and_keeps_the_target(weak_heater_cfg, tmp_path)
     server = Server(weak_heater_cfg, tmp_path, "m108")
     port = Port(server.link)
     try:
-        port.serial.write(b"M109 S200\nM108\n")
+        assert port.ask("M113 S1") == ["echo:M113 S1", "ok"]
+        port.serial.write(b"M109 S200\n")
+        while port.line() != "echo:busy: processing":  # the wait is running
+            pass
+        port.serial.write(b"M108\n")
         port.until_oks(2)
-        assert fatal(port.seen) == []  # no heater fault: the wait ended on M108, not on its timeout
+        assert fatal(port.seen) == []  # no heater fault: the wait ended on M108, not on a timeout
         assert re.fullmatch(r"ok T:\S+ /200\.0 B:.*", port.ask("M105")[-1])
     finally:
         port.close()
