@@ -30,8 +30,9 @@ class Port:
 
     def __init__(self, link: Path):
         self.serial = serial.Serial(str(link), 115200, timeout=20)
-        self.serial.reset_input_buffer()
         self.seen: list[str] = []
+        self.ask("M110 N0")  # in step with the server: what came before (its `start`) is read and left
+        self.seen.clear()
 
     def line(self) -> str:
         text = self.serial.readline().decode("latin-1").strip()  # as the server encodes
