@@ -215,6 +215,41 @@ def test_m410_stops_the_queue_as_it_arrives_and_is_no_halt():
     assert out.lines.count("ok") == 2
 
 
+class FaultWhileIdleHost(SlowHost):
+    """A host on which a stop is asked from another thread while no command runs (the heater loop's fault)."""
+
+    def __init__(self):
+        super().__init__()
+        self.reason = None
+        self.checks = 0  # how often the server looked
+
+    @property
+    def stop_reason(self):
+        self.checks += 1
+        return self.reason
+
+
+def test_a_stop_asked_while_idle_is_made_and_announced_once():
+    out = Lines()
+    host = FaultWhileIdleHost()
+    server = SerialServer(host, out, idle_flush_s=0.01)
+    host.reason = "extruder: thermal runaway"
+    out.wait_for(lambda lines: any(x.startswith("Error:Printer halted") for x in lines))
+    checks = host.checks
+    server.receive("M105")
+    out.wait_for(lambda lines: lines[-1].startswith("ok T:"))
+    deadline = time.monotonic() + 30
+    while host.checks < checks + 3:  # the server has been idle again, more than once (an event count)
+        assert time.monotonic() < deadline, host.checks
+        time.sleep(0.005)
+    server.close()
+    assert "coordinated_stop extruder: thermal runaway" in host.calls
+    assert [x for x in out.lines if x.startswith(("!!", "Error:"))] == [
+        "!! emergency stop (extruder: thermal runaway): drives quick-stopped holding the cables, heaters off",
+        "Error:Printer halted: emergency stop (extruder: thermal runaway): drives quick-stopped holding the "
+        "cables, heaters off; ENABLE to recover"]
+
+
 def test_refusals_are_answered_from_the_errors_fields_not_their_text():
     out: list[str] = []
     host = SlowHost()

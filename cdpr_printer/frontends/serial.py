@@ -309,6 +309,7 @@ class SerialServer:
             try:
                 job = self.jobs.get(timeout=self.idle_flush_s)
             except queue.Empty:
+                self._stop_while_idle()
                 if self._dirty:
                     self._dirty = False
                     if not self._drives_stopped():  # a stopped bus has nothing to run
@@ -334,6 +335,17 @@ class SerialServer:
             self.write(ok)
             if self._halted and getattr(self.host, "enabled", False) and not self._drives_stopped():
                 self._halted = False  # ENABLE: the next halt is announced again
+
+    def _stop_while_idle(self) -> None:
+        """A stop asked for while no command ran (a heater fault found by the heater loop, a drive fault on
+        the real clock): the coordinated stop now, and its announcement, once."""
+        reason = getattr(self.host, "stop_reason", None)
+        if self._halted or (reason is None and not self._drives_stopped()):
+            return
+        if reason is None:
+            reason = str(self.host.bus.fault)
+        if self.session.guarded(lambda: console_commands.emergency_stop(self.host, reason), "stop"):
+            self.stopped(reason)  # else guarded has said it (a fault, or the stop itself)
 
     def _run(self, text: str, line_no: int) -> str:
         """Run one command; returns its ok line."""

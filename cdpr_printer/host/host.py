@@ -366,6 +366,11 @@ class Host(Streaming, Heating, HostHooks):
         self._save_world()
         return self.stats
 
+    @property
+    def stop_reason(self) -> str | None:
+        """Why a stop was requested (`request_stop`, from any thread) and not yet cleared (ENABLE); else None."""
+        return self._abort_reason if self._abort.is_set() else None
+
     def request_stop(self, reason: str) -> None:
         """Stop a running stream (thread-safe: ESTOP from a console). On the virtual clock it stops at its
         next chunk; on the real clock the cycle loop quick-stops every axis in its next cycle, even while
