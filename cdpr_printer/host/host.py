@@ -96,6 +96,7 @@ class Host(Streaming, Heating, HostHooks):
         self.enabled = False
         self.stats = RunStats()
         self.pa = self._new_pressure_advance()
+        self.planner_options: dict = {}  # Planner options of every planner made (serve bounds its look-ahead)
         self.planner = self._make_planner()
         self.gcode = GCodeInterpreter.of(machine, self.planner, self)
         self._register_host_commands()
@@ -114,7 +115,14 @@ class Host(Streaming, Heating, HostHooks):
         self._e_at_rest = 0.0  # E where the planner was last placed, before anything streamed
 
     def _make_planner(self, source: str | None = None) -> Planner:
-        return Planner.of(self.machine, CableRobotLimits.of(self.robot), sink=self._on_block, source=source)
+        return Planner.of(self.machine, CableRobotLimits.of(self.robot), sink=self._on_block, source=source,
+                          **self.planner_options)
+
+    def bound_lookahead(self, moves: int, commit_moves: int = 1) -> None:
+        """Plan with a look-ahead of `moves` that releases `commit_moves` each time it fills, from now on and
+        after every reset (serve: Marlin's block buffer, one `ok` per move as the queue frees)."""
+        self.planner_options = {"lookahead_moves": int(moves), "commit_moves": int(commit_moves)}
+        self.reset_motion()
 
     def _new_pressure_advance(self) -> PressureAdvance:
         ext = self.machine.extruder
@@ -363,6 +371,11 @@ class Host(Streaming, Heating, HostHooks):
             self.job_file.unlink()
         self._save_world()
         return self.stats
+
+    @property
+    def stop_reason(self) -> str | None:
+        """Why a stop was requested (`request_stop`, from any thread) and not yet cleared (ENABLE); else None."""
+        return self._abort_reason if self._abort.is_set() else None
 
     def request_stop(self, reason: str) -> None:
         """Stop a running stream (thread-safe: ESTOP from a console). On the virtual clock it stops at its
