@@ -3,7 +3,8 @@
     make_host(machine, state_dir, *, sim_faults=(), respond=None, realtime=None, chunk_s=0.2) -> Host
         bus.simulated: true → a SimWorld (in-process, or in its own process with bus.sim_process); false → none
     open_host(args, command, respond=None, realtime=None) -> Host   for the command lines and front ends:
-        args.config, args.platform, args.state_dir, args.log, args.sim_fault ("KIND:NODE@SECONDS" strings)
+        args.config, args.platform, args.state_dir, args.log, args.sim_fault ("KIND:NODE@SECONDS" strings),
+        args.config_choice (where the config was found, for the log; cli/main.py sets it)
     default_state_dir() -> Path   $XDG_STATE_HOME/cdpr-printer (~/.local/state/cdpr-printer)
 """
 
@@ -20,6 +21,7 @@ from cdpr_printer.host.heaters import heaters_for
 from cdpr_printer.host.host import Host
 from cdpr_printer.host.runlog import start_run_log
 from cdpr_printer.model.robot import CableRobot
+from cdpr_printer.paths import writable_dir, writable_file
 from cdpr_printer.sim.faults import parse_sim_fault
 from cdpr_printer.sim.world import SimWorld
 
@@ -43,11 +45,14 @@ def make_host(machine: Machine, state_dir: str | Path, *, sim_faults=(), respond
 
 
 def open_host(args, command: str, respond=None, realtime: bool | None = None) -> Host:
-    """make_host from a command line's options, with the run log started (host.log_path)."""
+    """make_host from a command line's options, with the run log started (host.log_path). The state
+    directory and the log are checked first: one located error, before anything starts."""
+    choice = getattr(args, "config_choice", None)
     machine = load_machine(args.config, getattr(args, "platform", None))
-    state_dir = args.state_dir or default_state_dir()
+    state_dir = writable_dir(args.state_dir or default_state_dir(), "state directory")
     log = args.log or state_dir / "logs" / f"{command}-{time.strftime('%Y%m%d-%H%M%S')}.log"
-    start_run_log(log, machine)
+    start_run_log(writable_file(log, "run log"), machine,
+                  config_origin=choice.describe() if choice is not None else None)
     host = make_host(machine, state_dir, sim_faults=args.sim_fault, respond=respond, realtime=realtime)
     host.log_path = log
     return host

@@ -13,7 +13,7 @@ from cdpr_printer.errors import CdprError, GCodeError
 from cdpr_printer.host.heaters import HeaterFault
 from cdpr_printer.host.homing import PreloadError
 from cdpr_printer.host.host import Host, StopRequested
-from cdpr_printer.host.state_files import write_atomic
+from cdpr_printer.host.state_files import machine_fingerprint, write_atomic
 from cdpr_printer.launch import make_host
 from cdpr_printer.sim.world import SIM_KIND, SIM_VERSION
 
@@ -71,7 +71,8 @@ def test_motion_refused_until_the_pose_is_known(tmp_path):
     # a world that has run before but lost its home calibration
     enc = np.zeros(9)
     enc[:8] = h.robot.inverse(MACHINE.volume.home_pose).motor_angle_rad[0] - h.world.encoder_zeros()[:8]
-    write_atomic(tmp_path / "sim_world.json", SIM_KIND, SIM_VERSION, {"encoder_rad": enc.tolist()})
+    write_atomic(tmp_path / "sim_world.json", SIM_KIND, SIM_VERSION,
+                 {"machine_id": machine_fingerprint(MACHINE), "encoder_rad": enc.tolist()})
     h.start()
     try:
         with pytest.raises(CdprError, match="motion refused: the pose is not known"):

@@ -29,6 +29,7 @@ from cdpr_printer.calibration import preload as cal_preload
 from cdpr_printer.calibration import pulley as cal_pulley
 from cdpr_printer.calibration import tables
 from cdpr_printer.calibration import winding as cal_winding
+from cdpr_printer.config.discovery import is_shipped_default
 from cdpr_printer.config.loader import load_machine
 from cdpr_printer.config.writer import write_config
 from cdpr_printer.errors import CdprError, ConfigError
@@ -139,6 +140,9 @@ def _write(args, updates: dict, summary: list[str]) -> None:
     if not getattr(args, "write_config", False):
         return
     path = _config_path(args)
+    if is_shipped_default(path):
+        raise ConfigError(f"{path}: the machine.cfg shipped with cdpr-printer is not written to; `cdpr-printer "
+                          "init` a copy to edit, then calibrate again with --write-config")
     backup, _ = write_config(path, updates)
     msg = f"{path}: wrote {', '.join(updates)} (old file kept as {backup})"
     (print(msg, file=sys.stderr) if args.json == "-" else summary.append(msg))

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 
 from cdpr_printer.host.preflight import check_file
+from cdpr_printer.paths import input_file
 
 
 def add_parser(subparsers) -> None:
@@ -25,6 +26,7 @@ def run(args) -> int:
     from cdpr_printer.config.loader import load_machine
 
     machine = load_machine(getattr(args, "config", "machine.cfg"), platform=getattr(args, "platform", None))
+    input_file(args.file)
     report = check_file(machine, args.file)
     if getattr(args, "json", False):
         print(json.dumps(report.to_dict(), indent=2))

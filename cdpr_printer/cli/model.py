@@ -58,11 +58,15 @@ def _v(a, digits: int | None = None) -> list:
 def run_config(args) -> int:
     m = load_machine(args.config, getattr(args, "platform", None))
     data = machine_to_dict(m)
+    choice = getattr(args, "config_choice", None)
+    used = choice.describe() if choice is not None else m.source
     if args.json:
+        print(f"configuration: {used}", file=sys.stderr)  # stdout stays the JSON contract
         json.dump(data, sys.stdout, indent=1)
         print()
         return 0
     p = m.platform
+    print(f"configuration: {used}")
     print(f"machine: {m.source}   platform: {p.name} ({p.mass_kg:.4f} kg, weight {p.weight_n:.2f} N)")
     print(f"cable: E = {m.material.youngs_modulus_pa / GPA:.2f} GPa, Ø {m.material.diameter_m / MM:.2f} mm, "
           f"ES = {m.material.axial_stiffness_n:.0f} N; tensions [{m.tension.min_n}, {m.tension.max_n}] N, "

@@ -11,6 +11,7 @@ import json
 from dataclasses import asdict
 
 from cdpr_printer.host.plan import PlanReport, plan_file
+from cdpr_printer.paths import input_file
 
 
 def format_report(r: PlanReport) -> str:
@@ -52,6 +53,7 @@ def run(args) -> int:
         from cdpr_printer.model.robot import CableRobot
 
         robot = CableRobot(machine)
+    input_file(args.file)
     report = plan_file(args.file, machine, robot, sample=getattr(args, "sample", False))
     if getattr(args, "json", False):
         print(json.dumps(asdict(report), indent=2))

@@ -13,6 +13,7 @@ from cdpr_printer.host.preflight import check_file
 from cdpr_printer.host.runlog import LOG
 from cdpr_printer.host.stream import StopRequested
 from cdpr_printer.launch import open_host
+from cdpr_printer.paths import input_file
 
 
 def add_parser(sub) -> None:
@@ -62,18 +63,20 @@ class ProgressBar:
 
 def run(args) -> int:
     messages = []
+    input_file(args.file)
     host = open_host(args, "print", respond=lambda m: (messages.append(m), print(m, file=sys.stderr)))
     report = None
     try:
         if not args.no_check:
             report = check_file(host.machine, args.file, host.robot)
             if not report.ok:
+                LOG.warning("pre-flight check failed: %s\n%s", report.summary_line(), report.text())
                 print(report.text(), file=sys.stderr)
                 print("pre-flight check failed: nothing moved (print --no-check to override)", file=sys.stderr)
                 return 1
             LOG.info("pre-flight check passed: %s", report.summary_line())
+        job = host.load_job() if args.resume else None  # a bad job state is refused before the machine starts
         host.start()
-        job = host.load_job() if args.resume else None
         bar = None if args.quiet else ProgressBar(sys.stderr, report.print_time_s if report else None)
         host.progress_fn = bar
         t0 = time.monotonic()
@@ -82,6 +85,7 @@ def run(args) -> int:
         except StopRequested as e:
             if bar:
                 bar.done()
+            LOG.warning("print stopped: %s", e)
             print(f"stopped: {e}; resume with: cdpr-printer print {args.file} --resume", file=sys.stderr)
             return 130
         if bar:

@@ -11,23 +11,71 @@ The preload check itself (tensions from the motor torques at rest, the equilibri
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from cdpr_printer.errors import CdprError
-from cdpr_printer.host.state_files import read_checked, write_atomic
+from cdpr_printer.host.state_files import (
+    MACHINE_KEY,
+    Fields,
+    StateMismatch,
+    check_machine,
+    machine_fingerprint,
+    read_checked,
+    write_atomic,
+)
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.units import MM
 
-__all__ = ["HOME_KIND", "HOME_VERSION", "PreloadError", "load_home", "pose_from_encoders", "save_home"]
+__all__ = ["HOME_KIND", "HOME_VERSION", "HomeCalibration", "PreloadError", "load_home", "pose_from_encoders",
+           "read_home", "save_home"]
 
 HOME_KIND = "cdpr-printer home calibration"
-HOME_VERSION = 1
+HOME_VERSION = 2  # 2: machine_id, the fingerprint of the machine it was taken on
 
 
 class PreloadError(CdprError):
     """The cables' preload at rest is outside the limits or does not balance the platform."""
+
+
+@dataclass(frozen=True)
+class HomeCalibration:
+    """The content of `home.json`: per winch the offset θ_model − θ_encoder at the home pose, and the machine
+    it was taken on (its fingerprint, platform and cable names)."""
+
+    machine_id: str
+    platform: str
+    cables: tuple[str, ...]
+    home_pose: np.ndarray  # (6,) m, rad
+    offsets_rad: np.ndarray  # (n_cables,)
+
+    def to_json(self) -> dict:
+        return {MACHINE_KEY: self.machine_id, "platform": self.platform, "cables": list(self.cables),
+                "home_pose": self.home_pose.tolist(), "offsets_rad": self.offsets_rad.tolist()}
+
+    @classmethod
+    def from_json(cls, data: dict, path: str | Path) -> HomeCalibration:
+        """ConfigError naming the file and the key if one is missing or of the wrong type or length."""
+        f = Fields(path, data)
+        cables = f.strings("cables")
+        return cls(machine_id=f.string(MACHINE_KEY), platform=f.string("platform"), cables=tuple(cables),
+                   home_pose=np.array(f.vector("home_pose", 6)),
+                   offsets_rad=np.array(f.vector("offsets_rad", len(cables), "cable")))
+
+    def check_for(self, robot: CableRobot, path: str | Path) -> None:
+        """StateMismatch unless this calibration was taken on `robot`'s machine and platform."""
+        m = robot.machine
+        names = tuple(c.name for c in m.cables)
+        if self.cables != names:
+            raise StateMismatch(f"{path}: calibrated for cables {list(self.cables)}, {m.source} has "
+                                f"{list(names)}: run HOME_CALIBRATE again")
+        if self.platform != m.platform.name:
+            raise StateMismatch(f"{path}: calibrated with platform {self.platform!r}, {m.source} mounts "
+                                f"{m.platform.name!r}: run HOME_CALIBRATE again")
+        check_machine(path, self.machine_id, m, "calibrated", "run HOME_CALIBRATE again with the platform on its "
+                      "fixture")
 
 
 def save_home(path: str | Path, robot: CableRobot, encoder_rad: np.ndarray) -> np.ndarray:
@@ -35,23 +83,24 @@ def save_home(path: str | Path, robot: CableRobot, encoder_rad: np.ndarray) -> n
     home = np.asarray(robot.machine.volume.home_pose, dtype=float)
     model = robot.inverse(home).motor_angle_rad[0]
     offsets = model - np.asarray(encoder_rad, dtype=float)[: robot.n]
-    write_atomic(path, HOME_KIND, HOME_VERSION, {
-        "machine": robot.machine.source, "platform": robot.machine.platform.name,
-        "home_pose": home.tolist(), "offsets_rad": offsets.tolist(),
-        "cables": [c.name for c in robot.machine.cables]})
+    m = robot.machine
+    cal = HomeCalibration(machine_fingerprint(m), m.platform.name, tuple(c.name for c in m.cables), home.copy(),
+                          offsets)
+    write_atomic(path, HOME_KIND, HOME_VERSION, {"machine": m.source, **cal.to_json()})
     return offsets
 
 
+def read_home(path: str | Path) -> HomeCalibration:
+    """The home calibration in `path`, checked for keys, types and lengths (not yet against a machine)."""
+    return HomeCalibration.from_json(read_checked(path, HOME_KIND, HOME_VERSION), path)
+
+
 def load_home(path: str | Path, robot: CableRobot) -> np.ndarray:
-    data = read_checked(path, HOME_KIND, HOME_VERSION)
-    names = [c.name for c in robot.machine.cables]
-    if data.get("cables") != names:
-        raise CdprError(f"{path}: calibrated for cables {data.get('cables')}, machine.cfg has {names}: "
-                        "run HOME_CALIBRATE again")
-    if data.get("platform") != robot.machine.platform.name:
-        raise CdprError(f"{path}: calibrated with platform {data.get('platform')!r}, machine.cfg mounts "
-                        f"{robot.machine.platform.name!r}: run HOME_CALIBRATE again")
-    return np.array(data["offsets_rad"], dtype=float)
+    """The offsets (n_cables,) rad of `path`; ConfigError naming the file if it is unsound, StateMismatch
+    if it was taken on another machine, platform or set of cables."""
+    cal = read_home(path)
+    cal.check_for(robot, path)
+    return cal.offsets_rad.copy()
 
 
 def pose_from_encoders(robot: CableRobot, encoder_rad: np.ndarray, offsets: np.ndarray,

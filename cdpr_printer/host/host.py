@@ -22,6 +22,7 @@ virtual (deterministic, as fast as the CPU allows; `realtime` paces it to the wa
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 from collections import deque
@@ -54,6 +55,7 @@ from cdpr_printer.model.preload import check_preload, format_preload
 from cdpr_printer.model.robot import CableRobot, format_pose
 from cdpr_printer.motion.planner import Planner
 from cdpr_printer.motion.trajectory import SetpointBlock, platform_to_tip
+from cdpr_printer.paths import input_file
 from cdpr_printer.units import MM
 
 __all__ = ["Host", "RunStats", "StopRequested"]
@@ -195,6 +197,7 @@ class Host(Streaming, Heating, HostHooks):
             self.offsets = save_home(self.home_file, self.robot, enc)
         elif self.home_file.exists():
             self.offsets = load_home(self.home_file, self.robot)
+            LOG.info("home calibration read from %s", self.home_file)
         if self.offsets is None:
             self.respond("no home calibration: put the platform on its fixture and run HOME_CALIBRATE")
             return
@@ -208,9 +211,9 @@ class Host(Streaming, Heating, HostHooks):
         self.gcode.planner.set_position(self._tip_of(self.pose), self.gcode.e_m)
         self._e_at_rest = self.gcode.e_m
         self._sync_gcode_position()
+        LOG.info("pose from encoders: %s", format_pose(self.pose))
         self.check_preload()
         self.enabled = True
-        LOG.info("pose from encoders: %s", format_pose(self.pose))
 
     def _tip_of(self, pose) -> np.ndarray:
         return platform_to_tip(np.asarray(pose, dtype=float)[None, :], self.machine.platform.tool_offset_m)[0]
@@ -231,6 +234,8 @@ class Host(Streaming, Heating, HostHooks):
     def check_preload(self) -> None:
         chk = self._preload_now()
         self.preload = chk
+        LOG.log(logging.INFO if chk.ok else logging.WARNING, "preload check %s:\n%s",
+                "passed" if chk.ok else "FAILED", format_preload(chk))
         if not chk.ok:
             self.enabled = False
             raise PreloadError("preload check failed, motion is disabled:\n"
@@ -241,6 +246,7 @@ class Host(Streaming, Heating, HostHooks):
         self._require_bus()
         self.flush()
         self.offsets = save_home(self.home_file, self.robot, self.bus.feedback.position_rad)
+        LOG.info("HOME_CALIBRATE: offsets %s rad stored in %s", np.round(self.offsets, 6).tolist(), self.home_file)
         self.pose = np.asarray(self.machine.volume.home_pose, dtype=float).copy()
         self.respond(f"home calibration stored in {self.home_file}")
         self._establish_pose()
@@ -268,10 +274,15 @@ class Host(Streaming, Heating, HostHooks):
 
     def run_line(self, text: str, line_no: int = 1) -> None:
         """One line of G-code or a host command (console, serial)."""
+        LOG.info("command: %s", text)
         line = parse_line(text, line_no, 0, None)
         if line is None:
             return
-        self.execute(line)
+        try:
+            self.execute(line)
+        except CdprError as e:
+            LOG.warning("command refused: %s: %s", text, e)
+            raise
 
     def execute(self, line) -> None:
         if line.command in _MOVE_COMMANDS:
@@ -321,11 +332,13 @@ class Host(Streaming, Heating, HostHooks):
 
     def begin_job(self, path: str | Path, resume: JobState | None = None) -> tuple[int, int]:
         """Make `path` the current job (its first line and byte offset: 1, 0 or where `resume` stopped)."""
-        path = Path(path)
+        path = input_file(path)
         self.require_motion()
         self.gcode.source = str(path)
         self.planner.source = str(path)
         self._job = {"file": str(path.resolve()), "size": path.stat().st_size}
+        LOG.info("job: %s (%d bytes)%s", self._job["file"], self._job["size"],
+                 f", resuming at line {resume.line}" if resume is not None else "")
         if resume is not None:
             return self._prepare_resume(resume)
         # a stop before the first move resumes from the start
@@ -458,11 +471,11 @@ class Host(Streaming, Heating, HostHooks):
             return
         job = JobState.stopped_at(reason, self._job["file"], snap, self.pose, self._last_sample["e_m"], temps,
                                   self.heaters.fan.speed)
-        save_job(self.job_file, job)
+        save_job(self.job_file, job, self.machine)
         self.respond(f"job state saved to {self.job_file} (line {snap.line}); resume with print --resume")
 
     def load_job(self) -> JobState:
-        return load_job(self.job_file)
+        return load_job(self.job_file, self.machine)
 
     def _prepare_resume(self, job: JobState) -> tuple[int, int]:
         """Re-home, heat, travel back to the stop pose and restore the G-code state of the stopped line."""

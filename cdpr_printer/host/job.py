@@ -4,7 +4,8 @@
     JobState(reason, file, line, offset, pose (6,), e_m, e_before_m, temperatures_c, fan, gcode_state,
              retraction)
         .to_json() -> dict ; JobState.from_json(data, path) -> JobState (ConfigError naming the key)
-    save_job(path, job) ; load_job(path) -> JobState
+    save_job(path, job, machine=None) ; load_job(path, machine=None) -> JobState   (machine: its fingerprint
+        stamped and checked, StateMismatch for a job stopped on another machine)
     restore_gcode_state(job, state: GCodeState, retraction: Retraction)
 
 The G-code state is the one before the stopped line (its snapshot), the filament where the drives stopped
@@ -20,14 +21,24 @@ from pathlib import Path
 
 import numpy as np
 
-from cdpr_printer.errors import ConfigError
 from cdpr_printer.gcode.interpreter import GCodeState, Retraction
-from cdpr_printer.host.state_files import read_checked, write_atomic
+from cdpr_printer.host.state_files import (
+    MACHINE_KEY,
+    Fields,
+    check_machine,
+    machine_fingerprint,
+    read_checked,
+    write_atomic,
+)
 
 JOB_KIND = "cdpr-printer job state"
-JOB_VERSION = 1
-_SCALAR_STATE = ("absolute_coord", "absolute_extrude", "unit_mm", "feed_mm_s", "speed_factor", "extrude_factor",
-                 "plane", "layer", "layers", "feature")
+JOB_VERSION = 2  # 2: machine_id, every field required and typed
+# how each scalar of the G-code state is read back (GCodeState's field types)
+_SCALAR_TYPES = {"absolute_coord": Fields.flag, "absolute_extrude": Fields.flag, "unit_mm": Fields.number,
+                 "feed_mm_s": Fields.number, "speed_factor": Fields.number, "extrude_factor": Fields.number,
+                 "plane": Fields.integer, "layer": Fields.string, "layers": Fields.integer,
+                 "feature": Fields.string}
+_SCALAR_STATE = tuple(_SCALAR_TYPES)
 _VECTOR_STATE = {"position_mm": 4, "offset_mm": 4, "orientation_deg": 3}
 _RETRACTION = ("length_m", "speed_m_s", "unretract_extra_m", "unretract_speed_m_s", "retracted")
 
@@ -81,47 +92,40 @@ class JobState:
     def from_json(cls, data: dict, path: str | Path = "job.json") -> JobState:
         """The job state of a `job.json` payload; ConfigError naming the file and the key if one is missing
         or of the wrong type or shape."""
-
-        def need(d: dict, key: str, where: str, kind=(int, float)):
-            if not isinstance(d, dict) or key not in d:
-                raise ConfigError(f"{path}: {where}{key} is missing: the job state is incomplete")
-            v = d[key]
-            # a bool is an int to isinstance, but never a line, an offset or a length
-            if kind is not None and (not isinstance(v, kind) or isinstance(v, bool)):
-                raise ConfigError(f"{path}: {where}{key} = {v!r} is not {_kind_name(kind)}")
-            return v
-
-        pose = np.asarray(need(data, "pose", "", list), dtype=float)
-        if pose.shape != (6,):
-            raise ConfigError(f"{path}: pose has {pose.size} values, a pose has 6")
-        st = need(data, "gcode_state", "", dict)
-        for k in _SCALAR_STATE:
-            need(st, k, "gcode_state.", None)
-        for k, n in _VECTOR_STATE.items():
-            if len(need(st, k, "gcode_state.", list)) != n:
-                raise ConfigError(f"{path}: gcode_state.{k} needs {n} values")
-        retr = need(data, "retraction", "", dict)
-        for k in _RETRACTION:
-            need(retr, k, "retraction.", None)
-        temps = need(data, "temperatures_c", "", dict)
-        return cls(reason=str(data.get("reason", "")), file=need(data, "file", "", str),
-                   line=int(need(data, "line", "", int)), offset=int(need(data, "offset", "", int)), pose=pose,
-                   e_m=float(need(data, "e_m", "")), e_before_m=float(need(data, "e_before_m", "")),
-                   temperatures_c={str(k): float(v) for k, v in temps.items()}, fan=float(data.get("fan", 0.0)),
-                   gcode_state=dict(st), retraction={k: retr[k] for k in _RETRACTION})
+        f = Fields(path, data)
+        pose = np.array(f.vector("pose", 6))
+        st = f.mapping("gcode_state")
+        gstate = {k: read(st, k) for k, read in _SCALAR_TYPES.items()}
+        gstate.update({k: st.vector(k, n) for k, n in _VECTOR_STATE.items()})
+        retr = f.mapping("retraction")
+        retraction = {k: retr.number(k) for k in _RETRACTION[:-1]}
+        retraction["retracted"] = retr.flag("retracted")
+        temps = f.mapping("temperatures_c")
+        return cls(reason=f.string("reason"), file=f.string("file"), line=f.integer("line"),
+                   offset=f.integer("offset"), pose=pose, e_m=f.number("e_m"), e_before_m=f.number("e_before_m"),
+                   temperatures_c={k: temps.number(k) for k in temps.data}, fan=f.number("fan"),
+                   gcode_state=gstate, retraction=retraction)
 
 
-def _kind_name(kind) -> str:
-    names = {list: "a list", dict: "a mapping", str: "a string", int: "an integer"}
-    return names.get(kind, "a number")
 
 
-def save_job(path: str | Path, job: JobState) -> None:
-    write_atomic(path, JOB_KIND, JOB_VERSION, job.to_json())
+def save_job(path: str | Path, job: JobState, machine=None) -> None:
+    """Write the job state atomically; with `machine`, stamped with its fingerprint for `load_job`."""
+    data = job.to_json()
+    if machine is not None:
+        data[MACHINE_KEY] = machine_fingerprint(machine)
+    write_atomic(path, JOB_KIND, JOB_VERSION, data)
 
 
-def load_job(path: str | Path) -> JobState:
-    return JobState.from_json(read_checked(path, JOB_KIND, JOB_VERSION), path)
+def load_job(path: str | Path, machine=None) -> JobState:
+    """The job state in `path`; ConfigError naming the file and the key if it is unsound, StateMismatch
+    if `machine` is given and the job was stopped on another one."""
+    data = read_checked(path, JOB_KIND, JOB_VERSION)
+    job = JobState.from_json(data, path)
+    if machine is not None:
+        check_machine(path, Fields(path, data).string(MACHINE_KEY), machine, "a job stopped",
+                      "it cannot be resumed here")
+    return job
 
 
 def restore_gcode_state(job: JobState, state: GCodeState, retraction: Retraction) -> None:

@@ -23,17 +23,24 @@ import numpy as np
 
 from cdpr_printer.bus.clock import RealClock, VirtualClock
 from cdpr_printer.config.machine import Machine
-from cdpr_printer.errors import CdprError
 from cdpr_printer.host.homing import load_home
 from cdpr_printer.host.runlog import LOG
-from cdpr_printer.host.state_files import read_checked, write_atomic
+from cdpr_printer.host.state_files import (
+    MACHINE_KEY,
+    Fields,
+    StateMismatch,
+    check_machine,
+    machine_fingerprint,
+    read_checked,
+    write_atomic,
+)
 from cdpr_printer.host.world import BusLink
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.sim.drives import SimulatedDrives
 from cdpr_printer.sim.process import SimulatedDrivesProcess
 
 SIM_KIND = "cdpr-printer simulated world"
-SIM_VERSION = 1
+SIM_VERSION = 2  # 2: machine_id, the fingerprint of the machine it belongs to
 ENCODER_SEED = 20240917  # fixed: the simulated encoders' zeros are the same at every start, as real ones
 
 
@@ -67,32 +74,39 @@ class SimWorld:
         return BusLink(in_process=self.drives)
 
     def place(self, home_file: Path, respond: Callable[[str], None]) -> bool:
-        """The encoders where the last run left them (or at the home pose); True on a first start."""
-        if home_file.exists():
-            try:
+        """The encoders where the last run left them (or at the home pose); True on a first start.
+
+        A home calibration or world file written for another machine.cfg (cables, axes, platform) puts the
+        simulated platform back on its fixture, said aloud; a file that does not read as one (keys, types,
+        one value per axis) is refused by name: ConfigError, nothing is used or deleted."""
+        try:
+            if home_file.exists():
                 load_home(home_file, self.robot)
-            except CdprError as e:
-                # another machine.cfg (platform, cables) ran in this state directory: on the simulator the
-                # platform goes back on its fixture and is calibrated again
-                LOG.info("simulated bus: %s; starting the simulated world afresh", e)
-                respond(f"simulated bus: {e}; the simulated platform is back on its fixture")
-                for f in (home_file, self.file):
-                    f.unlink(missing_ok=True)
-        fresh = not self.file.exists() and not home_file.exists()
-        n = len(self.machine.bus.axes)
-        if self.file.exists():
-            data = read_checked(self.file, SIM_KIND, SIM_VERSION)
-            enc = np.array(data["encoder_rad"], dtype=float)
-            if enc.shape != (n,):
-                raise CdprError(f"{self.file}: {enc.shape[0]} axes, machine.cfg has {n}: delete it")
-        else:
+            enc = self._read_encoders() if self.file.exists() else None
+        except StateMismatch as e:
+            # another machine.cfg (platform, cables) ran in this state directory: on the simulator the
+            # platform goes back on its fixture and is calibrated again
+            LOG.info("simulated bus: %s; starting the simulated world afresh", e)
+            respond(f"simulated bus: {e}; the simulated platform is back on its fixture")
+            for f in (home_file, self.file):
+                f.unlink(missing_ok=True)
+            enc = None
+        fresh = enc is None and not home_file.exists()
+        if enc is None:
             home = np.asarray(self.machine.volume.home_pose, dtype=float)
-            enc = np.zeros(n)
+            enc = np.zeros(len(self.machine.bus.axes))
             enc[: self.n_cables] = self.robot.inverse(home).motor_angle_rad[0]
             enc -= self.encoder_zeros()
         self.drives.initial_position_rad = enc
         self.set_cable_load(self.load_at_encoders(enc), None)
         return fresh
+
+    def _read_encoders(self) -> np.ndarray:
+        """`sim_world.json`'s encoder angles, one per drive axis, checked against this machine."""
+        f = Fields(self.file, read_checked(self.file, SIM_KIND, SIM_VERSION))
+        check_machine(self.file, f.string(MACHINE_KEY), self.machine, "the simulated world",
+                      "the simulated platform goes back on its fixture")
+        return np.array(f.vector("encoder_rad", len(self.machine.bus.axes), "drive axis"))
 
     def load_at_encoders(self, enc: np.ndarray) -> np.ndarray:
         """(m,) N·m: the model's load torque at the pose these encoder angles (n_axes,) put the platform in."""
@@ -107,7 +121,8 @@ class SimWorld:
         self.drives.set_cable_load(torque_nm, delay_s)
 
     def save(self, encoder_rad: np.ndarray) -> None:
-        write_atomic(self.file, SIM_KIND, SIM_VERSION, {"encoder_rad": np.asarray(encoder_rad).tolist()})
+        write_atomic(self.file, SIM_KIND, SIM_VERSION, {MACHINE_KEY: machine_fingerprint(self.machine),
+                                                        "encoder_rad": np.asarray(encoder_rad).tolist()})
 
     def close(self) -> None:
         self.drives.close()
