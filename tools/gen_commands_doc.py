@@ -15,10 +15,12 @@ ROOT = Path(__file__).resolve().parent.parent
 
 INTRO = """# Command reference
 
-`cdpr-printer COMMAND [options]`. Every command takes `--config FILE` (default `machine.cfg`) and
-`--platform NAME` (a platform of machine.cfg instead of its `platform:` choice). Lengths are in mm, angles in
-degrees and speeds in mm/s or mm/min at this edge, as in G-code; everything inside is SI. Errors name the
-file, line and value and exit with status 1; nothing moves on a rejected command.
+`cdpr-printer COMMAND [options]`. Every command takes `--config FILE` (without it: `$CDPR_PRINTER_CONFIG`,
+`./machine.cfg`, `~/.config/cdpr-printer/machine.cfg`, then the default shipped with cdpr-printer; see
+[config.md](config.md#where-the-configuration-is-found)) and `--platform NAME` (a platform of machine.cfg
+instead of its `platform:` choice). Lengths are in mm, angles in degrees and speeds in mm/s or mm/min at this
+edge, as in G-code; everything inside is SI. Errors name the file, line and value and exit with status 1;
+nothing moves on a rejected command.
 
 G-code and host commands (what `print`, `console` and `serve` accept) are in [gcode.md](gcode.md) and
 [console.md](console.md). This page is generated from the parsers by `tools/gen_commands_doc.py`.

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
-from cdpr_printer.config.discovery import ENV_VAR, FILE_NAME, init_config, user_config_dir
+from cdpr_printer.config.discovery import ENV_VAR, FILE_NAME, init_config
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("init", help="write a copy of the default machine.cfg to edit",
                        description="Write DIR/machine.cfg, a copy of the configuration shipped with cdpr-printer "
-                                   f"(default DIR: {user_config_dir()}, where every command finds it). "
-                                   f"Commands look for the configuration in: --config, ${ENV_VAR}, "
-                                   f"./{FILE_NAME}, that directory, then the shipped default.")
+                                   "(default DIR: $XDG_CONFIG_HOME/cdpr-printer, ~/.config/cdpr-printer without "
+                                   "it, where every command finds it). Commands look for the configuration in: "
+                                   f"--config, ${ENV_VAR}, ./{FILE_NAME}, that directory, then the shipped "
+                                   "default. An existing file is kept unless --force.")
     p.add_argument("dir", nargs="?", default=None, metavar="DIR",
                    help="directory to write machine.cfg into (default: the user's configuration directory)")
     p.add_argument("--force", action="store_true", help="overwrite an existing machine.cfg there")

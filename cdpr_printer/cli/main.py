@@ -26,7 +26,7 @@ def _subcommand_modules():
     return mods
 
 
-CONFIG_HELP = (f"machine configuration (default: ${ENV_VAR}, else ./machine.cfg, else the user's "
+CONFIG_HELP = (f"machine configuration (default: ${ENV_VAR}, ./machine.cfg, "
                "~/.config/cdpr-printer/machine.cfg, else the one shipped with cdpr-printer)")
 
 
