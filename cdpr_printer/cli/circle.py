@@ -12,6 +12,7 @@ import sys
 from dataclasses import replace
 
 from cdpr_printer.config.machine import Machine
+from cdpr_printer.paths import writable_dir
 from cdpr_printer.twin.circle import CIRCLE_DURATION_S, CircleSpec, details, format_table, run_circle
 from cdpr_printer.twin.laser_tracker import TRACKER_ACCURACY_M
 from cdpr_printer.twin.mismatch import Mismatch
@@ -76,6 +77,8 @@ def run(args, machine: Machine | None = None) -> int:
 
         machine = load_machine(getattr(args, "config", "machine.cfg"))
     spec = spec_from_args(args, machine)
+    if args.plot:
+        writable_dir(args.plot, "plot directory")  # before the run, not after it
     runs = []
     if args.compare and spec.elastic:
         runs.append(run_circle(machine, replace(spec, elastic=False, dynamic=False)))

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from cdpr_printer.cli.circle import add_mismatch_args, mismatch_from_args
 from cdpr_printer.config.machine import Machine
-from cdpr_printer.paths import input_file
+from cdpr_printer.paths import input_file, writable_dir
 from cdpr_printer.twin.simulate import SimulateSpec, format_report, simulate_file, write_plots
 
 
@@ -54,6 +54,8 @@ def run(args, machine: Machine | None = None) -> int:
         machine = load_machine(getattr(args, "config", "machine.cfg"), getattr(args, "platform", None))
     spec = spec_from_args(args)
     input_file(args.file)
+    if args.plot:
+        writable_dir(args.plot, "plot directory")  # before the run, not after it
     result = simulate_file(machine, args.file, spec)
     if args.json:
         print(json.dumps(result.summary(), indent=1))

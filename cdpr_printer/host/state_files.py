@@ -35,6 +35,8 @@ class StateMismatch(ConfigError):
 def write_atomic(path: str | Path, kind: str, version: int, data: dict) -> None:
     path = Path(path)
     payload = {"kind": kind, "version": version, **data}
+    if path.parent.exists() and not path.parent.is_dir():
+        raise CdprError(f"{path}: cannot write the {kind} file: {path.parent} is not a directory")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
@@ -152,8 +154,9 @@ class Fields:
         return [float(x) for x in v]
 
     def strings(self, key: str) -> list[str]:
+        """A non-empty list of names."""
         v = self._get(key)
-        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+        if not isinstance(v, list) or not v or not all(isinstance(x, str) for x in v):
             raise self._bad(key, v, "a list of names")
         return list(v)
 
