@@ -60,13 +60,15 @@ def _common(p: argparse.ArgumentParser, write: bool = False, transform: bool = F
     if write:
         p.add_argument("--write-config", action="store_true",
                        help="write the result into machine.cfg (backup kept as machine.cfg.bak[.N])")
-    p.add_argument("--config", default=argparse.SUPPRESS, metavar="PATH", help="machine.cfg (default machine.cfg)")
+    p.add_argument("--config", default=argparse.SUPPRESS, metavar="PATH",
+                   help="machine configuration (default: found as for every command, docs/config.md)")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add `calibrate` and its sub-subcommands to the main CLI's subparsers."""
     p = subparsers.add_parser("calibrate", help=HELP, description=HELP)
-    p.add_argument("--config", default=argparse.SUPPRESS, metavar="PATH", help="machine.cfg (default machine.cfg)")
+    p.add_argument("--config", default=argparse.SUPPRESS, metavar="PATH",
+                   help="machine configuration (default: found as for every command, docs/config.md)")
     p.add_argument("--platform", default=None, metavar="NAME", help="platform mounted (default: machine.cfg's)")
     sub = p.add_subparsers(dest="calibrate_command", metavar="STEP", required=True)
 
