@@ -43,7 +43,9 @@ def writable_dir(path: str | Path, what: str = "state directory") -> Path:
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise CdprError(f"{path}: cannot create the {what}: {e.strerror or e}") from None
+        blocker = next((p for p in path.parents if p.exists() and not p.is_dir()), None)
+        why = f"{blocker} is not a directory" if blocker is not None else e.strerror or str(e)
+        raise CdprError(f"{path}: cannot create the {what}: {why}") from None
     try:
         with tempfile.TemporaryFile(dir=path):
             pass
