@@ -199,10 +199,10 @@ def test_absolute_relative_and_g92_offsets(interp):
 
 def test_units_speed_and_extrusion_factors(interp):
     it, planner, _ = interp
-    run(it, "G20\nG1 X1 Z1 F60\nG21\nM220 S50\nM221 S200\nG1 X30 E1 F6000\n")
+    run(it, "G20\nG1 X1 Z1 F60\nG21\nM220 S50\nM221 S200\nG1 X30 E0.1 F6000\n")
     assert np.allclose(gcode_xyz(planner.moves[0]), [25.4, 0, 25.4])
     assert planner.moves[0][2] == pytest.approx(25.4e-3)
-    assert planner.moves[1][2] == pytest.approx(0.05) and planner.moves[1][1] == pytest.approx(2e-3)
+    assert planner.moves[1][2] == pytest.approx(0.05) and planner.moves[1][1] == pytest.approx(0.2e-3)
 
 
 def test_orientation_words_are_degrees(interp):

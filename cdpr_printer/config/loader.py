@@ -57,6 +57,17 @@ N_CABLES = 8
 
 # --- sections ----------------------------------------------------------------------------------------
 
+def _extrusion_limits(es: Section) -> dict:
+    """nozzle_diameter (0.4 mm), max_extrude_cross_section (4 · nozzle², mm²) and max_extrude_only_distance
+    (50 mm): the defaults are Klipper's."""
+    nozzle_m = es.get("nozzle_diameter", POS_MM, 0.4 * MM)
+    return {"nozzle_diameter_m": nozzle_m,
+            "max_extrude_cross_section_m2": es.get("max_extrude_cross_section",
+                                                   scaled(MM * MM, "an area in mm² > 0", positive=True),
+                                                   4.0 * nozzle_m * nozzle_m),
+            "max_extrude_only_distance_m": es.get("max_extrude_only_distance", POS_MM, 50.0 * MM)}
+
+
 def _platform(s: Section, name: str) -> Platform:
     anchors = []
     items = s.items("anchors")
@@ -417,6 +428,7 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
                                          scaled(1.0, "a time in s ≥ 0", nonneg=True, hi=0.2)),
         encoder_counts_per_rev=ext_counts,
         encoder_direction=ext_dir,
+        **_extrusion_limits(es),
     )
     es.done()
 

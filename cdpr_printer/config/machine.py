@@ -208,6 +208,10 @@ class Extruder:
     pressure_advance_smooth_s: float
     encoder_counts_per_rev: int
     encoder_direction: int
+    # the extrusion limits of a move (gcode/extrusion.py), as Klipper's extruder options
+    nozzle_diameter_m: float = 0.4e-3
+    max_extrude_cross_section_m2: float = 4.0 * 0.4e-3**2  # 4 · nozzle², Klipper's default
+    max_extrude_only_distance_m: float = 0.05
 
     @property
     def motor_rad_per_m(self) -> float:

@@ -3,7 +3,8 @@
   GCodeDispatch(planner: MotionQueue, hooks: HostHooks | None, source: str | None)
     .register(name, handler(line), help)      one-line help; HELP lists them in registration order
     .register_numbered(letter, handler)       `T0`, `T1` …: every `<letter><digits>` not registered by name
-    .execute(line) / .run(lines, finish)      run parsed lines; unknown commands raise GCodeError
+    .execute(line) / .run(lines, finish)      run parsed lines; unknown commands raise GCodeError; a line that
+                                              raises leaves the modal state as it was (`save`/`restore`)
     .error(line, message, kind) -> GCodeError located, with the command and a GCodeErrorKind
     .number(line, name, default) -> float     a parameter as a finite float (extended ones are text)
     .planner                                  the MotionQueue the commands feed (assign to swap it)
@@ -133,19 +134,34 @@ class GCodeDispatch:
             self.hooks.motion_done()
 
     def execute(self, line: GCodeLine) -> None:
+        """Run one line as a transaction: if it raises, the G-code position (E included) and the modal state
+        are what they were before it (the moves it queued are the planner's: see `_LatchedQueue`)."""
         self.lines = line.line_no
         if line.marker:
             self._marker(line)
         if not line.command:
             return
         command = self.commands.get(line.command)
-        if command is None:
-            numbered = self._numbered.get(line.command[0])
-            if numbered is not None and line.command[1:].isdigit():
-                return numbered(line)
-            raise GCodeError(f"unknown command {line.command} (HELP lists the known ones)", line.line_no,
-                             self.source, command=line.command, kind=GCodeErrorKind.UNKNOWN_COMMAND)
-        command.handler(line)
+        if command is not None:
+            handler = command.handler
+        else:
+            handler = self._numbered.get(line.command[0])
+            if handler is None or not line.command[1:].isdigit():
+                raise GCodeError(f"unknown command {line.command} (HELP lists the known ones)", line.line_no,
+                                 self.source, command=line.command, kind=GCodeErrorKind.UNKNOWN_COMMAND)
+        saved = self.save()
+        try:
+            handler(line)
+        except BaseException:
+            self.restore(saved)
+            raise
+
+    def save(self):
+        """What `restore` needs to undo a refused line (the interpreter's modal state); here nothing."""
+        return None
+
+    def restore(self, saved) -> None:
+        """Put back the state `save` returned."""
 
     def _marker(self, line: GCodeLine) -> None:
         """A `;LAYER` or `;TYPE:` comment; the interpreter keeps them in its state."""

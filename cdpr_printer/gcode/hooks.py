@@ -4,15 +4,20 @@
                 add_move(tip (6,) m/rad, e_m, feed_m_s, line_no, offset), dwell(s, line_no, offset), flush(),
                 set_limits(**SI limits), limits() -> dict, set_position(tip (6,), e_m), motion.arc_tolerance_m
   HostHooks     heaters, fan, motors, display, messages, progress, emergency stop, tool change
-  NullHooks     HostHooks that does nothing (dry runs, the pre-flight check)
+  NullHooks     HostHooks that does nothing (dry runs); no heater, so no extrusion is cold
   RecordingHooks  NullHooks that records every call as (name, args...) for tests
+  FollowedHeaters  NullHooks whose heaters follow the heater commands and their waits (the pre-flight check)
+  HEATERS       the heater names G-code may use (Klipper's): "extruder", "heater_bed"
 
 Temperatures in °C, fan speed as a fraction 0..1, progress in percent, times in s.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Protocol
+
+HEATERS = ("extruder", "heater_bed")
 
 import numpy as np
 
@@ -50,6 +55,14 @@ class HostHooks(Protocol):
     def set_temperature(self, heater: str, celsius: float, wait: bool, tolerance_c: float | None = None) -> None:
         """heater: "extruder" or "heater_bed"; with wait, after the queued moves, until it is reached."""
 
+    def wait_temperature(self, heater: str, minimum_c: float | None, maximum_c: float | None) -> None:
+        """TEMPERATURE_WAIT: after the queued moves, until heater (one of HEATERS) is within [minimum, maximum]
+        (None: unbounded on that side); the target is not changed."""
+
+    def hotend_temperature_c(self) -> float:
+        """The hotend temperature (°C) as a move is queued: the cold-extrusion rule (gcode/extrusion.py)."""
+        ...
+
     def temperatures(self) -> str:
         """The M105 report, `T:<now> /<target> B:<now> /<target>`."""
         ...
@@ -77,6 +90,12 @@ class NullHooks:
 
     def set_temperature(self, heater: str, celsius: float, wait: bool, tolerance_c: float | None = None) -> None:
         pass
+
+    def wait_temperature(self, heater: str, minimum_c: float | None, maximum_c: float | None) -> None:
+        pass
+
+    def hotend_temperature_c(self) -> float:
+        return math.inf  # no heater to protect: no extrusion is cold
 
     def temperatures(self) -> str:
         return "T:0.0 /0.0 B:0.0 /0.0"
@@ -115,6 +134,9 @@ class RecordingHooks(NullHooks):
     def set_temperature(self, heater, celsius, wait, tolerance_c=None):
         self.calls.append(("set_temperature", heater, celsius, wait))
 
+    def wait_temperature(self, heater, minimum_c, maximum_c):
+        self.calls.append(("wait_temperature", heater, minimum_c, maximum_c))
+
     def temperatures(self):
         self.calls.append(("temperatures",))
         return super().temperatures()
@@ -142,3 +164,44 @@ class RecordingHooks(NullHooks):
 
     def names(self) -> list[str]:
         return [c[0] for c in self.calls]
+
+
+class FollowedHeaters(NullHooks):
+    """NullHooks whose heaters follow the G-code: what `check` answers where `print` reads its heaters.
+
+    A heater's temperature is the last one waited for: M109/M190 S<t> (t > 0) make it t, TEMPERATURE_WAIT
+    brings it into [MINIMUM, MAXIMUM]; a target set without a wait (M104, M140, SET_HEATER_TEMPERATURE) does
+    not count until it is waited for, as on `print`, where the heater has had no time to get there when the
+    next move is queued. Before any wait a heater is at ambient_c (its machine.cfg `ambient`).
+    """
+
+    def __init__(self, ambient_c: dict[str, float]):
+        self.temperature_c = {h: float(ambient_c.get(h, 0.0)) for h in HEATERS}
+        self.target_c = dict.fromkeys(HEATERS, 0.0)
+
+    @classmethod
+    def of(cls, machine) -> FollowedHeaters:
+        """At the ambient temperature of a `Machine`'s heater configurations."""
+        return cls({"extruder": machine.heaters["extruder"].ambient_c,
+                    "heater_bed": machine.heaters["bed"].ambient_c})
+
+    def set_temperature(self, heater, celsius, wait, tolerance_c=None):
+        self.target_c[heater] = float(celsius)
+        if wait and celsius > 0:
+            self.temperature_c[heater] = float(celsius)
+
+    def wait_temperature(self, heater, minimum_c, maximum_c):
+        t = self.temperature_c[heater]
+        if minimum_c is not None:
+            t = max(t, minimum_c)
+        if maximum_c is not None:
+            t = min(t, maximum_c)
+        self.temperature_c[heater] = t
+
+    def hotend_temperature_c(self) -> float:
+        return self.temperature_c["extruder"]
+
+    def temperatures(self) -> str:
+        t, b = self.temperature_c, self.target_c
+        return (f"T:{t['extruder']:.1f} /{b['extruder']:.1f} "
+                f"B:{t['heater_bed']:.1f} /{b['heater_bed']:.1f}")

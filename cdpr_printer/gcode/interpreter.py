@@ -2,11 +2,13 @@
 firmware_retraction and the toolhead's limit commands together.
 
   GCodeInterpreter(planner: MotionQueue, volume, platform, extruder, hooks: HostHooks | None = None,
-                   source=None, arc_tolerance_m=None, on_box_violation=None)
+                   source=None, arc_tolerance_m=None, on_box_violation=None, on_refusal=None)
   GCodeInterpreter.of(machine, planner, hooks, ...)   the same with a Machine's volume, platform and extruder
     .execute(line) / .run(lines, finish)     see `dispatch.GCodeDispatch`, with register, help_lines, error,
                                              number, planner and motion_failed
     .state: GCodeState, .e_m (m), .retraction: Retraction, .park_tip (6,)   the modal state
+    .save() / .restore(saved)                the modal state, E and the retraction: a refused line
+                                             leaves them as they were (`dispatch.GCodeDispatch.execute`)
 
 Where each command lives: `move` (G0-G4, G17-G21, G28, G90-G92, M82, M83, M114, M220, M221, M400),
 `retraction` (G10, G11, M207, M208, SET_RETRACTION, GET_RETRACTION), `peripherals` (heaters, fan, display,
@@ -22,7 +24,8 @@ from collections.abc import Callable
 import numpy as np
 
 from cdpr_printer.gcode.dispatch import GCodeDispatch
-from cdpr_printer.gcode.hooks import HostHooks, MotionQueue, NullHooks, RecordingHooks
+from cdpr_printer.gcode.extrusion import ExtrusionRules, Refusal
+from cdpr_printer.gcode.hooks import FollowedHeaters, HostHooks, MotionQueue, NullHooks, RecordingHooks
 from cdpr_printer.gcode.limits import VelocityLimits
 from cdpr_printer.gcode.move import GCodeMove, GCodeState
 from cdpr_printer.gcode.parser import GCodeLine
@@ -30,7 +33,8 @@ from cdpr_printer.gcode.peripherals import Peripherals
 from cdpr_printer.gcode.retraction import FirmwareRetraction, Retraction
 
 # the hooks are part of what a caller needs to build an interpreter
-__all__ = ["GCodeInterpreter", "GCodeState", "HostHooks", "NullHooks", "RecordingHooks", "Retraction"]
+__all__ = ["FollowedHeaters", "GCodeInterpreter", "GCodeState", "HostHooks", "NullHooks", "RecordingHooks", "Refusal",
+           "Retraction"]
 
 
 class GCodeInterpreter(GCodeDispatch):
@@ -43,12 +47,15 @@ class GCodeInterpreter(GCodeDispatch):
 
     def __init__(self, planner: MotionQueue, volume, platform, extruder, hooks: HostHooks | None = None,
                  source: str | None = None, arc_tolerance_m: float | None = None,
-                 on_box_violation: Callable[[int, np.ndarray, str], None] | None = None):
+                 on_box_violation: Callable[[int, np.ndarray, str], None] | None = None,
+                 on_refusal: Callable[[int, Refusal], None] | None = None):
         """on_box_violation(line_no, tip_m (3,), message): called instead of raising for a target outside the
-        printing box, which is then planned anyway (the pre-flight check reports every violation)."""
+        printing box, which is then planned anyway (the pre-flight check reports every violation);
+        on_refusal(line_no, refusal) the same for a line the extruder's rules refuse (gcode/extrusion.py)."""
         super().__init__(planner, hooks, source)
         tolerance = arc_tolerance_m if arc_tolerance_m is not None else planner.motion.arc_tolerance_m
-        self.move = GCodeMove(self, volume, platform, tolerance, on_box_violation)
+        self.move = GCodeMove(self, volume, platform, tolerance, on_box_violation, ExtrusionRules(extruder),
+                              on_refusal)
         self.firmware_retraction = FirmwareRetraction(self, self.move, extruder)
         Peripherals(self)
         VelocityLimits(self)
@@ -75,6 +82,17 @@ class GCodeInterpreter(GCodeDispatch):
     @property
     def park_tip(self) -> np.ndarray:
         return self.move.park_tip
+
+    def save(self) -> tuple:
+        rt = self.firmware_retraction.settings
+        return self.move.save(), (rt.length_m, rt.speed_m_s, rt.unretract_extra_m, rt.unretract_speed_m_s,
+                                  rt.retracted)
+
+    def restore(self, saved: tuple) -> None:
+        move, retraction = saved
+        self.move.restore(move)
+        rt = self.firmware_retraction.settings
+        rt.length_m, rt.speed_m_s, rt.unretract_extra_m, rt.unretract_speed_m_s, rt.retracted = retraction
 
     def _marker(self, line: GCodeLine) -> None:
         st = self.move.state

@@ -2,13 +2,16 @@
 G28 G90 G91 G92 M82 M83 M114 M220 M221 M400.
 
   GCodeState                      absolute/relative, units, feed, the M220/M221 factors, arc plane, position
-  GCodeMove(gcode, volume, platform, arc_tolerance_m, on_box_violation)
+  GCodeMove(gcode, volume, platform, arc_tolerance_m, on_box_violation, rules=None, on_refusal=None)
     .state, .e_m, .park_tip (6,)  the modal state, the machine filament position (m), the G28 pose's tip
     .tip(pos_mm, orient_deg)      the robot-frame tip (6,) m/rad of a G-code machine position
     .feed_filament(line, e_m, speed_m_s)   move E alone to e_m (firmware retraction)
+    .save() / .restore(saved)     the modal state and E, for a line that is refused (see dispatch.execute)
 
 G-code millimetres, mm/min and degrees are converted to SI here, once: robot tip = volume.origin_m +
-G-code XYZ; the printing box (`box.PrintingBox`) applies to the tip.
+G-code XYZ; the printing box (`box.PrintingBox`) applies to the tip. Every line's targets are checked
+before any of its moves is queued (an arc's chords all in the box, the extruder's `rules` of
+gcode/extrusion.py over the whole line): a refused line queues nothing.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from cdpr_printer.errors import GCodeError, GCodeErrorKind
 from cdpr_printer.gcode import arcs
 from cdpr_printer.gcode.box import PrintingBox
 from cdpr_printer.gcode.dispatch import GCodeDispatch
+from cdpr_printer.gcode.extrusion import ExtrusionRules, Refusal
 from cdpr_printer.gcode.parser import GCodeLine
 from cdpr_printer.gcode.position import tip_from_gcode
 from cdpr_printer.motion.trajectory import platform_to_tip
@@ -55,10 +59,14 @@ class GCodeMove:
     """The motion commands on one dispatcher; see the module docstring."""
 
     def __init__(self, gcode: GCodeDispatch, volume, platform, arc_tolerance_m: float,
-                 on_box_violation: Callable[[int, np.ndarray, str], None] | None = None):
+                 on_box_violation: Callable[[int, np.ndarray, str], None] | None = None,
+                 rules: ExtrusionRules | None = None, on_refusal: Callable[[int, Refusal], None] | None = None):
         """on_box_violation(line_no, tip_m (3,), message): called instead of raising for a target outside the
-        printing box, which is then planned anyway (the pre-flight check reports every violation)."""
+        printing box, which is then planned anyway (the pre-flight check reports every violation).
+        rules: the extruder's (None: none apply); on_refusal(line_no, refusal) likewise for a line they refuse."""
         self.gcode = gcode
+        self.rules = rules
+        self.on_refusal = on_refusal
         self.origin_m = np.asarray(volume.origin_m, dtype=float)
         self.box = PrintingBox(volume)
         self.arc_tolerance_m = arc_tolerance_m
@@ -98,9 +106,27 @@ class GCodeMove:
 
     def feed_filament(self, line: GCodeLine, e_m: float, speed_m_s: float) -> None:
         """Move the filament alone to the machine position e_m (m) at speed_m_s; the tip stays."""
+        self._check_extrusion(line, 0.0, e_m - self.e_m)
         self.e_m = e_m
         self.gcode.planner.add_move(self.tip(self.state.position_mm, self.state.orientation_deg), self.e_m,
                                     speed_m_s, line.line_no, line.offset)
+
+    # --- a refused line changes nothing ----------------------------------------------------------------
+
+    def save(self) -> tuple:
+        """The modal state and the filament position, as `restore` takes them back."""
+        st = self.state
+        return (st.absolute_coord, st.absolute_extrude, st.unit_mm, st.feed_mm_s, st.speed_factor,
+                st.extrude_factor, st.plane, st.position_mm.copy(), st.offset_mm.copy(),
+                st.orientation_deg.copy(), self.e_m)
+
+    def restore(self, saved: tuple) -> None:
+        st = self.state
+        (st.absolute_coord, st.absolute_extrude, st.unit_mm, st.feed_mm_s, st.speed_factor, st.extrude_factor,
+         st.plane, position, offset, orientation, self.e_m) = saved
+        st.position_mm[:] = position
+        st.offset_mm[:] = offset
+        st.orientation_deg[:] = orientation
 
     # --- targets and the box ------------------------------------------------------------------------------
 
@@ -147,11 +173,22 @@ class GCodeMove:
             return
         raise self.gcode.error(line, message, GCodeErrorKind.OUTSIDE_BOX)
 
-    def _move_to(self, line: GCodeLine, pos: np.ndarray, orient: np.ndarray, de_mm: float) -> None:
+    def _check_extrusion(self, line: GCodeLine, travel_m: float, de_m: float) -> None:
+        """The extruder's rules for a line feeding de_m (m) of filament over travel_m (m) of tip path."""
+        if de_m == 0.0 or self.rules is None:
+            return
+        for refusal in (self.rules.cold(self.gcode.hooks.hotend_temperature_c()),
+                        self.rules.limits(travel_m, de_m)):
+            if refusal is None:
+                continue
+            if self.on_refusal is None:
+                raise self.gcode.error(line, refusal.message, GCodeErrorKind.REFUSED)
+            self.on_refusal(line.line_no, refusal)
+
+    def _queue(self, line: GCodeLine, pos: np.ndarray, orient: np.ndarray, de_m: float) -> None:
+        """Queue one checked move to pos (4,) mm, orient (3,) deg, feeding de_m (m) of machine filament."""
         st = self.state
-        self._check_box(line, pos)
-        if de_mm:
-            self.e_m += de_mm * MM * st.extrude_factor
+        self.e_m += de_m
         self.gcode.planner.add_move(self.tip(pos, orient), self.e_m, st.feed_mm_s * MM * st.speed_factor,
                                     line.line_no, line.offset)
         st.position_mm[:] = pos
@@ -161,7 +198,11 @@ class GCodeMove:
 
     def _g1(self, line: GCodeLine) -> None:
         pos, orient, de = self._target(line)
-        self._move_to(line, pos, orient, de)
+        self._check_box(line, pos)
+        de_m = de * MM * self.state.extrude_factor
+        step = pos[:3] - self.state.position_mm[:3]
+        self._check_extrusion(line, math.sqrt(float(step @ step)) * MM, de_m)
+        self._queue(line, pos, orient, de_m)
 
     def _arc(self, line: GCodeLine) -> None:
         st = self.state
@@ -195,12 +236,18 @@ class GCodeMove:
         frac = np.cumsum(lengths) / total if total > 0 else np.linspace(1, 1, len(lengths))
         frac[-1] = 1.0
         e_done = 0.0
+        chords = []
         for k in range(len(points)):
             pos = end.copy() if k == len(points) - 1 else np.append(points[k], start[3] + de * frac[k])
             o = orient if k == len(points) - 1 else start_orient + (orient - start_orient) * frac[k]
             step_de = (pos[3] - start[3]) - e_done
             e_done += step_de
-            self._move_to(line, pos, o, step_de)
+            self._check_box(line, pos)
+            chords.append((pos, o, step_de))
+        factor = self.state.extrude_factor
+        self._check_extrusion(line, float(total) * MM, de * MM * factor)
+        for pos, o, step_de in chords:
+            self._queue(line, pos, o, step_de * MM * factor)
 
     def _g4(self, line: GCodeLine) -> None:
         if "S" in line.params:

@@ -1,15 +1,19 @@
 """The commands that go to the host rather than the planner: heaters, fan, display, messages, progress,
-motors, emergency stop and tools (M104 M105 M106 M107 M109 M112 M117 M118 M140 M190 M18 M84 M73 T<n>).
+motors, emergency stop and tools (M104 M105 M106 M107 M109 M112 M117 M118 M140 M190 M18 M84 M73 T<n>,
+SET_HEATER_TEMPERATURE, TEMPERATURE_WAIT).
 
   Peripherals(gcode)   registers them; each calls the dispatcher's `HostHooks` (°C, fan 0..1, percent, s)
 
-The waiting ones (M109, M190) and motors-off flush the planner first: they act after the queued moves.
+The waiting ones (M109, M190, TEMPERATURE_WAIT) and motors-off flush the planner first: they act after the
+queued moves. Heaters are named as Klipper names them (`hooks.HEATERS`: extruder, heater_bed); any other
+name, or an M104/M109 `T` other than 0, is refused.
 """
 
 from __future__ import annotations
 
 from cdpr_printer.errors import GCodeErrorKind
 from cdpr_printer.gcode.dispatch import GCodeDispatch
+from cdpr_printer.gcode.hooks import HEATERS
 from cdpr_printer.gcode.parser import GCodeLine
 
 
@@ -36,14 +40,50 @@ class Peripherals:
         r("M18", self._motors_off, "Turn the motors off after the queued moves")
         r("M84", self._motors_off, "Turn the motors off after the queued moves")
         r("M73", self._m73, "Report print progress: P (percent), R (minutes left)")
+        r("SET_HEATER_TEMPERATURE", self._set_heater_temperature,
+          "Set a heater's target, no wait: HEATER=extruder or heater_bed, TARGET (degC, 0 = off)")
+        r("TEMPERATURE_WAIT", self._temperature_wait,
+          "Wait until a heater is within MINIMUM..MAXIMUM (degC): SENSOR=extruder or heater_bed, after the moves")
         gcode.register_numbered("T", self._tool)
 
+    def _heater(self, line: GCodeLine, key: str) -> str:
+        name = line.params.get(key)
+        if name is None:
+            raise self.gcode.error(line, f"needs {key}= ({' or '.join(HEATERS)})")
+        if name.lower() not in HEATERS:
+            raise self.gcode.error(line, f"unknown heater {key}={name[:40]!r}; this printer has {', '.join(HEATERS)}")
+        return name.lower()
+
+    def _set_heater_temperature(self, line: GCodeLine) -> None:
+        heater = self._heater(line, "HEATER")
+        target = self.gcode.number(line, "TARGET", 0.0)
+        if target < 0:
+            raise self.gcode.error(line, f"TARGET={target:g} must not be negative")
+        self.gcode.hooks.set_temperature(heater, target, False)
+
+    def _temperature_wait(self, line: GCodeLine) -> None:
+        heater = self._heater(line, "SENSOR")
+        lo = self.gcode.number(line, "MINIMUM")
+        hi = self.gcode.number(line, "MAXIMUM")
+        if lo is None and hi is None:
+            raise self.gcode.error(line, "needs MINIMUM= or MAXIMUM= (degC)")
+        if lo is not None and hi is not None and lo > hi:
+            raise self.gcode.error(line, f"MINIMUM={lo:g} is above MAXIMUM={hi:g}")
+        self.gcode.planner.flush()
+        self.gcode.hooks.wait_temperature(heater, lo, hi)
+
     def _temperature(self, line: GCodeLine, heater: str, wait: bool) -> None:
+        tool = line.params.get("T") if heater == "extruder" else None
+        if tool is not None and tool != 0:
+            raise self.gcode.error(line, f"this printer has one extruder, T{tool:g} does not exist",
+                                   GCodeErrorKind.NO_SUCH_TOOL)
         s = self.gcode.number(line, "S", None)
         if s is None:
             s = self.gcode.number(line, "R", None)
         if s is None:
             raise self.gcode.error(line, "needs S (degC)")
+        if s < 0:
+            raise self.gcode.error(line, f"temperature {s:g} degC must not be negative")
         if wait:
             self.gcode.planner.flush()
         self.gcode.hooks.set_temperature(heater, s, wait)

@@ -386,6 +386,22 @@ class Host(Streaming, Heating, HostHooks):
     def emergency_stop(self, reason: str) -> None:
         self.coordinated_stop(reason)
 
+    def hotend_temperature_c(self) -> float:
+        """HostHooks: the cold-extrusion rule reads the hotend as the move is queued."""
+        return self.heaters["extruder"].temperature_c
+
+    def wait_temperature(self, heater: str, minimum_c: float | None, maximum_c: float | None) -> None:
+        """HostHooks (TEMPERATURE_WAIT): hold the drives until the heater is within [minimum, maximum]."""
+        name = "bed" if heater in ("bed", "heater_bed") else "extruder"
+        h = self.heaters[name]
+        lo = -math.inf if minimum_c is None else minimum_c
+        hi = math.inf if maximum_c is None else maximum_c
+        self.flush()
+        timeout = h.cfg.wait_timeout_s
+        if not lo <= h.temperature_c <= hi and not self.hold(timeout, until=lambda: lo <= h.temperature_c <= hi):
+            raise HeaterFault(f"{name}: not within [{lo:g}, {hi:g}] °C after {timeout:g} s "
+                              f"(at {h.temperature_c:.1f} °C)")
+
     # --- host commands registered with the G-code interpreter --------------------------------------------
 
     def _register_host_commands(self) -> None:

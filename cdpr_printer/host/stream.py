@@ -3,7 +3,8 @@
     StreamChunk(block: SetpointBlock, start, stop, inverse: InverseResult, targets (K, n_axes) rad)
         the tag of one submitted chunk (rows start..stop of block), handed back with its StreamResult
     Streaming    the Host's part that streams (a mixin: it works on the Host's fields, see `Host`)
-        ._on_block(block)        the planner's sink: chunks of at most `chunk` rows, cold-extrusion check
+        ._on_block(block)        the planner's sink: chunks of at most `chunk` rows (cold extrusion is refused
+                                 earlier, when the move is queued: gcode/extrusion.py)
         .hold(seconds, until=None) -> bool   every drive at its last target (heating waits)
         .chunk_observer          optional callable(chunk, result: StreamResult) after each accounted chunk
     Accelerations(period_s).of(block, start, stop) -> (stop − start, 6)   planned platform accelerations
@@ -23,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdpr_printer.errors import CdprError, DriveFault, GCodeError
+from cdpr_printer.errors import CdprError, DriveFault
 from cdpr_printer.model.robot import InverseResult
 from cdpr_printer.motion.trajectory import SetpointBlock
 from cdpr_printer.pose import angular_velocity
@@ -80,21 +81,11 @@ class Streaming:
     def _on_block(self, block: SetpointBlock) -> None:
         """Stream one planner block through the model and the drives."""
         self._require_bus()
-        moving = np.flatnonzero(np.diff(np.concatenate([[self._last_e()], block.e_m])) != 0.0)
-        hot = self.heaters["extruder"]
         n = len(block)
         for start in range(0, n, self.chunk):
             stop = min(n, start + self.chunk)
             if self._abort.is_set():
                 raise StopRequested(self._abort_reason)
-            if hot.temperature_c < self.machine.extruder.min_extrude_temp_c:
-                first = moving[(moving >= start) & (moving < stop)]
-                if first.size:  # stream up to the sample that would move E, then refuse
-                    k = int(first[0])
-                    self._stream(block, start, k)
-                    raise GCodeError(f"cold extrusion prevented: the hotend is at {hot.temperature_c:.1f} °C, below "
-                                     f"min_extrude_temp {self.machine.extruder.min_extrude_temp_c:g} °C (M109 first)",
-                                     int(block.line_no[k]), self.gcode.source)
             self._stream(block, start, stop)
 
     def _last_e(self) -> float:
