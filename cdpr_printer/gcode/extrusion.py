@@ -72,5 +72,6 @@ class ExtrusionRules:
         if section_m2 <= self.max_section_m2 * (1.0 + 1e-9):
             return None
         return Refusal("cross_section", (section_m2 - self.max_section_m2) / MM2, "mm²",
-                       f"the move lays a cross-section of {section_m2 / MM2:.3f} mm² ({de_m / MM:.3f} mm of filament "
-                       f"over {travel_m / MM:.3f} mm), over max_extrude_cross_section {self.max_section_m2 / MM2:g} mm²")
+                       f"the move lays a cross-section of {section_m2 / MM2:.3f} mm² ({de_m / MM:.3f} mm of "
+                       f"filament over {travel_m / MM:.3f} mm), over max_extrude_cross_section "
+                       f"{self.max_section_m2 / MM2:g} mm²")

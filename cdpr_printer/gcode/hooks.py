@@ -17,9 +17,9 @@ from __future__ import annotations
 import math
 from typing import Protocol
 
-HEATERS = ("extruder", "heater_bed")
-
 import numpy as np
+
+HEATERS = ("extruder", "heater_bed")
 
 
 class MotionLimits(Protocol):
