@@ -17,7 +17,7 @@ from cdpr_printer.model.workspace import tip_to_platform
 from cdpr_printer.motion.trajectory import SetpointBlock
 
 ROOT = Path(__file__).resolve().parent.parent
-HEADER = ["G28", "G90", "M82", "M104 S200", "G92 E0"]
+HEADER = ["G28", "G90", "M82", "M109 S200", "G92 E0"]  # print refuses extrusion before a heat wait
 
 
 @pytest.fixture(scope="module")

@@ -46,6 +46,7 @@ _LAYER_PREFIXES = ("LAYER_CHANGE", "LAYER:", "LAYER ", " LAYER", "layer ", " lay
 _TYPE_PREFIXES = ("TYPE:", " TYPE:", "FEATURE:", " FEATURE:", " feature ", "feature ")
 
 _command_names: dict[str, str] = {}
+_BOM_LATIN1 = "\ufeff".encode().decode("latin-1")  # the UTF-8 byte-order mark, read one byte per character
 
 
 @dataclass(slots=True)
@@ -250,15 +251,23 @@ def _standard_params(text: str, whole: str, line_no: int, source: str | None, co
 
 def parse_lines(lines: Iterable[str], source: str | None = None, first_line: int = 1,
                 first_offset: int = 0) -> Iterator[GCodeLine]:
-    """Parse an iterable of text lines lazily; offsets count one byte per character (latin-1)."""
+    """Parse an iterable of text lines lazily; offsets count one byte per character (latin-1). A byte-order
+    mark opening the first line (decoded, U+FEFF, or as latin-1 bytes) is skipped."""
     line_no = first_line - 1
     offset = first_offset
     fast = _FAST_LINE.fullmatch
     names = _command_names
+    first = True
     for raw in lines:
         line_no += 1
         here = offset
         offset += len(raw)
+        if first:
+            first = False
+            for bom in ("\ufeff", _BOM_LATIN1):
+                if raw.startswith(bom):
+                    raw = raw[len(bom):]
+                    here += len(bom)
         # Inline fast path of parse_line for the shapes slicers write most.
         if ";" not in raw and "(" not in raw:
             s = raw.strip()
@@ -280,10 +289,15 @@ def read_file(path, first_line: int = 1, first_offset: int = 0) -> Iterator[GCod
     """Stream a G-code file line by line in constant memory, starting at a byte offset if given.
 
     first_offset must be the start of a line (an offset a previous `GCodeLine` reported) and
-    first_line its line number.
+    first_line its line number. A UTF-8 byte-order mark at the start of the file is skipped (the offsets
+    still count its 3 bytes).
     """
     source = str(path)
     with open(path, encoding="latin-1", newline="") as f:
         if first_offset:
             f.seek(first_offset)
+        elif f.read(len(_BOM_LATIN1)) == _BOM_LATIN1:
+            first_offset = len(_BOM_LATIN1)
+        else:
+            f.seek(0)
         yield from parse_lines(f, source, first_line, first_offset)

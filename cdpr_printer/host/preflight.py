@@ -19,6 +19,14 @@ The model and interference checks use samples at most `spacing_m` of travel apar
 every G-code line (so every layer change); the box check uses every sample. Targets outside the box, which
 the interpreter rejects, are reported as box violations and planned anyway, so the check goes on.
 Consecutive violations of one kind, cable and line are one `Violation` with the worst amount.
+
+What `print` refuses at a line, `check` refuses at the same line through the same rule:
+- cold_extrusion / cross_section / extrude_only: the extruder's rules (gcode/extrusion.py), asked by the
+  interpreter as each move is queued; the hotend temperature is `FollowedHeaters`' (the heater commands and
+  their waits followed) where `print` reads its heater. The line is reported and planned anyway.
+- no_motion: a file that moves nothing (empty, comments only, only heater commands) is refused, at line 0.
+A line that cannot be run at all (a syntax error, an unknown command) raises its GCodeError, as on `print`.
+The report holds no NaN or infinity: an extreme nothing was sampled for is None (JSON null).
 """
 
 from __future__ import annotations
@@ -29,8 +37,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from cdpr_printer.gcode import extrusion
 from cdpr_printer.gcode.box import BOX_EPS_M, PrintingBox
-from cdpr_printer.gcode.interpreter import GCodeInterpreter, NullHooks
+from cdpr_printer.gcode.interpreter import FollowedHeaters, GCodeInterpreter, Refusal
 from cdpr_printer.gcode.parser import read_file
 from cdpr_printer.model.interference import HeightMap, clip_to_box, penetration
 from cdpr_printer.model.motion_limits import CableRobotLimits
@@ -41,15 +50,17 @@ from cdpr_printer.motion.trajectory import platform_to_tip
 from cdpr_printer.units import MM, RPM
 
 ANGLE_LENGTH_M = 0.1  # a radian of platform turn counts as this much travel when spacing the checked samples
-KINDS = ("box", "tension", "unwound", "capacity", "torque", "winch_speed", "interference", "bed")
-UNITS = {"box": "mm", **LIMIT_UNITS, "winch_speed": "rpm", "interference": "mm", "bed": "mm"}
+KINDS = ("no_motion", *extrusion.KINDS, "box", "tension", "unwound", "capacity", "torque", "winch_speed",
+         "interference", "bed")
+UNITS = {"no_motion": "", "cold_extrusion": "°C", "cross_section": "mm²", "extrude_only": "mm", "box": "mm",
+         **LIMIT_UNITS, "winch_speed": "rpm", "interference": "mm", "bed": "mm"}
 TEXT_LIMIT = 50  # violations listed in the text output; to_dict (--json) has all
 
 
 @dataclass
 class Violation:
-    """One violation: kind (one of KINDS), the G-code line, the cable name (None if no single cable),
-    the amount in unit (the worst over the run it stands for) and a sentence for people."""
+    """One violation: kind (one of KINDS), the G-code line (0: the whole file), the cable name (None if no
+    single cable), the amount in unit (the worst over the run it stands for) and a sentence for people."""
 
     kind: str
     line_no: int
@@ -61,7 +72,8 @@ class Violation:
 
 @dataclass
 class CheckReport:
-    """What `check` found. SI inside (m, s, N, N·m, rad/s); violations in line order."""
+    """What `check` found. SI inside (m, s, N, N·m, rad/s); violations in line order. The tension extremes
+    are None when no pose was checked (a file without motion)."""
 
     file: str
     lines: int = 0
@@ -71,9 +83,9 @@ class CheckReport:
     filament_m: float = 0.0
     samples: int = 0
     checked_poses: int = 0
-    tension_min_n: float = math.nan
-    tension_max_n: float = math.nan
-    margin_min_n: float = math.nan
+    tension_min_n: float | None = None
+    tension_max_n: float | None = None
+    margin_min_n: float | None = None
     winch_speed_max_rad_s: float = 0.0
     torque_max_nm: float = 0.0
     part_height_m: float = 0.0
@@ -92,17 +104,24 @@ class CheckReport:
         return out
 
     def to_dict(self) -> dict:
-        d = asdict(self)
+        """Plain JSON types; a number that is not finite becomes None, so `json.dumps` writes no NaN."""
+        d = _finite(asdict(self))
         d["ok"] = self.ok
         return d
+
+    def _tension(self) -> str:
+        if self.tension_min_n is None:
+            return "tension not sampled (no pose checked)"
+        return (f"tension {self.tension_min_n:.1f}..{self.tension_max_n:.1f} N (least margin "
+                f"{self.margin_min_n:.1f} N)")
 
     def summary_line(self) -> str:
         """One line: file, size, time, result and the extremes."""
         minutes, seconds = divmod(self.print_time_s, 60.0)
         result = "OK" if self.ok else f"{len(self.violations)} violations"
-        return (f"{self.file}: {self.lines} lines, {int(minutes)} min {seconds:.0f} s of print, {result}; tension "
-                f"{self.tension_min_n:.1f}..{self.tension_max_n:.1f} N (least margin {self.margin_min_n:.1f} N), "
-                f"winch ≤ {self.winch_speed_max_rad_s / RPM:.1f} rpm, torque ≤ {self.torque_max_nm:.2f} N·m")
+        return (f"{self.file}: {self.lines} lines, {int(minutes)} min {seconds:.0f} s of print, {result}; "
+                f"{self._tension()}, winch ≤ {self.winch_speed_max_rad_s / RPM:.1f} rpm, "
+                f"torque ≤ {self.torque_max_nm:.2f} N·m")
 
     def text(self, limit: int = TEXT_LIMIT) -> str:
         """The report for people: statistics, then the first `limit` violations."""
@@ -114,8 +133,9 @@ class CheckReport:
             f"print time:          {self.print_time_s:.1f} s ({int(minutes)} min {seconds:.0f} s)",
             f"filament:            {self.filament_m * 1e3:.1f} mm",
             f"samples:             {self.samples} ({self.checked_poses} checked against the model and the part)",
-            f"tension:             {self.tension_min_n:.1f} .. {self.tension_max_n:.1f} N, "
-            f"least margin {self.margin_min_n:.1f} N",
+            "tension:             " + ("not sampled (no pose checked)" if self.tension_min_n is None else
+                                       f"{self.tension_min_n:.1f} .. {self.tension_max_n:.1f} N, "
+                                       f"least margin {self.margin_min_n:.1f} N"),
             f"max winch speed:     {self.winch_speed_max_rad_s / RPM:.1f} rpm",
             f"max motor torque:    {self.torque_max_nm:.2f} N·m",
             f"part height:         {self.part_height_m * 1e3:.1f} mm",
@@ -128,10 +148,23 @@ class CheckReport:
         out.append(f"result:              {len(self.violations)} violations ({counts})")
         for v in self.violations[:limit]:
             who = f" {v.cable}" if v.cable else ""
-            out.append(f"  {self.file}:{v.line_no}: {v.kind}{who}: {v.amount:.2f} {v.unit} {v.detail}")
+            where = f"{self.file}:{v.line_no}" if v.line_no else self.file
+            amount = f" {v.amount:.2f} {v.unit}" if v.unit else ""
+            out.append(f"  {where}: {v.kind}{who}:{amount} {v.detail}")
         if len(self.violations) > limit:
             out.append(f"  ... and {len(self.violations) - limit} more (--json lists them all)")
         return "\n".join(out)
+
+
+def _finite(value):
+    """value with every float that is not finite replaced by None (dicts and lists walked)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
 
 
 # --- the machine model at sampled poses -------------------------------------------------------------
@@ -212,6 +245,10 @@ class Checker:
     def _gcode(self, tip) -> str:
         g = (np.asarray(tip[:3]) - self.origin_m) / MM
         return f"X{g[0]:.2f} Y{g[1]:.2f} Z{g[2]:.2f}"
+
+    def refused(self, line_no: int, refusal: Refusal) -> None:
+        """A line the extruder's rules refuse (the interpreter's on_refusal); planned all the same."""
+        self._record(refusal.kind, line_no, None, refusal.amount, refusal.message)
 
     def box_target(self, line_no: int, tip_m: np.ndarray, message: str = "") -> None:
         """A target the interpreter rejected as outside the box (robot-frame tip (3,)); planned all the same."""
@@ -426,17 +463,21 @@ def check_file(machine, path, robot: CableRobot | None = None, *, spacing_m: flo
     # The checker verifies every limit on the sampled output, so the planner's model only slows the moves.
     planner = Planner.of(machine, CableRobotLimits.of(robot, reject_infeasible=False), sink=checker,
                          source=str(path))
-    interp = GCodeInterpreter.of(machine, planner, NullHooks(), source=str(path), on_box_violation=checker.box_target)
+    interp = GCodeInterpreter.of(machine, planner, FollowedHeaters.of(machine), source=str(path),
+                                 on_box_violation=checker.box_target, on_refusal=checker.refused)
     interp.run(read_file(path))
     st = planner.stats
+    if st.moves == 0:
+        checker._record("no_motion", 0, None, 0.0, "the file moves nothing (no G0-G3, G10/G11 or G28 that travels "
+                                                   "or extrudes): nothing to print")
     finite = math.isfinite
     return CheckReport(
         file=str(path), lines=interp.lines, moves=st.moves, layers=interp.state.layers,
         print_time_s=st.print_time_s, filament_m=st.filament_m, samples=checker.samples,
         checked_poses=checker.checked,
-        tension_min_n=checker.tension_min_n if finite(checker.tension_min_n) else math.nan,
-        tension_max_n=checker.tension_max_n if finite(checker.tension_max_n) else math.nan,
-        margin_min_n=checker.margin_min_n if finite(checker.margin_min_n) else math.nan,
+        tension_min_n=checker.tension_min_n if finite(checker.tension_min_n) else None,
+        tension_max_n=checker.tension_max_n if finite(checker.tension_max_n) else None,
+        margin_min_n=checker.margin_min_n if finite(checker.margin_min_n) else None,
         winch_speed_max_rad_s=checker.speed_peak_rad_s, torque_max_nm=checker.torque_peak_nm,
         part_height_m=max(checker.hmap.top_m - checker.hmap.bed_z_m, 0.0) if not checker.hmap.empty else 0.0,
         wall_s=time.perf_counter() - start, violations=checker.sorted_violations())
