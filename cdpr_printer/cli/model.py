@@ -10,10 +10,13 @@ import numpy as np
 
 from cdpr_printer.config.export import machine_to_dict
 from cdpr_printer.config.loader import load_machine
-from cdpr_printer.errors import ConfigError
+from cdpr_printer.errors import CdprError, ConfigError
 from cdpr_printer.model.robot import CableRobot, format_pose
 from cdpr_printer.model.workspace import analyse
 from cdpr_printer.units import GPA, MM, UM
+
+
+FK_TOLERANCE_MM = 0.1  # the pose from the encoders at start-up (host/homing.py) refuses a larger residual
 
 
 def add_parsers(sub) -> None:
@@ -33,6 +36,8 @@ def add_parsers(sub) -> None:
     p.add_argument("angles", nargs=8, type=float, metavar="θ", help="motor angles in degrees, cables 1..8")
     p.add_argument("--guess", nargs=6, type=float, metavar="V", help="start pose, mm and degrees")
     p.add_argument("--rigid", action="store_true")
+    p.add_argument("--tolerance", type=float, default=FK_TOLERANCE_MM, metavar="MM",
+                   help=f"largest rms cable residual of an answer, mm (default {FK_TOLERANCE_MM:g}, as homing's)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run_fk)
 
@@ -150,7 +155,13 @@ def run_ik(args) -> int:
 def run_fk(args) -> int:
     robot = robot_from_args(args)
     guess = _poses_si(np.array(args.guess)[None, :])[0] if args.guess else None
+    if not args.tolerance > 0:
+        raise ConfigError(f"fk: --tolerance must be positive (mm), got {args.tolerance:g}")
     pose, rms = robot.forward(np.radians(args.angles), guess=guess, elastic=not args.rigid)
+    if not rms <= args.tolerance * MM:  # NaN too
+        raise CdprError(f"fk: no pose matches these motor angles: the best fit leaves an rms cable residual of "
+                        f"{rms / MM:.3f} mm (tolerance {args.tolerance:g} mm) at {format_pose(pose)}; check the "
+                        "angles, or start nearer with --guess")
     data = {"x_mm": pose[0] / MM, "y_mm": pose[1] / MM, "z_mm": pose[2] / MM, "a_deg": np.degrees(pose[3]),
             "b_deg": np.degrees(pose[4]), "c_deg": np.degrees(pose[5]), "residual_rms_m": rms}
     if args.json:

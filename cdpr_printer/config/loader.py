@@ -45,6 +45,7 @@ from cdpr_printer.config.section import (
     integer,
     pose,
     scaled,
+    show,
     text,
     vector,
 )
@@ -305,7 +306,7 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
         chosen = platform
     if chosen not in platforms:
         raise ConfigError(f"{top.where('platform')}: expected one of {', '.join(map(str, platforms))}, "
-                          f"got {chosen!r}")
+                          f"got {show(chosen)}")
 
     ts = top.section("tension")
     t_min = ts.get("min", scaled(1.0, "a tension in N > 0", positive=True))

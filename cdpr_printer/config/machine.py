@@ -291,7 +291,8 @@ class Machine:
     def with_platform(self, name: str) -> Machine:
         """The same machine carrying another of its platforms (Table 1)."""
         if name not in self.platforms:
-            raise ConfigError(f"unknown platform {name!r}; machine.cfg defines {sorted(self.platforms)}")
+            shown = repr(name) if len(repr(name)) <= 80 else repr(name)[:79] + "…"  # a --platform value, cut
+            raise ConfigError(f"unknown platform {shown}; machine.cfg defines {sorted(self.platforms)}")
         return replace(self, platform=self.platforms[name])
 
 

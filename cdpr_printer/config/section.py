@@ -35,7 +35,8 @@ class Section:
         self.read: set = set()
 
     def _key_path(self, key) -> str:
-        return f"{self.path}.{key}" if self.path else str(key)
+        key = _cut(str(key))  # a key is the user's text too
+        return f"{self.path}.{key}" if self.path else key
 
     def where(self, key) -> str:
         line = self.map.key_lines.get(key, self.line) if isinstance(self.map, LineMap) else self.line
@@ -90,7 +91,10 @@ def show(v) -> str:
         return "a mapping"
     if isinstance(v, list):
         return f"a list of {len(v)}"
-    s = repr(v) if isinstance(v, str) else str(v)
+    return _cut(repr(v) if isinstance(v, str) else str(v))
+
+
+def _cut(s: str) -> str:
     return s if len(s) <= SHOW_CHARS else s[: SHOW_CHARS - 1] + "…"
 
 

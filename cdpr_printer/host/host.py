@@ -421,15 +421,33 @@ class Host(Streaming, Heating, HostHooks):
         if not lo <= value <= hi:
             raise GCodeError(f"SET_PRELOAD: LEVEL={value:g} N is outside [{lo:g}, {hi:g}] N (tension limits "
                              "less the margin)", line.line_no, self.gcode.source)
-        self.set_preload(value)
+        self.set_preload(value, line.line_no)
 
-    def set_preload(self, level_n: float) -> None:
-        """Change the reference tension and move the winches so the free lengths match at this pose."""
+    def _preload_refusal(self, inv) -> str | None:
+        """Why the model's answer at a new reference tension cannot be streamed here, or None: a limit of the
+        inverse model (tension, clamp, capacity, torque) or the equilibrium check of model/preload.py on the
+        torques it predicts."""
+        if not inv.feasible[0]:
+            return str(inv.reason[0])
+        tol = self.machine.tension
+        chk = check_preload(self.robot, self.pose, inv.torque_nm[0], inv.motor_angle_rad[0],
+                            tol.preload_force_tolerance_n, tol.preload_moment_tolerance_nm)
+        return None if chk.ok else "; ".join(chk.problems)
+
+    def set_preload(self, level_n: float, line_no: int | None = None) -> None:
+        """Change the reference tension and move the winches so the free lengths match at this pose. The new
+        tensions are checked at this pose first; a level that is not feasible is refused and nothing moves."""
         self.require_motion()
         self.flush()
         load_before = self.robot.inverse(self.pose)
+        old_level = self.robot.t_ref_n
         self.robot.t_ref_n = float(level_n)
         inv = self.robot.inverse(self.pose)
+        why = self._preload_refusal(inv)
+        if why is not None:
+            self.robot.t_ref_n = old_level
+            raise GCodeError(f"SET_PRELOAD: LEVEL={level_n:g} N is not feasible at the present pose "
+                             f"{format_pose(self.pose)}: {why}", line_no, self.gcode.source)
         target = self._last_targets.copy()
         target[: self.n_cables] = inv.motor_angle_rad[0] - self.offsets
         steps = max(2, int(round(1.0 / self.period_s)))  # one second, smooth
