@@ -196,3 +196,32 @@ def test_a_long_bad_value_is_quoted_short():
     assert msg.startswith(f"m.cfg:{_line_of(text, 'max_jerk')}: motion.max_jerk: expected ")
     quoted = msg.split(", got ", 1)[1]
     assert quoted.startswith("'xxxx") and quoted.endswith("…") and len(quoted) <= 80
+
+
+def test_a_long_unknown_key_is_quoted_short():
+    key = "k" * 500
+    text = machine_text().replace("  max_jerk: 50000\n", f"  max_jerk: 50000\n  {key}: 1\n")
+    with pytest.raises(ConfigError) as e:
+        parse_machine(text, "m.cfg")
+    msg = str(e.value)
+    assert msg.startswith(f"m.cfg:{_line_of(text, key)}: motion.kkkk") and "unknown key" in msg
+    assert len(msg) < 400 and "k" * 81 not in msg  # the key cut to 80 characters, the known keys listed
+
+
+def test_the_extrusion_limits_default_to_klippers_and_follow_the_nozzle():
+    m = parse_machine(machine_text(), "m.cfg")  # the test machine states none of them
+    assert m.extruder.nozzle_diameter_m == pytest.approx(0.4e-3)
+    assert m.extruder.max_extrude_cross_section_m2 == pytest.approx(0.64e-6)  # 4 · (0.4 mm)²
+    assert m.extruder.max_extrude_only_distance_m == pytest.approx(0.05)
+    m = parse_machine(machine_text(modified(lambda d: d["extruder"].update(nozzle_diameter=0.6))), "m.cfg")
+    assert m.extruder.max_extrude_cross_section_m2 == pytest.approx(1.44e-6)  # 4 · (0.6 mm)²
+    m = parse_machine(machine_text(modified(lambda d: d["extruder"].update(
+        max_extrude_cross_section=2.5, max_extrude_only_distance=120))), "m.cfg")
+    assert m.extruder.max_extrude_cross_section_m2 == pytest.approx(2.5e-6)
+    assert m.extruder.max_extrude_only_distance_m == pytest.approx(0.12)
+    for key, expect in (("max_extrude_cross_section", "expected an area in mm² > 0, got -1"),
+                        ("max_extrude_only_distance", "expected a positive length in mm, got 0"),
+                        ("nozzle_diameter", "expected a positive length in mm, got -0.4")):
+        value = {"max_extrude_cross_section": -1, "max_extrude_only_distance": 0, "nozzle_diameter": -0.4}[key]
+        with pytest.raises(ConfigError, match=f"extruder.{key}: {expect}"):
+            parse_machine(machine_text(modified(lambda d, k=key, v=value: d["extruder"].update({k: v}))), "m.cfg")

@@ -457,3 +457,15 @@ def test_a_planner_error_marks_the_motion_failed_and_a_new_planner_clears_it(int
     assert it.motion_failed
     it.planner = RecordingPlanner(planner.motion)
     assert not it.motion_failed
+
+
+def test_a_utf8_byte_order_mark_is_skipped_and_the_offsets_still_count_it(tmp_path):
+    path = tmp_path / "bom.gcode"
+    path.write_bytes(b"\xef\xbb\xbfG28\nG1 X1 ; move\n")  # what a Windows editor saving "UTF-8 with BOM" writes
+    lines = list(read_file(path))
+    assert [(ln.line_no, ln.offset, ln.command) for ln in lines] == [(1, 3, "G28"), (2, 7, "G1")]
+    assert [ln.command for ln in read_file(path, first_line=2, first_offset=7)] == ["G1"]  # resume: as before
+    decoded = list(parse_lines(path.read_text(encoding="utf-8").splitlines(True)))  # U+FEFF, decoded
+    assert [ln.command for ln in decoded] == ["G28", "G1"]
+    with pytest.raises(GCodeError, match="cannot read"):
+        list(parse_lines(["G28\n", "\ufeffG1 X1\n"]))  # only where a file starts

@@ -15,7 +15,6 @@ from cdpr_printer.model.robot import CableRobot, format_pose
 from cdpr_printer.model.workspace import analyse
 from cdpr_printer.units import GPA, MM, UM
 
-
 FK_TOLERANCE_MM = 0.1  # the pose from the encoders at start-up (host/homing.py) refuses a larger residual
 
 
