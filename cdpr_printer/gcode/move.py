@@ -116,17 +116,19 @@ class GCodeMove:
     def save(self) -> tuple:
         """The modal state and the filament position, as `restore` takes them back."""
         st = self.state
+        # one copy of the three small arrays: this runs for every line
+        arrays = np.concatenate((st.position_mm, st.offset_mm, st.orientation_deg))
         return (st.absolute_coord, st.absolute_extrude, st.unit_mm, st.feed_mm_s, st.speed_factor,
-                st.extrude_factor, st.plane, st.position_mm.copy(), st.offset_mm.copy(),
-                st.orientation_deg.copy(), self.e_m)
+                st.extrude_factor, st.plane, arrays, self.e_m)
 
     def restore(self, saved: tuple) -> None:
         st = self.state
         (st.absolute_coord, st.absolute_extrude, st.unit_mm, st.feed_mm_s, st.speed_factor, st.extrude_factor,
-         st.plane, position, offset, orientation, self.e_m) = saved
-        st.position_mm[:] = position
-        st.offset_mm[:] = offset
-        st.orientation_deg[:] = orientation
+         st.plane, arrays, self.e_m) = saved
+        n, m = len(st.position_mm), len(st.offset_mm)
+        st.position_mm[:] = arrays[:n]
+        st.offset_mm[:] = arrays[n:n + m]
+        st.orientation_deg[:] = arrays[n + m:]
 
     # --- targets and the box ------------------------------------------------------------------------------
 
@@ -200,8 +202,10 @@ class GCodeMove:
         pos, orient, de = self._target(line)
         self._check_box(line, pos)
         de_m = de * MM * self.state.extrude_factor
-        step = pos[:3] - self.state.position_mm[:3]
-        self._check_extrusion(line, math.sqrt(float(step @ step)) * MM, de_m)
+        if de_m != 0.0:
+            here = self.state.position_mm
+            travel_mm = math.sqrt((pos[0] - here[0]) ** 2 + (pos[1] - here[1]) ** 2 + (pos[2] - here[2]) ** 2)
+            self._check_extrusion(line, float(travel_mm) * MM, de_m)
         self._queue(line, pos, orient, de_m)
 
     def _arc(self, line: GCodeLine) -> None:
