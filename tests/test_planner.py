@@ -255,8 +255,10 @@ def test_move_leaving_the_printing_box_is_a_gcode_error_naming_the_line():
 
 
 def test_volumetric_limit_caps_the_speed():
-    # 1 mm of filament per mm of path is 2.4 mm³ per mm; 15 mm³/s allows 6.2 mm/s.
-    planner, b, _, _ = run_gcode("G1 Z1 F3000\nG1 X50 E50 F6000\n", extruder=make_extruder(max_velocity_m_s=1.0))
+    # 1 mm of filament per mm of path is 2.4 mm³ per mm; 15 mm³/s allows 6.2 mm/s. (A 2.4 mm² bead: past
+    # Klipper's default max_extrude_cross_section of 0.64 mm², which the interpreter refuses, so raised here.)
+    planner, b, _, _ = run_gcode("G1 Z1 F3000\nG1 X50 E50 F6000\n",
+                                 extruder=make_extruder(max_velocity_m_s=1.0, max_extrude_cross_section_m2=3e-6))
     area = math.pi * 0.25 * 1.75**2
     assert b.path_rate[b.line_no == 2].max() * 1e3 * area == pytest.approx(15.0, rel=1e-6)
 
