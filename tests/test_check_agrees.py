@@ -153,3 +153,10 @@ def test_a_file_without_motion_is_refused_and_its_json_is_strict(tmp_path, capsy
     out = capsys.readouterr().out
     assert "nan" not in out.lower() and f"{path}: no_motion: the file moves nothing" in out
     assert ("tension:             not sampled" in out) is not sampled
+
+
+def test_plan_refuses_what_print_refuses_at_its_line(tmp_path, capsys):
+    text, line, _kind = REFUSED["cold, M104 without a wait"]
+    path = write(tmp_path, text)
+    assert main(["plan", str(path), "--config", str(CFG)]) == 1
+    assert f"{path}:{line}: G1: cold extrusion prevented" in capsys.readouterr().err

@@ -2,7 +2,8 @@
 
 Reports lines, moves, the estimated print time, filament, the highest speed, the moves slowed by the
 winch limits and the planning wall time. A line the planner rejects (unknown command, outside the box,
-infeasible pose) ends the run with its GCodeError and exit status 1.
+infeasible pose) or `print` would refuse (a cold extrusion, the extrusion limits) ends the run with its
+GCodeError and exit status 1.
 """
 
 from __future__ import annotations

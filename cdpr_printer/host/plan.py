@@ -3,7 +3,8 @@
   plan_file(path, machine, robot=None, sample=False) -> PlanReport
 
 `cdpr-printer plan` prints the report; a line the planner rejects (unknown command, outside the box,
-infeasible pose) raises its GCodeError.
+infeasible pose) or the extruder's rules refuse (cold extrusion with the heater commands followed as
+`check` follows them, the cross-section and extrude-only limits: gcode/extrusion.py) raises its GCodeError.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from cdpr_printer.gcode.interpreter import GCodeInterpreter, RecordingHooks
+from cdpr_printer.gcode.interpreter import FollowedHeaters, GCodeInterpreter
 from cdpr_printer.gcode.parser import read_file
 from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.motion.planner import Planner
@@ -40,7 +41,7 @@ def plan_file(path, machine, robot=None, sample: bool = False) -> PlanReport:
     sink = (lambda block: None) if sample else None
     model = CableRobotLimits.of(robot) if robot is not None else None
     planner = Planner.of(machine, model, sink=sink, source=str(path))
-    interp = GCodeInterpreter.of(machine, planner, RecordingHooks(), source=str(path))
+    interp = GCodeInterpreter.of(machine, planner, FollowedHeaters.of(machine), source=str(path))
     start = time.perf_counter()
     interp.run(read_file(path))
     wall = time.perf_counter() - start
