@@ -208,6 +208,10 @@ class Extruder:
     pressure_advance_smooth_s: float
     encoder_counts_per_rev: int
     encoder_direction: int
+    # the extrusion limits of a move (gcode/extrusion.py), as Klipper's extruder options
+    nozzle_diameter_m: float = 0.4e-3
+    max_extrude_cross_section_m2: float = 4.0 * 0.4e-3**2  # 4 · nozzle², Klipper's default
+    max_extrude_only_distance_m: float = 0.05
 
     @property
     def motor_rad_per_m(self) -> float:
@@ -287,7 +291,8 @@ class Machine:
     def with_platform(self, name: str) -> Machine:
         """The same machine carrying another of its platforms (Table 1)."""
         if name not in self.platforms:
-            raise ConfigError(f"unknown platform {name!r}; machine.cfg defines {sorted(self.platforms)}")
+            shown = repr(name) if len(repr(name)) <= 80 else repr(name)[:79] + "…"  # a --platform value, cut
+            raise ConfigError(f"unknown platform {shown}; machine.cfg defines {sorted(self.platforms)}")
         return replace(self, platform=self.platforms[name])
 
 
