@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+from cdpr_printer.cli.progress import Progress
 from cdpr_printer.frontends.options import add_state_args
 from cdpr_printer.host.preflight import check_file
 from cdpr_printer.host.runlog import LOG
@@ -23,46 +24,32 @@ def add_parser(sub) -> None:
                "heating_wait_s, wall_time_s, speed_vs_real_time, filament_mm, tension_min_n / tension_max_n\n"
                "(model), tension_margin_min_n, torque_max_nm, following_error_max_um (of cable, from the drives'\n"
                "feedback), bus_cycles, bus_overruns (cycles started more than a quarter period late) and\n"
-               "bus_max_lateness_ms (0 on the virtual clock), warnings, log, resumed. Exit status 0 when\n"
+               "bus_max_lateness_ms (0 on the virtual clock), warnings, log, resumed, resumed_at_line (the\n"
+               "figures are of the resumed run only). Exit status 0 when\n"
                "printed, 1 on an error, 130 when stopped (the job is saved for --resume).")
     p.add_argument("file", type=Path)
     p.add_argument("--resume", action="store_true", help="continue the stopped job of this file (after re-homing)")
     p.add_argument("--no-check", action="store_true", help="skip the pre-flight check")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress line (on a terminal an 80-column bar with heating waits; else a line every 5 s)")
     add_state_args(p)
     p.set_defaults(func=run)
 
 
-class ProgressBar:
-    def __init__(self, stream, print_time_s: float | None):
-        self.stream = stream
-        self.total = print_time_s
-        self.t0 = time.monotonic()
-        self.last = 0.0
-        self.tty = stream.isatty()
-
-    def __call__(self, offset, size, line_no, layer, motion_s) -> None:
-        now = time.monotonic()
-        if now - self.last < (0.2 if self.tty else 5.0):
-            return
-        self.last = now
-        pct = 100.0 * offset / max(size, 1)
-        remaining = f"{max(self.total - motion_s, 0):6.0f} s left" if self.total else ""
-        bar = "#" * int(pct / 4)
-        text = (f"[{bar:25}] {pct:5.1f} %  line {line_no}  layer {layer or '-'}  "
-                f"print time {motion_s:6.0f} s  {remaining}  (wall {now - self.t0:5.1f} s)")
-        self.stream.write(("\r" + text) if self.tty else text + "\n")
-        self.stream.flush()
-
-    def done(self) -> None:
-        if self.tty:
-            self.stream.write("\n")
-
-
 def run(args) -> int:
     messages = []
-    host = open_host(args, "print", respond=lambda m: (messages.append(m), print(m, file=sys.stderr)))
+    bar: Progress | None = None
+
+    def respond(message: str) -> None:
+        # on their own lines: above the progress bar while there is one
+        messages.append(message)
+        if bar is not None:
+            bar.write(message)
+        else:
+            print(message, file=sys.stderr)
+
+    host = open_host(args, "print", respond=respond)
     report = None
     try:
         if not args.no_check:
@@ -74,28 +61,35 @@ def run(args) -> int:
             LOG.info("pre-flight check passed: %s", report.summary_line())
         host.start()
         job = host.load_job() if args.resume else None
-        bar = None if args.quiet else ProgressBar(sys.stderr, report.print_time_s if report else None)
-        host.progress_fn = bar
+        if not args.quiet:
+            bar = Progress(sys.stderr, report.print_time_s if report else None, host.heaters)
+            host.progress_fn, host.wait_fn = bar, bar.waiting
         t0 = time.monotonic()
         try:
             stats = host.run_file(args.file, resume=job)
         except StopRequested as e:
             if bar:
                 bar.done()
+                bar = None
             print(f"stopped: {e}; resume with: cdpr-printer print {args.file} --resume", file=sys.stderr)
             return 130
         if bar:
             bar.done()
+            bar = None
         wall = time.monotonic() - t0
-        summary = stats.summary(args.file, wall, host.bus, host.log_path, resumed=job is not None)
+        summary = stats.summary(args.file, wall, host.bus, host.log_path, resumed=job is not None,
+                                resumed_at_line=job.line if job is not None else None)
         LOG.info("summary: %s", json.dumps(summary))
         if args.json:
             json.dump(summary, sys.stdout, indent=1)
             print()
         else:
-            print(f"printed {args.file}: print time {stats.machine_time_s:.1f} s, of which {stats.wait_time_s:.1f} s "
-                  f"heating ({wall:.1f} s wall, {summary['speed_vs_real_time']:.1f}× real time), "
-                  f"filament {summary['filament_mm']:.1f} mm")
+            what = (f"printed {args.file} (resumed at line {job.line}; the figures are of this run)" if job
+                    else f"printed {args.file}")
+            print(what)
+            print(f"  print time {stats.machine_time_s:.1f} s, of which {stats.wait_time_s:.1f} s heating; "
+                  f"{wall:.1f} s wall ({summary['speed_vs_real_time']:.1f}× real time)")
+            print(f"  filament {summary['filament_mm']:.1f} mm")
             print(f"  cable tension {stats.tension_min_n:.2f} .. {stats.tension_max_n:.2f} N, least margin "
                   f"{stats.margin_min_n:.2f} N, max motor torque {stats.torque_max_nm:.2f} N·m")
             print(f"  max following error {summary['following_error_max_um']:.1f} µm of cable")
@@ -107,4 +101,6 @@ def run(args) -> int:
             print(f"  log: {host.log_path}")
         return 0
     finally:
+        if bar:
+            bar.done()
         host.close()

@@ -1,6 +1,8 @@
-"""`cdpr-printer simulate FILE`: a G-code print through the print host and the digital twin (twin/simulate.py).
+"""`cdpr-printer simulate FILE`: a G-code print through the print host and the digital twin (twin/simulate.py);
+`cdpr-printer sim-reset`: the simulated bus's platform back on its fixture (as the console's SIM_RESET).
 
-    add_parser(subparsers); spec_from_args(args) -> SimulateSpec; run(args, machine=None) -> int
+    add_parsers(subparsers); spec_from_args(args) -> SimulateSpec; run(args, machine=None) -> int;
+    run_sim_reset(args) -> int
 """
 
 from __future__ import annotations
@@ -12,6 +14,37 @@ from pathlib import Path
 from cdpr_printer.cli.circle import add_mismatch_args, mismatch_from_args
 from cdpr_printer.config.machine import Machine
 from cdpr_printer.twin.simulate import SimulateSpec, format_report, simulate_file, write_plots
+
+
+def add_parsers(subparsers):
+    add_parser(subparsers)
+    p = subparsers.add_parser(
+        "sim-reset", help="simulated bus: put the platform back on its fixture at the home pose",
+        description="Forget the simulated world of the state directory (sim_world.json, where the simulated "
+                    "encoders were left) and its home calibration (home.json): the next print, console or "
+                    "serve starts as a first start, the platform on its fixture at the home pose, calibrated "
+                    "there. The console's SIM_RESET does the same while it runs. Refused when machine.cfg's "
+                    "bus is not simulated.")
+    p.add_argument("--state-dir", type=Path, default=None,
+                   help="the state directory (default: $XDG_STATE_HOME/cdpr-printer)")
+    p.set_defaults(func=run_sim_reset)
+
+
+def run_sim_reset(args) -> int:
+    from cdpr_printer.config.loader import load_machine
+    from cdpr_printer.errors import CdprError
+    from cdpr_printer.launch import default_state_dir
+    from cdpr_printer.sim.world import reset_state
+
+    machine = load_machine(args.config, getattr(args, "platform", None))
+    if not machine.bus.simulated:
+        raise CdprError(f"{machine.source}: bus.simulated is false: sim-reset is for the simulated bus only "
+                        "(put a real platform on its fixture, then HOME_CALIBRATE)")
+    state_dir = args.state_dir or default_state_dir()
+    removed = reset_state(state_dir)
+    names = ", ".join(str(f) for f in removed) if removed else "nothing to remove"
+    print(f"simulated world reset ({names}): the next start puts the platform on its fixture at the home pose")
+    return 0
 
 
 def add_parser(subparsers):

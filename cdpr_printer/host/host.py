@@ -39,7 +39,9 @@ from cdpr_printer.host.heaters import HeaterFault, Heaters, heaters_for
 from cdpr_printer.host.heating import Heating
 from cdpr_printer.host.homing import (
     PreloadError,
+    home_offsets,
     load_home,
+    off_fixture,
     pose_from_encoders,
     save_home,
 )
@@ -103,7 +105,8 @@ class Host(Streaming, Heating, HostHooks):
         self._last_sample: dict | None = None
         self._snapshots: deque[Snapshot] = deque(maxlen=8192)
         self._job: dict | None = None
-        self.progress_fn = None
+        self.progress_fn = None  # (offset, size, line_no, layer, motion_s) after each streamed chunk of a job
+        self.wait_fn = None  # (waited_s) while the drives hold for a condition (a heating wait)
         self.log_path: Path | None = None  # the run log, when the factory opened one
         self._t_last_heater = 0.0
         self.preload: object | None = None
@@ -237,13 +240,63 @@ class Host(Streaming, Heating, HostHooks):
                                + format_preload(chk))
 
     def home_calibrate(self) -> None:
-        """HOME_CALIBRATE: the platform is on its fixture at the home pose; store the encoder offsets."""
+        """HOME_CALIBRATE: the platform is on its fixture at the home pose; store the encoder offsets.
+
+        Refused, storing nothing, when the platform is visibly elsewhere: a trusted pose (a stored calibration
+        whose preload check passed) away from the home pose, or motor torques that do not balance the platform
+        at the home pose with the new offsets (the preload check)."""
         self._require_bus()
         self.flush()
-        self.offsets = save_home(self.home_file, self.robot, self.bus.feedback.position_rad)
+        refused = "HOME_CALIBRATE refused, nothing stored: "
+        if self.offsets is not None and self.pose is not None and getattr(self.preload, "ok", False):
+            why = off_fixture(self.robot, self.pose)
+            if why is not None:
+                home_tip = self._tip_of(self.machine.volume.home_pose)
+                at = (home_tip[:3] - self.machine.volume.origin_m) / MM
+                raise CdprError(f"{refused}{why} (pose {format_pose(self.pose)}, from the encoders and "
+                                f"{self.home_file.name}); move it onto its fixture first (G1 X{at[0]:g} Y{at[1]:g} "
+                                f"Z{at[2]:g} A0 B0 C0)")
+        self.hold(0.5)  # at rest before reading torques, as the start-up check
+        enc = self.bus.feedback.position_rad
+        offsets = home_offsets(self.robot, enc)
+        home = np.asarray(self.machine.volume.home_pose, dtype=float)
+        tol = self.machine.tension
+        chk = check_preload(self.robot, home, self.bus.feedback.torque_nm, enc[: self.n_cables] + offsets,
+                            tol.preload_force_tolerance_n, tol.preload_moment_tolerance_nm)
+        if not chk.ok:
+            LOG.warning("HOME_CALIBRATE refused: the preload check at the home pose failed")
+            raise PreloadError(f"{refused}the motor torques do not balance the platform at the home pose, so it "
+                               "is not on its fixture (or a cable is slack):\n" + format_preload(chk))
+        self.offsets = save_home(self.home_file, self.robot, enc)
+        LOG.info("HOME_CALIBRATE: offsets stored in %s", self.home_file)
         self.pose = np.asarray(self.machine.volume.home_pose, dtype=float).copy()
         self.respond(f"home calibration stored in {self.home_file}")
         self._establish_pose()
+
+    def sim_reset(self) -> None:
+        """SIM_RESET (simulated bus only): forget the simulated world and the home calibration, put the platform
+        back on its fixture at the home pose and calibrate there, as on a first start. Keeps the filament count."""
+        reset = getattr(self.world, "reset", None)
+        if reset is None:
+            raise CdprError("SIM_RESET: only on the simulated bus (bus.simulated: true); a real machine is put "
+                            "on its fixture by hand, then HOME_CALIBRATE")
+        if self.bus is not None:
+            bus, self.bus = self.bus, None
+            bus.close()
+        reset(self.home_file)
+        self.offsets = self.pose = self.preload = None
+        self.enabled = False
+        self._abort.clear()
+        self._stopped_once = False
+        self.reset_motion()
+        self.start()
+        rad_per_m = self.machine.extruder.motor_rad_per_m
+        self.e_motor_offset = float(self.bus.feedback.position_rad[self.n_cables]) - self.gcode.e_m * rad_per_m
+        self.reset_motion()
+        LOG.info("SIM_RESET: the simulated platform is back on its fixture at the home pose")
+        at = format_pose(np.round(self.pose, 9) + 0.0)  # no "-0.000" for a rounding error
+        self.respond(f"simulated world reset: the platform is on its fixture at {at}, "
+                     f"calibrated ({self.home_file})")
 
     # --- running G-code ----------------------------------------------------------------------------------
 
@@ -396,6 +449,10 @@ class Host(Streaming, Heating, HostHooks):
           "Set the reference cable tension LEVEL=<N> used by the tension distribution (changes free lengths)")
         r("TENSION", lambda line: self.respond(self.tension_report()),
           "Report cable tensions from motor torques and the force and moment sums (Table 6 form)")
+        if self.world is not None and hasattr(self.world, "reset"):
+            r("SIM_RESET", lambda line: self.sim_reset(),
+              "Simulated bus only: put the platform back on its fixture at the home pose and calibrate there "
+              "(forgets sim_world.json and home.json)")
 
     def _cmd_set_preload(self, line) -> None:
         value = self.gcode.number(line, "LEVEL")

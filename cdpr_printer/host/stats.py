@@ -1,7 +1,8 @@
 """What a print reports: `RunStats`, accumulated by the host as the drives run, and its summary.
 
-    RunStats(); .summary(file, wall_s, bus: DriveBus, log, resumed) -> dict   the `print --json` keys (SI
-    converted as the key names say: _mm, _um, _ms)
+    RunStats(); .summary(file, wall_s, bus: DriveBus, log, resumed, resumed_at_line=None) -> dict   the
+    `print --json` keys (SI converted as the key names say: _mm, _um, _ms); after a resume the figures are of
+    the resumed run only
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ class RunStats:
     torque_max_nm: float = 0.0
     warnings: list = field(default_factory=list)
 
-    def summary(self, file: str, wall_s: float, bus, log, resumed: bool) -> dict:
+    def summary(self, file: str, wall_s: float, bus, log, resumed: bool, resumed_at_line: int | None = None) -> dict:
         """The print summary; bus: the DriveBus that ran the job (cycle count and lateness)."""
         return {
             "file": str(file), "print_time_s": self.machine_time_s, "motion_time_s": self.motion_time_s,
@@ -36,6 +37,7 @@ class RunStats:
             "tension_max_n": self.tension_max_n, "tension_margin_min_n": self.margin_min_n,
             "torque_max_nm": self.torque_max_nm, "following_error_max_um": self.following_error_max_m * 1e6,
             "warnings": self.warnings, "log": str(log), "resumed": resumed,
+            "resumed_at_line": resumed_at_line,
             # how well this host kept the control period (no overruns, no lateness on the virtual clock)
             "bus_cycles": bus.cycle_count, "bus_overruns": bus.overruns,
             "bus_max_lateness_ms": bus.max_lateness_s * 1e3,

@@ -76,6 +76,8 @@ class Streaming:
     and pose up to date as the drives run."""
 
     chunk_observer = None
+    progress_fn = None  # the Host's progress hooks (see Host.__init__)
+    wait_fn = None
 
     def _on_block(self, block: SetpointBlock) -> None:
         """Stream one planner block through the model and the drives."""
@@ -204,4 +206,6 @@ class Streaming:
             self._step_heaters(self.clock.now())
             if until is not None and until():
                 return True
+            if until is not None and self.wait_fn is not None:
+                self.wait_fn(done * self.period_s)  # a wait the progress line shows (heating)
         return until() if until is not None else True

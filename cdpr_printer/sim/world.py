@@ -3,9 +3,10 @@
     SimWorld(machine, robot, state_dir, *, faults=())       implements host.world.World
         .drives      SimulatedDrives on a VirtualClock, or SimulatedDrivesProcess (`bus.sim_process`, real clock)
         .clock, .place(home_file, respond) -> fresh, .link(), .set_cable_load(torque_nm, delay_s),
-        .save(encoder_rad), .close()
+        .save(encoder_rad), .reset(home_file), .close()
         .encoder_zeros() -> (n_axes,) rad   the encoders' arbitrary zeros (fixed seed, like real ones)
     SIM_KIND, SIM_VERSION, sim_file(state_dir) -> Path      `sim_world.json`
+    reset_state(state_dir) -> [Path]   SIM_RESET / `sim-reset`: remove sim_world.json and home.json
 
 Without a platform twin the simulated motors carry the tensions the model predicts: the host hands the
 model's load torque (t · r_e) for every setpoint row it queues, and at start the world places the load of
@@ -39,6 +40,17 @@ ENCODER_SEED = 20240917  # fixed: the simulated encoders' zeros are the same at 
 
 def sim_file(state_dir: str | Path) -> Path:
     return Path(state_dir) / "sim_world.json"
+
+
+def reset_state(state_dir: str | Path, home_file: Path | None = None) -> list[Path]:
+    """Forget the simulated world of `state_dir` and its home calibration (the files removed): the next
+    start puts the platform on its fixture at the home pose and calibrates there, as a first start."""
+    files = [sim_file(state_dir), Path(home_file) if home_file is not None else Path(state_dir) / "home.json"]
+    removed = [f for f in files if f.exists()]
+    for f in removed:
+        f.unlink()
+    LOG.info("simulated world reset in %s: removed %s", state_dir, ", ".join(f.name for f in removed) or "nothing")
+    return removed
 
 
 class SimWorld:
@@ -105,6 +117,10 @@ class SimWorld:
         """The simulated winches' load torque, (m,) or one row (K, m) per setpoint about to be queued: it
         starts when those setpoints reach the drives (on the real clock up to buffer_time later)."""
         self.drives.set_cable_load(torque_nm, delay_s)
+
+    def reset(self, home_file: Path) -> None:
+        """SIM_RESET: forget where the platform was and its calibration; the next `place` is a first start."""
+        reset_state(self.file.parent, Path(home_file))
 
     def save(self, encoder_rad: np.ndarray) -> None:
         write_atomic(self.file, SIM_KIND, SIM_VERSION, {"encoder_rad": np.asarray(encoder_rad).tolist()})
