@@ -239,3 +239,46 @@ def test_simulate_streams_the_targets_print_streams_for_a_bundled_file(tmp_path,
     # the encoders read the start pose to ~1e-6 rad (holding error, quantisation): the first targets differ
     # by that much at most, and the plan from there is the same
     np.testing.assert_allclose(simulated[:n], printed[:n], rtol=0, atol=2e-5)
+
+
+def test_ctrl_c_ends_the_run_with_the_report_of_what_ran_and_progress_came_first(tmp_path):
+    """A real SIGINT to a `simulate` process once its progress line shows: exit 130, the partial report."""
+    import signal
+    import subprocess
+    import sys
+    import threading
+
+    cfg = tmp_path / "machine.cfg"
+    cfg.write_text(machine_text())
+    g = tmp_path / "long.gcode"
+    g.write_text(square_layers(n_layers=40))
+    proc = subprocess.Popen([sys.executable, "-m", "cdpr_printer", "simulate", str(g), "--config", str(cfg)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    progress = threading.Event()
+    err_lines: list[str] = []
+
+    def read_err():
+        for line in proc.stderr:
+            err_lines.append(line)
+            if line.split()[1:2] == ["%"] and "line" in line:  # "  3.1 % line 12 layer 1 0:04"
+                progress.set()
+
+    reader = threading.Thread(target=read_err, daemon=True)
+    reader.start()
+    try:
+        assert progress.wait(240), "no progress line on stderr: " + "".join(err_lines)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    reader.join(10)
+    assert proc.returncode == 130, "".join(err_lines)
+    head = out.splitlines()[0]
+    assert "stopped by Ctrl-C after" in head and "the report covers what ran" in head
+    t = float(head.split("stopped by Ctrl-C after ")[1].split(" s")[0])
+    assert t > 0
+    assert any(line.split()[:1] == ["all"] for line in out.splitlines())  # the table and its totals row
+    layer_rows = [line for line in out.splitlines() if line.split()[:1] and line.split()[0].isdigit()]
+    assert len(layer_rows) < 40  # a part of the 40 layers ran
+    assert "Traceback" not in "".join(err_lines)

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from cdpr_printer.cli.circle import add_mismatch_args, mismatch_from_args
+from cdpr_printer.cli.progress import Progress
 from cdpr_printer.config.machine import Machine
 from cdpr_printer.twin.simulate import SimulateSpec, format_report, simulate_file, write_plots
 
@@ -53,7 +54,7 @@ def add_parser(subparsers):
                                           "drive streaming and supervision as `print`) with the platform twin "
                                           "behind the simulated CAN bus; report the nozzle tip's error per "
                                           "layer, tensions, slack and following errors. Heating is not "
-                                          "simulated.")
+                                          "simulated. Ctrl-C ends the run and reports what ran (exit 130).")
     p.add_argument("file", metavar="FILE", type=Path, help="G-code file")
     p.add_argument("--dynamic", action="store_true",
                    help="also the platform's inertial wrench in the tension distribution")
@@ -62,6 +63,7 @@ def add_parser(subparsers):
                    help="stop after this much print time and report what ran")
     p.add_argument("--layers", type=int, default=None, metavar="N", help="stop after the first N layers")
     p.add_argument("--json", action="store_true", help="print everything as JSON (µm, N, s)")
+    p.add_argument("--quiet", action="store_true", help="no progress line on stderr")
     p.add_argument("--plot", metavar="DIR", default=None,
                    help="write PNGs of the error along the path, against time and per layer")
     p.set_defaults(func=run)
@@ -85,7 +87,12 @@ def run(args, machine: Machine | None = None) -> int:
 
         machine = load_machine(getattr(args, "config", "machine.cfg"), getattr(args, "platform", None))
     spec = spec_from_args(args)
-    result = simulate_file(machine, args.file, spec)
+    bar = None if args.quiet else Progress(sys.stderr)
+    try:
+        result = simulate_file(machine, args.file, spec, progress=bar)
+    finally:
+        if bar is not None:
+            bar.done()
     if args.json:
         print(json.dumps(result.summary(), indent=1))
     else:
@@ -93,4 +100,4 @@ def run(args, machine: Machine | None = None) -> int:
     if args.plot:
         for p in write_plots(result, args.plot):
             print(f"wrote {p}", file=sys.stderr)
-    return 0
+    return 130 if result.stopped_by == "Ctrl-C" else 0

@@ -1,6 +1,7 @@
 """`cdpr-printer simulate FILE`: a G-code print through the print host with the digital twin behind the bus.
 
-    simulate_file(machine, path, SimulateSpec(...)) -> SimulateRun   one print; .summary() all of it as a dict
+    simulate_file(machine, path, SimulateSpec(...), progress=None) -> SimulateRun   one print (Ctrl-C: what ran);
+                                                                       .summary() all of it as a dict
     format_report(run) -> str                                          the per-layer table and the totals
     write_plots(run, directory) -> [Path]                              PNGs of the errors
     instant_heaters(machine) -> Heaters                                every target reached at once
@@ -142,7 +143,7 @@ class SimulateRun:
     print_time_s: float  # streamed
     planned_time_s: float  # the planner's print time (meaningful for a whole file)
     wall_time_s: float
-    stopped_by: str | None  # "max-time", "layers" or None (the whole file)
+    stopped_by: str | None  # "max-time", "layers", "Ctrl-C" or None (the whole file)
     lines: int
     temperatures_set: list
     substeps: int
@@ -306,6 +307,15 @@ class _Recorder:
         if self.stopped_by:
             raise _Done(self.stopped_by)
 
+    _LISTS = ("t", "twin_t", "tips", "poses", "e", "layer")
+
+    def trim(self) -> None:
+        """Every list to the chunks all of them recorded, the sample count with them."""
+        n = min(len(getattr(self, name)) for name in self._LISTS)
+        for name in self._LISTS:
+            del getattr(self, name)[n:]
+        self.samples = int(sum(len(x) for x in self.t))
+
     def arrays(self, name: str, shape_tail=()) -> np.ndarray:
         parts = getattr(self, name)
         return np.concatenate(parts) if parts else np.zeros((0, *shape_tail))
@@ -324,8 +334,11 @@ def _on_print_time(t_twin: np.ndarray, twin_cmd: np.ndarray, t_cmd: np.ndarray, 
     return keep, t_cmd[jc[keep]] + since[keep]
 
 
-def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec()) -> SimulateRun:
-    """Print G-code file `path` through the host and the twin of `machine`; see the module docstring."""
+def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec(), progress=None) -> SimulateRun:
+    """Print G-code file `path` through the host and the twin of `machine`; see the module docstring.
+
+    progress: the host's progress_fn (offset, size, line_no, layer, print_time_s) after each streamed chunk.
+    A KeyboardInterrupt (Ctrl-C) ends the run early and the report covers what ran (stopped_by "Ctrl-C")."""
     if not spec.elastic:
         raise ValueError("simulate runs the print host, whose targets are elastic (circle-test compares the rigid "
                          "model)")
@@ -348,6 +361,7 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec()) -
             host.start()
             host.begin_job(path)
             host.chunk_observer = rec
+            host.progress_fn = progress
             tracker.restart(twin.time_s)
             twin.reset_stats()
             try:
@@ -359,6 +373,9 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec()) -
                 host.flush()
             except _Done:
                 pass
+            except KeyboardInterrupt:
+                rec.stopped_by = "Ctrl-C"
+                rec.trim()  # an interrupt between the recorder's appends leaves its lists uneven
         finally:
             host.close()
     wall = time.perf_counter() - wall0
@@ -421,6 +438,8 @@ def format_report(run: SimulateRun) -> str:
         stop = f", stopped after {run.spec.max_time_s:g} s of print time (--max-time)"
     elif run.stopped_by == "layers":
         stop = f", stopped after {run.spec.layers} layer(s) (--layers)"
+    elif run.stopped_by == "Ctrl-C":
+        stop = f", stopped by Ctrl-C after {run.print_time_s:.1f} s of print time: the report covers what ran"
     lines = [f"simulate {run.file}: platform {run.platform}, {run.spec.label}{stop}",
              "  heating not simulated: temperatures are accepted at once "
              f"({len(run.temperatures_set)} temperature command(s))",
