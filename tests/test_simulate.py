@@ -260,13 +260,14 @@ def test_ctrl_c_ends_the_run_with_the_report_of_what_ran_and_progress_came_first
     def read_err():
         for line in proc.stderr:
             err_lines.append(line)
-            if line.split()[1:2] == ["%"] and "line" in line:  # "  3.1 % line 12 layer 1 0:04"
-                progress.set()
+            words = line.split()  # "  3.1 % line 12 layer 1 0:04": print time 4 s
+            if words[1:3] == ["%", "line"] and words[-1] not in ("0:00", "0:01"):
+                progress.set()  # something has run
 
     reader = threading.Thread(target=read_err, daemon=True)
     reader.start()
     try:
-        assert progress.wait(240), "no progress line on stderr: " + "".join(err_lines)
+        assert progress.wait(400), "no progress line past 0:01 on stderr: " + "".join(err_lines)
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=240)
     finally:
@@ -277,7 +278,7 @@ def test_ctrl_c_ends_the_run_with_the_report_of_what_ran_and_progress_came_first
     head = out.splitlines()[0]
     assert "stopped by Ctrl-C after" in head and "the report covers what ran" in head
     t = float(head.split("stopped by Ctrl-C after ")[1].split(" s")[0])
-    assert t > 0
+    assert t >= 1.5  # at least what the progress line showed (0:02 or later) had run
     assert any(line.split()[:1] == ["all"] for line in out.splitlines())  # the table and its totals row
     layer_rows = [line for line in out.splitlines() if line.split()[:1] and line.split()[0].isdigit()]
     assert len(layer_rows) < 40  # a part of the 40 layers ran
