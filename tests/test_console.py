@@ -19,7 +19,7 @@ BANNER = "cdpr-printer console"
 POSE = re.compile(r"^pose: X(-?[0-9.]+) Y(-?[0-9.]+) Z(-?[0-9.]+) A(-?[0-9.]+) B(-?[0-9.]+) C(-?[0-9.]+)")
 # the commands the issue asks of the console; the rest of HELP is G-code (docs/gcode.md)
 CONSOLE_COMMANDS = ["HELP", "STATUS", "JOG", "HOME_CALIBRATE", "G28", "ENABLE", "DISABLE", "TENSION",
-                    "SET_PRELOAD", "ESTOP", "M112", "QUIT", "M115"]
+                    "SET_PRELOAD", "SIM_RESET", "ESTOP", "M112", "QUIT", "M115"]
 
 
 class ConsoleProcess:

@@ -257,3 +257,210 @@ def test_a_damaged_job_state_is_refused_naming_the_key(tmp_path, edit, message):
     write_atomic(path, JOB_KIND, JOB_VERSION, {k: v for k, v in data.items() if k not in ("kind", "version")})
     with pytest.raises(ConfigError, match=message):
         load_job(path)
+
+
+# --- the simulated machine cannot be bricked (issue 13 item 4) ---------------------------------------------
+
+
+def test_home_calibrate_with_the_platform_away_from_its_fixture_is_refused_and_stores_nothing(tmp_path):
+    said = []
+    h = new_host(tmp_path, respond=said.append)
+    try:
+        h.run_line("G28")
+        h.run_line("G1 X30 Y10 Z20 F6000")
+        h.flush()
+        stored = (tmp_path / "home.json").read_bytes()
+        # the pose from the encoders and a calibration whose preload check passed: 30 mm, 10 mm, 30 mm away
+        with pytest.raises(CdprError, match=r"HOME_CALIBRATE refused, nothing stored: the platform is 43\.59 mm"):
+            h.run_line("HOME_CALIBRATE")
+        assert (tmp_path / "home.json").read_bytes() == stored
+        with pytest.raises(CdprError, match=r"move it onto its fixture first \(G1 X0 Y0 Z50 A0 B0 C0\)"):
+            h.run_line("HOME_CALIBRATE")
+        h.run_line("G1 X0 Y0 Z50 F6000")  # what the message says: motion still works, to the home pose
+        h.flush()
+        assert np.allclose(h.pose, MACHINE.volume.home_pose, atol=1e-9)
+        said.clear()
+        h.run_line("HOME_CALIBRATE")  # on the fixture: accepted
+        assert said == [f"home calibration stored in {tmp_path / 'home.json'}"] and h.enabled
+    finally:
+        h.close()
+
+
+def test_home_calibrate_without_a_calibration_checks_the_preload_at_the_home_pose(tmp_path):
+    h = new_host(tmp_path)
+    h.run_line("G28")
+    h.run_line("G1 X30 Y10 Z20 F6000")
+    h.flush()
+    h.close()
+    (tmp_path / "home.json").unlink()  # the calibration is lost; the platform is still at X30 Y10 Z-80
+    h = make_host(MACHINE, tmp_path)
+    h.start()
+    try:
+        assert h.offsets is None
+        # the torques hold the platform at X30 Y10 Z-80: at the home pose they would not balance its weight
+        with pytest.raises(PreloadError, match=r"(?s)HOME_CALIBRATE refused, nothing stored.*force sum differs"):
+            h.home_calibrate()
+        assert not (tmp_path / "home.json").exists()
+        with pytest.raises(CdprError, match="the pose is not known"):
+            h.run_line("G1 X0")
+    finally:
+        h.close()
+
+
+def _brick(state_dir: Path) -> None:
+    """What c88ba4c let happen: offsets stored with the platform 40 mm off its fixture."""
+    from cdpr_printer.host.homing import save_home
+
+    h = new_host(state_dir)
+    h.run_line("G28")
+    h.run_line("G1 X40 F6000")
+    h.flush()
+    save_home(h.home_file, h.robot, h.bus.feedback.position_rad)
+    h.close()
+
+
+def test_sim_reset_recovers_a_simulated_machine_calibrated_off_its_fixture(tmp_path):
+    _brick(tmp_path)
+    h = make_host(MACHINE, tmp_path)
+    try:
+        with pytest.raises(CdprError):  # every start fails the preload check (or finds no pose)
+            h.start()
+        assert not h.enabled
+        h.run_line("SIM_RESET")
+        assert h.enabled and np.allclose(h.pose, MACHINE.volume.home_pose, atol=1e-7)
+        h.run_line("G28")
+        h.run_line("G1 X10 F6000")
+        h.flush()
+        assert h.pose[0] == pytest.approx(0.010, abs=1e-6)
+    finally:
+        h.close()
+    h = new_host(tmp_path)  # and the next start agrees
+    try:
+        assert h.enabled and h.pose[0] == pytest.approx(0.010, abs=1e-5)
+    finally:
+        h.close()
+
+
+def test_the_sim_reset_command_line_recovers_it_too(tmp_path, capsys):
+    _brick(tmp_path)
+    assert main(["sim-reset", "--state-dir", str(tmp_path), "--config", str(ROOT / "machine.cfg")]) == 0
+    out = capsys.readouterr().out
+    assert "sim_world.json" in out and "home.json" in out
+    h = new_host(tmp_path)
+    try:
+        assert h.enabled and np.allclose(h.pose, MACHINE.volume.home_pose, atol=1e-7)
+    finally:
+        h.close()
+
+
+def test_sim_reset_is_refused_on_a_real_bus(tmp_path, capsys):
+    text = (ROOT / "machine.cfg").read_text()
+    assert "simulated: true" in text
+    cfg = tmp_path / "machine.cfg"
+    cfg.write_text(text.replace("simulated: true", "simulated: false", 1))
+    (tmp_path / "home.json").write_text("{}")
+    assert main(["sim-reset", "--state-dir", str(tmp_path), "--config", str(cfg)]) == 1
+    assert "bus.simulated is false" in capsys.readouterr().err
+    assert (tmp_path / "home.json").exists()
+
+
+# --- output a person reads (issue 13 item 5) -----------------------------------------------------------------
+
+
+def _run_in_a_pty(argv: list[str], cwd: Path, columns: int = 80, rows: int = 24) -> tuple[int, str]:
+    """Run argv with stdin, stdout and stderr on a pseudo-terminal of columns × rows; (exit code, output)."""
+    import fcntl
+    import os
+    import pty
+    import select
+    import struct
+    import subprocess
+    import sys
+    import termios
+
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", rows, columns, 0, 0))
+    env = {k: v for k, v in os.environ.items() if k not in ("COLUMNS", "LINES")}
+    proc = subprocess.Popen([sys.executable, "-m", "cdpr_printer", *argv], stdin=slave, stdout=slave, stderr=slave,
+                            cwd=cwd, env=env, close_fds=True)
+    os.close(slave)
+    out = b""
+    try:
+        while True:
+            ready, _, _ = select.select([master], [], [], 300)
+            if not ready:
+                break
+            try:
+                data = os.read(master, 65536)
+            except OSError:  # the child closed its side
+                break
+            if not data:
+                break
+            out += data
+        rc = proc.wait(60)
+    finally:
+        os.close(master)
+        if proc.poll() is None:
+            proc.kill()
+    return rc, out.decode("utf-8", "replace")
+
+
+def test_the_progress_line_fits_80_columns_shows_heating_and_messages_get_their_own_lines(tmp_path):
+    lines = ["M104 S200", "M109 S200", "G21", "G90", "M83", "G28", "G1 Z0.3 F3000"]
+    for k in range(3):
+        lines += [f";LAYER:{k}", "G1 X-10 Y-10 F6000", f"M118 layer {k} started"]
+        lines += [f"G1 X{x} Y{y} E0.6 F1200" for x, y in ((10, -10), (10, 10), (-10, 10), (-10, -10))]
+    (tmp_path / "part.gcode").write_text("\n".join(lines + ["M104 S0"]) + "\n")
+    rc, out = _run_in_a_pty(["print", "part.gcode", "--state-dir", "st", "--config", str(ROOT / "machine.cfg")],
+                            tmp_path)
+    assert rc == 0, out
+    plain = re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", out)
+    segments = [s for s in re.split(r"[\r\n]", plain) if s.strip()]
+    too_wide = [s for s in segments if len(s) > 80]
+    assert not too_wide, too_wide
+    bars = [s for s in segments if "%|" in s]
+    assert bars and all(s.endswith("|") for s in bars)
+    heating = [s for s in bars if s.startswith("heating E ")]
+    assert heating and re.match(r"heating E \d+/200°C \d+:\d\d", heating[0])
+    assert any(re.match(r"line \d+ layer 2 ", s) for s in bars)
+    # a message is a whole line of its own: never glued onto the bar, and the bar never onto it
+    for k in range(3):
+        assert f"layer {k} started" in segments
+        assert not [s for s in segments if f"layer {k} started" in s and s != f"layer {k} started"]
+    assert any(s.startswith("printed part.gcode") for s in segments)
+
+
+def test_a_resumed_print_says_so_in_its_summary(tmp_path, capsys):
+    g = square_layers(tmp_path / "part.gcode", layers=3)
+    h = new_host(tmp_path / "run")
+    size = g.stat().st_size
+    h.progress_fn = lambda off, total, line, layer, t: off > 0.5 * size and h.request_stop("test")
+    with pytest.raises(StopRequested):
+        h.run_file(g)
+    h.close()
+    line = json.loads((tmp_path / "run" / "job.json").read_text())["line"]
+    args = ["print", str(g), "--config", str(ROOT / "machine.cfg"), "--state-dir", str(tmp_path / "run"), "--quiet",
+            "--resume"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"printed {g} (resumed at line {line}; the figures are of this run)\n")
+    # the job is finished: a second resume has nothing to resume
+    assert not (tmp_path / "run" / "job.json").exists()
+
+
+def test_the_json_summary_names_the_line_it_resumed_at(tmp_path, capsys):
+    g = square_layers(tmp_path / "part.gcode", layers=2)
+    h = new_host(tmp_path / "run")
+    h.progress_fn = lambda off, total, line, layer, t: line > 12 and h.request_stop("test")
+    with pytest.raises(StopRequested):
+        h.run_file(g)
+    h.close()
+    line = json.loads((tmp_path / "run" / "job.json").read_text())["line"]
+    base = ["print", str(g), "--config", str(ROOT / "machine.cfg"), "--quiet", "--json"]
+    assert main(base + ["--state-dir", str(tmp_path / "run"), "--resume"]) == 0
+    resumed = json.loads(capsys.readouterr().out)
+    assert resumed["resumed"] is True and resumed["resumed_at_line"] == line > 12
+    assert main(base + ["--state-dir", str(tmp_path / "fresh")]) == 0
+    whole = json.loads(capsys.readouterr().out)
+    assert whole["resumed"] is False and whole["resumed_at_line"] is None
+    assert resumed["filament_mm"] < whole["filament_mm"]  # the resumed run printed only the rest

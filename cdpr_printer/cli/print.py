@@ -91,8 +91,9 @@ def run(args) -> int:
                   f"{wall:.1f} s wall ({summary['speed_vs_real_time']:.1f}× real time)")
             print(f"  filament {summary['filament_mm']:.1f} mm")
             print(f"  cable tension {stats.tension_min_n:.2f} .. {stats.tension_max_n:.2f} N, least margin "
-                  f"{stats.margin_min_n:.2f} N, max motor torque {stats.torque_max_nm:.2f} N·m")
-            print(f"  max following error {summary['following_error_max_um']:.1f} µm of cable")
+                  f"{stats.margin_min_n:.2f} N")
+            print(f"  max motor torque {stats.torque_max_nm:.2f} N·m, max following error "
+                  f"{summary['following_error_max_um']:.1f} µm of cable")
             if not host.clock.is_virtual:
                 print(f"  bus: {host.bus.cycle_count} cycles, {host.bus.overruns} started more than a quarter "
                       f"period late, latest by {summary['bus_max_lateness_ms']:.1f} ms")
