@@ -324,11 +324,28 @@ def test_missed_tpdo_limit_tolerates_that_many_late_answers():
         r.close()
 
 
+def wait_until(predicate, timeout_s: float = 30.0, what: str = "the condition"):
+    """Poll predicate() until it is truthy (an event, with a deadline generous for a loaded 2-core VM)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = predicate()
+        if value:
+            return value
+        assert time.monotonic() < deadline, f"{what} did not happen within {timeout_s:g} s"
+        time.sleep(0.005)
+
+
 class ThreadedRig(Rig):
-    """The in-process simulated drives on the real clock: the cycle loop runs in its own thread."""
+    """The in-process simulated drives on the real clock: the cycle loop runs in its own thread.
+
+    The supervision is loosened so that a stall of this VM (GC, another process; the README measured 102 ms)
+    cannot stop the bus mid-test: these tests are about order and states, not lateness (tools/bench_bus.py
+    measures that). With max_lateness 200 ms, heartbeat consumer time 250 ms and SDO timeout 300 ms, as
+    before, one such stall (seen while other test runs share the 2 cores) failed whichever test ran."""
 
     def __init__(self, bus_cfg=None, faults=()):
-        self.cfg = bus_cfg or make_bus(max_lateness_s=0.2, missed_tpdo_limit=50)
+        self.cfg = bus_cfg or make_bus(max_lateness_s=2.0, missed_tpdo_limit=500, heartbeat_timeout_s=1.0,
+                                       sdo_timeout_s=2.0, state_timeout_s=5.0)
         self.clock = RealClock()
         self.sim = SimulatedDrives(self.cfg, MOTOR, SERVO, self.clock, faults=faults)
         self.start_rad = np.linspace(0.5, 4.5, self.sim.n)
@@ -348,24 +365,24 @@ def test_real_clock_cycle_loop_runs_queued_blocks_in_order_while_the_caller_goes
     r = ThreadedRig()
     try:
         assert r.master.threaded
-        block = rest_to_rest(r.start_rad, 150)
-        parts = np.split(block, [40, 100])
-        t0 = time.perf_counter()
+        block = rest_to_rest(r.start_rad, 750)  # 3 s of motion
+        parts = np.split(block, [40, 400])
+        n_start = r.master.cycle_count
         for tag, part in zip("abc", parts, strict=True):
             r.master.submit(part, tag)
-        queued_in_s = time.perf_counter() - t0
-        assert queued_in_s < 150 * PERIOD / 2  # submit does not wait for the drives
+        # submit does not wait for the drives: the blocks have not all run when it returns (it would take a
+        # stall of the test's thread of most of 3 s to see them done)
+        assert r.master.cycle_count - n_start < len(block)
         r.master.drain()
         done = r.master.take_completed()
         assert [tag for tag, _ in done] == ["a", "b", "c"]
-        assert [len(res.cycle) for _, res in done] == [40, 60, 50]
+        assert [len(res.cycle) for _, res in done] == [40, 360, 350]
         cycles = np.concatenate([res.cycle for _, res in done])
         assert np.all(np.diff(cycles) == 1)
         np.testing.assert_array_equal(np.concatenate([res.target_rad for _, res in done]), block)
         # while idle the loop keeps the SYNC going with the last targets: the drives stay where they are
         n0 = r.master.cycle_count
-        time.sleep(0.1)
-        assert r.master.cycle_count > n0
+        wait_until(lambda: r.master.cycle_count > n0 + 10, what="10 more idle cycles")
         np.testing.assert_allclose(r.master.feedback.position_rad, block[-1], atol=1e-4)
         assert gc.get_freeze_count() > 10_000  # what was loaded is out of the collector's way while it runs
     finally:
@@ -393,19 +410,28 @@ def test_real_clock_underrun_while_moving_is_a_coordinated_stop():
 def test_real_clock_quick_stop_all_is_sent_by_the_cycle_loop():
     r = ThreadedRig()
     try:
-        r.master.submit(rest_to_rest(r.start_rad, 500), "long")
-        time.sleep(0.3)
+        n0 = r.master.cycle_count
+        r.master.submit(rest_to_rest(r.start_rad, 2500), "long")  # 10 s
+        wait_until(lambda: r.master.cycle_count > n0 + 25, what="the block to start")
         fault = r.master.quick_stop_all("operator pressed stop")
         assert "operator pressed stop" in str(fault)
         (tag, res), = r.master.take_completed()
-        assert tag == "long" and 0 < len(res.cycle) < 500  # cut short, with what ran
+        assert tag == "long" and 0 < len(res.cycle) < 2500  # cut short, with what ran
         assert [r.sim.state_of(n) for n in range(1, 10)] == [State.QUICK_STOP_ACTIVE] * 9
         # no further cycles; the master's heartbeat goes on, so the drives keep holding, not faulting
         n0 = r.master.cycle_count
         r.frames()
-        time.sleep(3 * r.cfg.heartbeat_timeout_s)
+        seen: list = []
+        t_stop = time.monotonic()
+
+        def held_past_the_consumer_time():
+            # at least three master heartbeats, and longer than the drives' consumer time (a lower bound)
+            seen.extend(r.frames())
+            beats = [m.arbitration_id for m in seen].count(0x700 + r.cfg.master_node_id)
+            return beats >= 3 and time.monotonic() - t_stop > 3 * r.cfg.heartbeat_timeout_s
+        wait_until(held_past_the_consumer_time, what="three master heartbeats after the stop")
         r.sim.process()
-        frames = r.frames()
+        frames = seen + r.frames()
         assert r.master.cycle_count == n0
         assert not [m for m in frames if m.arbitration_id == 0x80 or 0x200 < m.arbitration_id < 0x280]
         assert [m.arbitration_id for m in frames].count(0x700 + r.cfg.master_node_id) >= 3

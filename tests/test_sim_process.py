@@ -1,9 +1,13 @@
 """The hardware path: the master on the real clock (cycle thread, receive threads) against simulated drives in
 a process of their own, reached over socketcand through the child's CAN hub (`SimulatedDrivesProcess`).
 
-This VM stalls: Python misses a 4 ms deadline by up to ~50 ms a few % of the time. Every bus here is
-therefore tolerant (`max_lateness` 200 ms, `missed_tpdo_limit` 50) and the tests assert on what a stall
-cannot change (order, states, final positions, which node, what was sent after a stop), not on latency.
+This VM stalls: Python misses a 4 ms deadline by up to ~50 ms a few % of the time when idle, and by more than
+250 ms while other test runs share its 2 cores (load average 8 measured). That was why these tests failed
+under load: the master's lateness limit (200 ms), the drives' heartbeat consumer time (250 ms) and the SDO
+timeout (300 ms) were shorter than such a stall, so the bus stopped itself mid-test. Every bus here is
+therefore tolerant of stalls of up to 2 s (`tolerant_bus`) and the tests assert on what a stall cannot
+change (order, states, final positions, which node, what was sent after a stop), not on latency; they wait
+for events with generous deadlines (tools/bench_bus.py measures the timing).
 One drives' process is shared by the tests that inject nothing; a fault injection needs its own (its clock
 counts from the child's start), and so does the host.
 """
@@ -45,11 +49,13 @@ SYNC_ID = 0x80
 RPDO_IDS = {0x200 + n for n in NODES}
 TPDO_IDS = {0x180 + n for n in NODES}
 QUICK_STOP = int(Controlword.QUICK_STOP)
+PROBE_ID = 0x7FF  # no CANopen object of this bus uses it (NMT error control ends at 0x77F)
 
 
 def tolerant_bus(**kw):
     """make_bus with the supervision loosened for this VM's stalls (see the module docstring)."""
-    return make_bus(**{"max_lateness_s": 0.2, "missed_tpdo_limit": 50, **kw})
+    return make_bus(**{"max_lateness_s": 2.0, "missed_tpdo_limit": 500, "heartbeat_timeout_s": 2.0,
+                       "sdo_timeout_s": 2.0, "state_timeout_s": 5.0, **kw})
 
 
 CFG = tolerant_bus()
@@ -70,7 +76,16 @@ class Sniffer(can.Listener):
         self._lock = threading.Lock()
         self._frames: list[can.Message] = []
         self._notifier = can.Notifier(self.bus, [self], 0.05)
-        time.sleep(0.15)  # the hub holds frames back from a new client for 50 ms
+        # the hub holds frames back from a new client for its grace time (50 ms, counted in the drives' process):
+        # a probe client sends a frame nobody else uses until one comes through, and then the sniffer sees all
+        probe = can.Bus(interface="socketcand", channel=channel, host="127.0.0.1", port=port, tcp_tune=True)
+        try:
+            def through():
+                probe.send(can.Message(arbitration_id=PROBE_ID, data=b"", is_extended_id=False))
+                return any(m.arbitration_id == PROBE_ID for m in self.frames())
+            assert wait_for(through, 30.0, step_s=0.01), "the sniffer saw nothing through the hub"
+        finally:
+            probe.shutdown()
 
     def on_message_received(self, msg: can.Message) -> None:
         with self._lock:
@@ -215,8 +230,11 @@ def test_master_heartbeat_and_the_drives_fault_when_it_stops(proc):
         assert beats and all(m.data == b"\x05" and not m.is_extended_id for m in beats)  # operational
         window = [m.timestamp for m in beats if t_a <= m.timestamp < t_b]
         expected = (t_b - t_a) / CFG.heartbeat_period_s
-        assert 0.6 * expected <= len(window) <= 1.3 * expected
-        assert np.median(np.diff(window)) == pytest.approx(CFG.heartbeat_period_s, rel=0.15)
+        # a stall of this VM delays beats (fewer in the window) and may bunch them, but a producer that works
+        # beats at about its period most of the time: bounds on what a stall cannot change (the median of the
+        # gaps is robust to a few late ones; no beat comes more often than configured, bar a catch-up pair)
+        assert len(window) >= 0.3 * expected and len(window) <= expected + 3
+        assert np.median(np.diff(window)) == pytest.approx(CFG.heartbeat_period_s, rel=0.3)
         # the master gone, every drive notices it within its consumer time (0x1016) and faults
         n_before = len(before["emcy"])
 
@@ -245,7 +263,7 @@ def test_injected_drive_fault_quick_stops_every_axis_in_one_cycle_and_nothing_fo
     # after the stop the master's heartbeat goes on, so the drives keep holding in QUICK STOP ACTIVE
     # well beyond their consumer time (they would fault with 0x8130 on a lost master)
     cfg = tolerant_bus()
-    fault_at_s = 3.0  # on the child's clock, which starts after t_spawn
+    fault_at_s = 8.0  # on the child's clock, which starts after t_spawn: room for a slow start on a loaded VM
     with contextlib.ExitStack() as stack:
         t_spawn = time.monotonic()
         proc = SimulatedDrivesProcess(cfg, MOTOR, SERVO, faults=[f"fault:3@{fault_at_s}"])
@@ -254,9 +272,13 @@ def test_injected_drive_fault_quick_stops_every_axis_in_one_cycle_and_nothing_fo
         stack.callback(sniffer.close)
         bus = stack.enter_context(running_bus(proc, cfg))
         left_s = fault_at_s - (time.monotonic() - t_spawn)  # at least this long until the fault
-        assert left_s > 0.3, "the start-up took too long to stream before the injected fault"
+        assert left_s > 0.3, "the start-up took more than 7.7 s: the injected fault came before streaming"
+        # the child's clock starts when its interpreter has started (seconds after t_spawn on a loaded VM), so
+        # hold until the fault comes, with a deadline, rather than for a time computed here
+        deadline = time.monotonic() + fault_at_s + 60.0
         with pytest.raises(DriveFault) as err:
-            hold(bus, left_s + 2.5, START_RAD)
+            while time.monotonic() < deadline:
+                hold(bus, 0.5, START_RAD)
         e = err.value
         assert e.node == 3 and e.code == FAULT_EMCY_CODE == 0x2310
         assert "node 3 (cable3)" in str(e) and "EMCY 0x2310" in str(e)
@@ -267,7 +289,7 @@ def test_injected_drive_fault_quick_stops_every_axis_in_one_cycle_and_nothing_fo
             return states if states[2] == State.FAULT.value and all(
                 s == State.QUICK_STOP_ACTIVE.value for k, s in enumerate(states) if k != 2) else None
 
-        assert wait_for(stopped_states, 1.0), f"not every other drive in QUICK STOP ACTIVE: {proc.stats()}"
+        assert wait_for(stopped_states, 10.0), f"not every other drive in QUICK STOP ACTIVE: {proc.stats()}"
         time.sleep(max(0.3, 2 * cfg.heartbeat_timeout_s))  # anything the master would still send
         frames = sniffer.frames()
         stats = proc.stats()
@@ -304,11 +326,11 @@ def test_host_prints_travel_moves_through_the_process(tmp_path, capsys):
     d = yaml.safe_load((ROOT / "machine.cfg").read_text())
     # tolerant supervision for this VM (see the module docstring); the heartbeat timeout too, as a stall
     # longer than 150 ms on either side would otherwise fault a drive or the master
-    d["bus"].update(sim_process=True, max_lateness=200, missed_tpdo_limit=50, heartbeat_timeout=500)
+    d["bus"].update(sim_process=True, max_lateness=2000, missed_tpdo_limit=500, heartbeat_timeout=2000)
     cfg_path = tmp_path / "machine.cfg"
     cfg_path.write_text(yaml.safe_dump(d, sort_keys=False))
     machine = load_machine(cfg_path)
-    assert machine.bus.sim_process and machine.bus.missed_tpdo_limit == 50
+    assert machine.bus.sim_process and machine.bus.missed_tpdo_limit == 500
     gcode = tmp_path / "travel.gcode"
     final_mm = (-8.0, 6.0, 12.0)
     gcode.write_text("G21\nG90\nG28\nG1 X10 Y-5 Z20 F6000\nG1 X-8 Y6 F6000\n"
