@@ -10,7 +10,7 @@ from cdpr_printer.bus.cia402 import Command, Controlword, State
 def test_statusword_of_each_state_decodes_back_to_it(state):
     assert cia402.state_from_statusword(cia402.statusword_for(state)) is state
     # manufacturer and mode bits above bit 6 do not change the state
-    assert cia402.state_from_statusword(cia402.statusword_for(state, 0xFF80 & ~0x0)) is state
+    assert cia402.state_from_statusword(cia402.statusword_for(state, 0xFF80)) is state
 
 
 def test_standard_statusword_values():

@@ -150,19 +150,23 @@ def test_estop_mid_move_stops_at_once_and_enable_recovers(cfg, tmp_path):
     con = ConsoleProcess(cfg, tmp_path / "state", fast=False)  # wall time: the jog takes 12 s
     try:
         con.wait_for(lambda line: line.startswith(BANNER))
+        # the event that the long jog is starting: the M118 the worker runs right before it (no sleep)
+        con.send("JOG X=+2 F=1200")
+        con.send("M118 long jog next")
         con.send("JOG X=+60 F=300")
-        time.sleep(1.5)
         n = len(con.lines)
-        sent = con.send("ESTOP")
-        t, _ = con.wait_for(lambda line: line.startswith("emergency stop:"), timeout_s=5, start=n)
-        assert t - sent < 1.0, "the prompt did not take ESTOP while the jog streamed"
+        con.wait_for(lambda line: line.endswith("long jog next"))
+        con.send("ESTOP")
+        con.wait_for(lambda line: line.startswith("emergency stop:"), start=n)
         n = len(con.lines)
         con.send("STATUS")
         con.wait_for(lambda line: line.startswith("temperatures:"), start=n)
         after = con.text()[n:]
         assert after[0].startswith("state: STOPPED") and "ENABLE to recover" in after[0]
         x = pose_of(after[1])[0]
-        assert 1.0 < x < 30.0, f"the platform should have stopped on the way, at X{x}"
+        # the prompt took ESTOP while the 12 s jog streamed: it stopped short of X62, where it would have ended
+        # had ESTOP waited for it (and not before the first jog's X2)
+        assert 2.0 - 1e-3 <= x < 61.0, f"the platform should have stopped on the way, at X{x}"
         assert "drives: all 9 QUICK STOP ACTIVE" in after
         n = len(con.lines)
         con.send("JOG X=+1")

@@ -317,7 +317,8 @@ def test_queue_memory_does_not_grow_with_file_length():
 
 
 @pytest.mark.parametrize("name", ["disc_short.gcode", "cube20.gcode", "vase.gcode"])
-def test_bundled_slicer_files_plan_within_the_box(name):
+def test_bundled_slicer_files_plan_whole(name):
+    # counts only: the box itself is the interpreter's check (gcode/box.py), which would raise on a move out of it
     path = GCODE_DIR / name
     planner, _ = make_planner(sink=False, motion=make_motion(lookahead_moves=128, max_velocity_m_s=0.3))
     hooks = RecordingHooks()
