@@ -29,11 +29,15 @@ from cdpr_printer.host.state_files import (
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.units import MM
 
-__all__ = ["HOME_KIND", "HOME_VERSION", "HomeCalibration", "PreloadError", "load_home", "pose_from_encoders",
-           "read_home", "save_home"]
+__all__ = ["FIXTURE_TOL_M", "FIXTURE_TOL_RAD", "HOME_KIND", "HOME_VERSION", "HomeCalibration", "PreloadError",
+           "home_offsets", "load_home", "off_fixture", "pose_from_encoders", "read_home", "save_home"]
 
 HOME_KIND = "cdpr-printer home calibration"
 HOME_VERSION = 2  # 2: machine_id, the fingerprint of the machine it was taken on
+# HOME_CALIBRATE refuses when a trusted pose (stored calibration, preload check passed) is farther than this
+# from the home pose: a fixture locates the platform to well under a millimetre and a degree
+FIXTURE_TOL_M = 1e-3
+FIXTURE_TOL_RAD = np.radians(1.0)
 
 
 class PreloadError(CdprError):
@@ -78,11 +82,27 @@ class HomeCalibration:
                       "fixture")
 
 
+def home_offsets(robot: CableRobot, encoder_rad: np.ndarray) -> np.ndarray:
+    """Offsets (n,) rad so that these encoders read as the model's angles at the home pose (nothing stored)."""
+    home = np.asarray(robot.machine.volume.home_pose, dtype=float)
+    return robot.inverse(home).motor_angle_rad[0] - np.asarray(encoder_rad, dtype=float)[: robot.n]
+
+
+def off_fixture(robot: CableRobot, pose: np.ndarray) -> str | None:
+    """Why a platform at `pose` (6,) is not on its fixture at the home pose, or None when it is."""
+    home = np.asarray(robot.machine.volume.home_pose, dtype=float)
+    d = np.asarray(pose, dtype=float) - home
+    lin_m, ang_rad = float(np.linalg.norm(d[:3])), float(np.abs(d[3:]).max())
+    if lin_m <= FIXTURE_TOL_M and ang_rad <= FIXTURE_TOL_RAD:
+        return None
+    return (f"the platform is {lin_m / MM:.2f} mm and {np.degrees(ang_rad):.2f} deg from the home pose "
+            f"(tolerance {FIXTURE_TOL_M / MM:g} mm, {np.degrees(FIXTURE_TOL_RAD):g} deg)")
+
+
 def save_home(path: str | Path, robot: CableRobot, encoder_rad: np.ndarray) -> np.ndarray:
     """HOME_CALIBRATE: offsets (8,) rad so that encoders read as the model's angles at the home pose."""
     home = np.asarray(robot.machine.volume.home_pose, dtype=float)
-    model = robot.inverse(home).motor_angle_rad[0]
-    offsets = model - np.asarray(encoder_rad, dtype=float)[: robot.n]
+    offsets = home_offsets(robot, encoder_rad)
     m = robot.machine
     cal = HomeCalibration(machine_fingerprint(m), m.platform.name, tuple(c.name for c in m.cables), home.copy(),
                           offsets)

@@ -78,6 +78,8 @@ class Streaming:
     and pose up to date as the drives run."""
 
     chunk_observer = None
+    progress_fn = None  # the Host's progress hooks (see Host.__init__)
+    wait_fn = None
 
     def _on_block(self, block: SetpointBlock) -> None:
         """Stream one planner block through the model and the drives."""
@@ -196,4 +198,6 @@ class Streaming:
             self._heater_sync()
             if until is not None and until():
                 return True
+            if until is not None and self.wait_fn is not None:
+                self.wait_fn(done * self.period_s)  # a wait the progress line shows (heating)
         return until() if until is not None else True
