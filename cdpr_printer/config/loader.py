@@ -424,6 +424,7 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
     heaters = {name: _heater(hs.section(name), name) for name in ("extruder", "bed")}
     heater_backend = hs.get("backend", choice(*HEATER_BACKENDS), "simulated")
     hs.done()
+    gcode_dir = top.get("gcode_dir", text, None)
     top.done()
     return Machine(
         source=src,
@@ -441,4 +442,5 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
         heaters=heaters,
         heater_backend=heater_backend,
         raw=to_plain(data),
+        gcode_dir=gcode_dir,
     )

@@ -279,6 +279,7 @@ class Machine:
     heaters: dict = field(hash=False, compare=False)  # "extruder", "bed" -> HeaterConfig
     heater_backend: str  # heaters.backend, one of HEATER_BACKENDS: what reads and drives them
     raw: dict = field(hash=False, compare=False)  # the parsed YAML, for reports
+    gcode_dir: str | None = None  # `gcode_dir`: where print jobs are read from (serve --api-socket), as written
 
     @property
     def n_cables(self) -> int:

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cdpr_printer.errors import CdprError, GCodeError, GCodeErrorKind
+from cdpr_printer.frontends.api_socket import add_api_args, gcode_dir_of
 from cdpr_printer.frontends.options import add_fast_option, add_state_args, pace, time_base
 from cdpr_printer.gcode.framing import unframe
 from cdpr_printer.gcode.parser import command_word
@@ -64,6 +65,7 @@ def add_parser(sub) -> None:
                    help=f"stable symlink to the pseudo-terminal (default: {DEFAULT_LINK})")
     add_fast_option(p)
     add_state_args(p)
+    add_api_args(p)
     p.set_defaults(func=run)
 
 
@@ -199,8 +201,9 @@ class PtyPort:
 class SerialServer:
     """Marlin protocol on top of a `Host`. `write(line)` sends one line to the print host."""
 
-    def __init__(self, host: Host, write, idle_flush_s: float = IDLE_FLUSH_S):
+    def __init__(self, host: Host, write, idle_flush_s: float = IDLE_FLUSH_S, gcode_lock=None):
         self.host = host
+        self.gcode_lock = gcode_lock if gcode_lock is not None else threading.RLock()  # shared with the API socket
         self.write = write
         self.idle_flush_s = idle_flush_s
         self.framer = LineFramer()
@@ -274,11 +277,13 @@ class SerialServer:
             except queue.Empty:
                 if self._dirty:
                     self._dirty = False
-                    self.session.flush()  # the host went quiet: run what the look-ahead holds
+                    with self.gcode_lock:
+                        self.session.flush()  # the host went quiet: run what the look-ahead holds
                 continue
             if job is None:
                 if self._dirty:
-                    self.session.flush()
+                    with self.gcode_lock:
+                        self.session.flush()
                 return
             kind, payload, line_no = job
             if kind == "reply":
@@ -288,7 +293,8 @@ class SerialServer:
             self._busy_word = command_word(payload)
             self._busy_since = time.monotonic()
             try:
-                ok = self._run(payload, line_no)
+                with self.gcode_lock:
+                    ok = self._run(payload, line_no)
             finally:
                 self._busy_since = None
             self.write(ok)
@@ -329,13 +335,28 @@ class SerialServer:
         self.write(f"!! internal error: {type(error).__name__}: {error} (see the run log)")
 
 
+def start_api(host: Host, args, gcode_lock):
+    """The Klippy API socket of `serve --api-socket` (frontends/api_socket.py) on the same host."""
+    from cdpr_printer.frontends.api_socket import ApiServer
+    from cdpr_printer.host import ui_commands
+    from cdpr_printer.host.print_job import PrintJob
+
+    job = PrintJob(host, gcode_dir_of(args, host.machine))
+    ui_commands.register(host)
+    api = ApiServer(host, job, args.api_socket, config_file=args.config, gcode_lock=gcode_lock)
+    api.start()
+    return api
+
+
 def run(args) -> int:
     host = open_host(args, "serve", respond=lambda m: print(m, file=sys.stderr))
     pace(host, args.fast)
     console_commands.register(host)
     port = None
     server = None
+    api = None
     stop = threading.Event()
+    gcode_lock = threading.RLock()  # one front end at a time runs G-code on the host
 
     def on_signal(signum, frame):
         stop.set()
@@ -347,7 +368,10 @@ def run(args) -> int:
         except CdprError as e:
             print(f"error: {e}\nmotion is refused until the cause is fixed and ENABLE is sent", file=sys.stderr)
         port = PtyPort(args.link)
-        server = SerialServer(host, port.write_line)
+        server = SerialServer(host, port.write_line, gcode_lock=gcode_lock)
+        if args.api_socket is not None:
+            api = start_api(host, args, gcode_lock)
+            print(f"serving the Klippy API on {args.api_socket}", file=sys.stderr, flush=True)
         print(f"serving the Marlin protocol on {args.link} -> {port.name} "
               f"({time_base(args.fast)}); Ctrl-C stops", file=sys.stderr, flush=True)
         server.write("start")
@@ -361,6 +385,8 @@ def run(args) -> int:
         for s, handler in old.items():
             signal.signal(s, handler)
         try:
+            if api is not None:
+                api.close()
             if server is not None:
                 server.close()
         finally:

@@ -110,6 +110,9 @@ class Host(Streaming, Heating, HostHooks):
         self._stopped_once = False
         self._deferred: deque = deque()
         self._e_at_rest = 0.0  # E where the planner was last placed, before anything streamed
+        self.display_message: str | None = None  # M117, for the front ends (display_status.message)
+        self.display_progress: float | None = None  # M73 P as 0..1 (display_status.progress)
+        self.homing_origin_mm = np.zeros(4)  # SET_GCODE_OFFSET (host/ui_commands.py), gcode_move.homing_origin
 
     def _make_planner(self, source: str | None = None) -> Planner:
         return Planner.of(self.machine, CableRobotLimits.of(self.robot), sink=self._on_block, source=source)
@@ -379,6 +382,10 @@ class Host(Streaming, Heating, HostHooks):
 
     def display(self, message: str) -> None:
         LOG.info("display: %s", message)
+        self.display_message = message or None
+
+    def progress(self, percent: float, remaining_s: float | None) -> None:
+        self.display_progress = min(max(float(percent) / 100.0, 0.0), 1.0)
 
     def respond(self, message: str) -> None:
         self.respond_fn(message)
