@@ -502,7 +502,8 @@ class ApiServer:
                 self._restart(word)
                 return {}, None
             if self.state != "ready":
-                return None, self.state_message
+                # one line: Moonraker turns it into an HTTP reason, which cannot hold a newline
+                return None, self._not_ready_error()
             if word == "M105":
                 self.respond_raw("ok " + host.heaters.report())  # Klipper acks M105 with the temperatures
                 continue
@@ -525,6 +526,12 @@ class ApiServer:
             if host.bus is not None and host.bus.stopped:  # ESTOP: the stop was the command
                 self._after_failure(replies)
         return {}, None
+
+    def _not_ready_error(self) -> str:
+        first = self.state_message.splitlines()[0] if self.state_message else self.state
+        if self.state == "shutdown":
+            return f"Printer is shutdown: {first}; FIRMWARE_RESTART restarts the drives"
+        return f"Printer is not ready ({self.state}): {first}"
 
     def _run_line(self, text: str, n: int) -> None:
         line = parse_line(text, n, 0, None)
