@@ -204,8 +204,8 @@ class ApiServer:
         self.state = "startup"
         self.state_message = "cdpr-printer is starting"
         self.objects = PrinterObjects(host, job, self._webhooks, config_file=self.config_file,
-                                      busy=lambda: self._busy)
-        self._busy = False
+                                      busy=lambda: self._pending > 0)
+        self._pending = 0  # G-code requests queued or running: idle_timeout says Printing
         self._connections: list[Connection] = []
         self._conn_lock = threading.Lock()
         self._count = 0
@@ -228,6 +228,7 @@ class ApiServer:
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         sock.bind(str(self.path))
         sock.listen(8)
+        sock.settimeout(SUBSCRIPTION_REFRESH_S)  # closing a socket does not wake accept(): look at _closing
         self._listener = sock
         for target, name in ((self._accept_loop, "api accept"), (self._worker, "api G-code worker"),
                              (self._status_loop, "api status")):
@@ -269,11 +270,15 @@ class ApiServer:
         self.host.respond_fn = self._respond_before
 
     def _accept_loop(self) -> None:
+        listener = self._listener
         while not self._closing.is_set():
             try:
-                sock, _ = self._listener.accept()
-            except (OSError, AttributeError):
+                sock, _ = listener.accept()
+            except TimeoutError:
+                continue
+            except OSError:
                 return
+            sock.settimeout(None)
             self._count += 1
             conn = Connection(sock, self, self._count)
             with self._conn_lock:
@@ -320,7 +325,7 @@ class ApiServer:
                 conn.reply(req_id, error=f"internal error: {type(e).__name__}: {e}")
             return
         if method in self._gcode_methods:
-            self._work.put((conn, req_id, method, params))
+            self._enqueue((conn, req_id, method, params))
             return
         conn.reply(req_id, error=f"No registered callback for path '{method}'")
 
@@ -400,8 +405,13 @@ class ApiServer:
         reason = "emergency stop from the API (Moonraker)"
         self.host.request_stop(reason)  # a running stream stops at its next chunk, a threaded bus at once
         self._set_state("shutdown", f"{reason}\n{SHUTDOWN_HELP}")
-        self._work.put((None, None, "emergency_stop", {"reason": reason}))
+        self._enqueue((None, None, "emergency_stop", {"reason": reason}))
         return {}
+
+    def _enqueue(self, item) -> None:
+        with self._conn_lock:
+            self._pending += 1
+        self._work.put(item)
 
     _quick = {"info": _info, "list_endpoints": _list_endpoints, "objects/list": _objects_list,
               "objects/query": _objects_query, "objects/subscribe": _objects_subscribe,
@@ -442,7 +452,6 @@ class ApiServer:
             if item is None:
                 return
             conn, req_id, method, params = item
-            self._busy = True
             try:
                 with self.gcode_lock:
                     result, error = self._run_request(session, method, params)
@@ -450,7 +459,8 @@ class ApiServer:
                 LOG.exception("api: %s", method)
                 result, error = None, f"internal error: {type(e).__name__}: {e}"
             finally:
-                self._busy = False
+                with self._conn_lock:
+                    self._pending -= 1
             if conn is not None:
                 conn.reply(req_id, result, error)
 

@@ -180,10 +180,10 @@ class PrintJob:
             self._refuse(rel, f"pre-flight check: {e}")
             raise CdprError(f"pre-flight check: {e}") from None
         if not report.ok:
-            first = report.sorted_violations()[0] if report.violations else None
-            why = f"pre-flight check failed, nothing moved: {report.summary_line()}"
-            if first is not None:
-                why += f"; first: {first}"
+            v = report.violations[0]
+            who = f" {v.cable}" if v.cable else ""
+            why = (f"pre-flight check failed, nothing moved: {report.summary_line()}; first: {report.file}:"
+                   f"{v.line_no}: {v.kind}{who}: {v.amount:.2f} {v.unit} {v.detail}")
             self._refuse(rel, why)
             raise CdprError(why)
         LOG.info("print %s: pre-flight check passed: %s", rel, report.summary_line())
