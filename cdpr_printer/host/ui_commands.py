@@ -21,7 +21,7 @@ from cdpr_printer.gcode.parser import GCodeLine
 HELP = {
     "SAVE_GCODE_STATE": "Save the G-code state (modes, speed, factors, position): NAME= (default: default)",
     "RESTORE_GCODE_STATE": "Restore a saved G-code state: NAME=, MOVE=1 to go back to its position, MOVE_SPEED= (mm/s)",
-    "SET_HEATER_TEMPERATURE": "Set a heater's target: HEATER=extruder|heater_bed TARGET= (degC), no wait",
+    "SET_HEATER_TEMPERATURE": "Set a heater's target: HEATER=extruder or heater_bed, TARGET= (degC), no wait",
     "TURN_OFF_HEATERS": "Turn every heater off",
     "SET_FAN_SPEED": "Set the part fan: FAN=fan SPEED= (0..1)",
     "SET_GCODE_OFFSET": "Offset the G-code frame: X= Y= Z= (mm) or X_ADJUST= Y_ADJUST= Z_ADJUST=, MOVE=1 to follow it",
