@@ -6,8 +6,8 @@ source; platform (the mounted one, all fields); platforms (the names machine.cfg
 per cable, `anchor` 1-based, with pulley and winch, plus the winch's derived `r_init_m`); cable (the
 material, plus `area_m2`); tension_n (`min`, `max`, `reference`, `margin`, `method`, the preload
 tolerances); motor; servo; print_volume; motion; extruder; bus (channels and axes as lists); heaters
-(`extruder`, `bed`); heater_backend (heaters.backend). Left out: `Machine.raw`, the parsed YAML itself (what the
-user wrote, unresolved).
+(`extruder`, `bed`); heater_backend (heaters.backend); gcode_dir (as written, or null). Left out: `Machine.raw`,
+the parsed YAML itself (what the user wrote, unresolved).
 """
 
 from __future__ import annotations
@@ -62,4 +62,5 @@ def machine_to_dict(machine: Machine) -> dict:
                 "channels": [_fields(c) for c in m.bus.channels], "axes": [_fields(a) for a in m.bus.axes]},
         "heaters": {name: _fields(h) for name, h in m.heaters.items()},
         "heater_backend": m.heater_backend,
+        "gcode_dir": m.gcode_dir,
     }
