@@ -275,31 +275,48 @@ class Client:
         self.sock.close()
 
 
+class Serve:
+    """`serve --fast --api-socket` in a subprocess, with the short print in its G-code directory (machine.cfg's
+    gcode_dir, relative to the file)."""
+
+    def __init__(self, tmp: Path, *extra: str):
+        cfg = quick_machine_cfg(tmp / "machine.cfg", "\ngcode_dir: gcodes\n")
+        (tmp / "gcodes").mkdir()
+        (tmp / "gcodes" / "short.gcode").write_bytes(SHORT.read_bytes())
+        self.sock = tmp / "klippy.sock"
+        self.link = tmp / "printer"
+        self.state = tmp / "state"
+        self.proc = subprocess.Popen([sys.executable, "-m", "cdpr_printer", "serve", "--fast", "--link", str(self.link),
+                                      "--api-socket", str(self.sock), "--config", str(cfg), "--state-dir",
+                                      str(self.state), *extra], stderr=subprocess.PIPE, text=True)
+        self.log: list[str] = []
+        for line in self.proc.stderr:
+            self.log.append(line)
+            if "serving the Marlin protocol" in line:
+                break
+        else:
+            raise AssertionError("serve did not start:\n" + "".join(self.log))
+        threading.Thread(target=lambda: self.log.extend(self.proc.stderr), daemon=True).start()
+
+    def close(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(30)
+        assert self.proc.returncode == 0, "".join(self.log)
+        assert not self.sock.exists(), "serve left its socket behind"
+
+
 @pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("api")
-    cfg = quick_machine_cfg(tmp / "machine.cfg", "\ngcode_dir: gcodes\n")
-    (tmp / "gcodes").mkdir()
-    (tmp / "gcodes" / "short.gcode").write_bytes(SHORT.read_bytes())
-    sock = tmp / "klippy.sock"
-    proc = subprocess.Popen([sys.executable, "-m", "cdpr_printer", "serve", "--fast", "--link", str(tmp / "printer"),
-                             "--api-socket", str(sock), "--config", str(cfg), "--state-dir", str(tmp / "state")],
-                            stderr=subprocess.PIPE, text=True)
-    log = []
-    for line in proc.stderr:
-        log.append(line)
-        if "serving the Marlin protocol" in line:
-            break
-    else:
-        raise AssertionError("serve did not start:\n" + "".join(log))
-    threading.Thread(target=lambda: log.extend(proc.stderr), daemon=True).start()
+def serve(tmp_path_factory):
+    s = Serve(tmp_path_factory.mktemp("api"))
     try:
-        yield sock
+        yield s
     finally:
-        proc.terminate()
-        proc.wait(30)
-        assert proc.returncode == 0, "".join(log)
-        assert not sock.exists(), "serve left its socket behind"
+        s.close()
+
+
+@pytest.fixture(scope="module")
+def server(serve):
+    return serve.sock
 
 
 def test_pipelined_requests_are_answered_by_id_and_ids_may_repeat(server):
@@ -409,3 +426,47 @@ def test_a_print_starts_at_once_and_an_emergency_stop_then_restart_drops_and_rec
         assert d.call(3, "gcode/script", {"script": "G28"})["result"] == {}
     finally:
         d.close()
+
+
+def test_the_serial_port_answers_while_a_print_runs_through_the_api(serve):
+    import serial
+
+    c = Client(serve.sock)
+    port = serial.Serial(str(serve.link), 115200, timeout=WAIT_S)
+    try:
+        c.call(1, "gcode/script", {"script": "SDCARD_RESET_FILE"})
+        assert c.call(2, "gcode/script", {"script": 'SDCARD_PRINT_FILE FILENAME="short.gcode"'})["result"] == {}
+        port.reset_input_buffer()
+        port.write(b"M105\n")
+        line = port.readline().decode()
+        while not line.startswith("ok"):
+            line = port.readline().decode()
+        assert line.startswith("ok T:")
+        ps = c.call(3, "objects/query", {"objects": {"print_stats": ["state"]}})["result"]["status"]["print_stats"]
+        assert ps["state"] == "printing"  # the pty's command ran between two lines of the print
+        assert c.call(4, "pause_resume/cancel")["result"] == {}
+        ps = c.call(5, "objects/query", {"objects": {"print_stats": ["state"]}})["result"]["status"]["print_stats"]
+        assert ps["state"] == "cancelled"
+    finally:
+        port.close()
+        c.close()
+
+
+def test_a_drive_fault_during_a_print_ends_the_job_in_error_and_shuts_down(tmp_path):
+    # virtual time runs only while the drives stream: 5 s into the machine's time is inside the print
+    s = Serve(tmp_path, "--sim-fault", "fault:3@5")
+    c = Client(s.sock)
+    try:
+        assert c.call(1, "gcode/script", {"script": 'SDCARD_PRINT_FILE FILENAME="short.gcode"'})["result"] == {}
+
+        def status():
+            return c.call(2, "objects/query", {"objects": {"print_stats": ["state", "message"], "webhooks": None,
+                                                           "cable_robot": ["stopped"]}})["result"]["status"]
+
+        st_ = until(lambda: (x := status())["print_stats"]["state"] == "error" and x, "the print's end in error")
+        assert st_["print_stats"]["message"].startswith("node 3 (c3): EMCY")  # the injected drive, named
+        assert st_["webhooks"]["state"] == "shutdown" and st_["cable_robot"]["stopped"] is not None
+        assert (s.state / "job.json").exists()  # the coordinated stop saved the job for print --resume
+    finally:
+        c.close()
+        s.close()

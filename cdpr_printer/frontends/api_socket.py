@@ -548,8 +548,10 @@ class ApiServer:
         if line is None:
             return
         self.host.execute(line)
-        if not self.job.active and not self.job.is_paused:
-            self.host.flush()  # a client's command runs to its end before the reply (the console does too)
+        if not self.job.active:
+            # a client's command runs to its end before the reply (the console does too); during a print its
+            # moves join the file's in the look-ahead
+            self.host.flush()
 
     def _restart(self, word: str) -> None:
         """RESTART / FIRMWARE_RESTART: drop every connection (Moonraker reconnects), restart the drives
