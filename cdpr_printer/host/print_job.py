@@ -13,9 +13,10 @@ resume and cancel: what Klipper's virtual_sdcard, print_stats and pause_resume d
 The thread that runs the host's G-code (the API socket's G-code worker) interleaves `step()` with the
 commands that arrive, so a query or a PAUSE is served between two lines of the file, as Klipper's reactor
 yields to the G-code from its clients. Durations are wall-clock seconds, as Klipper's (`clock`):
-`total_duration` counts from the start to the end of the job, pauses included; `print_duration` leaves the
-pauses out. `filament_used` is the filament the drives have fed since the start (net of retractions,
-`RunStats.filament_m`) divided by the extrusion factor (M221), in mm, as Klipper's.
+`total_duration` counts from the start to the end of the job, pauses included; `print_duration` counts from
+the first extrusion (after heating and homing), pauses left out. `filament_used` is the filament the drives
+have fed since the start (net of retractions, `RunStats.filament_m`) divided by the extrusion factor (M221),
+in mm, as Klipper's.
 
 PAUSE waits for the moves of the lines already read (the current move ends where it was going), saves the
 G-code state, retracts (`PAUSE_RETRACT_M`, when the hotend is hot enough to move filament), lifts the nozzle
@@ -93,6 +94,7 @@ class PrintJob:
         self._t_end: float | None = None
         self._pause_s = 0.0
         self._paused_at: float | None = None
+        self._init_s: float | None = None  # from the start to the first extrusion, pauses left out
         self._filament0_m = 0.0
         self._filament_end_mm: float | None = None
 
@@ -109,12 +111,18 @@ class PrintJob:
         end = self._t_end if self._t_end is not None else self.clock()
         return max(end - self._t_start, 0.0)
 
-    @property
-    def print_duration_s(self) -> float:
+    def _pause_total_s(self) -> float:
         pause = self._pause_s
         if self._paused_at is not None:
             pause += (self._t_end if self._t_end is not None else self.clock()) - self._paused_at
-        return max(self.total_duration_s - pause, 0.0)
+        return pause
+
+    @property
+    def print_duration_s(self) -> float:
+        """Klipper's: from the first extrusion on, pauses left out (0 before the first extrusion)."""
+        if self._init_s is None:
+            return 0.0
+        return max(self.total_duration_s - self._pause_total_s() - self._init_s, 0.0)
 
     @property
     def filament_used_mm(self) -> float:
@@ -226,6 +234,8 @@ class PrintJob:
             self.host.execute(line)
         with self._lock:
             self.file_position += len(raw)
+            if self._init_s is None and self.host.stats.filament_m > self._filament0_m:
+                self._init_s = self.total_duration_s - self._pause_total_s()
 
     def _complete(self) -> None:
         host = self.host
