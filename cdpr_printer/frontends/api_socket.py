@@ -570,8 +570,10 @@ class ApiServer:
                 host.flush()
                 host.reset_motion()
         except CdprError as e:
-            self._set_state("error", f"{word}: {e}")
-            return
+            if host.bus is None or host.bus.stopped:
+                self._set_state("error", f"{word}: the drives did not restart: {e}")
+                return
+            LOG.warning("api: %s: motion stays refused: %s", word, e)  # ready, the state message says why
         self._set_ready()
 
     # --- subscriptions ------------------------------------------------------------------------------
