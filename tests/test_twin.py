@@ -15,7 +15,7 @@ from cdpr_printer.twin.body import OMEGA_H_TARGET, Twin, TwinParams, choose_subs
 from cdpr_printer.twin.coupling import DirectDrives, TwinDrives
 from cdpr_printer.twin.laser_tracker import LaserTracker
 from cdpr_printer.twin.mismatch import Mismatch, perturb
-from cdpr_printer.twin.stability import closed_loop_modes
+from cdpr_printer.twin.stability import closed_loop_modes, needed_loss_factor
 
 START = np.array([0.1, 0.0, -0.2, 0.0, 0.0, 0.0])
 
@@ -59,7 +59,7 @@ def test_cable_lengths_and_directions_match_the_controller_model(machine):
 
 def test_a_released_platform_settles_where_the_forward_model_says(machine):
     target = np.array([-0.04, 0.06, -0.15, 0.01, 0.0, -0.02])
-    twin, _ = rest_twin(machine, target, damping_ratio=0.3)
+    twin, _ = rest_twin(machine, target, damping_model="stiffness", damping_ratio=0.3)
     theta = twin.theta.copy()
     twin.place(target + np.array([2e-3, -1e-3, 1.5e-3, 5e-3, -4e-3, 3e-3]))  # released off its rest pose
     twin.set_motors(theta)
@@ -197,22 +197,74 @@ def tilt_kick_amplitudes(machine, duration_s: float, pose=PRINTING_POSE, kick_ra
     return np.array(env), twin
 
 
-def test_with_table_3_gains_the_servo_feeds_the_optim_tilt_mode_until_it_grows(machine):
-    """The diagnosis: Table 3's cascade puts negative damping into the platform modes below √(kp/tv) ≈ 29 Hz.
-    On its own (cables undamped) it destabilises every low mode of both platforms; with the twin's 2 % cable
-    damping (at 16 Hz, stiffness-proportional) it still wins on optim's 9.5 Hz roll mode, not on init_x's
-    lowest mode at 14.4 Hz. The twin alone (motors locked, no damping) conserves energy (test above)."""
-    optim = closed_loop_modes(machine, PRINTING_POSE)
-    assert optim.growth_per_s > 0.1 and 9.0 < optim.frequency_hz < 10.0
-    assert optim.locked_modes_hz[0] == pytest.approx(optim.frequency_hz, rel=0.05)
+def test_table_3_gains_feed_negative_damping_that_the_ropes_loss_factor_covers(machine):
+    """The outside check (docs/twin.md, "Closed-loop stability"): Table 3's cascade puts negative damping
+    into the platform modes below √(kp/tv) ≈ 29 Hz. With undamped cables every low mode of both platforms
+    grows; with the old stiffness-proportional law (2 % at 16 Hz, ≈ 1.2 % at optim's 9.5 Hz roll) optim's
+    roll still grows; with a rate-independent loss factor of 4 % (ζ = 2 % at every frequency, the check's
+    independent model: optim −0.16 /s) both decay. The damping the servo needs lies between."""
     init_x = make_machine("init_x")
-    assert closed_loop_modes(init_x, PRINTING_POSE).growth_per_s < -0.3
-    undamped = closed_loop_modes(init_x, PRINTING_POSE, params=TwinParams(damping_ratio=0.0))
-    assert undamped.growth_per_s > 0.3
+    for m in (machine, init_x):
+        assert closed_loop_modes(m, PRINTING_POSE, params=TwinParams(damping_model="none")).growth_per_s > 0.3
+    old_law = closed_loop_modes(machine, PRINTING_POSE, params=TwinParams(damping_model="stiffness"))
+    assert old_law.growth_per_s > 0.1 and 9.0 < old_law.frequency_hz < 10.0
+    loss = closed_loop_modes(machine, PRINTING_POSE, params=TwinParams(damping_model="loss_factor", loss_factor=0.04))
+    assert loss.growth_per_s < -0.05 and loss.loss_factor == 0.04
+    assert loss.locked_modes_hz[0] == pytest.approx(loss.frequency_hz, rel=0.05)
+    # the check's needed ζ at optim's 9.2 Hz roll: 1.68–1.74 %, i.e. η 3.4–3.5 %
+    eta = needed_loss_factor(machine, PRINTING_POSE)
+    assert 0.025 < eta < 0.04
+    at_need = closed_loop_modes(machine, PRINTING_POSE, params=TwinParams(damping_model="loss_factor", loss_factor=eta))
+    assert abs(at_need.growth_per_s) < 0.02
     # a servo that is a pure proportional velocity loop adds damping instead: every mode decays
     no_integral = machine_with(lambda d: d["servo"].update(tv=1e6), "optim")
-    rates = closed_loop_modes(no_integral, PRINTING_POSE).rates_per_s
+    rates = closed_loop_modes(no_integral, PRINTING_POSE, params=TwinParams(damping_model="none")).rates_per_s
     assert rates[rates.imag > 2 * math.pi].real.max() < -1.0  # (its slow real poles are the lost integral)
+
+
+def test_the_loss_factor_damps_every_platform_mode_alike(machine):
+    """Rate-independent damping: with the motors locked, each of the six platform modes (≈ 10–50 Hz) decays
+    with ζ = η / 2 — read from the eigenvalues of the twin's own sub-step map, not from the branch formula —
+    where the stiffness-proportional law gives ζ ∝ f (1.2 % at 9.5 Hz, 6 % at 48 Hz)."""
+    def locked_zetas(params):
+        twin, _ = rest_twin(machine, PRINTING_POSE, **params)
+        r0, theta, h = twin.R.copy(), twin.theta.copy(), 2.5e-4
+        x0 = twin.state_vector(r0)
+        eps = np.full(len(x0), 1e-7)
+        eps[12:] = 1e-4  # tensions and branch forces, N
+        jac = np.empty((len(x0), len(x0)))
+        for j in range(len(x0)):
+            out = []
+            for sgn in (1.0, -1.0):
+                x = x0.copy()
+                x[j] += sgn * eps[j]
+                twin.set_state(x, r0, theta, np.zeros(twin.n))
+                twin.step(theta, np.zeros(twin.n), h)
+                out.append(twin.state_vector(r0))
+            jac[:, j] = (out[0] - out[1]) / (2 * eps[j])
+        s = np.log(np.linalg.eigvals(jac).astype(complex)) / h
+        s = s[(s.imag > 2 * math.pi * 5) & (s.imag < 2 * math.pi * 80)]
+        return np.sort(s.imag / (2 * math.pi)), (-s.real / np.abs(s))[np.argsort(s.imag)]
+
+    f, zeta = locked_zetas({"damping_model": "loss_factor", "loss_factor": 0.04})
+    assert len(f) == 6
+    assert np.all(np.abs(zeta - 0.02) < 0.002), zeta
+    f, zeta = locked_zetas({"damping_model": "stiffness"})
+    assert zeta[0] < 0.014 and zeta[-1] > 0.04  # ζ ∝ f: 2 % at 16 Hz
+
+
+def test_drive_dead_time_is_a_config_option_that_erodes_the_margin(machine):
+    """Dead time in the velocity loop (first-order Padé in the twin's cascade): Table 3 keeps its margin at
+    the AX5000's 0.1–0.25 ms and loses the low modes only beyond ≈ 1 ms; the proposal (kv 0.96, tv 0.5 ms)
+    goes unstable at 0.5 ms, where Table 3 is still stable (the check: do not adopt it)."""
+    dead = machine_with(lambda d: d.setdefault("twin", {}).update(drive_dead_time=0.25), "optim")
+    assert dead.twin.drive_dead_time_s == pytest.approx(2.5e-4)
+    base = closed_loop_modes(machine, PRINTING_POSE).growth_per_s
+    slow = closed_loop_modes(dead, PRINTING_POSE).growth_per_s
+    assert base < slow < 0.0  # less margin, still stable
+    half_ms = TwinParams(drive_dead_time_s=5e-4, substeps=80)
+    assert closed_loop_modes(machine, PRINTING_POSE, params=half_ms).stable
+    assert not closed_loop_modes(machine_with(stiffer_velocity_loop, "optim"), PRINTING_POSE, params=half_ms).stable
 
 
 def test_the_linearised_loop_predicts_the_growth_of_a_kick(machine):
@@ -226,15 +278,12 @@ def test_the_linearised_loop_predicts_the_growth_of_a_kick(machine):
 
 @pytest.mark.parametrize("platform", ["optim", "init_x"])
 def test_a_small_kick_dies_away_at_a_printing_pose(platform):
-    """Regression: held still at a printing pose, a 2 mrad/s roll kick decays on both platforms — optim with
-    the proposed velocity-loop gains (Table 3's grow, test above), init_x with Table 3's."""
-    if platform == "optim":
-        m = machine_with(stiffer_velocity_loop, "optim")
-    else:
-        m = make_machine("init_x")
+    """Regression: held still at a printing pose, a 2 mrad/s roll kick decays on both platforms with Table 3's
+    gains and the rope's loss factor (machine.cfg's defaults)."""
+    m = make_machine(platform)
     modes = closed_loop_modes(m, PRINTING_POSE)
-    env, twin = tilt_kick_amplitudes(m, 3.0)
+    env, twin = tilt_kick_amplitudes(m, 4.0)
     print(f"{platform}: growth {modes.growth_per_s:+.3f}/s at {modes.frequency_hz:.2f} Hz, "
           f"roll envelope {np.round(env * 1e6, 2)} µrad")
     assert modes.stable
-    assert env[-1] < 0.5 * env[1] and twin.slack_events.sum() == 0
+    assert env[-1] < 0.75 * env[1] and twin.slack_events.sum() == 0  # optim: −0.14 /s over 3.5 s is 0.61

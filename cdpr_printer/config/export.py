@@ -62,4 +62,5 @@ def machine_to_dict(machine: Machine) -> dict:
                 "channels": [_fields(c) for c in m.bus.channels], "axes": [_fields(a) for a in m.bus.axes]},
         "heaters": {name: _fields(h) for name, h in m.heaters.items()},
         "heater_backend": m.heater_backend,
+        "twin": _fields(m.twin),
     }

@@ -32,6 +32,7 @@ from cdpr_printer.config.machine import (
     Pulley,
     Servo,
     TensionLimits,
+    TwinOptions,
     Winch,
     _frozen_array,
 )
@@ -424,6 +425,15 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
     heaters = {name: _heater(hs.section(name), name) for name in ("extruder", "bed")}
     heater_backend = hs.get("backend", choice(*HEATER_BACKENDS), "simulated")
     hs.done()
+    tw = top.section("twin", default=None)
+    twin = TwinOptions(
+        cable_damping=tw.get("cable_damping", choice("loss_factor", "stiffness", "none"), "loss_factor"),
+        cable_loss_factor=tw.get("cable_loss_factor", scaled(0.01, "a loss factor in % within [0, 50]",
+                                                             lo=0.0, hi=50.0), 0.04),
+        drive_dead_time_s=tw.get("drive_dead_time", scaled(MS, "a time in ms within [0, 2]", lo=0.0, hi=2.0),
+                                 0.0),
+    )
+    tw.done()
     top.done()
     return Machine(
         source=src,
@@ -441,4 +451,5 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
         heaters=heaters,
         heater_backend=heater_backend,
         raw=to_plain(data),
+        twin=twin,
     )

@@ -158,6 +158,19 @@ class Servo:
 
 
 @dataclass(frozen=True)
+class TwinOptions:
+    """What the digital twin adds to the model (machine.cfg `twin:`; docs/twin.md). Only the twin reads it.
+
+    cable_damping: "loss_factor" (rate-independent, ζ = η / 2 at every frequency), "stiffness" (viscous,
+    ζ ∝ frequency, 2 % at 16 Hz) or "none". cable_loss_factor: η. drive_dead_time_s: the drives'
+    velocity-loop dead time (0: the ideal continuous cascade)."""
+
+    cable_damping: str = "loss_factor"
+    cable_loss_factor: float = 0.04
+    drive_dead_time_s: float = 0.0
+
+
+@dataclass(frozen=True)
 class PrintVolume:
     """Where G-code coordinates lie in the robot frame, and the box the nozzle may visit.
 
@@ -279,6 +292,7 @@ class Machine:
     heaters: dict = field(hash=False, compare=False)  # "extruder", "bed" -> HeaterConfig
     heater_backend: str  # heaters.backend, one of HEATER_BACKENDS: what reads and drives them
     raw: dict = field(hash=False, compare=False)  # the parsed YAML, for reports
+    twin: TwinOptions = field(default_factory=TwinOptions)  # machine.cfg `twin:` (the digital twin only)
 
     @property
     def n_cables(self) -> int:

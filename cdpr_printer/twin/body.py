@@ -16,8 +16,11 @@ The model (per cable i, the same chain as `CableRobot`, eq. 19, but at the platf
 the twin's own parameters):
   l_i   = l_winch(r_e(θ_i)) + l_const + l_robot(B_i)       stretched length, B_i = C + R (a_i − cog)
   l_0,i = cut_i − W_i(θ_i)                                  free length: what the disk has not wound
-  t_i   = max(0, ES/l_0,i · (l_i − l_0,i) + β·ES/l_0,i · (l̇_i − l̇_0,i))   (eq. 21 + stiffness damping;
-                                                            zero while slack, l_i < l_0,i)
+  t_i   = max(0, ES/l_0,i · (l_i − l_0,i) + Σ_j q_j,i)   (eq. 21 + the rope's internal damping; zero while
+                                                            slack, l_i < l_0,i)
+  q̇_j,i = a_j ES/l_0,i (l̇_i − l̇_0,i) − q_j,i / τ_j      Maxwell branches giving a constant loss factor η
+                                                            (machine.cfg twin.cable_loss_factor, `loss_branches`);
+                                                            or, damping_model "stiffness", β ES/l_0 (l̇ − l̇_0)
 This inverts the controller's relation W(θ) = cut − l_0 (`CableRobot.solve_winches`): if the twin's machine
 equals the controller's, the angles the controller computes for a pose and tensions give exactly those
 tensions at that pose. Forces t_i u_i act at B_i (u_i from the pulley tangent point, eqs. 1–11), gravity at
@@ -43,7 +46,7 @@ the CSP hold) by finite differences and returns its eigenvalues, so that can be 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -59,19 +62,76 @@ OMEGA_H_TARGET = 0.1  # ω_max · h: accuracy target (stability limit of the lea
 
 # --- parameters -------------------------------------------------------------------------------------------
 
+DAMPING_MODELS = ("loss_factor", "stiffness", "none")
+LOSS_BAND_HZ = (3.0, 300.0)  # where the loss factor is held constant (platform modes 9–50 Hz, rotor–cable)
+LOSS_BRANCHES_PER_DECADE = 2
+
+
 @dataclass(frozen=True)
 class TwinParams:
-    """What the twin adds to the machine. damping_ratio at damping_ref_hz sets the stiffness-proportional
-    damping β = 2ζ / (2π f) (s) of every cable; substeps per bus period (None: from the stiffness)."""
+    """What the twin adds to the machine. None means "machine.cfg's `twin:` section" (`Machine.twin`).
 
+    damping_model: "loss_factor" (rate-independent: a constant loss factor η, ζ = η / 2 at every frequency,
+    the usual model of a stranded rope's inter-wire friction; realised as Maxwell branches, see
+    `loss_branches`), "stiffness" (the old viscous law β = 2ζ / (2π f_ref), ζ ∝ f) or "none".
+    loss_factor: η. damping_ratio at damping_ref_hz: the "stiffness" law. drive_dead_time_s: velocity-loop
+    dead time of the drives (first-order Padé on the measured angle and speed; 0: none). substeps per bus
+    period (None: from the stiffness)."""
+
+    damping_model: str | None = None
+    loss_factor: float | None = None
     damping_ratio: float = 0.02
     damping_ref_hz: float = 16.0
+    drive_dead_time_s: float | None = None
     substeps: int | None = None
     gravity_m_s2: float = GRAVITY_M_S2
 
+    def resolved(self, machine: Machine) -> TwinParams:
+        """These parameters with every None filled in from machine.cfg's `twin:` section."""
+        opt = machine.twin
+        model = self.damping_model or opt.cable_damping
+        if model not in DAMPING_MODELS:
+            raise ValueError(f"twin damping model must be one of {', '.join(DAMPING_MODELS)}, got {model!r}")
+        return replace(self, damping_model=model,
+                       loss_factor=opt.cable_loss_factor if self.loss_factor is None else self.loss_factor,
+                       drive_dead_time_s=(opt.drive_dead_time_s if self.drive_dead_time_s is None
+                                          else self.drive_dead_time_s))
+
     @property
     def beta_s(self) -> float:
+        """The viscous coefficient of the "stiffness" law (s); 0 under the other models."""
+        if self.damping_model != "stiffness":
+            return 0.0
         return 2.0 * self.damping_ratio / (2.0 * math.pi * self.damping_ref_hz)
+
+
+def loss_branches(eta: float, band_hz=LOSS_BAND_HZ, per_decade: int = LOSS_BRANCHES_PER_DECADE):
+    """Maxwell branches (a (B,), tau_s (B,)) whose sum gives a cable of static stiffness k the complex
+    stiffness k·(1 + Σ a_j iωτ_j / (1 + iωτ_j)) with loss factor Im/Re ≈ eta over band_hz.
+
+    A constant loss factor at every frequency is not causal; a set of relaxation branches log-spaced over
+    the band is (the generalised Maxwell model of viscoelastic solids). The weights come from non-negative
+    least squares on Im − η·(Re − 1) = η at 200 log-spaced frequencies of the band; ripple < 4 % of η inside
+    it. The static stiffness stays ES / l_0 (eq. 21: the branches relax at rest), the dynamic one rises by
+    ≈ (2η/π) ln(f / f_lo), as Kramers–Kronig requires of a constant loss."""
+    from scipy.optimize import nnls
+
+    if eta <= 0.0:
+        return np.zeros(0), np.zeros(0)
+    f_lo, f_hi = band_hz
+    n = int(round(math.log10(f_hi / f_lo) * per_decade)) + 1
+    tau = 1.0 / (2.0 * math.pi * np.logspace(math.log10(f_lo), math.log10(f_hi), n))
+    wt = 2.0 * math.pi * np.logspace(math.log10(f_lo), math.log10(f_hi), 200)[:, None] * tau
+    a, _ = nnls(wt / (1 + wt**2) - eta * wt**2 / (1 + wt**2), np.full(len(wt), eta))
+    keep = a > 0
+    return a[keep], tau[keep]
+
+
+def loss_factor_at(a, tau_s, f_hz):
+    """(loss factor, dynamic / static stiffness) of the branches `loss_branches` returns, at f_hz."""
+    wt = 2.0 * math.pi * np.asarray(f_hz, dtype=float)[..., None] * np.asarray(tau_s)
+    re = 1.0 + np.sum(a * wt**2 / (1 + wt**2), axis=-1)
+    return np.sum(a * wt / (1 + wt**2), axis=-1) / re, re
 
 
 # --- stacked winch profiles ------------------------------------------------------------------------------
@@ -130,6 +190,7 @@ class Twin:
 
     def __init__(self, machine: Machine, params: TwinParams = TwinParams()):
         self.machine = machine
+        params = params.resolved(machine)
         self.params = params
         self.robot = CableRobot(machine)  # the twin's own model: for rest states and the forward model
         r = self.robot
@@ -156,6 +217,13 @@ class Twin:
         self.w_sign = np.where(np.array(r.configuration) == 1, 1.0, -1.0)
         self.es = machine.material.axial_stiffness_n
         self.beta = params.beta_s
+        if params.damping_model == "loss_factor":
+            self.branch_a, self.branch_tau = loss_branches(params.loss_factor)
+        else:
+            self.branch_a, self.branch_tau = np.zeros(0), np.zeros(0)
+        self.branch_force = np.zeros((len(self.branch_a), r.n))  # q_j,i: force of branch j of cable i (N)
+        self._branch_decay = None  # (B,) e^{-h/τ} and (B,) τ (1 − e^{-h/τ}), for the last step size h
+        self._branch_h = None
         self.g = np.array([0.0, 0.0, -params.gravity_m_s2])
         # state
         self.c = np.zeros(3)  # CoG position
@@ -206,12 +274,19 @@ class Twin:
             w = angular_velocity(pose, vel)[0]
             self.w_b = self.R.T @ w
             self.v = vel[:3] + np.cross(w, self.R @ self.cog_b)
+        self.branch_force[:] = 0.0  # placed at rest: the loss branches relaxed
         self._evaluate()
 
+    @property
+    def state_size(self) -> int:
+        """Length of `state_vector`: 12 + n + B·n (B loss branches per cable)."""
+        return 12 + self.n + self.branch_force.size
+
     def state_vector(self, r_ref: np.ndarray) -> np.ndarray:
-        """(12 + n,) what one sub-step reads of the platform: [CoG (3), rotation vector of R · r_refᵀ (3),
-        v (3), body ω (3), tensions (n)] (m, rad, m/s, rad/s, N)."""
-        return np.concatenate([self.c, rotation_vector(self.R @ r_ref.T), self.v, self.w_b, self.tension_n])
+        """(state_size,) what one sub-step reads of the platform: [CoG (3), rotation vector of R · r_refᵀ (3),
+        v (3), body ω (3), tensions (n), loss-branch forces (B·n)] (m, rad, m/s, rad/s, N, N)."""
+        return np.concatenate([self.c, rotation_vector(self.R @ r_ref.T), self.v, self.w_b, self.tension_n,
+                               self.branch_force.ravel()])
 
     def set_state(self, x: np.ndarray, r_ref: np.ndarray, theta_rad, theta_dot_rad_s) -> None:
         """Set the state of `state_vector` (x, about the orientation r_ref) and the motors. The tensions are
@@ -224,6 +299,7 @@ class Twin:
         self.theta_dot = np.array(theta_dot_rad_s, dtype=float)
         u, length, free, r_e = self.cable_state(self.c, self.R, self.theta)
         self.tension_n, self.radius_m = x[12:12 + n].copy(), r_e
+        self.branch_force = x[12 + n:].reshape(self.branch_force.shape).copy()
         self.stretch_m, self.free_length_m = length - free, free
         w = u @ self.tension_n
         self.force, self.torque = w[:3].copy(), w[3:].copy()
@@ -294,24 +370,39 @@ class Twin:
         free = self.cut_length - wound
         return U, length, free, r_e
 
-    def _evaluate(self, v=None, w_b=None) -> None:
-        """Tensions and the cable wrench at the current state (velocities v, w_b for the damping term)."""
+    def _evaluate(self, v=None, w_b=None, dt_s: float | None = None) -> None:
+        """Tensions and the cable wrench at the current state (velocities v, w_b for the damping term);
+        with dt_s, the loss branches first advance over that step at the rate these velocities give."""
         v = self.v if v is None else v
         w_b = self.w_b if w_b is None else w_b
         U, length, free, r_e = self.cable_state(self.c, self.R, self.theta)
         k = self.es / free
         stretch = length - free
         t = k * stretch
-        if self.damping and self.beta > 0.0:
+        branches = self.damping and len(self.branch_a) > 0
+        if self.damping and (self.beta > 0.0 or (branches and dt_s is not None)):
             twist = self._twist
             twist[:3] = v
             twist[3:] = self.R @ w_b
             # l̇ − l̇_0: l̇_robot = −u·(v + ω × arm) = −[u; arm × u]·[v; ω], l̇_0 = −r_e θ̇
             rate = r_e * self.theta_dot - twist @ U
-            t += self.beta * k * rate
+            if self.beta > 0.0:
+                t += self.beta * k * rate
+            if branches and dt_s is not None:
+                if self._branch_h != dt_s:
+                    e = np.exp(-dt_s / self.branch_tau)
+                    self._branch_decay = (e[:, None], (self.branch_a * self.branch_tau * (1.0 - e))[:, None])
+                    self._branch_h = dt_s
+                e, g = self._branch_decay
+                # q̇_j = a_j k (l̇ − l̇_0) − q_j / τ_j, exact over the step for the mid-step rate
+                self.branch_force = e * self.branch_force + g * (k * rate)
+        if branches:
+            t += self.branch_force.sum(axis=0)
         taut = stretch > 0.0
         np.maximum(t, 0.0, out=t)
         t[~taut] = 0.0
+        if branches:
+            self.branch_force[:, ~taut] = 0.0  # a slack rope's strands carry nothing
         self.slack_events += self._taut & ~taut
         self._taut = taut
         self.tension_n = t
@@ -346,7 +437,7 @@ class Twin:
         self.R = self.R @ _rotation_step(dt_s * w_b)
         self.theta = theta_rad
         self.theta_dot = theta_dot_rad_s
-        self._evaluate(v, w_b)
+        self._evaluate(v, w_b, dt_s)
         self.v = v + h2 * (self.force / self.mass + self.g)
         self.w_b = w_b + h2 * self._angular_accel(w_b)
         self.time_s += dt_s

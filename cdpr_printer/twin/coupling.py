@@ -17,9 +17,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.linalg import expm
 
 from cdpr_printer.config.machine import Machine
-from cdpr_printer.sim.cascade import N_INPUTS, CascadeInput, CascadeModel, CascadeState, MotorElectrical
+from cdpr_printer.sim.cascade import N_INPUTS, N_STATES, CascadeInput, CascadeModel, CascadeState, MotorElectrical
 from cdpr_printer.sim.drives import SimulatedDrives
 from cdpr_printer.twin.body import Twin, choose_substeps
 
@@ -41,9 +42,54 @@ class TwinCascade(CascadeModel):
         self.direction = np.asarray(direction, dtype=float)[self.cable_axes]
         self.substeps = substeps
         self.h = period_s / substeps
+        self.dead_time_s = float(twin.params.drive_dead_time_s or 0.0)
+        self._ki, self._ti = servo.ki_v_per_a, servo.ti_s
+        if self.dead_time_s > 0.0:
+            self._add_dead_time(electrical)
         ad, bd = self._discretise(self.h)
         self._adh_t, self._bdh_t = ad.T.copy(), bd.T.copy()
         self.resistance_ohm = electrical.resistance_ohm
+
+    def _discretise(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        ns = self.a_cont.shape[0]
+        m = np.zeros((ns + N_INPUTS, ns + N_INPUTS))
+        m[:ns, :ns] = self.a_cont * dt
+        m[:ns, ns:] = self.b_cont * dt
+        e = expm(m)
+        return e[:ns, :ns], e[:ns, ns:]
+
+    def _add_dead_time(self, electrical: MotorElectrical) -> None:
+        """The drive's measured angle and speed delayed by dead_time_s (first-order Padé each): two states
+        per axis after CascadeState's six, the lags d_θ = θ − θ_meas / 2 ... in deviation form, so that
+        zeros are the state at rest: θ_meas = θ − 2 d_θ, ḋ_θ = ω − (2 / T) d_θ, and the same for ω. Only
+        the controller (velocity PI, current demand) reads the delayed values; the motor's back-EMF and
+        the rotor do not."""
+        st = CascadeState
+        ns = N_STATES + 2
+        d_th, d_w = N_STATES, N_STATES + 1
+        a, b = np.zeros((ns, ns)), np.zeros((ns, N_INPUTS))
+        a[:N_STATES, :N_STATES], b[:N_STATES] = self.a_cont, self.b_cont
+        unit = np.eye(ns)
+
+        def delayed(row6):
+            row = np.zeros(ns)
+            row[:N_STATES] = row6
+            row[d_th], row[d_w] = -2.0 * row6[st.POSITION], -2.0 * row6[st.VELOCITY]
+            return row
+        c_icmd = delayed(self.c_icmd)
+        a[st.VELOCITY_INTEGRAL] = delayed(self.a_cont[st.VELOCITY_INTEGRAL])
+        e_i = c_icmd - unit[st.CURRENT]
+        ki, ti = self._ki, self._ti
+        a[st.CURRENT_INTEGRAL] = ki / ti * e_i
+        a[st.CURRENT] = (ki * e_i + unit[st.CURRENT_INTEGRAL] - electrical.resistance_ohm * unit[st.CURRENT]
+                         - self.kt * unit[st.VELOCITY]) / electrical.inductance_h
+        rate = 2.0 / self.dead_time_s
+        a[d_th, st.VELOCITY], a[d_th, d_th] = 1.0, -rate
+        a[d_w], b[d_w] = a[st.VELOCITY], b[st.VELOCITY]
+        a[d_w, d_w] -= rate
+        self.a_cont, self.b_cont = a, b
+        self.c_icmd = c_icmd
+        self.state = np.zeros((self.n, ns))
 
     def _hold_currents(self, x, held):
         i_hold = np.zeros(self.n)
@@ -53,6 +99,7 @@ class TwinCascade(CascadeModel):
         x[held, CascadeState.CURRENT_INTEGRAL] = self.resistance_ohm * i_hold[held]
         x[held, CascadeState.VELOCITY] = 0.0
         x[held, CascadeState.SETPOINT] = x[held, CascadeState.POSITION]
+        x[held, N_STATES:] = 0.0  # the dead-time lags, if any
 
     def step(self, u: np.ndarray, powered: np.ndarray) -> None:
         position, velocity = CascadeState.POSITION, CascadeState.VELOCITY

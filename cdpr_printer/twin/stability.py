@@ -1,8 +1,10 @@
 """Closed-loop stability of the twin at rest: the platform, its cables and the servo cascade, linearised.
 
     closed_loop_modes(machine, pose (6,), tensions_n (8,) = None, params=TwinParams(), *, electrical=None,
-                      substeps=None) -> ClosedLoopModes(rates_per_s, locked_modes_hz)
-        .growth_per_s, .frequency_hz, .damping_ratio of the worst mode; .stable
+                      substeps=None) -> ClosedLoopModes(rates_per_s, locked_modes_hz, loss_factor)
+        .growth_per_s, .frequency_hz, .damping_ratio of the worst mode; .stable; .modes(max_hz) [(Hz, ζ)]
+    needed_loss_factor(machine, pose, tensions_n=None, params=TwinParams(), **kw) -> η
+        the cables' loss factor at which the worst closed-loop mode is neutral (ζ_needed = η / 2)
 
 Why (docs/twin.md, "Closed-loop stability"): Figure 15's cascade with Table 3's gains feeds negative damping
 through the elastic cables into every platform mode below √(kp / tv) ≈ 29 Hz; whether the cables' damping
@@ -12,7 +14,7 @@ covers it depends on the pose, so it is checked there.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -35,6 +37,14 @@ class ClosedLoopModes:
 
     rates_per_s: np.ndarray
     locked_modes_hz: np.ndarray
+    loss_factor: float = 0.0  # η of the cables in this linearisation (0 unless damping_model is loss_factor)
+
+    def modes(self, max_hz: float = 60.0) -> list[tuple[float, float]]:
+        """(frequency Hz, damping ratio) of every oscillatory mode (ζ < 0.9) up to max_hz, lowest first."""
+        s = self.rates_per_s[(self.rates_per_s.imag > 1e-6) & (self.rates_per_s.imag <= 2 * math.pi * max_hz)]
+        s = s[-s.real < 0.9 * np.abs(s)]  # oscillatory: not the near-real poles of the current loops
+        s = s[np.argsort(s.imag)]
+        return [(float(x.imag / (2 * math.pi)), float(-x.real / abs(x))) for x in s]
 
     @property
     def growth_per_s(self) -> float:
@@ -75,7 +85,7 @@ def closed_loop_modes(machine: Machine, pose, tensions_n=None, params: TwinParam
     r0 = twin.R.copy()
     model = drv.model  # its .state is a new array after every step
     shape = model.state.shape
-    n_body = 12 + twin.n
+    n_body = twin.state_size
 
     def get():
         return np.concatenate([twin.state_vector(r0), model.state.ravel()])
@@ -90,9 +100,9 @@ def closed_loop_modes(machine: Machine, pose, tensions_n=None, params: TwinParam
 
     x0 = get()
     # perturbations: 0.1 µm, 1 µrad, 1 µm/s, 10 µrad/s, 0.1 mN; per axis in CascadeState order [s, θ, ω, zv, i, zi]
-    axis_eps = np.array([1e-7, 1e-7, 1e-5, 1e-5, 1e-5, 1e-4])
+    axis_eps = np.array([1e-7, 1e-7, 1e-5, 1e-5, 1e-5, 1e-4, 1e-7, 1e-5])[:shape[1]]  # + dead-time lags
     eps = np.concatenate([np.full(3, 1e-7), np.full(3, 1e-6), np.full(3, 1e-6), np.full(3, 1e-5), np.full(8, 1e-4),
-                          np.tile(axis_eps, shape[0])])
+                          np.full(twin.branch_force.size, 1e-4), np.tile(axis_eps, shape[0])])
     jac = np.empty((len(x0), len(x0)))
     for j, e in enumerate(eps):
         d = np.zeros(len(x0))
@@ -104,4 +114,30 @@ def closed_loop_modes(machine: Machine, pose, tensions_n=None, params: TwinParam
     s = s[s.imag >= -1e-9]
     s = s[np.argsort(-s.real)]
     twin.set_rest(pose, tensions_n)
-    return ClosedLoopModes(rates_per_s=s, locked_modes_hz=twin.modal_frequencies())
+    eta = twin.params.loss_factor if twin.params.damping_model == "loss_factor" else 0.0
+    return ClosedLoopModes(rates_per_s=s, locked_modes_hz=twin.modal_frequencies(), loss_factor=float(eta))
+
+
+def needed_loss_factor(machine: Machine, pose, tensions_n=None, params: TwinParams = _NOMINAL, *,
+                       electrical: MotorElectrical | None = None, substeps: int | None = None,
+                       iterations: int = 2) -> float:
+    """The cables' loss factor η at which the worst closed-loop mode at `pose` is neutral (growth 0): the
+    structural damping the servo needs, ζ = η / 2 (0 if the loop is stable without any cable damping).
+
+    Secant on η of the worst growth rate, from η = 0 and η = 4 %, refined `iterations` times: the growth
+    is nearly linear in η (the branches' damping adds to the servo's), so two steps reach < 10⁻³ /s."""
+    def growth(eta: float) -> float:
+        p = replace(params, damping_model="loss_factor", loss_factor=eta)
+        return closed_loop_modes(machine, pose, tensions_n, p, electrical=electrical, substeps=substeps).growth_per_s
+
+    a, ga = 0.0, growth(0.0)
+    if ga < 0.0:
+        return 0.0
+    b, gb = 0.04, growth(0.04)
+    for _ in range(iterations):
+        if gb == ga:
+            break
+        c = b - gb * (b - a) / (gb - ga)
+        c = min(max(c, 0.0), 0.5)
+        a, ga, b, gb = b, gb, c, growth(c)
+    return float(b)
