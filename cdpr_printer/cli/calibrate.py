@@ -6,6 +6,7 @@
     calibrate winding SAMPLES.csv [--cable N]           θ_start/θ_end of Table 4 from draw-wire samples
     calibrate preload TORQUES.csv --pose …              tensions and the equilibrium of Table 6
     calibrate platform-pose POINTS.csv                  the platform pose from tracker points (§4.1)
+    calibrate twin --out FILE [--mismatch SEED …]       the kinematic calibration on the digital twin
 
 Each prints a summary, or JSON with `--json` (to stdout, or to the file named); `--write-config` writes
 the new values into machine.cfg (`--config`, comments and layout kept, the old file backed up).
@@ -29,9 +30,10 @@ from cdpr_printer.calibration import preload as cal_preload
 from cdpr_printer.calibration import pulley as cal_pulley
 from cdpr_printer.calibration import tables
 from cdpr_printer.calibration import winding as cal_winding
+from cdpr_printer.calibration.kinematic import PULLEY_PLAUSIBLE_M
 from cdpr_printer.config.loader import load_machine
 from cdpr_printer.config.writer import write_config
-from cdpr_printer.errors import CdprError, ConfigError
+from cdpr_printer.errors import CalibrationError, CdprError, ConfigError
 from cdpr_printer.units import DEG, MM
 
 HELP = "Turn laser-tracker and sensor measurements into machine.cfg values (§3.3)"
@@ -59,6 +61,8 @@ def _common(p: argparse.ArgumentParser, write: bool = False, transform: bool = F
     if write:
         p.add_argument("--write-config", action="store_true",
                        help="write the result into machine.cfg (backup kept as machine.cfg.bak[.N])")
+        p.add_argument("--force", action="store_true",
+                       help="write even if a pulley point moves more than the plausibility limit (20 mm)")
     p.add_argument("--config", default=argparse.SUPPRESS, metavar="PATH", help="machine.cfg (default machine.cfg)")
 
 
@@ -114,6 +118,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     s.add_argument("--platform-points", metavar="CSV", help="CSV point,x_mm,y_mm,z_mm in the platform frame")
     s.add_argument("--platform", default=argparse.SUPPRESS, help="platform mounted (default: machine.cfg's)")
     _common(s, write=True, transform=True)
+
+    s = sub.add_parser("twin", help="kinematic calibration on the digital twin: survey, fit, write machine.cfg",
+                       description="Survey the (mismatched) twin as a real machine would be surveyed (tracker "
+                                   "poses, encoder angles, motor torques), fit anchors, pulley points, cable "
+                                   "length offsets, disk radii and E·S by least squares, and write the fitted "
+                                   "machine.cfg to FILE (docs/calibration.md, 'Kinematic calibration').")
+    s.add_argument("--out", required=True, metavar="FILE", help="where to write the calibrated machine.cfg")
+    from cdpr_printer.cli.circle import add_mismatch_args
+
+    add_mismatch_args(s)
+    s.add_argument("--tracker-noise", action="store_true", help="the tracker's 21 µm noise on every coordinate")
+    s.add_argument("--force", action="store_true",
+                   help="write even if a pulley point moves more than the plausibility limit (20 mm)")
+    s.add_argument("--json", nargs="?", const="-", metavar="FILE", help="print the report as JSON (or to FILE)")
     p.set_defaults(func=run)
     return p
 
@@ -135,9 +153,21 @@ def _emit(args, data: dict, summary: list[str]) -> None:
     print("\n".join(summary))
 
 
-def _write(args, updates: dict, summary: list[str]) -> None:
+def _check_plausible(args, moves_m: dict) -> None:
+    """Refuse (without --force) a calibration that moves a pulley point further than PULLEY_PLAUSIBLE_M:
+    it measured another machine, or in another frame (a missing --transform)."""
+    far = {k: v for k, v in moves_m.items() if v > PULLEY_PLAUSIBLE_M}
+    if far and not getattr(args, "force", False):
+        worst = max(far, key=far.get)
+        raise CalibrationError(f"{_config_path(args)}: the calibration moves {len(far)} pulley(s) by more than "
+                               f"{PULLEY_PLAUSIBLE_M / MM:g} mm ({worst} by {far[worst] / MM:.1f} mm): check the "
+                               f"frame (--transform) and the machine; --force writes it anyway")
+
+
+def _write(args, updates: dict, summary: list[str], pulley_moves_m: dict | None = None) -> None:
     if not getattr(args, "write_config", False):
         return
+    _check_plausible(args, pulley_moves_m or {})
     path = _config_path(args)
     backup, _ = write_config(path, updates)
     msg = f"{path}: wrote {', '.join(updates)} (old file kept as {backup})"
@@ -170,7 +200,7 @@ def _pulley(args, winch_axis: bool = False) -> int:
     m = load_machine(_config_path(args))
     names = [c.name for c in m.cables]
     table = tables.read_points(args.points, what="winch points" if winch_axis else "pulley points")
-    results, lines, updates = [], [], {}
+    results, lines, updates, moves = [], [], {}, {}
     for k, t in tables.group_by_cable(table, args.cable, names).items():
         pts = _points(args, t)
         hint = args.axis_hint
@@ -185,6 +215,7 @@ def _pulley(args, winch_axis: bool = False) -> int:
                                             args.axis_offset * MM)
             updates.update(r.config_updates())
             old = m.cables[k].pulley.position_m
+            moves[names[k]] = float(np.linalg.norm(r.position_m - old))
             lines.append(f"{names[k]} pulley: P [{', '.join(f'{v:.3f}' for v in r.position_m / MM)}] mm "
                          f"(moved {np.linalg.norm(r.position_m - old) / MM:.3f} mm), axis "
                          f"[{', '.join(f'{v:.5f}' for v in r.axis)}], circle radius "
@@ -192,7 +223,7 @@ def _pulley(args, winch_axis: bool = False) -> int:
                          f"{r.circle.rms_m / MM:.4f} mm, centre σ "
                          f"{np.linalg.norm(r.circle.centre_sigma_m) / MM:.4f} mm")
         results.append(r.to_json())
-    _write(args, updates, lines)
+    _write(args, updates, lines, moves)
     _emit(args, {"kind": "winch_axis" if winch_axis else "pulley", "cables": results}, lines)
     return 0
 
@@ -278,7 +309,51 @@ def _platform_pose(args) -> int:
     return 0
 
 
-_STEPS = {"frame": _frame, "pulley": _pulley, "winch-axis": lambda a: _pulley(a, winch_axis=True),
+def _twin(args) -> int:
+    from cdpr_printer.cli.circle import mismatch_from_args
+    from cdpr_printer.config.writer import check_update, update_text
+    from cdpr_printer.twin.laser_tracker import TRACKER_ACCURACY_M
+    from cdpr_printer.twin.mismatch import perturb
+    from cdpr_printer.twin.survey import calibrate_on_twin, parameter_errors
+
+    path = _config_path(args)
+    m = load_machine(path)
+    if args.platform:
+        m = m.with_platform(args.platform)
+    mismatch = mismatch_from_args(args) if args.mismatch is not None else None
+    truth = perturb(m, mismatch)
+    noise = TRACKER_ACCURACY_M if args.tracker_noise else 0.0
+    fit, _survey = calibrate_on_twin(m, truth, tracker_noise_m=noise, seed=(args.mismatch or 0) + 1000)
+    moves = fit.pulley_moves_m()
+    _check_plausible(args, {c.name: float(d) for c, d in zip(m.cables, moves, strict=True)})
+    updates = fit.config_updates()
+    old = path.read_text(encoding="utf-8")
+    new = update_text(old, updates, str(path))
+    check_update(old, new, updates, str(path))
+    out = Path(args.out)
+    tmp = out.with_name(out.name + ".tmp")
+    try:
+        tmp.write_text(new, encoding="utf-8")
+        tmp.replace(out)
+    except OSError as e:
+        raise CalibrationError(f"{out}: cannot write the calibrated machine.cfg: {e.strerror}") from None
+    errors = parameter_errors(fit, truth)
+    d = {"kind": "kinematic", "platform": m.platform.name, "poses": fit.n_poses,
+         "mismatch": mismatch.describe() if mismatch else None, "tracker_noise_um": noise * 1e6,
+         "residual_before_rms_um": round(fit.rms_before_m * 1e6, 3), "residual_rms_um": round(fit.rms_m * 1e6, 3),
+         "pulley_moves_mm": [round(float(v) / MM, 4) for v in moves], "errors_vs_twin": errors, "out": str(out)}
+    lines = [f"kinematic calibration of {m.platform.name} on the twin ({d['mismatch'] or 'no mismatch'}): "
+             f"{fit.n_poses} poses, residual {d['residual_before_rms_um']:.1f} → {d['residual_rms_um']:.2f} µm RMS",
+             f"  E·S {errors['es_percent']['before']:+.2f} → {errors['es_percent']['after']:+.3f} % of the twin's, "
+             f"mass {errors['mass_percent']['before']:+.2f} → {errors['mass_percent']['after']:+.3f} %, "
+             f"disk radii {errors['disk_radius_um']['before_max']:.1f} → "
+             f"{errors['disk_radius_um']['after_max']:.2f} µm",
+             f"  pulleys moved up to {max(d['pulley_moves_mm']):.3f} mm; wrote {out}"]
+    _emit(args, d, lines)
+    return 0
+
+
+_STEPS = {"twin": _twin, "frame": _frame, "pulley": _pulley, "winch-axis": lambda a: _pulley(a, winch_axis=True),
           "winding": _winding, "preload": _preload, "platform-pose": _platform_pose}
 
 

@@ -51,6 +51,9 @@ def add_parser(subparsers):
     add_mismatch_args(p)
     p.add_argument("--tracker-noise", action="store_true",
                    help=f"add the tracker's {TRACKER_ACCURACY_M * 1e6:g} µm noise to every coordinate")
+    p.add_argument("--calibrate", action="store_true",
+                   help="first survey the (mismatched) twin and calibrate the model kinematically, then run "
+                        "the circle on the calibrated model (docs/calibration.md)")
     p.add_argument("--duration", type=float, default=CIRCLE_DURATION_S, metavar="S",
                    help="time for the circle (default 6.28 s, §4.1: 0.1 m/s on average)")
     p.add_argument("--compare", action="store_true",
@@ -67,7 +70,8 @@ def spec_from_args(args, machine: Machine) -> CircleSpec:
         mismatch = mismatch_from_args(args)
     return CircleSpec(platform=args.platform or machine.platform.name, preload=args.preload,
                       elastic=args.elastic or args.dynamic, dynamic=args.dynamic, mismatch=mismatch,
-                      tracker_noise_m=TRACKER_ACCURACY_M if args.tracker_noise else 0.0, duration_s=args.duration)
+                      tracker_noise_m=TRACKER_ACCURACY_M if args.tracker_noise else 0.0, duration_s=args.duration,
+                      calibrate=getattr(args, "calibrate", False))
 
 
 def run(args, machine: Machine | None = None) -> int:
@@ -78,7 +82,7 @@ def run(args, machine: Machine | None = None) -> int:
     spec = spec_from_args(args, machine)
     runs = []
     if args.compare and spec.elastic:
-        runs.append(run_circle(machine, replace(spec, elastic=False, dynamic=False)))
+        runs.append(run_circle(machine, replace(spec, elastic=False, dynamic=False, calibrate=False)))
     runs.append(run_circle(machine, spec))
     if args.json:
         print(json.dumps([r.table() for r in runs] if len(runs) > 1 else runs[0].table(), indent=2))
@@ -88,6 +92,13 @@ def run(args, machine: Machine | None = None) -> int:
         for r in runs:
             print(f"{r.spec.label}:")
             print(details(r))
+            cal = r.calibration
+            if cal:
+                e = cal["errors_vs_twin"]
+                print(f"  calibration: {cal['poses']} poses, residual {cal['residual_before_rms_um']:.0f} → "
+                      f"{cal['residual_rms_um']:.1f} µm RMS; E·S {e['es_percent']['before']:+.2f} → "
+                      f"{e['es_percent']['after']:+.2f} %, mass {e['mass_percent']['before']:+.2f} → "
+                      f"{e['mass_percent']['after']:+.2f} %")
             paper = r.table()["paper_table_7_um"]
             if paper:
                 print(f"  the prototype (Table 7): circular {paper[0]}..{paper[1]} RMS {paper[2]} µm, "

@@ -91,12 +91,14 @@ class CircleSpec:
     duration_s: float = CIRCLE_DURATION_S
     hold_s: float = 0.2  # after the circle, still recorded (plots)
     params: TwinParams = field(default_factory=TwinParams)
+    calibrate: bool = False  # survey the twin and run the circle on the kinematically calibrated model
 
     @property
     def label(self) -> str:
         comp = "elastic+dynamic" if self.dynamic else ("elastic" if self.elastic else "rigid")
         mis = f", mismatch {self.mismatch.describe()}" if self.mismatch else ""
-        return f"{self.platform} level {self.preload} {comp}{mis}"
+        cal = ", calibrated" if self.calibrate else ""
+        return f"{self.platform} level {self.preload} {comp}{mis}{cal}"
 
 
 @dataclass
@@ -123,6 +125,9 @@ class CircleRun:
     commanded_poses: np.ndarray  # (M, 6) the platform poses the host streamed, one per control period
     targets_rad: np.ndarray  # (M, 8) the cable targets the host streamed for them
     position_rad: np.ndarray  # (M, 8) the encoders at the SYNC of each (the first: at rest, before the circle)
+    calibration: dict | None = None  # the kinematic calibration's report (spec.calibrate)
+    true_radial_m: np.ndarray | None = None  # (K,) the same errors of point 1's true position (no tracker noise)
+    true_height_m: np.ndarray | None = None
 
     @property
     def on_circle(self) -> np.ndarray:
@@ -141,6 +146,8 @@ class CircleRun:
             "mismatch": s.mismatch.describe() if s.mismatch else None, "drives": "bus",
             "tracker_noise_um": s.tracker_noise_m * 1e6, "duration_s": s.duration_s, "samples": int(m.sum()),
             "circular_um": stats(r), "height_um": stats(h),
+            "circular_true_um": stats(self.true_radial_m[m] * 1e6) if self.true_radial_m is not None else None,
+            "height_true_um": stats(self.true_height_m[m] * 1e6) if self.true_height_m is not None else None,
             "lag_ms": self.lag_s * 1e3,
             "preload_n": self.preload_n.round(3).tolist(),
             "measured_preload_n": self.measured_preload_n.round(3).tolist(),
@@ -152,6 +159,7 @@ class CircleRun:
             "substeps_per_period": self.substeps, "substep_ms": self.period_s / self.substeps * 1e3,
             "paper_table_7_um": (list(TABLE_7_PAPER_UM[(s.platform, s.preload)])
                                  if not s.elastic and not s.mismatch else None),
+            "calibration": self.calibration,
         }
 
 
@@ -264,7 +272,11 @@ def run_circle(machine: Machine, spec: CircleSpec = CircleSpec()) -> CircleRun:
     period = machine.bus.period_s
     start = circle_path(np.zeros(1), spec.duration_s)[0][0]
     ctrl_machine = controller_machine(machine, spec.platform, start)
-    twin = Twin(perturb(ctrl_machine, spec.mismatch), spec.params)
+    true_machine = perturb(ctrl_machine, spec.mismatch)
+    calibration = None
+    if spec.calibrate:
+        ctrl_machine, calibration = calibrated_controller(ctrl_machine, true_machine, spec)
+    twin = Twin(true_machine, spec.params)
     robot = (CableRobot if spec.elastic else RigidCableRobot)(ctrl_machine)
     preload = preload_distribution(twin.robot, start, TABLE_5_PRELOAD_N[spec.platform][spec.preload])
     point_b = ctrl_machine.platform.anchors_m[0]  # point 1: CB_1
@@ -272,7 +284,8 @@ def run_circle(machine: Machine, spec: CircleSpec = CircleSpec()) -> CircleRun:
                            spec.mismatch.seed)
     world = TwinWorld(ctrl_machine, twin, start, preload)
     modes = twin.modal_frequencies()
-    twin.observers.append(tracker)
+    truth = LaserTracker(point_b)  # point 1's true position at the same instants, for the report
+    twin.observers.extend([tracker, truth])
     rec = _Recorder(twin, period, robot.n)
     with tempfile.TemporaryDirectory(prefix="cdpr-circle-") as state:
         host = Host(ctrl_machine, state, world=world, heaters=instant_heaters(ctrl_machine), robot=robot,
@@ -287,6 +300,7 @@ def run_circle(machine: Machine, spec: CircleSpec = CircleSpec()) -> CircleRun:
             host.home_calibrate()
             host.chunk_observer = rec
             tracker.restart(twin.time_s)
+            truth.restart(twin.time_s)
             twin.reset_stats()
             host.play(circle_block(period, spec.duration_s, spec.hold_s))
         finally:
@@ -300,6 +314,8 @@ def run_circle(machine: Machine, spec: CircleSpec = CircleSpec()) -> CircleRun:
     centre = np.asarray(CIRCLE_CENTRE_M) + point_b
     radial = np.hypot(measured[:, 0] - centre[0], measured[:, 1] - centre[1]) - CIRCLE_RADIUS_M
     height = measured[:, 2] - desired[:, 2]
+    true_m = truth.samples()[1]
+    true_radial = np.hypot(true_m[:, 0] - centre[0], true_m[:, 1] - centre[1]) - CIRCLE_RADIUS_M
     fe = np.abs(targets[:-1] - position[1:])  # the master's check: previous target − actual at this SYNC
     return CircleRun(
         spec=spec, time_s=time_s, measured_m=measured, desired_m=desired, radial_m=radial, height_m=height,
@@ -308,7 +324,25 @@ def run_circle(machine: Machine, spec: CircleSpec = CircleSpec()) -> CircleRun:
         slack_events=twin.slack_events.copy(), following_error_max_rad=fe.max(axis=0),
         following_error_max_m=(fe * radius[1:]).max(axis=0),
         lag_s=_lag(time_s, measured, desired, spec.duration_s), modes_hz=modes, substeps=world.substeps,
-        period_s=period, commanded_poses=np.concatenate(rec.poses), targets_rad=targets, position_rad=position)
+        period_s=period, commanded_poses=np.concatenate(rec.poses), targets_rad=targets, position_rad=position,
+        calibration=calibration, true_radial_m=true_radial, true_height_m=true_m[:, 2] - desired[:, 2])
+
+
+def calibrated_controller(nominal: Machine, true_machine: Machine, spec: CircleSpec) -> tuple[Machine, dict]:
+    """The survey on the twin (`twin/survey.py`: tracker poses with the spec's noise, encoders, torques) and
+    the kinematic calibration of the controller's nominal machine from it; the report compares each fitted
+    parameter with the twin's truth (which only the report reads)."""
+    from cdpr_printer.twin.survey import calibrate_on_twin, parameter_errors
+
+    seed = spec.mismatch.seed if spec.mismatch else 0
+    fit, survey = calibrate_on_twin(nominal, true_machine, spec.params, tracker_noise_m=spec.tracker_noise_m,
+                                    seed=seed + 1000)
+    report = {"poses": fit.n_poses, "residual_rms_um": round(fit.rms_m * 1e6, 3),
+              "residual_max_um": round(float(np.abs(fit.residual_m).max()) * 1e6, 3),
+              "residual_before_rms_um": round(fit.rms_before_m * 1e6, 3),
+              "tracker_noise_um": spec.tracker_noise_m * 1e6,
+              "errors_vs_twin": parameter_errors(fit, true_machine)}
+    return fit.machine, report
 
 
 def _lag(time_s, measured, desired, duration_s) -> float:
