@@ -117,3 +117,23 @@ def test_a_pulley_calibration_moving_a_pulley_beyond_20_mm_needs_force(tmp_path,
     else:
         assert "--force" in capsys.readouterr().err and cfg.read_text() == before
         assert main([*args, "--force"]) == 0 and cfg.read_text() != before
+
+
+def test_the_worked_example_matches_the_shipped_machine_cfg(tmp_path, capsys):
+    """Issue 13: docs/calibration.md's pulley example, against a copy of the shipped machine.cfg, moves every
+    pulley by the 1–3 mm of its synthetic truth (it moved them by 1.4–1.7 m before), and writes."""
+    from cdpr_printer.cli.main import main
+
+    cfg = tmp_path / "machine.cfg"
+    shutil.copy(ROOT / "machine.cfg", cfg)
+    ex = ROOT / "tools" / "examples"
+    frame = tmp_path / "frame.json"
+    assert main(["calibrate", "--config", str(cfg), "frame", str(ex / "frame_tracker.csv"),
+                 str(ex / "frame_nominal.csv"), "--json", str(frame)]) == 0
+    old = load_machine(cfg)
+    assert main(["calibrate", "--config", str(cfg), "pulley", str(ex / "pulley_tracker.csv"), "--transform",
+                 str(frame), "--write-config"]) == 0
+    new = load_machine(cfg)
+    moved = [np.linalg.norm(a.pulley.position_m - b.pulley.position_m) for a, b in zip(new.cables, old.cables,
+                                                                                        strict=True)]
+    assert 0.9e-3 < min(moved) and max(moved) < 3.1e-3

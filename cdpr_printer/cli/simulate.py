@@ -25,6 +25,9 @@ def add_parser(subparsers):
     p.add_argument("--dynamic", action="store_true",
                    help="also the platform's inertial wrench in the tension distribution")
     add_mismatch_args(p)
+    p.add_argument("--calibrate", action="store_true",
+                   help="first survey the twin (tracker with its 21 µm noise, encoders, torques) and print on the "
+                        "kinematically calibrated model (docs/calibration.md)")
     p.add_argument("--max-time", type=float, default=None, metavar="SECONDS",
                    help="stop after this much print time and report what ran")
     p.add_argument("--layers", type=int, default=None, metavar="N", help="stop after the first N layers")
@@ -43,7 +46,8 @@ def spec_from_args(args) -> SimulateSpec:
         raise SystemExit("simulate: --max-time must be positive")
     if args.layers is not None and args.layers < 1:
         raise SystemExit("simulate: --layers must be at least 1")
-    return SimulateSpec(dynamic=args.dynamic, mismatch=mismatch, max_time_s=args.max_time, layers=args.layers)
+    return SimulateSpec(dynamic=args.dynamic, mismatch=mismatch, max_time_s=args.max_time, layers=args.layers,
+                        calibrate=getattr(args, "calibrate", False))
 
 
 def run(args, machine: Machine | None = None) -> int:

@@ -52,7 +52,7 @@ from cdpr_printer.model.preload import PRELOAD_MIN_N, preload_distribution
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.motion.trajectory import LINE, SetpointBlock
 from cdpr_printer.twin.body import Twin, TwinParams
-from cdpr_printer.twin.laser_tracker import LaserTracker
+from cdpr_printer.twin.laser_tracker import TRACKER_ACCURACY_M, LaserTracker
 from cdpr_printer.twin.mismatch import Mismatch, perturb
 from cdpr_printer.twin.simulate import instant_heaters
 from cdpr_printer.twin.world import TwinWorld
@@ -328,19 +328,19 @@ def run_circle(machine: Machine, spec: CircleSpec = CircleSpec()) -> CircleRun:
         calibration=calibration, true_radial_m=true_radial, true_height_m=true_m[:, 2] - desired[:, 2])
 
 
-def calibrated_controller(nominal: Machine, true_machine: Machine, spec: CircleSpec) -> tuple[Machine, dict]:
+def calibrated_controller(nominal: Machine, true_machine: Machine, spec) -> tuple[Machine, dict]:
     """The survey on the twin (`twin/survey.py`: tracker poses with the spec's noise, encoders, torques) and
     the kinematic calibration of the controller's nominal machine from it; the report compares each fitted
     parameter with the twin's truth (which only the report reads)."""
     from cdpr_printer.twin.survey import calibrate_on_twin, parameter_errors
 
     seed = spec.mismatch.seed if spec.mismatch else 0
-    fit, survey = calibrate_on_twin(nominal, true_machine, spec.params, tracker_noise_m=spec.tracker_noise_m,
-                                    seed=seed + 1000)
+    noise = getattr(spec, "tracker_noise_m", TRACKER_ACCURACY_M)  # simulate: the tracker as it is
+    fit, survey = calibrate_on_twin(nominal, true_machine, spec.params, tracker_noise_m=noise, seed=seed + 1000)
     report = {"poses": fit.n_poses, "residual_rms_um": round(fit.rms_m * 1e6, 3),
               "residual_max_um": round(float(np.abs(fit.residual_m).max()) * 1e6, 3),
               "residual_before_rms_um": round(fit.rms_before_m * 1e6, 3),
-              "tracker_noise_um": spec.tracker_noise_m * 1e6,
+              "tracker_noise_um": noise * 1e6,
               "errors_vs_twin": parameter_errors(fit, true_machine)}
     return fit.machine, report
 

@@ -69,6 +69,7 @@ class SimulateSpec:
     max_time_s: float | None = None
     layers: int | None = None
     params: TwinParams = field(default_factory=TwinParams)
+    calibrate: bool = False  # survey the twin and print on the kinematically calibrated model (twin/survey.py)
 
     @property
     def label(self) -> str:
@@ -150,6 +151,7 @@ class SimulateRun:
     origin_m: np.ndarray  # (3,) G-code X0 Y0 Z0 in the robot frame
     pose_checks: list  # per layer, at its median printing pose (None: no samples): stiffness_min (least
     # eigenvalue of the twin's static 6×6 stiffness), closed_loop_growth_per_s / _hz / _damping_ratio
+    calibration: dict | None = None  # --calibrate: the kinematic calibration's report (as circle-test's)
 
     @property
     def error_m(self) -> np.ndarray:
@@ -213,6 +215,7 @@ class SimulateRun:
             "tension_max_per_cable_n": self.tension_max_n.round(3).tolist(),
             "slack_events": int(self.slack_events.sum()), "slack_events_per_cable": self.slack_events.tolist(),
             "following_error_max_um": float(self.following_error_max_m.max() * 1e6),
+            "calibration": self.calibration,
             "following_error_max_per_cable_um": (self.following_error_max_m * 1e6).round(2).tolist(),
             "preload_n": self.preload_n.round(3).tolist(),
             "substeps_per_period": self.substeps, "period_ms": self.period_s * 1e3,
@@ -330,8 +333,14 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec()) -
         raise ValueError("simulate runs the print host, whose targets are elastic (circle-test compares the rigid "
                          "model)")
     wall0 = time.perf_counter()
+    true_machine = perturb(machine, spec.mismatch)
+    calibration = None
+    if spec.calibrate:  # the controller prints with the model calibrated on the twin (circle-test's procedure)
+        from cdpr_printer.twin.circle import calibrated_controller
+
+        machine, calibration = calibrated_controller(machine, true_machine, spec)
     robot = CableRobot(machine)
-    twin = Twin(perturb(machine, spec.mismatch), spec.params)
+    twin = Twin(true_machine, spec.params)
     period = machine.bus.period_s
     tool = np.asarray(machine.platform.tool_offset_m, dtype=float)
     start = np.asarray(machine.volume.home_pose, dtype=float)
@@ -389,7 +398,8 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec()) -
         following_error_max_m=rec.fe_max_m.copy(), preload_n=preload, print_time_s=rec.samples * period,
         planned_time_s=host.planner.stats.print_time_s, wall_time_s=wall, stopped_by=rec.stopped_by,
         lines=host.gcode.lines, temperatures_set=list(host.temperatures_set), substeps=world.substeps,
-        period_s=period, origin_m=np.asarray(machine.volume.origin_m, dtype=float), pose_checks=checks)
+        period_s=period, origin_m=np.asarray(machine.volume.origin_m, dtype=float), pose_checks=checks,
+        calibration=calibration)
 
 
 def _pose_checks(twin_machine: Machine, robot: CableRobot, poses, in_layer, extruding, params) -> dict | None:
