@@ -63,4 +63,6 @@ def machine_to_dict(machine: Machine) -> dict:
         "heaters": {name: _fields(h) for name, h in m.heaters.items()},
         "heater_backend": m.heater_backend,
         "gcode_dir": m.gcode_dir,
+
+        "twin": _fields(m.twin),
     }
