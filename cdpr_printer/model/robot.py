@@ -31,6 +31,7 @@ from scipy.optimize import least_squares
 
 from cdpr_printer.config.machine import GRAVITY_M_S2, Machine
 from cdpr_printer.errors import WorkspaceError
+from cdpr_printer.model import kernel
 from cdpr_printer.model import tension as tension_mod
 from cdpr_printer.model.pulley import pulley_geometry, tangent_points
 from cdpr_printer.model.winch import layer_index, max_winding_angle, radius_profile, winch_span
@@ -149,6 +150,38 @@ class CableRobot:
         self.margin_n = lim.margin_n
         self.method = lim.method
         self.torque_max_nm = machine.motor.torque_max_nm
+        self.use_kernel = kernel.available()  # the compiled chain (kernel.py); False: the numpy reference path
+        self._kernel_consts = self._pack_kernel_constants()
+
+    def _pack_kernel_constants(self):
+        """The per-cable constants of the compiled chain, as contiguous arrays (profiles padded to one length)."""
+        k_max = max(len(p.theta) for p in self.profiles)
+        prof = np.zeros((3, self.n, k_max))
+        for i, pr in enumerate(self.profiles):
+            for row, a in zip(prof, (pr.theta, pr.radius, pr.wound), strict=True):
+                row[i, :len(a)] = a
+                row[i, len(a):] = a[-1]
+        # each piece's slope dr_e/dθ, by the expression np.interp and RadiusProfile use (the same values)
+        slope = np.zeros((self.n, k_max))
+        for i, pr in enumerate(self.profiles):
+            slope[i, :len(pr.theta) - 1] = (pr.radius[1:] - pr.radius[:-1]) / (pr.theta[1:] - pr.theta[:-1])
+        mx = self.disk_centre[:, 0] - self.winch_r_p
+        cables = self.machine.cables
+        plat = self.machine.platform
+        c = np.ascontiguousarray
+        return dict(
+            anchors=c(self.anchors, dtype=float), pp=c(self.pulley_points_m), rot=c(self.rot, dtype=float),
+            rpl=c(self.r_p[:, 0]), const_len=c(self.const_length_m, dtype=float),
+            cut_len=c(self.cut_length_m, dtype=float), prof_th=c(prof[0]), prof_r=c(prof[1]), prof_w=c(prof[2]), prof_sl=slope,
+            prof_n=np.array([len(p.theta) for p in self.profiles], dtype=np.int64),
+            wrp=c(self.winch_r_p, dtype=float), wd=np.hypot(mx, self.disk_centre[:, 1]),
+            wpsi=np.arctan2(self.disk_centre[:, 1], mx),
+            wcfg=np.array(self.configuration, dtype=np.int64),
+            layered=np.array([cb.winch.kind == "layered" for cb in cables]),
+            theta_end=np.array([cb.winch.theta_end_rad for cb in cables], dtype=float),
+            weight_n=float(plat.mass_kg * GRAVITY_M_S2), cog=np.array(plat.cog_m, dtype=float),
+            span0=np.array([winch_span(p.radius[0], rp, e[0], e[1], cfg)[0] for p, rp, e, cfg in zip(
+                self.profiles, self.winch_r_p, self.disk_centre, self.configuration, strict=True)]))
 
     # --- winding radius and tension from torque ------------------------------------------------------
 
@@ -290,7 +323,97 @@ class CableRobot:
 
     def inverse(self, poses, elastic: bool = True, accel=None, extra_wrench=None,
                 tensions_n: np.ndarray | None = None) -> InverseResult:
-        """The whole chain for N poses. tensions_n (N, 8) overrides the distribution."""
+        """The whole chain for N poses. tensions_n (N, 8) overrides the distribution.
+
+        The compiled chain (`kernel.py`) where it runs; `inverse_numpy` otherwise, and as the reference."""
+        if self._kernel_applies(tensions_n):
+            return self._inverse_kernel(poses, elastic, accel, extra_wrench, tensions_n)
+        return self.inverse_numpy(poses, elastic, accel, extra_wrench, tensions_n)
+
+    def _kernel_applies(self, tensions_n) -> bool:
+        return self.use_kernel and (tensions_n is not None or self.method != "closed_form")
+
+    def _run_kernel(self, p, tensions, w_ext, elastic, lo, hi, t_ref, want_geo=False):
+        """kernel.inverse_chain over (N, 6) poses p: a dict of its (N, 8) outputs, status and margin (N,), and
+        with want_geo u and r (N, 8, 3)."""
+        n = p.shape[0]
+        m = self.n
+        out = {k: np.empty((n, m)) for k in ("l_robot", "l_winch", "length", "free", "tension", "theta",
+                                             "radius", "torque", "wound")}
+        out["layer"] = np.empty((n, m), dtype=np.int64)
+        out["status"] = np.empty(n, dtype=np.int8)
+        out["margin"] = np.empty(n)
+        gshape = (n, m, 3) if want_geo else (0, m, 3)
+        out["u"], out["r"] = np.empty(gshape), np.empty(gshape)
+        given = tensions is not None
+        tens = np.ascontiguousarray(tensions, dtype=float) if given else np.empty((0, m))
+        has_wext = w_ext is not None
+        wext = np.ascontiguousarray(w_ext, dtype=float) if has_wext else np.empty((0, 6))
+        tref = np.ascontiguousarray(np.broadcast_to(np.asarray(t_ref, dtype=float), (m,)))
+        c = self._kernel_consts
+        kernel.inverse_chain(
+            np.ascontiguousarray(p), tens, wext, given, has_wext, bool(elastic),
+            c["anchors"], c["pp"], c["rot"], c["rpl"], c["const_len"], c["cut_len"],
+            c["prof_th"], c["prof_r"], c["prof_w"], c["prof_sl"], c["prof_n"], c["wrp"], c["wd"], c["wpsi"], c["wcfg"],
+            c["span0"], c["layered"], c["theta_end"], float(self.es_n), float(lo), float(hi), tref, c["weight_n"], c["cog"],
+            out["l_robot"], out["l_winch"], out["length"], out["free"], out["tension"], out["theta"],
+            out["radius"], out["layer"], out["torque"], out["wound"], out["status"], out["margin"],
+            out["u"], out["r"])
+        return out
+
+    def _kernel_tensions(self, p, accel, extra_wrench, elastic, margin_n, want_geo=False):
+        """The compiled chain with the exact distribution; the poses whose optimum leaves the bounds get
+        `tension.exact` (the projection onto the polygon) and a second kernel pass with those tensions.
+        Returns (out, feasible (N,), margin (N,), limiting (N, 8))."""
+        lo, hi = self.t_min_n + margin_n, self.t_max_n - margin_n
+        t_ref = np.clip(self.t_ref_n, lo, hi)
+        w_ext = None
+        if accel is not None or extra_wrench is not None:
+            w_ext = self.external_wrench(p, accel, extra_wrench)
+        out = self._run_kernel(p, None, w_ext, elastic, lo, hi, t_ref, want_geo)
+        n = p.shape[0]
+        feasible = np.ones(n, dtype=bool)
+        margin = out["margin"]
+        t = out["tension"]
+        limiting = (t <= lo + 1e-6) | (t >= hi - 1e-6)
+        bad = np.flatnonzero(out["status"])
+        if bad.size:
+            pb = p[bad]
+            g, (rx, ry, rz) = self.geometry(pb)
+            w = tension_mod.wrench_matrix(g.ux, g.uy, g.uz, rx, ry, rz)
+            wb = w_ext[bad] if w_ext is not None else self.external_wrench(pb)
+            tr = tension_mod.exact(w, wb, lo, hi, t_ref)
+            again = self._run_kernel(pb, tr.tension_n, None, elastic, lo, hi, t_ref, want_geo)
+            for k, v in again.items():
+                if k not in ("status", "margin") and v.shape[0]:
+                    out[k][bad] = v
+            feasible[bad] = tr.feasible
+            margin[bad] = tr.margin_n
+            limiting[bad] = tr.limiting
+        return out, feasible, margin, limiting
+
+    def _inverse_kernel(self, poses, elastic, accel, extra_wrench, tensions_n) -> InverseResult:
+        p = as_poses(poses)
+        if tensions_n is None:
+            out, feasible, margin, limiting = self._kernel_tensions(p, accel, extra_wrench, elastic, 0.0)
+        else:
+            t = np.broadcast_to(np.asarray(tensions_n, dtype=float), (len(p), self.n))
+            out = self._run_kernel(p, t, None, elastic, self.t_min_n, self.t_max_n, self.t_ref_n)
+            feasible = np.all((t >= self.t_min_n) & (t <= self.t_max_n), axis=1)
+            margin = np.minimum(t - self.t_min_n, self.t_max_n - t).min(axis=1)
+            limiting = (t <= self.t_min_n) | (t >= self.t_max_n)
+        wound, torque = out["wound"], out["torque"]
+        kind, _cable, _amount = self._classify(feasible, limiting, np.zeros(len(p)), wound.T, torque.T)
+        reason = self._reason_texts(kind)
+        return InverseResult(
+            l_robot_m=out["l_robot"], l_winch_m=out["l_winch"], length_m=out["length"],
+            free_length_m=out["free"] if elastic else out["length"], tension_n=out["tension"],
+            motor_angle_rad=out["theta"], radius_m=out["radius"], layer=out["layer"], torque_nm=torque,
+            wound_m=wound, feasible=reason == "", margin_n=margin, reason=reason)
+
+    def inverse_numpy(self, poses, elastic: bool = True, accel=None, extra_wrench=None,
+                      tensions_n: np.ndarray | None = None) -> InverseResult:
+        """`inverse` in plain numpy, cable-major (8, N) arrays: the reference path (and where numba is absent)."""
         p = as_poses(poses)
         geo = self.geometry(p)
         g = geo[0]

@@ -1,0 +1,288 @@
+"""The inverse chain of `robot.py` as one compiled loop over poses (numba): the fast path of `CableRobot.inverse`.
+
+The same equations as the numpy path (`CableRobot.inverse_numpy`, kept as the reference the tests compare
+against), fused per pose so that nothing but the results touches memory: anchors B_i (eq. 1), the frame
+pulleys (eqs. 2–11), the wrench matrix (eq. 24), the exact tension distribution while its unconstrained
+optimum is feasible, the elastic factor (eq. 22) and the winding inverse (eqs. 12–19) by the same fixed point.
+
+The exact distribution's unconstrained optimum is the tension vector nearest to t_ref that balances the
+wrench, t = t_ref − Wᵀ(W Wᵀ)⁻¹(W t_ref + w_ext): the same vector as t_p + H Hᵀ(t_ref − t_p) of
+`tension.exact` (both are the orthogonal projection of t_ref onto the affine set W t = −w_ext), found by a
+6 × 6 Cholesky solve instead of a QR. A pose whose optimum leaves the bounds (or whose W Wᵀ is not safely
+positive definite) is marked, and `robot.py` gives it to the numpy projection onto the polygon, then calls
+this kernel again with those tensions given.
+
+numba is optional (`available()`): where it does not install (or CDPR_PRINTER_NO_JIT=1), `robot.py` runs the
+numpy path. Compiled functions are cached next to this file (`cache=True`), so only the first run compiles.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+_FEAS_TOL_N = 1e-9  # as tension._FEAS_TOL_N
+_THETA_TOL_RAD = 1e-12  # as robot._THETA_TOL_RAD
+_MAX_FIXED_POINT = 30
+_CHOL_MIN_PIVOT = 1e-10  # W Wᵀ pivots below this (relative to its largest diagonal) go to the QR path
+
+try:
+    if os.environ.get("CDPR_PRINTER_NO_JIT"):
+        raise ImportError("CDPR_PRINTER_NO_JIT is set")
+    import numba
+
+    _njit = numba.njit(cache=True, nogil=True, error_model="numpy")
+except ImportError:  # numba absent (or switched off): robot.py keeps the numpy path
+    numba = None
+    _njit = None
+
+
+def available() -> bool:
+    """True where the compiled chain can run."""
+    return numba is not None
+
+
+def _seg(xs, i, k_n, x):
+    """Largest k in [0, k_n − 2] with xs[k] ≤ x (searchsorted(side='right') − 1, clipped): a branch-free
+    count, faster than a bisection on the ~20 breakpoints of a winch (no mispredicted jumps)."""
+    k = 0
+    for j in range(1, k_n - 1):
+        k += xs[i, j] <= x
+    return k
+
+
+def _radius_at(th_b, r_b, sl_b, i, k_n, th):
+    """np.interp(th, th_b[i], r_b[i]): the piecewise-linear r_e(θ) of cable i, clamped at both ends."""
+    if th <= th_b[i, 0]:
+        return r_b[i, 0]
+    if th >= th_b[i, k_n - 1]:
+        return r_b[i, k_n - 1]
+    k = _seg(th_b, i, k_n, th)
+    return sl_b[i, k] * (th - th_b[i, k]) + r_b[i, k]
+
+
+def _angle_for_wound(th_b, r_b, w_b, sl_b, i, k_n, w):
+    """RadiusProfile.angle_for_wound of cable i for one value."""
+    k = _seg(w_b, i, k_n, w)
+    t0 = th_b[i, k]
+    r0 = r_b[i, k]
+    if w_b[i, 0] <= w <= w_b[i, k_n - 1]:
+        slope = sl_b[i, k]
+    else:
+        slope = 0.0
+    dw = w - w_b[i, k]
+    disc = math.sqrt(max(r0 * r0 + 2.0 * slope * dw, 0.0))
+    return t0 + 2.0 * dw / (r0 + disc)
+
+
+def _winch_span(r_e, r_p, d, psi, cfg):
+    """winch.winch_span's length for one cable (d = |E − M| and ψ precomputed)."""
+    c = (r_e - r_p) if cfg == 1 else -(r_e + r_p)
+    q = c / d
+    if q > 1.0:
+        q = 1.0
+    elif q < -1.0:
+        q = -1.0
+    beta = psi + math.acos(q)
+    return math.sqrt(max(d * d - c * c, 0.0)) + r_p * beta
+
+
+def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
+                   anchors, pp, rot, rpl, const_len, cut_len,
+                   prof_th, prof_r, prof_w, prof_sl, prof_n, wrp, wd, wpsi, wcfg, span0, layered, theta_end,
+                   es, lo, hi, tref, weight_n, cog,
+                   l_robot_o, l_winch_o, length_o, free_o, tension_o, theta_o, radius_o, layer_o,
+                   torque_o, wound_o, status_o, margin_o, u_o, r_o):
+    """The whole inverse chain for N poses; see the module text. status_o: 0 done, 1 the distribution's
+    optimum is out of bounds or W Wᵀ is ill-conditioned (tensions left to the caller; winches not solved)."""
+    n_pose = poses.shape[0]
+    m = anchors.shape[0]
+    want_geo = u_o.shape[0] > 0
+    wmat = np.empty((6, m))
+    lr = np.empty(m)
+    t = np.empty(m)
+    mm = np.empty((6, 6))
+    b = np.empty(6)
+    for n in range(n_pose):
+        a_ang, b_ang, c_ang = poses[n, 3], poses[n, 4], poses[n, 5]
+        ca, sa = math.cos(a_ang), math.sin(a_ang)
+        cb, sb = math.cos(b_ang), math.sin(b_ang)
+        cc, sc = math.cos(c_ang), math.sin(c_ang)
+        r00, r01, r02 = cc * cb, cc * sb * sa - sc * ca, cc * sb * ca + sc * sa
+        r10, r11, r12 = sc * cb, sc * sb * sa + cc * ca, sc * sb * ca - cc * sa
+        r20, r21, r22 = -sb, cb * sa, cb * ca
+        for i in range(m):
+            ax, ay, az = anchors[i, 0], anchors[i, 1], anchors[i, 2]
+            rx = r00 * ax + r01 * ay + r02 * az
+            ry = r10 * ax + r11 * ay + r12 * az
+            rz = r20 * ax + r21 * ay + r22 * az
+            dx = rx + poses[n, 0] - pp[i, 0]
+            dy = ry + poses[n, 1] - pp[i, 1]
+            dz = rz + poses[n, 2] - pp[i, 2]
+            x = rot[i, 0, 0] * dx + rot[i, 0, 1] * dy + rot[i, 0, 2] * dz
+            y = rot[i, 1, 0] * dx + rot[i, 1, 1] * dy + rot[i, 1, 2] * dz
+            z = rot[i, 2, 0] * dx + rot[i, 2, 1] * dy + rot[i, 2, 2] * dz
+            rho = math.sqrt(x * x + y * y)
+            if rho > 0.0:
+                calp, salp = x / rho, y / rho
+            else:  # arctan2(0, 0) = 0
+                calp, salp = 1.0, 0.0
+            rp = rpl[i]
+            mx = rho - rp
+            d = math.sqrt(mx * mx + z * z)
+            q1 = min(max(z / d, -1.0), 1.0)
+            q2 = min(max(rp / d, -1.0), 1.0)
+            beta = math.acos(q1) + math.asin(q2)
+            # cos β and sin β of β = acos q1 + asin q2 by the sum formulas (acos ∈ [0, π], asin ∈ [−π/2, π/2])
+            s1 = math.sqrt(1.0 - q1 * q1)
+            c2 = math.sqrt(1.0 - q2 * q2)
+            cos_b = q1 * c2 - s1 * q2
+            sin_b = s1 * c2 + q1 * q2
+            sx2 = rho - rp * (1.0 - cos_b)
+            sz = z - rp * sin_b
+            span = math.sqrt(sx2 * sx2 + sz * sz)
+            lr[i] = rp * beta + span
+            inv = 1.0 / span
+            u2 = -sx2 * inv
+            uzp = -sz * inv
+            uxp, uyp = calp * u2, salp * u2
+            ux = rot[i, 0, 0] * uxp + rot[i, 1, 0] * uyp + rot[i, 2, 0] * uzp
+            uy = rot[i, 0, 1] * uxp + rot[i, 1, 1] * uyp + rot[i, 2, 1] * uzp
+            uz = rot[i, 0, 2] * uxp + rot[i, 1, 2] * uyp + rot[i, 2, 2] * uzp
+            wmat[0, i] = ux
+            wmat[1, i] = uy
+            wmat[2, i] = uz
+            wmat[3, i] = ry * uz - rz * uy
+            wmat[4, i] = rz * ux - rx * uz
+            wmat[5, i] = rx * uy - ry * ux
+            l_robot_o[n, i] = lr[i]
+            if want_geo:
+                u_o[n, i, 0], u_o[n, i, 1], u_o[n, i, 2] = ux, uy, uz
+                r_o[n, i, 0], r_o[n, i, 1], r_o[n, i, 2] = rx, ry, rz
+        status = 0
+        if given:
+            for i in range(m):
+                t[i] = tens_in[n, i]
+        else:
+            # b = W t_ref + w_ext; M = W Wᵀ
+            if has_wext:
+                for k in range(6):
+                    b[k] = w_ext_in[n, k]
+            else:  # gravity about the platform origin: F = (0, 0, −m g), M = (R cog) × F
+                cgx = r00 * cog[0] + r01 * cog[1] + r02 * cog[2]
+                cgy = r10 * cog[0] + r11 * cog[1] + r12 * cog[2]
+                fz = -weight_n
+                b[0] = 0.0
+                b[1] = 0.0
+                b[2] = fz
+                b[3] = cgy * fz
+                b[4] = -cgx * fz
+                b[5] = 0.0
+            for k in range(6):
+                s = b[k]
+                for i in range(m):
+                    s += wmat[k, i] * tref[i]
+                b[k] = s
+                for j in range(k + 1):
+                    s = 0.0
+                    for i in range(m):
+                        s += wmat[k, i] * wmat[j, i]
+                    mm[k, j] = s
+            # Cholesky M = L Lᵀ in the lower triangle of mm
+            scale_d = 0.0
+            for k in range(6):
+                scale_d = max(scale_d, mm[k, k])
+            for k in range(6):
+                s = mm[k, k]
+                for j in range(k):
+                    s -= mm[k, j] * mm[k, j]
+                if s <= _CHOL_MIN_PIVOT * scale_d:
+                    status = 1
+                    break
+                piv = math.sqrt(s)
+                mm[k, k] = piv
+                for r in range(k + 1, 6):
+                    s2 = mm[r, k]
+                    for j in range(k):
+                        s2 -= mm[r, j] * mm[k, j]
+                    mm[r, k] = s2 / piv
+            if status == 0:
+                for k in range(6):  # L z = b
+                    s = b[k]
+                    for j in range(k):
+                        s -= mm[k, j] * b[j]
+                    b[k] = s / mm[k, k]
+                for k in range(5, -1, -1):  # Lᵀ y = z
+                    s = b[k]
+                    for j in range(k + 1, 6):
+                        s -= mm[j, k] * b[j]
+                    b[k] = s / mm[k, k]
+                for i in range(m):
+                    s = tref[i]
+                    for k in range(6):
+                        s -= wmat[k, i] * b[k]
+                    t[i] = s
+                    if s < lo - _FEAS_TOL_N or s > hi + _FEAS_TOL_N:
+                        status = 1
+        status_o[n] = status
+        if status:
+            continue
+        marg = np.inf
+        for i in range(m):
+            marg = min(marg, t[i] - lo, hi - t[i])
+        margin_o[n] = marg
+        for i in range(m):
+            ti = t[i]
+            tension_o[n, i] = ti
+            sc_e = es / (ti + es) if elastic else 1.0
+            outer = const_len[i] + lr[i]
+            target = cut_len[i] - outer * sc_e
+            k_n = prof_n[i]
+            th_b, r_b, w_b, sl_b = prof_th, prof_r, prof_w, prof_sl
+            rp, d, psi, cfg = wrp[i], wd[i], wpsi[i], wcfg[i]
+            # the span is remembered with its radius: on a flat piece of r_e(θ) it is not computed again
+            r_last = r_b[i, 0]
+            lw = span0[i]
+            th = _angle_for_wound(th_b, r_b, w_b, sl_b, i, k_n, target - sc_e * lw)
+            done = False
+            for _ in range(_MAX_FIXED_POINT):
+                r = _radius_at(th_b, r_b, sl_b, i, k_n, th)
+                if r == r_last:  # the next step would repeat this one exactly: θ has converged
+                    break
+                lw = _winch_span(r, rp, d, psi, cfg)
+                r_last = r
+                th_new = _angle_for_wound(th_b, r_b, w_b, sl_b, i, k_n, target - sc_e * lw)
+                moved = abs(th_new - th) >= _THETA_TOL_RAD
+                th = th_new
+                if not moved:
+                    done = True
+                    break
+            if done or _ == _MAX_FIXED_POINT - 1:  # r and lw are those of the θ before the last step
+                r = _radius_at(th_b, r_b, sl_b, i, k_n, th)
+                if r != r_last:
+                    lw = _winch_span(r, rp, d, psi, cfg)
+            theta_o[n, i] = th
+            radius_o[n, i] = r
+            l_winch_o[n, i] = lw
+            wound_o[n, i] = target - sc_e * lw
+            length = lw + outer
+            length_o[n, i] = length
+            free_o[n, i] = length * sc_e
+            torque_o[n, i] = ti * r
+            if layered[i]:
+                layer_o[n, i] = max(int(math.floor((th - theta_end[i]) / (2.0 * math.pi))) + 1, 0)
+            else:
+                layer_o[n, i] = 0
+
+
+if numba is not None:
+    _inline = numba.njit(inline="always", error_model="numpy")
+    _seg = _inline(_seg)
+    _radius_at = _inline(_radius_at)
+    _angle_for_wound = _inline(_angle_for_wound)
+    _winch_span = _inline(_winch_span)
+    inverse_chain = _njit(_inverse_chain)
+else:
+    inverse_chain = None
