@@ -4,7 +4,8 @@
 
 Reports: (1) geometry + winch — frame pulleys (eqs. 1–11), winch pulleys and the exact winding inverse
 (eqs. 12–18, 19, 22) at given tensions; (2) the full chain with the exact tension distribution;
-(3) the feasibility check used by the planner. Targets: ≥ 300 000 and ≥ 50 000 poses/s.
+(3) the feasibility check used by the planner; (4) the full chain on the numpy reference path.
+Targets: ≥ 300 000 and ≥ 1 000 000 poses/s.
 """
 
 from __future__ import annotations
@@ -47,10 +48,13 @@ def main() -> None:
     tensions = np.full((n, 8), 30.0)
     rows = [
         ("geometry + winch (given tensions)", lambda: robot.inverse(poses, tensions_n=tensions), 300_000),
-        ("full chain, exact tension distribution", lambda: robot.inverse(poses), 50_000),
+        ("full chain, exact tension distribution", lambda: robot.inverse(poses), 1_000_000),
         ("feasibility check (check_poses)", lambda: robot.check_poses(poses), None),
+        ("full chain, numpy reference path", lambda: robot.inverse_numpy(poses), None),
     ]
-    print(f"{n} poses, best of {args.repeat}, one thread")
+    robot.inverse(poses[:2])  # the compiled chain loads (or compiles, the first time) before timing
+    path = "compiled chain (model/kernel.py)" if robot.use_kernel else "numpy path (numba not available)"
+    print(f"{n} poses, best of {args.repeat}, one thread, {path}")
     for name, fn, target in rows:
         t = best_of(fn, args.repeat)
         rate = n / t

@@ -44,28 +44,32 @@ def available() -> bool:
     return numba is not None
 
 
-def _seg(xs, i, k_n, x):
-    """Largest k in [0, k_n − 2] with xs[k] ≤ x (searchsorted(side='right') − 1, clipped): a branch-free
-    count, faster than a bisection on the ~20 breakpoints of a winch (no mispredicted jumps)."""
+def _seg(xs, i, k_n, x, hint):
+    """Largest k in [0, k_n − 2] with xs[i, k] ≤ x (searchsorted(side='right') − 1, clipped), tried first at
+    `hint` (the piece found last time: consecutive poses and steps rarely leave it), else a branch-free count
+    over the ~20 breakpoints of a winch. The answer is the same either way."""
+    if (hint == 0 or xs[i, hint] <= x) and (hint == k_n - 2 or x < xs[i, hint + 1]):
+        return hint
     k = 0
     for j in range(1, k_n - 1):
         k += xs[i, j] <= x
     return k
 
 
-def _radius_at(th_b, r_b, sl_b, i, k_n, th):
-    """np.interp(th, th_b[i], r_b[i]): the piecewise-linear r_e(θ) of cable i, clamped at both ends."""
+def _radius_at(th_b, r_b, sl_b, i, k_n, th, hint):
+    """np.interp(th, th_b[i], r_b[i]): the piecewise-linear r_e(θ) of cable i, clamped at both ends; and the
+    piece (the next hint)."""
     if th <= th_b[i, 0]:
-        return r_b[i, 0]
+        return r_b[i, 0], 0
     if th >= th_b[i, k_n - 1]:
-        return r_b[i, k_n - 1]
-    k = _seg(th_b, i, k_n, th)
-    return sl_b[i, k] * (th - th_b[i, k]) + r_b[i, k]
+        return r_b[i, k_n - 1], k_n - 2
+    k = _seg(th_b, i, k_n, th, hint)
+    return sl_b[i, k] * (th - th_b[i, k]) + r_b[i, k], k
 
 
-def _angle_for_wound(th_b, r_b, w_b, sl_b, i, k_n, w):
-    """RadiusProfile.angle_for_wound of cable i for one value."""
-    k = _seg(w_b, i, k_n, w)
+def _angle_for_wound(th_b, r_b, w_b, sl_b, i, k_n, w, hint):
+    """RadiusProfile.angle_for_wound of cable i for one value; and the piece (the next hint)."""
+    k = _seg(w_b, i, k_n, w, hint)
     t0 = th_b[i, k]
     r0 = r_b[i, k]
     if w_b[i, 0] <= w <= w_b[i, k_n - 1]:
@@ -74,7 +78,7 @@ def _angle_for_wound(th_b, r_b, w_b, sl_b, i, k_n, w):
         slope = 0.0
     dw = w - w_b[i, k]
     disc = math.sqrt(max(r0 * r0 + 2.0 * slope * dw, 0.0))
-    return t0 + 2.0 * dw / (r0 + disc)
+    return t0 + 2.0 * dw / (r0 + disc), k
 
 
 def _winch_span(r_e, r_p, d, psi, cfg):
@@ -91,8 +95,8 @@ def _winch_span(r_e, r_p, d, psi, cfg):
 
 def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
                    anchors, pp, rot, rpl, const_len, cut_len,
-                   prof_th, prof_r, prof_w, prof_sl, prof_n, wrp, wd, wpsi, wcfg, span0, layered, theta_end,
-                   es, lo, hi, tref, weight_n, cog,
+                   prof_th, prof_r, prof_w, prof_sl, prof_n, wrp, wd, wpsi, wcfg, span0, span_tab, layered, theta_end,
+                   es, weight_n, cog, lo, hi, tref,
                    l_robot_o, l_winch_o, length_o, free_o, tension_o, theta_o, radius_o, layer_o,
                    torque_o, wound_o, status_o, margin_o, u_o, r_o):
     """The whole inverse chain for N poses; see the module text. status_o: 0 done, 1 the distribution's
@@ -105,6 +109,8 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
     t = np.empty(m)
     mm = np.empty((6, 6))
     b = np.empty(6)
+    hint_w = np.zeros(m, dtype=np.int64)  # the pieces of r_e(θ) each cable was on at the last pose
+    hint_t = np.zeros(m, dtype=np.int64)
     for n in range(n_pose):
         a_ang, b_ang, c_ang = poses[n, 3], poses[n, 4], poses[n, 5]
         ca, sa = math.cos(a_ang), math.sin(a_ang)
@@ -134,12 +140,15 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
             d = math.sqrt(mx * mx + z * z)
             q1 = min(max(z / d, -1.0), 1.0)
             q2 = min(max(rp / d, -1.0), 1.0)
-            beta = math.acos(q1) + math.asin(q2)
-            # cos β and sin β of β = acos q1 + asin q2 by the sum formulas (acos ∈ [0, π], asin ∈ [−π/2, π/2])
+            # β = acos q1 + asin q2 (in [0, 3π/2]: q2 = r_p/d > 0): its cosine and sine by the sum formulas,
+            # β itself by one atan2 (one libm call instead of two; acos is the slowest of them)
             s1 = math.sqrt(1.0 - q1 * q1)
             c2 = math.sqrt(1.0 - q2 * q2)
             cos_b = q1 * c2 - s1 * q2
             sin_b = s1 * c2 + q1 * q2
+            beta = math.atan2(sin_b, cos_b)
+            if beta < 0.0:
+                beta += 2.0 * math.pi
             sx2 = rho - rp * (1.0 - cos_b)
             sz = z - rp * sin_b
             span = math.sqrt(sx2 * sx2 + sz * sz)
@@ -245,24 +254,28 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
             # the span is remembered with its radius: on a flat piece of r_e(θ) it is not computed again
             r_last = r_b[i, 0]
             lw = span0[i]
-            th = _angle_for_wound(th_b, r_b, w_b, sl_b, i, k_n, target - sc_e * lw)
+            th, kw = _angle_for_wound(th_b, r_b, w_b, sl_b, i, k_n, target - sc_e * lw, hint_w[i])
             done = False
+            kt = hint_t[i]
             for _ in range(_MAX_FIXED_POINT):
-                r = _radius_at(th_b, r_b, sl_b, i, k_n, th)
+                r, kt = _radius_at(th_b, r_b, sl_b, i, k_n, th, kt)
                 if r == r_last:  # the next step would repeat this one exactly: θ has converged
                     break
-                lw = _winch_span(r, rp, d, psi, cfg)
+                # on a flat piece r is that piece's breakpoint radius exactly, whose span is tabulated
+                lw = span_tab[i, kt] if sl_b[i, kt] == 0.0 and r == r_b[i, kt] else _winch_span(r, rp, d, psi, cfg)
                 r_last = r
-                th_new = _angle_for_wound(th_b, r_b, w_b, sl_b, i, k_n, target - sc_e * lw)
+                th_new, kw = _angle_for_wound(th_b, r_b, w_b, sl_b, i, k_n, target - sc_e * lw, kw)
                 moved = abs(th_new - th) >= _THETA_TOL_RAD
                 th = th_new
                 if not moved:
                     done = True
                     break
             if done or _ == _MAX_FIXED_POINT - 1:  # r and lw are those of the θ before the last step
-                r = _radius_at(th_b, r_b, sl_b, i, k_n, th)
+                r, kt = _radius_at(th_b, r_b, sl_b, i, k_n, th, kt)
                 if r != r_last:
-                    lw = _winch_span(r, rp, d, psi, cfg)
+                    lw = span_tab[i, kt] if sl_b[i, kt] == 0.0 and r == r_b[i, kt] else _winch_span(r, rp, d, psi,
+                                                                                                   cfg)
+            hint_w[i], hint_t[i] = kw, kt
             theta_o[n, i] = th
             radius_o[n, i] = r
             l_winch_o[n, i] = lw

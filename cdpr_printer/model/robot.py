@@ -169,19 +169,22 @@ class CableRobot:
         cables = self.machine.cables
         plat = self.machine.platform
         c = np.ascontiguousarray
-        return dict(
-            anchors=c(self.anchors, dtype=float), pp=c(self.pulley_points_m), rot=c(self.rot, dtype=float),
-            rpl=c(self.r_p[:, 0]), const_len=c(self.const_length_m, dtype=float),
-            cut_len=c(self.cut_length_m, dtype=float), prof_th=c(prof[0]), prof_r=c(prof[1]), prof_w=c(prof[2]), prof_sl=slope,
-            prof_n=np.array([len(p.theta) for p in self.profiles], dtype=np.int64),
-            wrp=c(self.winch_r_p, dtype=float), wd=np.hypot(mx, self.disk_centre[:, 1]),
-            wpsi=np.arctan2(self.disk_centre[:, 1], mx),
-            wcfg=np.array(self.configuration, dtype=np.int64),
-            layered=np.array([cb.winch.kind == "layered" for cb in cables]),
-            theta_end=np.array([cb.winch.theta_end_rad for cb in cables], dtype=float),
-            weight_n=float(plat.mass_kg * GRAVITY_M_S2), cog=np.array(plat.cog_m, dtype=float),
-            span0=np.array([winch_span(p.radius[0], rp, e[0], e[1], cfg)[0] for p, rp, e, cfg in zip(
-                self.profiles, self.winch_r_p, self.disk_centre, self.configuration, strict=True)]))
+        winches = list(zip(self.winch_r_p, self.disk_centre, self.configuration, strict=True))
+        # in the order of kernel.inverse_chain's arguments, from `anchors` to `cog`
+        return (
+            c(self.anchors, dtype=float), c(self.pulley_points_m), c(self.rot, dtype=float), c(self.r_p[:, 0]),
+            c(self.const_length_m, dtype=float), c(self.cut_length_m, dtype=float),
+            c(prof[0]), c(prof[1]), c(prof[2]), slope,
+            np.array([len(p.theta) for p in self.profiles], dtype=np.int64),
+            c(self.winch_r_p, dtype=float), np.hypot(mx, self.disk_centre[:, 1]),
+            np.arctan2(self.disk_centre[:, 1], mx), np.array(self.configuration, dtype=np.int64),
+            np.array([winch_span(p.radius[0], rp, e[0], e[1], cfg)[0]  # span at the clamp radius
+                      for p, (rp, e, cfg) in zip(self.profiles, winches, strict=True)]),
+            np.array([winch_span(row, rp, e[0], e[1], cfg)[0]  # span at each breakpoint radius
+                      for row, (rp, e, cfg) in zip(prof[1], winches, strict=True)]),
+            np.array([cb.winch.kind == "layered" for cb in cables]),
+            np.array([cb.winch.theta_end_rad for cb in cables], dtype=float),
+            float(self.es_n), float(plat.mass_kg * GRAVITY_M_S2), np.array(plat.cog_m, dtype=float))
 
     # --- winding radius and tension from torque ------------------------------------------------------
 
@@ -352,10 +355,7 @@ class CableRobot:
         tref = np.ascontiguousarray(np.broadcast_to(np.asarray(t_ref, dtype=float), (m,)))
         c = self._kernel_consts
         kernel.inverse_chain(
-            np.ascontiguousarray(p), tens, wext, given, has_wext, bool(elastic),
-            c["anchors"], c["pp"], c["rot"], c["rpl"], c["const_len"], c["cut_len"],
-            c["prof_th"], c["prof_r"], c["prof_w"], c["prof_sl"], c["prof_n"], c["wrp"], c["wd"], c["wpsi"], c["wcfg"],
-            c["span0"], c["layered"], c["theta_end"], float(self.es_n), float(lo), float(hi), tref, c["weight_n"], c["cog"],
+            np.ascontiguousarray(p), tens, wext, given, has_wext, bool(elastic), *c, float(lo), float(hi), tref,
             out["l_robot"], out["l_winch"], out["length"], out["free"], out["tension"], out["theta"],
             out["radius"], out["layer"], out["torque"], out["wound"], out["status"], out["margin"],
             out["u"], out["r"])
@@ -471,6 +471,26 @@ class CableRobot:
     def _evaluate(self, poses, velocities, margin_n):
         """One geometry, one tension distribution (bounds shrunk by the margin) and one winch solution per
         pose; returns the limit codes, cables, amounts, the margin used, tensions, torques and winch rates."""
+        if self._kernel_applies(None):
+            return self._evaluate_kernel(poses, velocities, margin_n)
+        return self._evaluate_numpy(poses, velocities, margin_n)
+
+    def _evaluate_kernel(self, poses, velocities, margin_n):
+        p = as_poses(poses)
+        m = self.margin_n if margin_n is None else margin_n
+        want = velocities is not None
+        out, feasible, margin, limiting = self._kernel_tensions(p, None, None, True, m, want_geo=want)
+        torque = out["torque"]
+        kind, cable, amount = self._classify(feasible, limiting, margin, out["wound"].T, torque.T)
+        rates = None
+        if want:
+            q = as_poses(velocities)
+            u, r = out["u"], out["r"]  # (N, 8, 3)
+            v = q[:, None, :3] + np.cross(angular_velocity(p, q)[:, None, :], r)
+            rates = np.einsum("nij,nij->ni", u, v) / out["radius"]  # winding in at −dl/dt / r_e
+        return kind, cable, amount, margin + m, out["tension"], torque, rates
+
+    def _evaluate_numpy(self, poses, velocities, margin_n):
         p = as_poses(poses)
         m = self.margin_n if margin_n is None else margin_n
         geo = self.geometry(p)

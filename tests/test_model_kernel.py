@@ -1,0 +1,106 @@
+"""The compiled inverse chain (model/kernel.py) against the numpy reference path of the same model.
+
+The reference is `CableRobot.inverse_numpy` / `_evaluate_numpy`: cable-major numpy with a QR of Wᵀ for the
+tension distribution, a different algorithm from the kernel's Cholesky of W Wᵀ, its per-piece winding search
+and its fused fixed point. Poses range well past the feasible workspace, so that the projection onto the
+tension polygon, the layer transitions and every limit kind are exercised.
+"""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from machines import make_machine
+
+from cdpr_printer.model import kernel
+from cdpr_printer.model.robot import CableRobot
+
+pytestmark = pytest.mark.skipif(not kernel.available(), reason="numba is not installed")
+
+ROBOTS = {(name, kind): CableRobot(make_machine(name, winch_kind=kind))
+          for name in ("init_x", "optim") for kind in ("layered", "spiral", "drum")}
+
+FIELDS = ("l_robot_m", "l_winch_m", "length_m", "free_length_m", "tension_n", "motor_angle_rad", "radius_m",
+          "torque_nm", "wound_m", "margin_n")
+
+
+def poses_from(seed: int, n: int, reach: float, tilt: float) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    p = np.empty((n, 6))
+    p[:, :3] = rng.uniform(-reach, reach, (n, 3))
+    p[:, 3:] = rng.uniform(-tilt, tilt, (n, 3))
+    return p
+
+
+def assert_same_inverse(a, b):
+    for f in FIELDS:
+        np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-10, atol=1e-9, err_msg=f)
+    np.testing.assert_array_equal(a.layer, b.layer)
+    np.testing.assert_array_equal(a.feasible, b.feasible)
+    np.testing.assert_array_equal(a.reason, b.reason)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31), key=st.sampled_from(sorted(ROBOTS)), elastic=st.booleans(),
+       reach=st.sampled_from([0.1, 0.3, 0.48]), tilt=st.sampled_from([0.02, 0.2, 0.5]))
+def test_compiled_inverse_equals_the_numpy_reference(seed, key, elastic, reach, tilt):
+    robot = ROBOTS[key]
+    p = poses_from(seed, 300, reach, tilt)
+    assert_same_inverse(robot.inverse(p, elastic=elastic), robot.inverse_numpy(p, elastic=elastic))
+
+
+def test_the_comparison_covers_projections_transitions_and_every_limit():
+    """The poses of the test above reach what they must: optima outside the bounds (projected), poses with
+    no distribution at all, cables on a layer's transition ramp, and a pose of each kind of failure."""
+    robot = ROBOTS[("init_x", "layered")]
+    p = poses_from(1, 20000, 0.48, 0.5)
+    ref = robot.inverse_numpy(p)
+    kinds = set(ref.reason)
+    assert {"", "no tension distribution within limits"} <= kinds
+    on_ramp = np.zeros(ref.radius_m.shape, dtype=bool)
+    for i, prof in enumerate(robot.profiles):
+        k = np.clip(np.searchsorted(prof.theta, ref.motor_angle_rad[:, i]) - 1, 0, len(prof.theta) - 2)
+        on_ramp[:, i] = prof.radius[k + 1] != prof.radius[k]
+    assert on_ramp.any()
+    fast = robot.inverse(p)
+    assert_same_inverse(fast, ref)
+    t = robot.t_ref_n
+    near = poses_from(2, 2000, 0.1, 0.02)
+    projected = robot.inverse_numpy(near)
+    assert np.any(np.abs(projected.tension_n - t).max(axis=1) > 1.0)  # some are pulled off t_ref
+
+
+def test_given_tensions_inertia_and_extra_wrench_follow_the_reference():
+    robot = ROBOTS[("optim", "layered")]
+    p = poses_from(3, 500, 0.15, 0.1)
+    rng = np.random.default_rng(4)
+    tensions = rng.uniform(5.0, 120.0, (500, 8))  # some past the limits
+    assert_same_inverse(robot.inverse(p, tensions_n=tensions), robot.inverse_numpy(p, tensions_n=tensions))
+    accel = rng.normal(0.0, 3.0, (500, 6))
+    extra = np.array([1.0, -2.0, 0.5, 0.01, 0.02, -0.01])
+    assert_same_inverse(robot.inverse(p, accel=accel, extra_wrench=extra),
+                        robot.inverse_numpy(p, accel=accel, extra_wrench=extra))
+
+
+@pytest.mark.parametrize("margin_n", [None, 0.0, 8.0])
+def test_compiled_evaluate_equals_the_numpy_reference(margin_n):
+    robot = ROBOTS[("init_x", "layered")]
+    p = poses_from(5, 3000, 0.4, 0.3)
+    vel = np.random.default_rng(6).normal(0.0, 0.1, (3000, 6))
+    fast = robot._evaluate_kernel(p, vel, margin_n)
+    ref = robot._evaluate_numpy(p, vel, margin_n)
+    for name, a, b in zip(("kind", "cable"), fast[:2], ref[:2], strict=True):
+        np.testing.assert_array_equal(a, b, err_msg=name)
+    for name, a, b in zip(("amount", "margin", "tension", "torque", "rates"), fast[2:], ref[2:], strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-9, err_msg=name)
+    assert len(set(fast[0].tolist())) >= 2  # feasible and failing poses both compared
+
+
+def test_single_poses_and_the_switch_to_the_numpy_path():
+    robot = CableRobot(make_machine("init_x"))
+    pose = np.array([0.01, -0.02, 0.03, 0.01, 0.0, -0.02])
+    fast = robot.inverse(pose)
+    robot.use_kernel = False
+    slow = robot.inverse(pose)
+    assert_same_inverse(fast, slow)
+    assert fast.motor_angle_rad.shape == (1, 8)
