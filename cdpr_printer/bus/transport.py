@@ -5,7 +5,9 @@
         .attach(channels: [Channel]) -> None       start delivering received frames to Channel.handle
         .exchange() -> None                        frames were just sent: let every answer that can come, come
         .detach() -> None                          stop delivering (before the buses shut down)
-    PumpedTransport(peer: InProcessPeer)   drives in this process, no threads: after every send the peer
+    PumpedTransport(peer: InProcessPeer)   drives in this process, no threads, frames on `bus.local.LocalBus`
+        (a python-can bus that does not copy them; a python-can `virtual` bus on the channel id sees them too):
+        after every send the peer
         handles its frames (`peer.process()`) and the master drains its receive queues, so every SDO is
         answered before canopen's SDO client waits and every cycle's TPDOs are in before the cycle returns;
         with a virtual clock the run is deterministic and as fast as the CPU allows
@@ -25,6 +27,7 @@ import can
 import canopen
 
 from cdpr_printer.bus.frames import Frame
+from cdpr_printer.bus.local import LocalBus
 from cdpr_printer.bus.od import SYNC_COB_ID
 from cdpr_printer.config.machine import BusChannel
 
@@ -100,7 +103,8 @@ class PumpedTransport:
         self._pumping = False
 
     def open(self, channel: BusChannel) -> can.BusABC:
-        return can.Bus(interface="virtual", channel=self.peer.channel_id(channel.name), receive_own_messages=False)
+        # the peer handles every frame before the master sends it again: no copy needed (bus/local.py)
+        return LocalBus(channel=self.peer.channel_id(channel.name), receive_own_messages=False)
 
     def attach(self, channels: list[Channel]) -> None:
         self._channels = list(channels)

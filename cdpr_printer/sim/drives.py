@@ -54,6 +54,7 @@ from canopen.sdo import SdoAbortedError
 from cdpr_printer.bus import cia402
 from cdpr_printer.bus.cia402 import State
 from cdpr_printer.bus.frames import Frame
+from cdpr_printer.bus.local import LocalBus
 from cdpr_printer.bus.od import (
     CSP_MODE,
     EDS_PATH,
@@ -148,7 +149,7 @@ class SimulatedDrives:
             cid = f"{ch.channel}@sim{tag}"
             self._channel_ids[ch.name] = cid
             if bus_factory is None:
-                bus = can.Bus(interface="virtual", channel=cid, receive_own_messages=False)
+                bus = LocalBus(channel=cid, receive_own_messages=False)  # python-can's virtual copies each frame
             else:
                 bus = bus_factory(ch)
             network = canopen.Network(bus)  # no Notifier: process() delivers frames
