@@ -1,5 +1,6 @@
 """Klipper's extended commands that Mainsail and Fluidd send, on top of the `Host`: SAVE_GCODE_STATE,
-RESTORE_GCODE_STATE, SET_HEATER_TEMPERATURE, TURN_OFF_HEATERS, SET_FAN_SPEED, SET_GCODE_OFFSET.
+RESTORE_GCODE_STATE, TURN_OFF_HEATERS, SET_FAN_SPEED, SET_GCODE_OFFSET
+(SET_HEATER_TEMPERATURE and TEMPERATURE_WAIT are G-code commands of gcode/peripherals.py, which `check` follows).
 
     register(host)     adds them to the host's G-code registry (once per host), help texts in HELP
 
@@ -21,7 +22,6 @@ from cdpr_printer.gcode.parser import GCodeLine
 HELP = {
     "SAVE_GCODE_STATE": "Save the G-code state (modes, speed, factors, position): NAME= (default: default)",
     "RESTORE_GCODE_STATE": "Restore a saved G-code state: NAME=, MOVE=1 to go back to its position, MOVE_SPEED= (mm/s)",
-    "SET_HEATER_TEMPERATURE": "Set a heater's target: HEATER=extruder or heater_bed, TARGET= (degC), no wait",
     "TURN_OFF_HEATERS": "Turn every heater off",
     "SET_FAN_SPEED": "Set the part fan: FAN=fan SPEED= (0..1)",
     "SET_GCODE_OFFSET": "Offset the G-code frame: X= Y= Z= (mm) or X_ADJUST= Y_ADJUST= Z_ADJUST=, MOVE=1 to follow it",
@@ -67,16 +67,6 @@ def register(host) -> None:
         for f in _STATE_FIELDS:
             setattr(st, f, getattr(state, f))
 
-    def set_heater(line: GCodeLine) -> None:
-        heater = line.params.get("HEATER", "")
-        if heater not in HEATERS:
-            raise _error(line, f"HEATER={heater!r}: this printer has {', '.join(HEATERS)}")
-        target = g.number(line, "TARGET", 0.0)
-        cfg = host.machine.heaters[HEATERS[heater]]
-        if target != 0 and not cfg.min_temp_c <= target <= cfg.max_temp_c:
-            raise _error(line, f"TARGET={target:g} degC is outside [{cfg.min_temp_c:g}, {cfg.max_temp_c:g}]")
-        host.set_temperature(HEATERS[heater], target, False)
-
     def turn_off_heaters(line: GCodeLine) -> None:
         for h in host.heaters.by_name.values():
             h.off()
@@ -119,7 +109,6 @@ def register(host) -> None:
     r = g.register
     r("SAVE_GCODE_STATE", save_state, HELP["SAVE_GCODE_STATE"])
     r("RESTORE_GCODE_STATE", restore_state, HELP["RESTORE_GCODE_STATE"])
-    r("SET_HEATER_TEMPERATURE", set_heater, HELP["SET_HEATER_TEMPERATURE"])
     r("TURN_OFF_HEATERS", turn_off_heaters, HELP["TURN_OFF_HEATERS"])
     r("SET_FAN_SPEED", set_fan, HELP["SET_FAN_SPEED"])
     r("SET_GCODE_OFFSET", set_offset, HELP["SET_GCODE_OFFSET"])
