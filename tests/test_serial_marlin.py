@@ -209,3 +209,35 @@ def test_m108_breaks_a_heat_wait_and_keeps_the_target(weak_heater_cfg, tmp_path)
     finally:
         port.close()
         server.close()
+
+
+REPORT = re.compile(r"^(?:ok )?T:([0-9.]+) /([0-9.]+) B:[0-9.]+ /[0-9.]+ @:([0-9]+) B@:[0-9]+$")
+
+
+def report(lines: list[str]) -> tuple[str, str, str]:
+    """(temperature, target, power) of an M105 answer."""
+    found = [m for m in map(REPORT.match, lines) if m]
+    assert found, lines
+    return found[0].groups()
+
+
+def test_a_preheat_on_wall_time_heats_while_nothing_moves(cfg, tmp_path):
+    """OctoPrint's temperature tab: M104 with no motion at all. The heaters have their own loop on wall time,
+    so the nozzle warms while the port is idle, and M104 S0 takes the power to 0 at once (issue 18 item 1)."""
+    server = Server(cfg, tmp_path, "preheat", fast=False)
+    port = Port(server.link)
+    try:
+        assert port.ask("M104 S200") == ["ok"]
+        for _ in range(600):  # the event: a report above room temperature (each M105 is one round trip)
+            t_c, target_c, power = report(port.ask("M105"))
+            if float(t_c) > 26.0:
+                break
+        else:
+            raise AssertionError(f"the nozzle did not warm while idle: {port.seen[-3:]}")
+        assert float(target_c) == 200.0 and int(power) == 127  # far below the target: full power
+        assert port.ask("M104 S0") == ["ok"]
+        t_c, target_c, power = report(port.ask("M105"))
+        assert float(target_c) == 0.0 and int(power) == 0
+    finally:
+        port.close()
+        server.close()

@@ -303,13 +303,13 @@ def cfg(tmp_path_factory) -> Path:
 
 
 class Server:
-    """`cdpr-printer serve --fast` in a subprocess, with its link in tmp_path."""
+    """`cdpr-printer serve --fast` (or on wall time) in a subprocess, with its link in tmp_path."""
 
-    def __init__(self, cfg: Path, tmp_path: Path, name: str):
+    def __init__(self, cfg: Path, tmp_path: Path, name: str, fast: bool = True):
         self.link = tmp_path / f"{name}-printer"
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "cdpr_printer", "serve", "--fast", "--link", str(self.link), "--config", str(cfg),
-             "--state-dir", str(tmp_path / f"{name}-state")], stderr=subprocess.PIPE, text=True)
+            [sys.executable, "-m", "cdpr_printer", "serve", *(["--fast"] if fast else []), "--link", str(self.link),
+             "--config", str(cfg), "--state-dir", str(tmp_path / f"{name}-state")], stderr=subprocess.PIPE, text=True)
         self.log: list[str] = []
         for line in self.proc.stderr:
             self.log.append(line)

@@ -18,7 +18,7 @@ import threading
 from pathlib import Path
 
 from cdpr_printer.errors import CdprError, GCodeError
-from cdpr_printer.frontends.options import add_fast_option, add_state_args, pace, time_base
+from cdpr_printer.frontends.options import add_fast_option, add_state_args, realtime_for, time_base
 from cdpr_printer.gcode.parser import command_word
 from cdpr_printer.host import commands as console_commands
 from cdpr_printer.host.host import Host
@@ -170,8 +170,7 @@ def run(args) -> int:
             sys.stdout.write(str(message).rstrip("\n") + "\n")
             sys.stdout.flush()
 
-    host = open_host(args, "console", respond=write)
-    pace(host, args.fast)
+    host = open_host(args, "console", respond=write, realtime=realtime_for(args.fast))
     console_commands.register(host)
     interactive = sys.stdin.isatty()
     state_dir = args.state_dir or default_state_dir()

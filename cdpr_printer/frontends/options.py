@@ -3,15 +3,14 @@
   add_state_args(parser)         --state-dir, --sim-fault, --log
 
   add_fast_option(parser)        --fast: the simulated bus on virtual time, as fast as the CPU allows
-  pace(host, fast)               without --fast the simulated bus stays on its virtual clock and the host
-                                 paces it to wall time, so motion takes its real time and ESTOP lands mid-move
+  realtime_for(fast)             the Host's `realtime`: without --fast the simulated bus stays on its virtual
+                                 clock and the host paces it to wall time, so motion takes its real time, ESTOP
+                                 lands mid-move and the heaters run on their wall-time loop while idle
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-
-from cdpr_printer.host.host import Host
 
 FAST_HELP = "simulated bus: run on virtual time as fast as the CPU allows (default: wall time)"
 
@@ -20,9 +19,11 @@ def add_fast_option(parser) -> None:
     parser.add_argument("--fast", action="store_true", help=FAST_HELP)
 
 
-def pace(host: Host, fast: bool) -> None:
-    if not fast:
-        host.realtime = True
+def realtime_for(fast: bool) -> bool | None:
+    """What `open_host(..., realtime=)` takes: paced to the wall clock unless --fast (then the default: a
+    virtual clock runs free, a real one is real). Given at construction, because the Host chooses its heater
+    loop (host/heater_loop.py) from it."""
+    return None if fast else True
 
 
 def time_base(fast: bool) -> str:

@@ -47,7 +47,7 @@ from pathlib import Path
 
 from cdpr_printer.errors import CdprError, GCodeError, GCodeErrorKind
 from cdpr_printer.frontends.api_socket import add_api_args, gcode_dir_of
-from cdpr_printer.frontends.options import add_fast_option, add_state_args, pace, time_base
+from cdpr_printer.frontends.options import add_fast_option, add_state_args, realtime_for, time_base
 from cdpr_printer.gcode.framing import unframe
 from cdpr_printer.gcode.parser import command_word, parse_line
 from cdpr_printer.host import commands as console_commands
@@ -477,9 +477,8 @@ def start_api(host: Host, args, gcode_lock):
 
 
 def run(args) -> int:
-    host = open_host(args, "serve", respond=lambda m: print(m, file=sys.stderr))
+    host = open_host(args, "serve", respond=lambda m: print(m, file=sys.stderr), realtime=realtime_for(args.fast))
     host.bound_lookahead(BLOCK_BUFFER_SIZE)  # one ok per move as the queue frees, as Marlin's block buffer
-    pace(host, args.fast)
     console_commands.register(host)
     port = None
     server = None

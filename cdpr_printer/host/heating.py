@@ -1,7 +1,7 @@
 """The host's heater and fan hooks: what M104/M109/M140/M190/M106/M105/M108 ask, with the heaters' own loop.
 
     Heating      the Host's part that heats (a mixin on the Host's heaters, clock, realtime, bus, gcode,
-                 _abort, _deferred, hold, flush, respond and request_stop)
+                 planner, _abort, _deferred, hold, flush, respond and request_stop)
         ._init_heating()         the heater loop (host/heater_loop.py) and the wait's events; Host.__init__
         .heat_loop               the loop: started by Host.start, closed by Host.close
         .set_temperature(heater, celsius, wait, tolerance_c=None)   wait: hold the drives until at target
@@ -60,7 +60,11 @@ class Heating:
             return temps
 
     def _at_motion(self, action) -> None:
-        """Run action when the stream reaches the G-code line being executed now."""
+        """Run action when the stream reaches the G-code line being executed now: at once when no move is
+        queued ahead of it (as Klipper's look-ahead callbacks), else when the stream reaches its line."""
+        if not self._deferred and self.planner.queued_moves == 0:
+            action()
+            return
         self._deferred.append((self.gcode.lines, action))
 
     def _run_deferred(self, up_to_line: float) -> None:
