@@ -17,7 +17,7 @@ from cdpr_printer.errors import GCodeError
 from cdpr_printer.host.heater_loop import HEATER_PERIOD_S as P
 from cdpr_printer.host.heater_loop import VirtualHeaterLoop, WallHeaterLoop
 from cdpr_printer.host.heaters import HeaterFault, Heaters, SimulatedThermal
-from cdpr_printer.host.host import Host
+from cdpr_printer.host.host import Host, StopRequested
 from cdpr_printer.launch import make_host
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.sim.world import SimWorld
@@ -206,3 +206,19 @@ def test_close_switches_the_heaters_off_and_ends_the_loop(tmp_path):
     host.close()
     assert bed.target_c == 0 and bed.power == 0
     assert threads and not any(t.is_alive() for t in threads)
+
+
+def test_a_heater_change_queued_with_moves_that_a_stop_cancels_never_heats(host):
+    host.run_line("G28")
+    host.run_line("G1 X10 F3000")
+    host.run_line("M104 S200")  # takes effect when the stream reaches it
+    host.run_line("G1 X20 F3000")
+    host.request_stop("test")
+    with pytest.raises(StopRequested):
+        host.flush()
+    host.coordinated_stop("test")
+    host.reenable()
+    host.run_line("G4 S1")
+    host.flush()
+    h = host.heaters["extruder"]
+    assert h.target_c == 0 and h.power == 0 and h.temperature_c == pytest.approx(HOT.ambient_c)

@@ -68,9 +68,11 @@ class Heating:
             self._deferred.popleft()[1]()
 
     def _set_target(self, name: str, celsius: float) -> None:
-        """The target now, on the loop's time; after a stop request only 0 (the stop switched them off)."""
+        """The target now, on the loop's time; after a stop request only 0 (the stop switched them off, and
+        heating waits for ENABLE)."""
         if celsius > 0 and self._abort.is_set():
-            LOG.info("%s target %.1f °C ignored: a stop is pending", name, celsius)
+            self.respond(f"{name} target {celsius:g} °C not set: the machine is stopped ({self._abort_reason}); "
+                         "ENABLE first")
             return
         with self.heaters.lock:
             self._heater_sync()

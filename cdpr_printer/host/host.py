@@ -450,6 +450,7 @@ class Host(Streaming, Heating, HostHooks):
                 self._collect()
             except (DriveFault, StopRequested, HeaterFault):
                 pass  # the stop we asked for (or a heater change read with the moves, refused in fault)
+        self._deferred.clear()  # heater and fan changes of lines that will not run now
         self.enabled = False
         temps = self._targets_at_stop()
         self.heaters.all_off()
