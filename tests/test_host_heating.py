@@ -222,3 +222,15 @@ def test_a_heater_change_queued_with_moves_that_a_stop_cancels_never_heats(host)
     host.flush()
     h = host.heaters["extruder"]
     assert h.target_c == 0 and h.power == 0 and h.temperature_c == pytest.approx(HOT.ambient_c)
+
+
+def test_a_stop_mid_job_saves_the_targets_and_the_fan_set_before_it_switched_them_off(host, tmp_path):
+    job = tmp_path / "job.gcode"
+    job.write_text("M140 S60\nM106 S128\nG28\nG1 X10 F600\nG1 X-10 F600\nG1 X10 F600\n")
+    host.progress_fn = lambda off, size, line, layer, t: line >= 4 and host.request_stop("test")
+    with pytest.raises(StopRequested):
+        host.run_file(job)
+    assert host.heaters["bed"].target_c == 0 and host.heaters.fan.speed == 0  # off at the stop
+    state = host.load_job()
+    assert state.temperatures_c == {"extruder": 0.0, "bed": 60.0}
+    assert state.fan == pytest.approx(128 / 255)

@@ -10,8 +10,9 @@
         .temperatures() -> str (M105) ; .set_fan(speed 0..1)
         ._at_motion(action)      run action when the stream reaches the G-code line read now
         ._heater_sync()          where the host's clock moves: the loop catches up (virtual) or raises a fault
-        ._heaters_off_for_stop() every heater off now (a stop request, a stop of the drives), keeping the
-                                 targets for the job state; ._targets_at_stop() -> {name: °C} takes them
+        ._heaters_off_for_stop() every heater and the fan off now (a stop request, a stop of the drives),
+                                 keeping what they were set to for the job state; ._targets_at_stop() ->
+                                 ({name: °C}, fan 0..1) takes it
 
 The heaters are under control at every moment from start-up to close, whatever the motion does: on wall
 time the loop is a thread, on the virtual clock it steps exactly with virtual time at every `_heater_sync`
@@ -39,7 +40,7 @@ class Heating:
         self.heat_loop = heater_loop(self.heaters, self.clock, self.realtime, on_fault=self.request_stop,
                                      stopped=lambda: self.bus is not None and self.bus.stopped,
                                      on_stop=self._heaters_off_for_stop)
-        self._stop_targets_c: dict | None = None  # what the heaters were set to when a stop switched them off
+        self._stop_targets_c: tuple[dict, float] | None = None  # heater targets and fan when a stop came
         self.heat_waiting = threading.Event()
         self._heat_break = threading.Event()
 
@@ -49,13 +50,17 @@ class Heating:
     def _heaters_off_for_stop(self) -> None:
         with self.heaters.lock:
             if self._stop_targets_c is None:
-                self._stop_targets_c = {n: h.target_c for n, h in self.heaters.by_name.items()}
+                self._stop_targets_c = self._set_now()
             self.heaters.all_off()
 
-    def _targets_at_stop(self) -> dict:
-        """The targets before the stop switched the heaters off (for the job state to resume with)."""
+    def _set_now(self) -> tuple[dict, float]:
+        return {n: h.target_c for n, h in self.heaters.by_name.items()}, self.heaters.fan.speed
+
+    def _targets_at_stop(self) -> tuple[dict, float]:
+        """The heater targets and the fan before the stop switched them off (for the job state to resume
+        with)."""
         with self.heaters.lock:
-            temps = self._stop_targets_c or {n: h.target_c for n, h in self.heaters.by_name.items()}
+            temps = self._stop_targets_c or self._set_now()
             self._stop_targets_c = None
             return temps
 

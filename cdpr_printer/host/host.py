@@ -452,20 +452,20 @@ class Host(Streaming, Heating, HostHooks):
                 pass  # the stop we asked for (or a heater change read with the moves, refused in fault)
         self._deferred.clear()  # heater and fan changes of lines that will not run now
         self.enabled = False
-        temps = self._targets_at_stop()
+        temps, fan = self._targets_at_stop()
         self.heaters.all_off()
         LOG.warning("coordinated stop: %s", reason)
         if self._job is not None and self._last_sample is not None:
-            self._save_job(reason, temps)
+            self._save_job(reason, temps, fan)
         self._save_world()
 
-    def _save_job(self, reason: str, temps: dict) -> None:
+    def _save_job(self, reason: str, temps: dict, fan: float) -> None:
         line_no = self._last_sample["line_no"]
         snap = next((s for s in reversed(self._snapshots) if s.line <= line_no), None)
         if snap is None:
             return
         job = JobState.stopped_at(reason, self._job["file"], snap, self.pose, self._last_sample["e_m"], temps,
-                                  self.heaters.fan.speed)
+                                  fan)
         save_job(self.job_file, job)
         self.respond(f"job state saved to {self.job_file} (line {snap.line}); resume with print --resume")
 
