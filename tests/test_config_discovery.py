@@ -89,6 +89,10 @@ def test_commands_work_outside_the_repository_on_the_shipped_default(places, cap
 
 def test_config_says_which_file_it_used_and_why(places, capsys):
     work, user = places
+    _cfg(work / "machine.cfg", -180)
+    assert main(["config"]) == 0
+    assert capsys.readouterr().out.splitlines()[0] == f"configuration: machine.cfg (from {FROM_CWD}, {work})"
+    (work / "machine.cfg").unlink()
     _cfg(user / "machine.cfg", -190)
     assert main(["config"]) == 0
     assert capsys.readouterr().out.splitlines()[0] == f"configuration: {user / 'machine.cfg'} (from {FROM_USER})"

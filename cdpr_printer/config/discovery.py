@@ -39,6 +39,8 @@ class ConfigChoice:
 
     def describe(self) -> str:
         hint = "; `cdpr-printer init` writes a copy to edit" if self.origin == FROM_PACKAGE else ""
+        if self.origin == FROM_CWD and not self.path.is_absolute():
+            hint = f", {Path.cwd()}"
         return f"{self.path} (from {self.origin}{hint})"
 
 
