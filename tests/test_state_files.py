@@ -100,8 +100,14 @@ def test_a_damaged_state_file_stops_print_naming_the_file_and_key(used_state, tm
     line = _one_error_line(capsys.readouterr().err)
     assert str(state / name) in line
     assert re.search(says, line), line
-    # refused, never used: neither file was rewritten (the simulated encoders did not move), none deleted
-    assert {n: (state / n).read_bytes() for n in before} == before
+    # refused, never used, never deleted: the damaged file is as it was, and nothing moved
+    assert (state / name).read_bytes() == before[name]
+    if name == "home.json":  # the drives came up (so HOME_CALIBRATE could replace it) and held still
+        moved = np.subtract(json.loads((state / "sim_world.json").read_text())["encoder_rad"],
+                            json.loads(before["sim_world.json"])["encoder_rad"])
+        assert np.abs(moved).max() < 1e-4  # rad: holding error and encoder quantisation, no motion
+    else:
+        assert (state / "home.json").read_bytes() == before["home.json"]
     assert line[len("error: "):] in (state / "run.log").read_text()  # and logged
 
 
@@ -260,3 +266,26 @@ def test_the_simulated_world_saved_is_stamped_with_its_machine(used_state):
     data = json.loads((used_state / "sim_world.json").read_text())
     assert data["machine_id"] == machine_fingerprint(MACHINE)
     assert np.isfinite(data["encoder_rad"]).all() and len(data["encoder_rad"]) == len(MACHINE.bus.axes)
+
+
+def test_a_damaged_home_calibration_is_refused_and_home_calibrate_replaces_it(tmp_path):
+    state = tmp_path / "s"
+    first = make_host(MACHINE, state)
+    first.start()  # a first start: the simulated platform stands on its fixture, and stays there
+    first.close()
+    data = _payload(state / "home.json")
+    data["offsets_rad"] = data["offsets_rad"][:2]
+    write_atomic(state / "home.json", HOME_KIND, HOME_VERSION, data)
+    h = make_host(MACHINE, state)
+    try:
+        with pytest.raises(ConfigError, match=r"home\.json: offsets_rad has 2 values"):
+            h.start()
+        assert h.offsets is None  # never used
+        with pytest.raises(CdprError, match="motion refused: the pose is not known"):
+            h.run_line("G1 X5 F3000")
+        h.home_calibrate()  # the drives are up: the platform (still on its fixture here) is calibrated anew
+        assert load_home(state / "home.json", ROBOT).shape == (8,)
+        h.run_line("G1 X5 F3000")
+        h.flush()
+    finally:
+        h.close()

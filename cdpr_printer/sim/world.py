@@ -23,6 +23,7 @@ import numpy as np
 
 from cdpr_printer.bus.clock import RealClock, VirtualClock
 from cdpr_printer.config.machine import Machine
+from cdpr_printer.errors import ConfigError
 from cdpr_printer.host.homing import load_home
 from cdpr_printer.host.runlog import LOG
 from cdpr_printer.host.state_files import (
@@ -77,11 +78,19 @@ class SimWorld:
         """The encoders where the last run left them (or at the home pose); True on a first start.
 
         A home calibration or world file written for another machine.cfg (cables, axes, platform) puts the
-        simulated platform back on its fixture, said aloud; a file that does not read as one (keys, types,
-        one value per axis) is refused by name: ConfigError, nothing is used or deleted."""
+        simulated platform back on its fixture, said aloud. A damaged world file (keys, types, one value per
+        axis) is refused by name: ConfigError, nothing is used or deleted. A damaged home calibration is left
+        to the host, which refuses it by name with the drives up (HOME_CALIBRATE can then replace it)."""
         try:
             if home_file.exists():
-                load_home(home_file, self.robot)
+                try:
+                    load_home(home_file, self.robot)
+                except StateMismatch:
+                    raise
+                except ConfigError as e:
+                    # damaged: the host refuses it by name once the drives are up, so HOME_CALIBRATE can
+                    # replace it; the simulated encoders stay where the last run left them
+                    LOG.info("simulated bus: %s", e)
             enc = self._read_encoders() if self.file.exists() else None
         except StateMismatch as e:
             # another machine.cfg (platform, cables) ran in this state directory: on the simulator the
@@ -103,10 +112,16 @@ class SimWorld:
 
     def _read_encoders(self) -> np.ndarray:
         """`sim_world.json`'s encoder angles, one per drive axis, checked against this machine."""
-        f = Fields(self.file, read_checked(self.file, SIM_KIND, SIM_VERSION))
-        check_machine(self.file, f.string(MACHINE_KEY), self.machine, "the simulated world",
-                      "the simulated platform goes back on its fixture")
-        return np.array(f.vector("encoder_rad", len(self.machine.bus.axes), "drive axis"))
+        try:
+            f = Fields(self.file, read_checked(self.file, SIM_KIND, SIM_VERSION))
+            check_machine(self.file, f.string(MACHINE_KEY), self.machine, "the simulated world",
+                          "the simulated platform goes back on its fixture")
+            return np.array(f.vector("encoder_rad", len(self.machine.bus.axes), "drive axis"))
+        except StateMismatch:
+            raise
+        except ConfigError as e:
+            raise ConfigError(f"{e} (delete {self.file.name} to put the simulated platform back on its "
+                              "fixture)") from None
 
     def load_at_encoders(self, enc: np.ndarray) -> np.ndarray:
         """(m,) N·m: the model's load torque at the pose these encoder angles (n_axes,) put the platform in."""
