@@ -9,6 +9,7 @@ import pytest
 from machines import machine_text, make_machine, modified
 
 from cdpr_printer.config.loader import parse_machine
+from cdpr_printer.errors import GCodeError
 from cdpr_printer.launch import make_host
 from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.robot import CableRobot
@@ -98,10 +99,14 @@ def test_set_preload_on_the_host_reaches_the_planner_s_check(tmp_path):
         moves = ["G1 X8 Y3 F6000", "G1 X2 Y3", "G1 X8 Y3", "G1 X2 Y3", "M400"]
         for i, text in enumerate(["G28", "G1 Z0 F3000", *moves]):
             host.run_line(text, i + 1)
-        host.run_line("SET_PRELOAD LEVEL=60", 20)
+        # 60 N needs 3.9 N·m here: SET_PRELOAD itself refuses it before anything streams
+        with pytest.raises(GCodeError, match="LEVEL=60 N is not feasible at the present pose"):
+            host.run_line("SET_PRELOAD LEVEL=60", 20)
+        # 45 N needs 2.85 N·m here, but 3.59 N·m at X140 Y140 (2.46 N·m at the default 30 N): the planner's check
+        host.run_line("SET_PRELOAD LEVEL=45", 21)
         with pytest.raises(InfeasibleMoveError) as err:
-            for i, text in enumerate(moves):
-                host.run_line(text, 30 + i)
+            host.run_line("G1 X140 Y140 F6000", 30)
+            host.run_line("M400", 31)
         assert err.value.line_no == 30 and err.value.failure.limit == "torque"
     finally:
         host.close()
