@@ -183,7 +183,9 @@ def test_rest_to_rest_motion_tracks_within_what_the_cascade_predicts(proc, bus):
     bound = 1e-3
     assert bound < 0.5 * peak_speed * PERIOD
     fresh = res.fresh()[1:]  # a late TPDO's position belongs to an earlier cycle: not judged
-    assert fresh.mean() > 0.5  # most of them came in time, so the bound was really checked
+    # enough of them came in time that the bound was really checked (a fraction, as before, depends on the
+    # load: 49 % fresh was measured with other test runs on the 2 cores)
+    assert fresh.sum(axis=0).min() >= 50
     err = np.abs(res.position_rad[1:] - res.target_rad[:-1])
     assert err[fresh].max() < bound
     # the same feedback compared one period further back would fail: the check sees a lag of one period
