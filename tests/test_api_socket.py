@@ -123,6 +123,13 @@ def test_pause_lifts_and_holds_and_resume_returns_to_the_paused_pose(host_and_jo
     position = job.file_position
     job.pause()  # already paused: nothing moves
     assert np.array_equal(host.pose, paused_pose) and job.file_position == position
+    hotend = host.heaters["extruder"]
+    hot_c = hotend.temperature_c
+    hotend.temperature_c = host.machine.extruder.min_extrude_temp_c - 1  # cooled down during the pause
+    with pytest.raises(Exception, match="RESUME refused, nothing moved"):
+        job.resume()
+    assert np.array_equal(host.pose, paused_pose) and job.is_paused
+    hotend.temperature_c = hot_c
     job.resume()
     back = host.pose.copy()
     assert job.print_stats()["state"] == "printing" and job.pause_resume() == {"is_paused": False}

@@ -351,6 +351,12 @@ class PrintJob:
             return
         host.require_motion()
         saved, retract = self._paused_state
+        ext = host.heaters["extruder"]
+        min_c = host.machine.extruder.min_extrude_temp_c
+        if retract and ext.temperature_c < min_c:
+            # the recovery of the retraction would move cold filament (a fault that stops the machine)
+            raise CdprError(f"RESUME refused, nothing moved: the hotend is at {ext.temperature_c:.1f} degC, below "
+                            f"the {min_c:g} degC the filament needs (M109 S<temp> first)")
         st = host.gcode.state
         above = np.array(saved.position_mm[:3], dtype=float)
         above[2] = max(above[2], float(st.position_mm[2]))
