@@ -477,3 +477,23 @@ def test_a_drive_fault_during_a_print_ends_the_job_in_error_and_shuts_down(tmp_p
     finally:
         c.close()
         s.close()
+
+
+def test_m112_in_a_script_shuts_down_and_restart_brings_the_host_back(serve):
+    c = Client(serve.sock)
+    try:
+        err = c.call(1, "gcode/script", {"script": "M112"})
+        assert "emergency stop" in err["error"]["message"]
+        assert c.call(2, "objects/query", {"objects": {"webhooks": ["state"]}})["result"]["status"] == \
+            {"webhooks": {"state": "shutdown"}}
+        c.send({"id": 3, "method": "gcode/script", "params": {"script": "RESTART"}})
+        c.closed.wait(WAIT_S)
+        assert c.closed.is_set()
+    finally:
+        c.close()
+    d = Client(serve.sock)
+    try:
+        info = until(lambda: (i := d.call(1, "info")["result"])["state"] != "startup" and i, "the end of startup")
+        assert info["state"] == "ready"
+    finally:
+        d.close()
