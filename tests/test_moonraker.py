@@ -327,7 +327,7 @@ def history(stack) -> list:
     return stack.get("/server/history/list?limit=10")["jobs"]
 
 
-def test_a_print_is_uploaded_started_paused_resumed_and_completes_in_the_history(stack):
+def test_a_print_is_uploaded_started_paused_resumed_and_completes_in_the_history(stack, ws):
     data = SHORT.read_bytes()
     status, body = stack.upload("short.gcode", data)
     assert status == 201 and body["item"]["path"] == "short.gcode" and body["print_started"] is False
@@ -335,9 +335,14 @@ def test_a_print_is_uploaded_started_paused_resumed_and_completes_in_the_history
     files = [f["path"] for f in stack.get("/server/files/list?root=gcodes")]
     assert "short.gcode" in files
     meta = stack.get("/server/files/metadata?filename=short.gcode")
-    assert meta["slicer"] == "PrusaSlicer" and meta["estimated_time"] == 29
+    assert meta["slicer"] == "PrusaSlicer" and meta["estimated_time"] == 29 and meta["filament_total"] == 20.7
+    assert 0 <= meta["gcode_start_byte"] < meta["gcode_end_byte"] <= len(data)
 
+    mark = len(ws.received)
     assert stack.post("/printer/print/start", filename="short.gcode") == "ok"
+    added = ws.wait(lambda m: m.get("method") == "notify_history_changed" and m["params"][0]["action"] == "added",
+                    "the job added to the history", since=mark)
+    assert added["params"][0]["job"]["filename"] == "short.gcode"
     until(lambda: progress(stack)[0] == "printing" and progress(stack)[1] > 0, "the print to make progress")
     ps = stack.query(print_stats="filename")["print_stats"]
     assert ps["filename"] == "short.gcode"
