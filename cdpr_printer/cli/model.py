@@ -10,10 +10,12 @@ import numpy as np
 
 from cdpr_printer.config.export import machine_to_dict
 from cdpr_printer.config.loader import load_machine
-from cdpr_printer.errors import ConfigError
+from cdpr_printer.errors import CdprError, ConfigError
 from cdpr_printer.model.robot import CableRobot, format_pose
 from cdpr_printer.model.workspace import analyse
 from cdpr_printer.units import GPA, MM, UM
+
+FK_TOLERANCE_MM = 0.1  # the pose from the encoders at start-up (host/homing.py) refuses a larger residual
 
 
 def add_parsers(sub) -> None:
@@ -33,6 +35,8 @@ def add_parsers(sub) -> None:
     p.add_argument("angles", nargs=8, type=float, metavar="θ", help="motor angles in degrees, cables 1..8")
     p.add_argument("--guess", nargs=6, type=float, metavar="V", help="start pose, mm and degrees")
     p.add_argument("--rigid", action="store_true")
+    p.add_argument("--tolerance", type=float, default=FK_TOLERANCE_MM, metavar="MM",
+                   help=f"largest rms cable residual of an answer, mm (default {FK_TOLERANCE_MM:g}, as homing's)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=run_fk)
 
@@ -58,11 +62,15 @@ def _v(a, digits: int | None = None) -> list:
 def run_config(args) -> int:
     m = load_machine(args.config, getattr(args, "platform", None))
     data = machine_to_dict(m)
+    choice = getattr(args, "config_choice", None)
+    used = choice.describe() if choice is not None else m.source
     if args.json:
+        print(f"configuration: {used}", file=sys.stderr)  # stdout stays the JSON contract
         json.dump(data, sys.stdout, indent=1)
         print()
         return 0
     p = m.platform
+    print(f"configuration: {used}")
     print(f"machine: {m.source}   platform: {p.name} ({p.mass_kg:.4f} kg, weight {p.weight_n:.2f} N)")
     print(f"cable: E = {m.material.youngs_modulus_pa / GPA:.2f} GPa, Ø {m.material.diameter_m / MM:.2f} mm, "
           f"ES = {m.material.axial_stiffness_n:.0f} N; tensions [{m.tension.min_n}, {m.tension.max_n}] N, "
@@ -150,7 +158,13 @@ def run_ik(args) -> int:
 def run_fk(args) -> int:
     robot = robot_from_args(args)
     guess = _poses_si(np.array(args.guess)[None, :])[0] if args.guess else None
+    if not args.tolerance > 0:
+        raise ConfigError(f"fk: --tolerance must be positive (mm), got {args.tolerance:g}")
     pose, rms = robot.forward(np.radians(args.angles), guess=guess, elastic=not args.rigid)
+    if not rms <= args.tolerance * MM:  # NaN too
+        raise CdprError(f"fk: no pose matches these motor angles: the best fit leaves an rms cable residual of "
+                        f"{rms / MM:.3f} mm (tolerance {args.tolerance:g} mm) at {format_pose(pose)}; check the "
+                        "angles, or start nearer with --guess")
     data = {"x_mm": pose[0] / MM, "y_mm": pose[1] / MM, "z_mm": pose[2] / MM, "a_deg": np.degrees(pose[3]),
             "b_deg": np.degrees(pose[4]), "c_deg": np.degrees(pose[5]), "residual_rms_m": rms}
     if args.json:

@@ -2,7 +2,8 @@
 
 Reports lines, moves, the estimated print time, filament, the highest speed, the moves slowed by the
 winch limits and the planning wall time. A line the planner rejects (unknown command, outside the box,
-infeasible pose) ends the run with its GCodeError and exit status 1.
+infeasible pose) or `print` would refuse (a cold extrusion, the extrusion limits) ends the run with its
+GCodeError and exit status 1.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import json
 from dataclasses import asdict
 
 from cdpr_printer.host.plan import PlanReport, plan_file
+from cdpr_printer.paths import input_file
 
 
 def format_report(r: PlanReport) -> str:
@@ -52,6 +54,7 @@ def run(args) -> int:
         from cdpr_printer.model.robot import CableRobot
 
         robot = CableRobot(machine)
+    input_file(args.file)
     report = plan_file(args.file, machine, robot, sample=getattr(args, "sample", False))
     if getattr(args, "json", False):
         print(json.dumps(asdict(report), indent=2))

@@ -32,6 +32,7 @@ from cdpr_printer.config.machine import (
     Pulley,
     Servo,
     TensionLimits,
+    TwinOptions,
     Winch,
     _frozen_array,
 )
@@ -45,6 +46,7 @@ from cdpr_printer.config.section import (
     integer,
     pose,
     scaled,
+    show,
     text,
     vector,
 )
@@ -56,6 +58,17 @@ N_CABLES = 8
 
 
 # --- sections ----------------------------------------------------------------------------------------
+
+def _extrusion_limits(es: Section) -> dict:
+    """nozzle_diameter (0.4 mm), max_extrude_cross_section (4 · nozzle², mm²) and max_extrude_only_distance
+    (50 mm): the defaults are Klipper's."""
+    nozzle_m = es.get("nozzle_diameter", POS_MM, 0.4 * MM)
+    return {"nozzle_diameter_m": nozzle_m,
+            "max_extrude_cross_section_m2": es.get("max_extrude_cross_section",
+                                                   scaled(MM * MM, "an area in mm² > 0", positive=True),
+                                                   4.0 * nozzle_m * nozzle_m),
+            "max_extrude_only_distance_m": es.get("max_extrude_only_distance", POS_MM, 50.0 * MM)}
+
 
 def _platform(s: Section, name: str) -> Platform:
     anchors = []
@@ -294,7 +307,7 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
         chosen = platform
     if chosen not in platforms:
         raise ConfigError(f"{top.where('platform')}: expected one of {', '.join(map(str, platforms))}, "
-                          f"got {chosen!r}")
+                          f"got {show(chosen)}")
 
     ts = top.section("tension")
     t_min = ts.get("min", scaled(1.0, "a tension in N > 0", positive=True))
@@ -417,6 +430,7 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
                                          scaled(1.0, "a time in s ≥ 0", nonneg=True, hi=0.2)),
         encoder_counts_per_rev=ext_counts,
         encoder_direction=ext_dir,
+        **_extrusion_limits(es),
     )
     es.done()
 
@@ -425,6 +439,16 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
     heater_backend = hs.get("backend", choice(*HEATER_BACKENDS), "simulated")
     hs.done()
     gcode_dir = top.get("gcode_dir", text, None)
+
+    tw = top.section("twin", default=None)
+    twin = TwinOptions(
+        cable_damping=tw.get("cable_damping", choice("loss_factor", "stiffness", "none"), "loss_factor"),
+        cable_loss_factor=tw.get("cable_loss_factor", scaled(0.01, "a loss factor in % within [0, 50]",
+                                                             lo=0.0, hi=50.0), 0.04),
+        drive_dead_time_s=tw.get("drive_dead_time", scaled(MS, "a time in ms within [0, 2]", lo=0.0, hi=2.0),
+                                 0.0),
+    )
+    tw.done()
     top.done()
     return Machine(
         source=src,
@@ -443,4 +467,6 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
         heater_backend=heater_backend,
         raw=to_plain(data),
         gcode_dir=gcode_dir,
+
+        twin=twin,
     )

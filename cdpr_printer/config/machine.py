@@ -158,6 +158,19 @@ class Servo:
 
 
 @dataclass(frozen=True)
+class TwinOptions:
+    """What the digital twin adds to the model (machine.cfg `twin:`; docs/twin.md). Only the twin reads it.
+
+    cable_damping: "loss_factor" (rate-independent, ζ = η / 2 at every frequency), "stiffness" (viscous,
+    ζ ∝ frequency, 2 % at 16 Hz) or "none". cable_loss_factor: η. drive_dead_time_s: the drives'
+    velocity-loop dead time (0: the ideal continuous cascade)."""
+
+    cable_damping: str = "loss_factor"
+    cable_loss_factor: float = 0.04
+    drive_dead_time_s: float = 0.0
+
+
+@dataclass(frozen=True)
 class PrintVolume:
     """Where G-code coordinates lie in the robot frame, and the box the nozzle may visit.
 
@@ -208,6 +221,10 @@ class Extruder:
     pressure_advance_smooth_s: float
     encoder_counts_per_rev: int
     encoder_direction: int
+    # the extrusion limits of a move (gcode/extrusion.py), as Klipper's extruder options
+    nozzle_diameter_m: float = 0.4e-3
+    max_extrude_cross_section_m2: float = 4.0 * 0.4e-3**2  # 4 · nozzle², Klipper's default
+    max_extrude_only_distance_m: float = 0.05
 
     @property
     def motor_rad_per_m(self) -> float:
@@ -281,6 +298,8 @@ class Machine:
     raw: dict = field(hash=False, compare=False)  # the parsed YAML, for reports
     gcode_dir: str | None = None  # `gcode_dir`: where print jobs are read from (serve --api-socket), as written
 
+    twin: TwinOptions = field(default_factory=TwinOptions)  # machine.cfg `twin:` (the digital twin only)
+
     @property
     def n_cables(self) -> int:
         return len(self.cables)
@@ -288,7 +307,8 @@ class Machine:
     def with_platform(self, name: str) -> Machine:
         """The same machine carrying another of its platforms (Table 1)."""
         if name not in self.platforms:
-            raise ConfigError(f"unknown platform {name!r}; machine.cfg defines {sorted(self.platforms)}")
+            shown = repr(name) if len(repr(name)) <= 80 else repr(name)[:79] + "…"  # a --platform value, cut
+            raise ConfigError(f"unknown platform {shown}; machine.cfg defines {sorted(self.platforms)}")
         return replace(self, platform=self.platforms[name])
 
 

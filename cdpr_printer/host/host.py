@@ -5,14 +5,16 @@
         .start() ; .run_file(path, resume: JobState | None = None) -> RunStats ; .run_line(text)
         .play(block: SetpointBlock)   a pre-sampled platform trajectory through the same stream (circle-test)
         .request_stop(reason) (thread-safe) ; .coordinated_stop(reason) ; .status() -> dict ; .close()
+        .break_heat_wait() -> bool (M108, thread-safe) ; .heat_loop (host/heater_loop.py)
     make_host(machine, state_dir, ...) (launch.py) builds the world and heaters from machine.cfg.
 
 One `Host` serves `print`, `console`, `serve`, `simulate`. Its pipeline per released setpoint block
 (host/stream.py): planner samples (platform poses, E) → machine model (elastic free lengths, exact tension
 distribution) → winch angles − home offsets → CiA-402 targets, the extruder (with pressure advance) as the
-ninth axis → `DriveBus.submit` in chunks of at most `chunk_s`, heaters stepped on the same clock
-(host/heating.py). Any fault (drive, heater, E below the minimum extrusion temperature, Ctrl-C, M112) ends
-in `coordinated_stop`: every drive quick-stops in the same cycle holding its cable's tension, heaters go
+ninth axis → `DriveBus.submit` in chunks of at most `chunk_s`. The heaters have their own fixed-rate
+loop from `start` to `close`, whatever the motion does (host/heating.py, host/heater_loop.py). Any fault
+(drive, heater, E below the minimum extrusion temperature, Ctrl-C, M112) ends in `coordinated_stop`: every
+drive quick-stops in the same cycle holding its cable's tension, heaters go
 off, and the job state (host/job.py) is written atomically so that `print --resume` can finish the job.
 
 The world (host/world.py) is the simulated machine behind the bus, injected: `SimWorld` (sim/world.py) for
@@ -22,6 +24,7 @@ virtual (deterministic, as fast as the CPU allows; `realtime` paces it to the wa
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 from collections import deque
@@ -39,7 +42,9 @@ from cdpr_printer.host.heaters import HeaterFault, Heaters, heaters_for
 from cdpr_printer.host.heating import Heating
 from cdpr_printer.host.homing import (
     PreloadError,
+    home_offsets,
     load_home,
+    off_fixture,
     pose_from_encoders,
     save_home,
 )
@@ -54,6 +59,7 @@ from cdpr_printer.model.preload import check_preload, format_preload
 from cdpr_printer.model.robot import CableRobot, format_pose
 from cdpr_printer.motion.planner import Planner
 from cdpr_printer.motion.trajectory import SetpointBlock, platform_to_tip
+from cdpr_printer.paths import input_file
 from cdpr_printer.units import MM
 
 __all__ = ["Host", "RunStats", "StopRequested"]
@@ -94,6 +100,7 @@ class Host(Streaming, Heating, HostHooks):
         self.enabled = False
         self.stats = RunStats()
         self.pa = self._new_pressure_advance()
+        self.planner_options: dict = {}  # Planner options of every planner made (serve bounds its look-ahead)
         self.planner = self._make_planner()
         self.gcode = GCodeInterpreter.of(machine, self.planner, self)
         self._register_host_commands()
@@ -103,9 +110,10 @@ class Host(Streaming, Heating, HostHooks):
         self._last_sample: dict | None = None
         self._snapshots: deque[Snapshot] = deque(maxlen=8192)
         self._job: dict | None = None
-        self.progress_fn = None
+        self.progress_fn = None  # (offset, size, line_no, layer, motion_s) after each streamed chunk of a job
+        self.wait_fn = None  # (waited_s) while the drives hold for a condition (a heating wait)
         self.log_path: Path | None = None  # the run log, when the factory opened one
-        self._t_last_heater = 0.0
+        self._init_heating()  # after realtime, clock, heaters and _abort
         self.preload: object | None = None
         self._stopped_once = False
         self._deferred: deque = deque()
@@ -115,7 +123,14 @@ class Host(Streaming, Heating, HostHooks):
         self.homing_origin_mm = np.zeros(4)  # SET_GCODE_OFFSET (host/ui_commands.py), gcode_move.homing_origin
 
     def _make_planner(self, source: str | None = None) -> Planner:
-        return Planner.of(self.machine, CableRobotLimits.of(self.robot), sink=self._on_block, source=source)
+        return Planner.of(self.machine, CableRobotLimits.of(self.robot), sink=self._on_block, source=source,
+                          **self.planner_options)
+
+    def bound_lookahead(self, moves: int, commit_moves: int = 1) -> None:
+        """Plan with a look-ahead of `moves` that releases `commit_moves` each time it fills, from now on and
+        after every reset (serve: Marlin's block buffer, one `ok` per move as the queue frees)."""
+        self.planner_options = {"lookahead_moves": int(moves), "commit_moves": int(commit_moves)}
+        self.reset_motion()
 
     def _new_pressure_advance(self) -> PressureAdvance:
         ext = self.machine.extruder
@@ -144,6 +159,7 @@ class Host(Streaming, Heating, HostHooks):
         """After a coordinated stop: restart the drives (a quick-stopped DriveBus refuses every target by
         design), re-read the pose from the encoders and re-check the preload, keeping the filament count."""
         self._abort.clear()
+        self._stop_targets_c = None
         if self.bus is not None:
             bus, self.bus = self.bus, None
             bus.close()
@@ -185,7 +201,8 @@ class Host(Streaming, Heating, HostHooks):
 
     def start(self) -> None:
         """Open the bus, enable the drives, find the pose, check the preload. Motion is refused until it
-        succeeds."""
+        succeeds. The heater loop runs from here to `close`."""
+        self.heat_loop.start()
         fresh = self.world.place(self.home_file, self.respond) if self.world is not None else False
         link = self.world.link() if self.world is not None else BusLink()  # a real machine: its interfaces
         self.bus = open_drive_bus(self.machine, self.clock, link, axis_speed_limits(self.machine))
@@ -198,6 +215,7 @@ class Host(Streaming, Heating, HostHooks):
             self.offsets = save_home(self.home_file, self.robot, enc)
         elif self.home_file.exists():
             self.offsets = load_home(self.home_file, self.robot)
+            LOG.info("home calibration read from %s", self.home_file)
         if self.offsets is None:
             self.respond("no home calibration: put the platform on its fixture and run HOME_CALIBRATE")
             return
@@ -211,9 +229,9 @@ class Host(Streaming, Heating, HostHooks):
         self.gcode.planner.set_position(self._tip_of(self.pose), self.gcode.e_m)
         self._e_at_rest = self.gcode.e_m
         self._sync_gcode_position()
+        LOG.info("pose from encoders: %s", format_pose(self.pose))
         self.check_preload()
         self.enabled = True
-        LOG.info("pose from encoders: %s", format_pose(self.pose))
 
     def _tip_of(self, pose) -> np.ndarray:
         return platform_to_tip(np.asarray(pose, dtype=float)[None, :], self.machine.platform.tool_offset_m)[0]
@@ -234,25 +252,78 @@ class Host(Streaming, Heating, HostHooks):
     def check_preload(self) -> None:
         chk = self._preload_now()
         self.preload = chk
+        LOG.log(logging.INFO if chk.ok else logging.WARNING, "preload check %s:\n%s",
+                "passed" if chk.ok else "FAILED", format_preload(chk))
         if not chk.ok:
             self.enabled = False
             raise PreloadError("preload check failed, motion is disabled:\n"
                                + format_preload(chk))
 
     def home_calibrate(self) -> None:
-        """HOME_CALIBRATE: the platform is on its fixture at the home pose; store the encoder offsets."""
+        """HOME_CALIBRATE: the platform is on its fixture at the home pose; store the encoder offsets.
+
+        Refused, storing nothing, when the platform is visibly elsewhere: a trusted pose (a stored calibration
+        whose preload check passed) away from the home pose, or motor torques that do not balance the platform
+        at the home pose with the new offsets (the preload check)."""
         self._require_bus()
         self.flush()
-        self.offsets = save_home(self.home_file, self.robot, self.bus.feedback.position_rad)
+        refused = "HOME_CALIBRATE refused, nothing stored: "
+        if self.offsets is not None and self.pose is not None and getattr(self.preload, "ok", False):
+            why = off_fixture(self.robot, self.pose)
+            if why is not None:
+                home_tip = self._tip_of(self.machine.volume.home_pose)
+                at = (home_tip[:3] - self.machine.volume.origin_m) / MM
+                raise CdprError(f"{refused}{why} (pose {format_pose(self.pose)}, from the encoders and "
+                                f"{self.home_file.name}); move it onto its fixture first (G1 X{at[0]:g} Y{at[1]:g} "
+                                f"Z{at[2]:g} A0 B0 C0)")
+        self.hold(0.5)  # at rest before reading torques, as the start-up check
+        enc = self.bus.feedback.position_rad
+        offsets = home_offsets(self.robot, enc)
+        home = np.asarray(self.machine.volume.home_pose, dtype=float)
+        tol = self.machine.tension
+        chk = check_preload(self.robot, home, self.bus.feedback.torque_nm, enc[: self.n_cables] + offsets,
+                            tol.preload_force_tolerance_n, tol.preload_moment_tolerance_nm)
+        if not chk.ok:
+            LOG.warning("HOME_CALIBRATE refused: the preload check at the home pose failed")
+            raise PreloadError(f"{refused}the motor torques do not balance the platform at the home pose, so it "
+                               "is not on its fixture (or a cable is slack):\n" + format_preload(chk))
+        self.offsets = save_home(self.home_file, self.robot, enc)
+        LOG.info("HOME_CALIBRATE: offsets %s rad stored in %s", np.round(self.offsets, 6).tolist(), self.home_file)
         self.pose = np.asarray(self.machine.volume.home_pose, dtype=float).copy()
         self.respond(f"home calibration stored in {self.home_file}")
         self._establish_pose()
+
+    def sim_reset(self) -> None:
+        """SIM_RESET (simulated bus only): forget the simulated world and the home calibration, put the platform
+        back on its fixture at the home pose and calibrate there, as on a first start. Keeps the filament count."""
+        reset = getattr(self.world, "reset", None)
+        if reset is None:
+            raise CdprError("SIM_RESET: only on the simulated bus (bus.simulated: true); a real machine is put "
+                            "on its fixture by hand, then HOME_CALIBRATE")
+        if self.bus is not None:
+            bus, self.bus = self.bus, None
+            bus.close()
+        reset(self.home_file)
+        self.offsets = self.pose = self.preload = None
+        self.enabled = False
+        self._abort.clear()
+        self._stopped_once = False
+        self.reset_motion()
+        self.start()
+        rad_per_m = self.machine.extruder.motor_rad_per_m
+        self.e_motor_offset = float(self.bus.feedback.position_rad[self.n_cables]) - self.gcode.e_m * rad_per_m
+        self.reset_motion()
+        LOG.info("SIM_RESET: the simulated platform is back on its fixture at the home pose")
+        at = format_pose(np.round(self.pose, 9) + 0.0)  # no "-0.000" for a rounding error
+        self.respond(f"simulated world reset: the platform is on its fixture at {at}, "
+                     f"calibrated ({self.home_file})")
 
     # --- running G-code ----------------------------------------------------------------------------------
 
     def clear_abort(self) -> None:
         """Forget a stop request, so that motion may run again (ENABLE)."""
         self._abort.clear()
+        self._stop_targets_c = None
 
     def require_motion(self) -> None:
         """Raise CdprError unless motion is allowed now (front-end commands such as JOG check first)."""
@@ -271,10 +342,15 @@ class Host(Streaming, Heating, HostHooks):
 
     def run_line(self, text: str, line_no: int = 1) -> None:
         """One line of G-code or a host command (console, serial)."""
+        LOG.info("command: %s", text)
         line = parse_line(text, line_no, 0, None)
         if line is None:
             return
-        self.execute(line)
+        try:
+            self.execute(line)
+        except CdprError as e:
+            LOG.warning("command refused: %s: %s", text, e)
+            raise
 
     def execute(self, line) -> None:
         if line.command in _MOVE_COMMANDS:
@@ -324,11 +400,13 @@ class Host(Streaming, Heating, HostHooks):
 
     def begin_job(self, path: str | Path, resume: JobState | None = None) -> tuple[int, int]:
         """Make `path` the current job (its first line and byte offset: 1, 0 or where `resume` stopped)."""
-        path = Path(path)
+        path = input_file(path)
         self.require_motion()
         self.gcode.source = str(path)
         self.planner.source = str(path)
         self._job = {"file": str(path.resolve()), "size": path.stat().st_size}
+        LOG.info("job: %s (%d bytes)%s", self._job["file"], self._job["size"],
+                 f", resuming at line {resume.line}" if resume is not None else "")
         if resume is not None:
             return self._prepare_resume(resume)
         # a stop before the first move resumes from the start
@@ -341,6 +419,7 @@ class Host(Streaming, Heating, HostHooks):
         path = Path(path)
         first_line, first_offset = self.begin_job(path, resume)
         self._abort.clear()
+        self._stop_targets_c = None
         t_start = self.clock.now()
         try:
             for line in read_file(path, first_line=first_line, first_offset=first_offset):
@@ -361,12 +440,18 @@ class Host(Streaming, Heating, HostHooks):
         self._save_world()
         return self.stats
 
+    @property
+    def stop_reason(self) -> str | None:
+        """Why a stop was requested (`request_stop`, from any thread) and not yet cleared (ENABLE); else None."""
+        return self._abort_reason if self._abort.is_set() else None
+
     def request_stop(self, reason: str) -> None:
         """Stop a running stream (thread-safe: ESTOP from a console). On the virtual clock it stops at its
         next chunk; on the real clock the cycle loop quick-stops every axis in its next cycle, even while
         the host waits for queued motion."""
         self._abort_reason = reason
         self._abort.set()
+        self._heaters_off_for_stop()  # power 0 now, not when the stream reaches its next chunk
         bus = self.bus
         if bus is not None and bus.threaded and not bus.stopped:
             bus.quick_stop_all(reason)
@@ -393,6 +478,22 @@ class Host(Streaming, Heating, HostHooks):
     def emergency_stop(self, reason: str) -> None:
         self.coordinated_stop(reason)
 
+    def hotend_temperature_c(self) -> float:
+        """HostHooks: the cold-extrusion rule reads the hotend as the move is queued."""
+        return self.heaters["extruder"].temperature_c
+
+    def wait_temperature(self, heater: str, minimum_c: float | None, maximum_c: float | None) -> None:
+        """HostHooks (TEMPERATURE_WAIT): hold the drives until the heater is within [minimum, maximum]."""
+        name = "bed" if heater in ("bed", "heater_bed") else "extruder"
+        h = self.heaters[name]
+        lo = -math.inf if minimum_c is None else minimum_c
+        hi = math.inf if maximum_c is None else maximum_c
+        self.flush()
+        timeout = h.cfg.wait_timeout_s
+        if not lo <= h.temperature_c <= hi and not self.hold(timeout, until=lambda: lo <= h.temperature_c <= hi):
+            raise HeaterFault(f"{name}: not within [{lo:g}, {hi:g}] °C after {timeout:g} s "
+                              f"(at {h.temperature_c:.1f} °C)")
+
     # --- host commands registered with the G-code interpreter --------------------------------------------
 
     def _register_host_commands(self) -> None:
@@ -403,6 +504,10 @@ class Host(Streaming, Heating, HostHooks):
           "Set the reference cable tension LEVEL=<N> used by the tension distribution (changes free lengths)")
         r("TENSION", lambda line: self.respond(self.tension_report()),
           "Report cable tensions from motor torques and the force and moment sums (Table 6 form)")
+        if self.world is not None and hasattr(self.world, "reset"):
+            r("SIM_RESET", lambda line: self.sim_reset(),
+              "Simulated bus only: put the platform back on its fixture at the home pose and calibrate there "
+              "(forgets sim_world.json and home.json)")
 
     def _cmd_set_preload(self, line) -> None:
         value = self.gcode.number(line, "LEVEL")
@@ -412,15 +517,33 @@ class Host(Streaming, Heating, HostHooks):
         if not lo <= value <= hi:
             raise GCodeError(f"SET_PRELOAD: LEVEL={value:g} N is outside [{lo:g}, {hi:g}] N (tension limits "
                              "less the margin)", line.line_no, self.gcode.source)
-        self.set_preload(value)
+        self.set_preload(value, line.line_no)
 
-    def set_preload(self, level_n: float) -> None:
-        """Change the reference tension and move the winches so the free lengths match at this pose."""
+    def _preload_refusal(self, inv) -> str | None:
+        """Why the model's answer at a new reference tension cannot be streamed here, or None: a limit of the
+        inverse model (tension, clamp, capacity, torque) or the equilibrium check of model/preload.py on the
+        torques it predicts."""
+        if not inv.feasible[0]:
+            return str(inv.reason[0])
+        tol = self.machine.tension
+        chk = check_preload(self.robot, self.pose, inv.torque_nm[0], inv.motor_angle_rad[0],
+                            tol.preload_force_tolerance_n, tol.preload_moment_tolerance_nm)
+        return None if chk.ok else "; ".join(chk.problems)
+
+    def set_preload(self, level_n: float, line_no: int | None = None) -> None:
+        """Change the reference tension and move the winches so the free lengths match at this pose. The new
+        tensions are checked at this pose first; a level that is not feasible is refused and nothing moves."""
         self.require_motion()
         self.flush()
         load_before = self.robot.inverse(self.pose)
+        old_level = self.robot.t_ref_n
         self.robot.t_ref_n = float(level_n)
         inv = self.robot.inverse(self.pose)
+        why = self._preload_refusal(inv)
+        if why is not None:
+            self.robot.t_ref_n = old_level
+            raise GCodeError(f"SET_PRELOAD: LEVEL={level_n:g} N is not feasible at the present pose "
+                             f"{format_pose(self.pose)}: {why}", line_no, self.gcode.source)
         target = self._last_targets.copy()
         target[: self.n_cables] = inv.motor_angle_rad[0] - self.offsets
         steps = max(2, int(round(1.0 / self.period_s)))  # one second, smooth
@@ -448,10 +571,10 @@ class Host(Streaming, Heating, HostHooks):
         if self.bus is not None:
             try:
                 self._collect()
-            except (DriveFault, StopRequested):
-                pass  # the stop we asked for
+            except (DriveFault, StopRequested, HeaterFault):
+                pass  # the stop we asked for (or a heater change read with the moves, refused in fault)
         self.enabled = False
-        temps = {n: h.target_c for n, h in self.heaters.by_name.items()}
+        temps = self._targets_at_stop()
         self.heaters.all_off()
         LOG.warning("coordinated stop: %s", reason)
         if self._job is not None and self._last_sample is not None:
@@ -465,11 +588,11 @@ class Host(Streaming, Heating, HostHooks):
             return
         job = JobState.stopped_at(reason, self._job["file"], snap, self.pose, self._last_sample["e_m"], temps,
                                   self.heaters.fan.speed)
-        save_job(self.job_file, job)
+        save_job(self.job_file, job, self.machine)
         self.respond(f"job state saved to {self.job_file} (line {snap.line}); resume with print --resume")
 
     def load_job(self) -> JobState:
-        return load_job(self.job_file)
+        return load_job(self.job_file, self.machine)
 
     def _prepare_resume(self, job: JobState) -> tuple[int, int]:
         """Re-home, heat, travel back to the stop pose and restore the G-code state of the stopped line."""
@@ -520,6 +643,7 @@ class Host(Streaming, Heating, HostHooks):
         return out
 
     def close(self) -> None:
+        self.heat_loop.close()  # every heater off, the loop stopped
         try:
             if self.bus is not None and not self.bus.stopped:
                 self._save_world()

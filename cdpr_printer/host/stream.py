@@ -3,7 +3,8 @@
     StreamChunk(block: SetpointBlock, start, stop, inverse: InverseResult, targets (K, n_axes) rad)
         the tag of one submitted chunk (rows start..stop of block), handed back with its StreamResult
     Streaming    the Host's part that streams (a mixin: it works on the Host's fields, see `Host`)
-        ._on_block(block)        the planner's sink: chunks of at most `chunk` rows, cold-extrusion check
+        ._on_block(block)        the planner's sink: chunks of at most `chunk` rows (cold extrusion is refused
+                                 earlier, when the move is queued: gcode/extrusion.py)
         .hold(seconds, until=None) -> bool   every drive at its last target (heating waits)
         .chunk_observer          optional callable(chunk, result: StreamResult) after each accounted chunk
     Accelerations(period_s).of(block, start, stop) -> (stop − start, 6)   planned platform accelerations
@@ -11,9 +12,10 @@
 
 Per chunk: robot.inverse(poses) (elastic, the exact tension distribution; with `inertial` also the
 platform's inertial wrench) − home offsets for the cables, e_motor_offset + (E + pressure advance) / rotation
-distance for the extruder, the model's load torque to the simulated world, `DriveBus.submit`, heaters
-stepped on the same clock. On the real clock the chunks run behind the planner (up to `bus.buffer_time`)
-and are accounted in `_collect` when their feedback is back.
+distance for the extruder, the model's load torque to the simulated world, `DriveBus.submit`, then the
+heater loop's sync (host/heating.py: on the virtual clock the heaters catch up with it). On the real
+clock the chunks run behind the planner (up to `bus.buffer_time`) and are accounted in `_collect` when
+their feedback is back.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cdpr_printer.errors import CdprError, DriveFault, GCodeError
+from cdpr_printer.errors import CdprError, DriveFault
 from cdpr_printer.model.robot import InverseResult
 from cdpr_printer.motion.trajectory import SetpointBlock
 from cdpr_printer.pose import angular_velocity
@@ -76,25 +78,17 @@ class Streaming:
     and pose up to date as the drives run."""
 
     chunk_observer = None
+    progress_fn = None  # the Host's progress hooks (see Host.__init__)
+    wait_fn = None
 
     def _on_block(self, block: SetpointBlock) -> None:
         """Stream one planner block through the model and the drives."""
         self._require_bus()
-        moving = np.flatnonzero(np.diff(np.concatenate([[self._last_e()], block.e_m])) != 0.0)
-        hot = self.heaters["extruder"]
         n = len(block)
         for start in range(0, n, self.chunk):
             stop = min(n, start + self.chunk)
             if self._abort.is_set():
                 raise StopRequested(self._abort_reason)
-            if hot.temperature_c < self.machine.extruder.min_extrude_temp_c:
-                first = moving[(moving >= start) & (moving < stop)]
-                if first.size:  # stream up to the sample that would move E, then refuse
-                    k = int(first[0])
-                    self._stream(block, start, k)
-                    raise GCodeError(f"cold extrusion prevented: the hotend is at {hot.temperature_c:.1f} °C, below "
-                                     f"min_extrude_temp {self.machine.extruder.min_extrude_temp_c:g} °C (M109 first)",
-                                     int(block.line_no[k]), self.gcode.source)
             self._stream(block, start, stop)
 
     def _last_e(self) -> float:
@@ -120,7 +114,7 @@ class Streaming:
             self._collect()  # what ran, and the stop as the reason it was asked for
             raise
         self._collect()
-        self._step_heaters(self.clock.now())
+        self._heater_sync()
         self._pace(wall0, t0)
 
     def _collect(self) -> None:
@@ -201,7 +195,9 @@ class Streaming:
             if self.bus.stopped:
                 raise DriveFault(str(self.bus.fault))
             done += k
-            self._step_heaters(self.clock.now())
+            self._heater_sync()
             if until is not None and until():
                 return True
+            if until is not None and self.wait_fn is not None:
+                self.wait_fn(done * self.period_s)  # a wait the progress line shows (heating)
         return until() if until is not None else True

@@ -1,6 +1,7 @@
 """`cdpr-printer simulate FILE`: a G-code print through the print host with the digital twin behind the bus.
 
-    simulate_file(machine, path, SimulateSpec(...)) -> SimulateRun   one print; .summary() all of it as a dict
+    simulate_file(machine, path, SimulateSpec(...), progress=None) -> SimulateRun   one print (Ctrl-C: what ran);
+                                                                       .summary() all of it as a dict
     format_report(run) -> str                                          the per-layer table and the totals
     write_plots(run, directory) -> [Path]                              PNGs of the errors
     instant_heaters(machine) -> Heaters                                every target reached at once
@@ -69,6 +70,7 @@ class SimulateSpec:
     max_time_s: float | None = None
     layers: int | None = None
     params: TwinParams = field(default_factory=TwinParams)
+    calibrate: bool = False  # survey the twin and print on the kinematically calibrated model (twin/survey.py)
 
     @property
     def label(self) -> str:
@@ -142,7 +144,7 @@ class SimulateRun:
     print_time_s: float  # streamed
     planned_time_s: float  # the planner's print time (meaningful for a whole file)
     wall_time_s: float
-    stopped_by: str | None  # "max-time", "layers" or None (the whole file)
+    stopped_by: str | None  # "max-time", "layers", "Ctrl-C" or None (the whole file)
     lines: int
     temperatures_set: list
     substeps: int
@@ -150,6 +152,7 @@ class SimulateRun:
     origin_m: np.ndarray  # (3,) G-code X0 Y0 Z0 in the robot frame
     pose_checks: list  # per layer, at its median printing pose (None: no samples): stiffness_min (least
     # eigenvalue of the twin's static 6×6 stiffness), closed_loop_growth_per_s / _hz / _damping_ratio
+    calibration: dict | None = None  # --calibrate: the kinematic calibration's report (as circle-test's)
 
     @property
     def error_m(self) -> np.ndarray:
@@ -213,6 +216,7 @@ class SimulateRun:
             "tension_max_per_cable_n": self.tension_max_n.round(3).tolist(),
             "slack_events": int(self.slack_events.sum()), "slack_events_per_cable": self.slack_events.tolist(),
             "following_error_max_um": float(self.following_error_max_m.max() * 1e6),
+            "calibration": self.calibration,
             "following_error_max_per_cable_um": (self.following_error_max_m * 1e6).round(2).tolist(),
             "preload_n": self.preload_n.round(3).tolist(),
             "substeps_per_period": self.substeps, "period_ms": self.period_s * 1e3,
@@ -306,6 +310,15 @@ class _Recorder:
         if self.stopped_by:
             raise _Done(self.stopped_by)
 
+    _LISTS = ("t", "twin_t", "tips", "poses", "e", "layer")
+
+    def trim(self) -> None:
+        """Every list to the chunks all of them recorded, the sample count with them."""
+        n = min(len(getattr(self, name)) for name in self._LISTS)
+        for name in self._LISTS:
+            del getattr(self, name)[n:]
+        self.samples = int(sum(len(x) for x in self.t))
+
     def arrays(self, name: str, shape_tail=()) -> np.ndarray:
         parts = getattr(self, name)
         return np.concatenate(parts) if parts else np.zeros((0, *shape_tail))
@@ -324,14 +337,23 @@ def _on_print_time(t_twin: np.ndarray, twin_cmd: np.ndarray, t_cmd: np.ndarray, 
     return keep, t_cmd[jc[keep]] + since[keep]
 
 
-def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec()) -> SimulateRun:
-    """Print G-code file `path` through the host and the twin of `machine`; see the module docstring."""
+def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec(), progress=None) -> SimulateRun:
+    """Print G-code file `path` through the host and the twin of `machine`; see the module docstring.
+
+    progress: the host's progress_fn (offset, size, line_no, layer, print_time_s) after each streamed chunk.
+    A KeyboardInterrupt (Ctrl-C) ends the run early and the report covers what ran (stopped_by "Ctrl-C")."""
     if not spec.elastic:
         raise ValueError("simulate runs the print host, whose targets are elastic (circle-test compares the rigid "
                          "model)")
     wall0 = time.perf_counter()
+    true_machine = perturb(machine, spec.mismatch)
+    calibration = None
+    if spec.calibrate:  # the controller prints with the model calibrated on the twin (circle-test's procedure)
+        from cdpr_printer.twin.circle import calibrated_controller
+
+        machine, calibration = calibrated_controller(machine, true_machine, spec)
     robot = CableRobot(machine)
-    twin = Twin(perturb(machine, spec.mismatch), spec.params)
+    twin = Twin(true_machine, spec.params)
     period = machine.bus.period_s
     tool = np.asarray(machine.platform.tool_offset_m, dtype=float)
     start = np.asarray(machine.volume.home_pose, dtype=float)
@@ -348,6 +370,7 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec()) -
             host.start()
             host.begin_job(path)
             host.chunk_observer = rec
+            host.progress_fn = progress
             tracker.restart(twin.time_s)
             twin.reset_stats()
             try:
@@ -359,6 +382,9 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec()) -
                 host.flush()
             except _Done:
                 pass
+            except KeyboardInterrupt:
+                rec.stopped_by = "Ctrl-C"
+                rec.trim()  # an interrupt between the recorder's appends leaves its lists uneven
         finally:
             host.close()
     wall = time.perf_counter() - wall0
@@ -389,7 +415,8 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec()) -
         following_error_max_m=rec.fe_max_m.copy(), preload_n=preload, print_time_s=rec.samples * period,
         planned_time_s=host.planner.stats.print_time_s, wall_time_s=wall, stopped_by=rec.stopped_by,
         lines=host.gcode.lines, temperatures_set=list(host.temperatures_set), substeps=world.substeps,
-        period_s=period, origin_m=np.asarray(machine.volume.origin_m, dtype=float), pose_checks=checks)
+        period_s=period, origin_m=np.asarray(machine.volume.origin_m, dtype=float), pose_checks=checks,
+        calibration=calibration)
 
 
 def _pose_checks(twin_machine: Machine, robot: CableRobot, poses, in_layer, extruding, params) -> dict | None:
@@ -421,6 +448,8 @@ def format_report(run: SimulateRun) -> str:
         stop = f", stopped after {run.spec.max_time_s:g} s of print time (--max-time)"
     elif run.stopped_by == "layers":
         stop = f", stopped after {run.spec.layers} layer(s) (--layers)"
+    elif run.stopped_by == "Ctrl-C":
+        stop = f", stopped by Ctrl-C after {run.print_time_s:.1f} s of print time: the report covers what ran"
     lines = [f"simulate {run.file}: platform {run.platform}, {run.spec.label}{stop}",
              "  heating not simulated: temperatures are accepted at once "
              f"({len(run.temperatures_set)} temperature command(s))",
