@@ -123,6 +123,13 @@ def test_pause_lifts_and_holds_and_resume_returns_to_the_paused_pose(host_and_jo
     position = job.file_position
     job.pause()  # already paused: nothing moves
     assert np.array_equal(host.pose, paused_pose) and job.file_position == position
+    hotend = host.heaters["extruder"]
+    hot_c = hotend.temperature_c
+    hotend.temperature_c = host.machine.extruder.min_extrude_temp_c - 1  # cooled down during the pause
+    with pytest.raises(Exception, match="RESUME refused, nothing moved"):
+        job.resume()
+    assert np.array_equal(host.pose, paused_pose) and job.is_paused
+    hotend.temperature_c = hot_c
     job.resume()
     back = host.pose.copy()
     assert job.print_stats()["state"] == "printing" and job.pause_resume() == {"is_paused": False}
@@ -470,3 +477,23 @@ def test_a_drive_fault_during_a_print_ends_the_job_in_error_and_shuts_down(tmp_p
     finally:
         c.close()
         s.close()
+
+
+def test_m112_in_a_script_shuts_down_and_restart_brings_the_host_back(serve):
+    c = Client(serve.sock)
+    try:
+        err = c.call(1, "gcode/script", {"script": "M112"})
+        assert "emergency stop" in err["error"]["message"]
+        assert c.call(2, "objects/query", {"objects": {"webhooks": ["state"]}})["result"]["status"] == \
+            {"webhooks": {"state": "shutdown"}}
+        c.send({"id": 3, "method": "gcode/script", "params": {"script": "RESTART"}})
+        c.closed.wait(WAIT_S)
+        assert c.closed.is_set()
+    finally:
+        c.close()
+    d = Client(serve.sock)
+    try:
+        info = until(lambda: (i := d.call(1, "info")["result"])["state"] != "startup" and i, "the end of startup")
+        assert info["state"] == "ready"
+    finally:
+        d.close()
