@@ -10,6 +10,7 @@ from machines import machine_text, make_machine, modified
 
 from cdpr_printer.cli import main as cli
 from cdpr_printer.config.loader import parse_machine
+from cdpr_printer.twin.body import TwinParams
 from cdpr_printer.twin.metrics import contour_errors
 from cdpr_printer.twin.mismatch import Mismatch
 from cdpr_printer.twin.simulate import SimulateSpec, format_report, simulate_file
@@ -151,9 +152,11 @@ def optim_machine(servo: dict | None = None):
 
 
 def test_the_report_warns_when_the_closed_loop_is_unstable_in_a_layer(gcode_file):
-    """optim with Table 3's gains: its 9.5 Hz roll mode grows at ≈ 0.23 /s at every printing pose
-    (docs/twin.md). Too slow to show in a 2 s layer, so the report must say it."""
-    run = simulate_file(optim_machine(), gcode_file, SimulateSpec(dynamic=True, layers=1))
+    """optim (the test machine's old inertia) with Table 3's gains and the old stiffness-proportional cable
+    damping: its 9.5 Hz roll mode grows at ≈ 0.23 /s at every printing pose (docs/twin.md). Too slow to show
+    in a 2 s layer, so the report must say it. (With the rope's loss factor, the default, it decays.)"""
+    run = simulate_file(optim_machine(), gcode_file, SimulateSpec(dynamic=True, layers=1,
+                                                                   params=TwinParams(damping_model="stiffness")))
     row = {r["layer"]: r for r in run.layers()}["1"]
     assert row["statically_stable"] and row["closed_loop_stable"] is False
     assert row["closed_loop_growth_per_s"] > 0.1 and 9.0 < row["closed_loop_hz"] < 10.0

@@ -61,8 +61,6 @@ def _common(p: argparse.ArgumentParser, write: bool = False, transform: bool = F
     if write:
         p.add_argument("--write-config", action="store_true",
                        help="write the result into machine.cfg (backup kept as machine.cfg.bak[.N])")
-        p.add_argument("--force", action="store_true",
-                       help="write even if a pulley point moves more than the plausibility limit (20 mm)")
     p.add_argument("--config", default=argparse.SUPPRESS, metavar="PATH", help="machine.cfg (default machine.cfg)")
 
 
@@ -85,6 +83,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="sign of the axis (away from the winch side); default: machine.cfg's axis")
     s.add_argument("--axis-offset", type=float, default=0.0, metavar="MM",
                    help="mm from the circle's plane to P_i along the axis (adapter height)")
+    s.add_argument("--force", action="store_true",
+                   help="write even if a pulley point moves more than the plausibility limit (20 mm)")
     _common(s, write=True, transform=True)
 
     s = sub.add_parser("winch-axis", help="disk centre and axis from points on the disk (Figure 18)")
