@@ -16,7 +16,8 @@ of cable i depends only on cable i's 7 + 1 numbers and on E·S, so the Jacobian'
 scipy's `least_squares` (finite differences in 9 groups instead of 65 columns). A weak prior (σ: anchors
 1 mm, pulleys 3 mm, lengths 10 mm, radii 0.5 mm, E 20 %) keeps the directions the pose set cannot see near
 machine.cfg's values; it weighs ≈ 10⁻³ of the data. The platform mass follows from the torques with the
-fitted geometry: the cable forces' vertical sum is the weight at every pose (Table 6).
+fitted geometry: the cable forces' vertical sum is the weight at every pose (Table 6). A reading whose
+cable holds less than TAUT_MIN_N (3 N) is left out: a slack cable's angle says nothing of the geometry.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from cdpr_printer.units import MM
 N_CABLE_PARAMS = 8  # anchor (3), pulley (3), cut length (1), disk radius (1)
 PRIOR_SIGMA = {"anchor": 1.0, "pulley": 3.0, "length": 10.0, "radius": 0.5, "es": 20.0}  # mm, mm, mm, mm, %
 PULLEY_PLAUSIBLE_M = 0.02  # a calibration that moves a pulley point further than this asks for --force
+TAUT_MIN_N = 3.0  # a cable holding less than this at a pose says nothing about its geometry there (slack)
 
 
 @dataclass(frozen=True)
@@ -110,14 +112,18 @@ class KinematicFit:
     residual_m: np.ndarray  # (K, 8)
     mass_kg: float
     n_poses: int
+    n_slack: int = 0  # (pose, cable) readings left out: the cable held less than TAUT_MIN_N
 
     @property
     def rms_m(self) -> float:
-        return float(np.sqrt(np.mean(self.residual_m**2)))
+        """RMS of the residuals of the taut readings."""
+        used = self.residual_m.size - self.n_slack
+        return float(np.sqrt(np.sum(self.residual_m**2) / max(used, 1)))
 
     @property
     def rms_before_m(self) -> float:
-        return float(np.sqrt(np.mean(self.residual_before_m**2)))
+        used = self.residual_before_m.size - self.n_slack
+        return float(np.sqrt(np.sum(self.residual_before_m**2) / max(used, 1)))
 
     def pulley_moves_m(self) -> np.ndarray:
         """(8,) how far each pulley point moved against machine.cfg."""
@@ -170,10 +176,12 @@ def fit_kinematics(machine: Machine, data: KinematicData) -> KinematicFit:
     torque = np.asarray(data.torque_nm, dtype=float)[:, :n]
     sigma = _prior_sigma(n)
     prior_weight = 1e-3 * MM  # residual of a prior: (x / σ) · 1 µm
+    r_nominal = CableRobot(machine).inverse(poses, elastic=False).radius_m
+    taut = torque / r_nominal >= TAUT_MIN_N  # a slack or nearly slack cable's angle is no measurement
 
     def data_residual(x):
         th, r = model_angles(apply_parameters(machine, x), poses, torque, theta)
-        return (th - theta) * r
+        return np.where(taut, (th - theta) * r, 0.0)
 
     def residual(x):
         return np.concatenate([data_residual(x).ravel(), prior_weight * x / sigma])
@@ -181,7 +189,7 @@ def fit_kinematics(machine: Machine, data: KinematicData) -> KinematicFit:
     x0 = np.zeros(N_CABLE_PARAMS * n + 1)
     before = data_residual(x0)
     sol = least_squares(residual, x0, jac_sparsity=_sparsity(k, n), method="trf", x_scale=sigma,
-                        diff_step=1e-6, xtol=1e-10, ftol=1e-12, max_nfev=60)
+                        diff_step=1e-6, xtol=1e-10, ftol=1e-12, max_nfev=200)
     fitted = apply_parameters(machine, sol.x)
     # the mass: cable forces balance the weight, Σ t_i u_i,z = m g at every pose (with the fitted geometry)
     robot = CableRobot(fitted)
@@ -191,4 +199,4 @@ def fit_kinematics(machine: Machine, data: KinematicData) -> KinematicFit:
     mass = float(np.mean(fz) / GRAVITY_M_S2)
     fitted = apply_parameters(machine, sol.x, mass_kg=mass)
     return KinematicFit(nominal=machine, machine=fitted, x=sol.x, residual_before_m=before,
-                        residual_m=data_residual(sol.x), mass_kg=mass, n_poses=k)
+                        residual_m=data_residual(sol.x), mass_kg=mass, n_poses=k, n_slack=int((~taut).sum()))

@@ -336,8 +336,10 @@ def calibrated_controller(nominal: Machine, true_machine: Machine, spec) -> tupl
 
     seed = spec.mismatch.seed if spec.mismatch else 0
     noise = getattr(spec, "tracker_noise_m", TRACKER_ACCURACY_M)  # simulate: the tracker as it is
-    fit, survey = calibrate_on_twin(nominal, true_machine, spec.params, tracker_noise_m=noise, seed=seed + 1000)
-    report = {"poses": fit.n_poses, "residual_rms_um": round(fit.rms_m * 1e6, 3),
+    fit, _survey = calibrate_on_twin(nominal, true_machine, spec.params, tracker_noise_m=noise,
+                                     seed=seed + 1000)
+    report = {"poses": fit.n_poses, "slack_readings_left_out": fit.n_slack,
+              "residual_rms_um": round(fit.rms_m * 1e6, 3),
               "residual_max_um": round(float(np.abs(fit.residual_m).max()) * 1e6, 3),
               "residual_before_rms_um": round(fit.rms_before_m * 1e6, 3),
               "tracker_noise_um": noise * 1e6,
