@@ -113,8 +113,10 @@ class CascadeModel:
         self.c_icmd, self.d_icmd = c_icmd, d_icmd
         # states at n_check instants in one product: (6, 6 m) and (4, 6 m), transposed for row vectors
         mats = [self._discretise(period_s * (k + 1) / n_check) for k in range(n_check)]
-        self._ad_check = np.hstack([m[0].T for m in mats])
-        self._bd_check = np.hstack([m[1].T for m in mats])
+        # one product per period: the state at the period's end (the last check) and the commanded current
+        # at every check, i_cmd_k = c·(Ad_k x + Bd_k u) + d·u, as columns [x_end (6) | i_cmd (n_check)]
+        self._x_step = np.hstack([mats[-1][0].T] + [(m[0].T @ c_icmd)[:, None] for m in mats])
+        self._u_step = np.hstack([mats[-1][1].T] + [(m[1].T @ c_icmd + d_icmd)[:, None] for m in mats])
         self._n_check = n_check
         self._n_sub = max(1, math.ceil(period_s / substep_s - 1e-9))
         self._ad_sub, self._bd_sub = self._discretise(period_s / self._n_sub)
@@ -131,9 +133,12 @@ class CascadeModel:
     def step(self, u: np.ndarray, powered: np.ndarray) -> None:
         """Advance one period with inputs u (n, 4); unpowered axes stay on their brake."""
         x = self.state
-        checks = (x @ self._ad_check + u @ self._bd_check).reshape(self.n, self._n_check, N_STATES)
-        i_cmd = checks @ self.c_icmd + (u @ self.d_icmd)[:, None]
-        if np.any(np.abs(i_cmd[powered]) > self.i_peak) or np.any(np.abs(x[powered, _CURRENT]) > self.i_peak):
+        z = x @ self._x_step + u @ self._u_step  # (n, 6 + n_check): the end state, then i_cmd at the checks
+        if powered.all():
+            i_cmd, i_now = z[:, N_STATES:], x[:, _CURRENT]
+        else:
+            i_cmd, i_now = z[powered, N_STATES:], x[powered, _CURRENT]
+        if np.abs(i_cmd).max(initial=0.0) > self.i_peak or np.abs(i_now).max(initial=0.0) > self.i_peak:
             self.saturated_periods += 1
             new = x.copy()
             lim = self.i_peak
@@ -142,7 +147,7 @@ class CascadeModel:
                 np.clip(new[:, _CURRENT], -lim, lim, out=new[:, _CURRENT])
                 np.clip(new[:, _VELOCITY_INTEGRAL], -lim, lim, out=new[:, _VELOCITY_INTEGRAL])
         else:
-            new = checks[:, -1, :].copy()
+            new = z[:, :N_STATES].copy()
         held = ~powered
         if held.any():
             th = x[held, _POSITION]

@@ -89,6 +89,7 @@ _SETPOINT_SLOPE, _VELOCITY_FEEDFORWARD = CascadeInput.SETPOINT_SLOPE, CascadeInp
 _LOAD_TORQUE, _CURRENT_FEEDFORWARD = CascadeInput.LOAD_TORQUE, CascadeInput.CURRENT_FEEDFORWARD
 
 _POWERED = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
+_STATUSWORDS: dict[tuple, int] = {}  # (state, CSP following, following error) -> statusword, filled as met
 
 
 class SimulatedDrives:
@@ -167,6 +168,12 @@ class SimulatedDrives:
             network.subscribe(NMT_COB_ID, self._make_nmt_handler(idx))
             self._channels.append((bus, network, idx))
         self._network_of = {ch.name: nw for ch, (_, nw, _) in zip(bus_cfg.channels, self._channels, strict=True)}
+        self._axes_of_network = {id(nw): (ix, np.array(ix, dtype=np.intp)) for _, nw, ix in self._channels}
+        self._bus_index = [self._bus_of(i) for i in range(n)]
+        self._tpdo_keys: set[int] = set()
+        self._counts_per_rad_list = self.counts_per_rad.tolist()
+        self._state_key = None  # the cia_state tuple _step last derived its masks from, and the masks
+        self._state_masks = None
         for i in range(n):
             self._reset_application(i)
             self.nmt_state[i] = NMT_PRE_OPERATIONAL  # powered up: boot-up done, pre-operational
@@ -288,19 +295,22 @@ class SimulatedDrives:
     # -- SYNC ---------------------------------------------------------------------------------------------
     def _on_sync(self, network, now: float) -> None:
         self.sync_count += 1
-        idx = next(ix for _, nw, ix in self._channels if nw is network)
+        idx, idx_array = self._axes_of_network[id(network)]
         x = self.model.state
-        for f in self.faults.take_due("fault", now):
-            i = self._index_of[f.node]
-            if i in idx:
-                self._enter_fault(i, FAULT_EMCY_CODE, now)
+        if self.faults:
+            for f in self.faults.take_due("fault", now):
+                i = self._index_of[f.node]
+                if i in idx:
+                    self._enter_fault(i, FAULT_EMCY_CODE, now)
+        controlword = self.controlword.tolist()
+        nmt, applied = self.nmt_state, self._cw_applied
         for i in idx:
-            if self.nmt_state[i] != NMT_OPERATIONAL:
+            if nmt[i] != NMT_OPERATIONAL:
                 continue
-            cw = int(self.controlword[i])
+            cw = controlword[i]
             state = self.cia_state[i]
-            transient = state in (State.FAULT_REACTION_ACTIVE, State.NOT_READY_TO_SWITCH_ON)
-            if cw != self._cw_applied[i] or transient:
+            transient = state is State.FAULT_REACTION_ACTIVE or state is State.NOT_READY_TO_SWITCH_ON
+            if cw != applied[i] or transient:
                 command = cia402.command_from_controlword(cw, self._cw_applied[i])
                 self._cw_applied[i] = cw
                 new = cia402.next_state(state, command)
@@ -313,55 +323,82 @@ class SimulatedDrives:
                         self.following_error_flag[i] = False
                     self.cia_state[i] = new
         # drive-side following error, on the state at this SYNC
-        fe_counts = (x[idx, _SETPOINT] - x[idx, _POSITION]) * self.counts_per_rad[idx]
-        for k, i in enumerate(idx):
-            beyond = abs(fe_counts[k]) > self.following_window_counts[i]
-            if self.cia_state[i] is State.OPERATION_ENABLED and beyond:
+        setpoint, position = x[:, _SETPOINT].tolist(), x[:, _POSITION].tolist()
+        window, cpr = self.following_window_counts.tolist(), self._counts_per_rad_list
+        for i in idx:
+            if abs((setpoint[i] - position[i]) * cpr[i]) > window[i] and self.cia_state[i] is State.OPERATION_ENABLED:
                 self.following_error_flag[i] = True
                 self._enter_fault(i, FOLLOWING_ERROR_EMCY, now)
         self._send_tpdos(idx, now)
-        self._synced[idx] = True
+        self._synced[idx_array] = True
 
     def _send_tpdos(self, idx, now: float) -> None:
+        """Each operational drive's TPDOs, packed into its own frames (the bus hands them on without copying
+        them: the master reads them before the next SYNC packs them again); a held (late) TPDO is a copy."""
+        # per axis in plain Python: for 9 values that is cheaper than a dozen numpy calls, and the same
+        # arithmetic (floor(p·c + 0.5); round half to even as np.rint; the clip of the 16-bit torque)
         x = self.model.state
-        position = x[:, _POSITION]
-        values = {
-            0x6041: [self._statusword(i) for i in range(self.n)],
-            0x6064: np.floor(position * self.counts_per_rad + 0.5).astype(np.int64).tolist(),
-            0x606C: np.rint(x[:, _VELOCITY] * self.counts_per_rad).astype(np.int64).tolist(),
-            0x6077: np.clip(np.rint(1000.0 * self.model.kt * x[:, _CURRENT] / self.rated_torque_nm),
-                            -32768, 32767).astype(np.int64).tolist(),
-            0x60F4: np.rint((x[:, _SETPOINT] - position) * self.counts_per_rad).astype(np.int64).tolist(),
-            0x6061: self.mode,
-        }
+        cpr = self._counts_per_rad_list
+        keys = self._tpdo_keys
+        values = {}
+        if 0x6041 in keys:
+            values[0x6041] = [self._statusword(i) for i in range(self.n)]
+        if 0x6064 in keys or 0x60F4 in keys:
+            position = x[:, _POSITION].tolist()
+            values[0x6064] = [math.floor(p * c + 0.5) for p, c in zip(position, cpr, strict=True)]
+            if 0x60F4 in keys:
+                values[0x60F4] = [round((s - p) * c) for s, p, c in zip(x[:, _SETPOINT].tolist(), position, cpr,
+                                                                        strict=True)]
+        if 0x606C in keys:
+            values[0x606C] = [round(v * c) for v, c in zip(x[:, _VELOCITY].tolist(), cpr, strict=True)]
+        if 0x6077 in keys:
+            k = 1000.0 * self.model.kt
+            values[0x6077] = [min(max(round(k * a / r), -32768), 32767)
+                              for a, r in zip(x[:, _CURRENT].tolist(), self.rated_torque_nm.tolist(), strict=True)]
+        values[0x6061] = self.mode
+        faults = self.faults
         for i in idx:
             if self.nmt_state[i] != NMT_OPERATIONAL:
                 continue
-            late = self.faults.active("late-tpdo", self.node_ids[i], now)
+            late = bool(faults) and faults.active("late-tpdo", self.node_ids[i], now)
             held = self._held_tpdos[i]
+            send = self._bus_index[i].send
+            if not late and not held:
+                for frame, st, k in self._tpdos[i]:
+                    st.pack_into(frame.data, 0, *[values[key][i] for key in k])
+                    send(frame)
+                continue
             out = []
-            for msg, st, keys in self._tpdos[i]:
-                data = st.pack(*(values[k][i] for k in keys))
-                out.append(Frame(arbitration_id=msg, data=data, is_extended_id=False))
+            for frame, st, k in self._tpdos[i]:
+                data = st.pack(*[values[key][i] for key in k])
+                out.append(Frame(arbitration_id=frame.arbitration_id, data=data, is_extended_id=False))
             if late:
-                send, self._held_tpdos[i] = held, out
+                out_now, self._held_tpdos[i] = held, out
             else:
-                send, self._held_tpdos[i] = held + out, []
-            bus = self._bus_of(i)
-            for m in send:
-                bus.send(m)
+                out_now, self._held_tpdos[i] = held + out, []
+            for m in out_now:
+                send(m)
 
     def _step(self) -> None:
         n = self.n
         x = self.model.state
-        powered = np.array([s in _POWERED for s in self.cia_state]) & self._synced
-        enabled = np.array([s is State.OPERATION_ENABLED for s in self.cia_state])
+        key = tuple(self.cia_state)
+        if key != self._state_key:  # the states change rarely: their masks are kept until they do
+            self._state_key = key
+            self._state_masks = (np.array([s in _POWERED for s in key]),
+                                 np.array([s is State.OPERATION_ENABLED for s in key]))
+            self._state_all_enabled = bool(self._state_masks[1].all())
+        powered_state, enabled = self._state_masks
+        powered = powered_state & self._synced
         quick = powered & ~enabled
         t = self.period_s
         u = np.zeros((n, N_INPUTS))
         target = self.target_counts / self.counts_per_rad
-        slope = np.where(enabled, (target - x[:, _SETPOINT]) / t, 0.0)
-        if quick.any():
+        all_enabled = self._state_all_enabled  # the usual case while printing: no masks to apply
+        slope = (target - x[:, _SETPOINT]) / t
+        if not all_enabled:
+            slope = np.where(enabled, slope, 0.0)
+        if not all_enabled and quick.any():
             # quick stop: the setpoint decelerates at 0x6085, then holds
             v0 = x[:, _VELOCITY]
             dv = self.quick_stop_decel * t
@@ -374,7 +411,7 @@ class SimulatedDrives:
             offset = self.velocity_offset / self.counts_per_rad
             u[:, _VELOCITY_FEEDFORWARD] = np.where(enabled, offset, np.where(quick, slope, 0.0))
         torque_offset_a = self.torque_offset * self.rated_torque_nm / 1000.0 / self.model.kt
-        u[:, _CURRENT_FEEDFORWARD] = np.where(enabled, torque_offset_a, 0.0)
+        u[:, _CURRENT_FEEDFORWARD] = torque_offset_a if all_enabled else np.where(enabled, torque_offset_a, 0.0)
         if self.on_step is not None:
             load = np.asarray(self.on_step(self.position_rad, self.velocity_rad_s, t), dtype=float)
         else:
@@ -385,6 +422,9 @@ class SimulatedDrives:
         synced = self._synced
         if synced.all():
             self.model.step(u, powered)
+            if all_enabled:  # the ramp ends exactly on the target (no drift from the matrix product)
+                self.model.state[:, _SETPOINT] = target
+                return
         else:
             old = self.model.state.copy()
             self.model.step(u, powered)
@@ -396,12 +436,16 @@ class SimulatedDrives:
     # -- CiA-402 and NMT ---------------------------------------------------------------------------------
     def _statusword(self, i: int) -> int:
         state = self.cia_state[i]
-        extra = cia402.SW_REMOTE
-        if state is State.OPERATION_ENABLED and self.mode[i] == CSP_MODE:
-            extra |= cia402.SW_CSP_FOLLOWING
-        if self.following_error_flag[i]:
-            extra |= cia402.SW_FOLLOWING_ERROR
-        return cia402.statusword_for(state, extra)
+        key = (state, state is State.OPERATION_ENABLED and self.mode[i] == CSP_MODE, bool(self.following_error_flag[i]))
+        sw = _STATUSWORDS.get(key)
+        if sw is None:
+            extra = cia402.SW_REMOTE
+            if key[1]:
+                extra |= cia402.SW_CSP_FOLLOWING
+            if key[2]:
+                extra |= cia402.SW_FOLLOWING_ERROR
+            sw = _STATUSWORDS[key] = cia402.statusword_for(state, extra)
+        return sw
 
     def _enter_fault(self, i: int, code: int, now: float) -> None:
         if self.cia_state[i] in (State.FAULT, State.FAULT_REACTION_ACTIVE):
@@ -478,7 +522,9 @@ class SimulatedDrives:
         for pdo_map in node.tpdo.map.values():
             if pdo_map.enabled and pdo_map.map:
                 st, keys = pdo_struct(pdo_map)
-                self._tpdos[i].append((pdo_map.cob_id, st, keys))
+                frame = Frame(arbitration_id=pdo_map.cob_id, data=bytearray(st.size), is_extended_id=False)
+                self._tpdos[i].append((frame, st, keys))
+        self._tpdo_keys = {k for tp in self._tpdos for _f, _st, ks in tp for k in ks}
         self.mode[i] = sdo[0x6060].raw
         window = sdo[0x6065].raw
         self.following_window_counts[i] = math.inf if window == 0xFFFFFFFF else float(window)
@@ -496,16 +542,19 @@ class SimulatedDrives:
         self._next_heartbeat[i] = self.clock.now() + period if period > 0 else math.inf
 
     def _heartbeats(self, now: float) -> None:
-        for i, state in enumerate(self.cia_state):
-            # the fault reaction ends on the drive's own time, SYNC or not (a master that fell silent)
-            if state is State.FAULT_REACTION_ACTIVE and now - self._fault_at[i] >= self.period_s:
-                self.cia_state[i] = State.FAULT
+        if State.FAULT_REACTION_ACTIVE in self.cia_state:
+            for i, state in enumerate(self.cia_state):
+                # the fault reaction ends on the drive's own time, SYNC or not (a master that fell silent)
+                if state is State.FAULT_REACTION_ACTIVE and now - self._fault_at[i] >= self.period_s:
+                    self.cia_state[i] = State.FAULT
         for i, (producer, timeout_s) in enumerate(self.consumer):
             if producer and self.nmt_state[i] == NMT_OPERATIONAL:
                 heard = self._heard.get(producer)
                 if heard is not None and now - heard > timeout_s:
                     self._enter_fault(i, HEARTBEAT_EMCY, now)
                     self.consumer[i] = (0, 0.0)  # reported once; configured again at the next start
+        if now < min(self._next_heartbeat):
+            return
         for i in range(self.n):
             if now >= self._next_heartbeat[i]:
                 period = self.heartbeat_s[i]
