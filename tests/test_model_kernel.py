@@ -15,7 +15,7 @@ from machines import make_machine
 from cdpr_printer.model import kernel
 from cdpr_printer.model.robot import CableRobot
 
-pytestmark = pytest.mark.skipif(not kernel.available(), reason="numba is not installed")
+pytestmark = pytest.mark.skipif(not kernel.load(), reason="numba is not installed")  # loaded: inverse uses it
 
 ROBOTS = {(name, kind): CableRobot(make_machine(name, winch_kind=kind))
           for name in ("init_x", "optim") for kind in ("layered", "spiral", "drum")}
@@ -99,7 +99,8 @@ def test_compiled_evaluate_equals_the_numpy_reference(margin_n):
 def test_single_poses_and_the_switch_to_the_numpy_path():
     robot = CableRobot(make_machine("init_x"))
     pose = np.array([0.01, -0.02, 0.03, 0.01, 0.0, -0.02])
-    fast = robot.inverse(pose)
+    assert kernel.loaded()
+    fast = robot._inverse_kernel(pose, True, None, None, None)
     robot.use_kernel = False
     slow = robot.inverse(pose)
     assert_same_inverse(fast, slow)

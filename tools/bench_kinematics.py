@@ -20,6 +20,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from cdpr_printer.config.loader import load_machine  # noqa: E402
+from cdpr_printer.model import kernel  # noqa: E402
 from cdpr_printer.model.robot import CableRobot  # noqa: E402
 from cdpr_printer.units import MS  # noqa: E402
 
@@ -52,7 +53,10 @@ def main() -> None:
         ("feasibility check (check_poses)", lambda: robot.check_poses(poses), None),
         ("full chain, numpy reference path", lambda: robot.inverse_numpy(poses), None),
     ]
-    robot.inverse(poses[:2])  # the compiled chain loads (or compiles, the first time) before timing
+    t0 = time.perf_counter()
+    if kernel.load():  # the compiled chain loads (or compiles, the first time) before timing
+        robot.inverse(poses[:2])
+        print(f"compiled chain loaded in {time.perf_counter() - t0:.2f} s (once per process)")
     path = "compiled chain (model/kernel.py)" if robot.use_kernel else "numpy path (numba not available)"
     print(f"{n} poses, best of {args.repeat}, one thread, {path}")
     for name, fn, target in rows:

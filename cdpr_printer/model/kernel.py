@@ -13,13 +13,15 @@ positive definite) is marked, and `robot.py` gives it to the numpy projection on
 this kernel again with those tensions given.
 
 numba is optional (`available()`): where it does not install (or CDPR_PRINTER_NO_JIT=1), `robot.py` runs the
-numpy path. Compiled functions are cached next to this file (`cache=True`), so only the first run compiles.
+numpy path. The compiled chain is cached next to this file (`cache=True`), so only the first run compiles.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import os
+import threading
 
 import numpy as np
 
@@ -28,20 +30,48 @@ _THETA_TOL_RAD = 1e-12  # as robot._THETA_TOL_RAD
 _MAX_FIXED_POINT = 30
 _CHOL_MIN_PIVOT = 1e-10  # W Wᵀ pivots below this (relative to its largest diagonal) go to the QR path
 
-try:
-    if os.environ.get("CDPR_PRINTER_NO_JIT"):
-        raise ImportError("CDPR_PRINTER_NO_JIT is set")
-    import numba
+# Loading the compiled chain costs a fixed time per process (numba's import and its cache: a few tenths of a
+# second, more on a busy machine), which pays only where many poses follow. `robot.py` therefore evaluates the
+# first LOAD_AFTER_POSES poses of a process with numpy and then calls `load()`; a benchmark or a test calls it
+# at once. The results agree to rounding either way (tests/test_model_kernel.py).
+LOAD_AFTER_POSES = 50_000
 
-    _njit = numba.njit(cache=True, nogil=True, error_model="numpy")
-except ImportError:  # numba absent (or switched off): robot.py keeps the numpy path
-    numba = None
-    _njit = None
+inverse_chain = None  # the compiled chain once `load()` has run
+_LOAD_LOCK = threading.Lock()
 
 
 def available() -> bool:
-    """True where the compiled chain can run."""
-    return numba is not None
+    """True where the compiled chain can run (numba is installed and CDPR_PRINTER_NO_JIT is not set)."""
+    return not os.environ.get("CDPR_PRINTER_NO_JIT") and importlib.util.find_spec("numba") is not None
+
+
+def loaded() -> bool:
+    return inverse_chain is not None
+
+
+def load() -> bool:
+    """Compile (the first time; then from numba's cache next to this file) and bind `inverse_chain`.
+    Returns False where numba is not available."""
+    if inverse_chain is not None:
+        return True
+    if not available():
+        return False
+    with _LOAD_LOCK:
+        if inverse_chain is None:
+            _bind()
+    return True
+
+
+def _bind() -> None:
+    global inverse_chain, _seg, _radius_at, _angle_for_wound, _winch_span
+    import numba
+
+    inline = numba.njit(inline="always", error_model="numpy")
+    _seg = inline(_seg)
+    _radius_at = inline(_radius_at)
+    _angle_for_wound = inline(_angle_for_wound)
+    _winch_span = inline(_winch_span)
+    inverse_chain = numba.njit(cache=True, nogil=True, error_model="numpy")(_inverse_chain)
 
 
 def _seg(xs, i, k_n, x, hint):
@@ -290,12 +320,3 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
                 layer_o[n, i] = 0
 
 
-if numba is not None:
-    _inline = numba.njit(inline="always", error_model="numpy")
-    _seg = _inline(_seg)
-    _radius_at = _inline(_radius_at)
-    _angle_for_wound = _inline(_angle_for_wound)
-    _winch_span = _inline(_winch_span)
-    inverse_chain = _njit(_inverse_chain)
-else:
-    inverse_chain = None

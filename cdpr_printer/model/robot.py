@@ -39,6 +39,7 @@ from cdpr_printer.pose import angular_velocity, as_poses, rotation_components
 from cdpr_printer.units import DEG, MM
 
 _THETA_TOL_RAD = 1e-12
+_numpy_poses = 0  # poses this process evaluated before the compiled chain was loaded (_kernel_applies)
 _MAX_FIXED_POINT = 30
 
 
@@ -329,12 +330,20 @@ class CableRobot:
         """The whole chain for N poses. tensions_n (N, 8) overrides the distribution.
 
         The compiled chain (`kernel.py`) where it runs; `inverse_numpy` otherwise, and as the reference."""
-        if self._kernel_applies(tensions_n):
-            return self._inverse_kernel(poses, elastic, accel, extra_wrench, tensions_n)
+        p = as_poses(poses)
+        if self._kernel_applies(tensions_n, len(p)):
+            return self._inverse_kernel(p, elastic, accel, extra_wrench, tensions_n)
         return self.inverse_numpy(poses, elastic, accel, extra_wrench, tensions_n)
 
-    def _kernel_applies(self, tensions_n) -> bool:
-        return self.use_kernel and (tensions_n is not None or self.method != "closed_form")
+    def _kernel_applies(self, tensions_n, n_poses: int) -> bool:
+        """The compiled chain, once loaded: after kernel.LOAD_AFTER_POSES poses of this process (see kernel.py)."""
+        global _numpy_poses
+        if not self.use_kernel or (tensions_n is None and self.method == "closed_form"):
+            return False
+        if kernel.loaded():
+            return True
+        _numpy_poses += n_poses
+        return _numpy_poses > kernel.LOAD_AFTER_POSES and kernel.load()
 
     def _run_kernel(self, p, tensions, w_ext, elastic, lo, hi, t_ref, want_geo=False):
         """kernel.inverse_chain over (N, 6) poses p: a dict of its (N, 8) outputs, status and margin (N,), and
@@ -471,8 +480,9 @@ class CableRobot:
     def _evaluate(self, poses, velocities, margin_n):
         """One geometry, one tension distribution (bounds shrunk by the margin) and one winch solution per
         pose; returns the limit codes, cables, amounts, the margin used, tensions, torques and winch rates."""
-        if self._kernel_applies(None):
-            return self._evaluate_kernel(poses, velocities, margin_n)
+        p = as_poses(poses)
+        if self._kernel_applies(None, len(p)):
+            return self._evaluate_kernel(p, velocities, margin_n)
         return self._evaluate_numpy(poses, velocities, margin_n)
 
     def _evaluate_kernel(self, poses, velocities, margin_n):
