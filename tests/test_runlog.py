@@ -106,7 +106,8 @@ def test_violations_of_the_preflight_check_are_logged(tmp_path, capsys):
 
 def test_console_commands_refusals_and_home_calibration_are_logged(tmp_path, monkeypatch, capsys):
     log = tmp_path / "console.log"
-    monkeypatch.setattr(sys, "stdin", io.StringIO("G28\nG1 X5 F3000\nG1 X9999\nHOME_CALIBRATE\nQUIT\n"))
+    monkeypatch.setattr(sys, "stdin", io.StringIO("G28\nG1 X5 F3000\nG1 X9999\nHOME_CALIBRATE\n"
+                                                 "G1 X0 Y0 Z50 A0 B0 C0\nHOME_CALIBRATE\nQUIT\n"))
     assert main(["console", "--fast", "--config", str(CFG), "--state-dir", str(tmp_path / "st"),
                  "--log", str(log)]) == 0
     capsys.readouterr()
@@ -114,6 +115,8 @@ def test_console_commands_refusals_and_home_calibration_are_logged(tmp_path, mon
     for cmd in ("G28", "G1 X5 F3000", "G1 X9999", "HOME_CALIBRATE"):
         assert f"INFO command: {cmd}\n" in ev + "\n", cmd
     assert re.search(r"WARNING command refused: G1 X9999: .*box", ev), ev
+    # off its fixture the calibration is refused (and says so in the log), on it stored
+    assert re.search(r"WARNING command refused: HOME_CALIBRATE: .*nothing stored: the platform is 50\.\d+ mm", ev), ev
     assert re.search(r"INFO HOME_CALIBRATE: offsets \[[^\]]+\] rad stored in .*home\.json", ev)
 
 

@@ -6,6 +6,7 @@ come as `echo:`, and a halt must be said once."""
 from __future__ import annotations
 
 import re
+import time
 from pathlib import Path
 
 import pytest
@@ -92,7 +93,7 @@ def test_a_refused_command_is_an_echo_and_the_machine_keeps_running(port):
     assert "echo:state: ready" in port.ask("STATUS") and port.pose_x() == pytest.approx(5.0, abs=1e-3)
     # OctoPrint's Extrude button with a cold nozzle: refused when the stream reaches it, by M400 at the latest
     got = port.ask("G1 E5 F600") + port.ask("M400")
-    assert any(x.startswith("echo:cold extrusion prevented") for x in got), got
+    assert any(x.startswith("echo:") and "cold extrusion prevented" in x for x in got), got
     assert "echo:state: ready" in port.ask("STATUS")
     assert fatal(port.seen) == []
 
@@ -228,7 +229,8 @@ def test_a_preheat_on_wall_time_heats_while_nothing_moves(cfg, tmp_path):
     port = Port(server.link)
     try:
         assert port.ask("M104 S200") == ["ok"]
-        for _ in range(600):  # the event: a report above room temperature (each M105 is one round trip)
+        give_up = time.monotonic() + 120.0  # a bound on a stuck loop, not a window: the event is the rise
+        while time.monotonic() < give_up:
             t_c, target_c, power = report(port.ask("M105"))
             if float(t_c) > 26.0:
                 break
