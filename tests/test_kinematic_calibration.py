@@ -137,3 +137,18 @@ def test_the_worked_example_matches_the_shipped_machine_cfg(tmp_path, capsys):
     moved = [np.linalg.norm(a.pulley.position_m - b.pulley.position_m) for a, b in zip(new.cables, old.cables,
                                                                                         strict=True)]
     assert 0.9e-3 < min(moved) and max(moved) < 3.1e-3
+
+
+def test_simulate_calibrate_prints_on_the_calibrated_model():
+    """`simulate --calibrate`: the same survey and fit as circle-test's, then the print on the fitted model
+    against the mismatched twin; the first seconds of the bundled disc follow the path far closer."""
+    from cdpr_printer.twin.simulate import SimulateSpec, simulate_file
+
+    m = load_machine(ROOT / "machine.cfg", "optim")
+    spec = SimulateSpec(dynamic=True, mismatch=Mismatch(seed=4, **ISSUE_15), max_time_s=3.0)
+    runs = [simulate_file(m, ROOT / "gcode" / "disc_short.gcode", SimulateSpec(**{**spec.__dict__, "calibrate": c}))
+            for c in (False, True)]
+    plain, cal = (r.summary() for r in runs)
+    assert plain["calibration"] is None and cal["calibration"]["poses"] >= 20
+    assert cal["overall"]["contour_3d_rms_um"] < plain["overall"]["contour_3d_rms_um"] / 3
+    assert cal["slack_events"] == 0
