@@ -75,7 +75,8 @@ class SimulateSpec:
     def label(self) -> str:
         comp = "elastic+dynamic" if self.dynamic else "elastic"
         mis = f", mismatch {self.mismatch.describe()}" if self.mismatch else ""
-        return f"{comp}, bus{mis}"
+        cal = ", calibrated" if self.calibrate else ""
+        return f"{comp}, bus{mis}{cal}"
 
 
 class InstantThermal:
