@@ -2,9 +2,10 @@
 
   python tools/bench_print.py [--file gcode/disc_short.gcode] [--config machine.cfg]
 
-Every setpoint of the print goes through the real CAN stack (canopen + python-can's virtual bus) to the
-simulated drives. Reports print time / wall time (target ≥ 10× real time), the part of it spent heating,
-peak memory (tracemalloc) and the pre-flight check as a multiple of real time (target ≥ 500×).
+Every setpoint of the print goes through the real CAN stack (canopen + a python-can bus, `bus/local.py`) to the
+simulated drives. Reports print time / wall time (target ≥ 30× real time), the host CPU per control cycle
+(target ≤ 120 µs), the part of it spent heating, peak memory (tracemalloc) and the pre-flight check as a
+multiple of real time (target ≥ 500×).
 """
 
 from __future__ import annotations
@@ -53,14 +54,17 @@ def main() -> None:
         host.hold = timed_hold
         if not args.no_memory:
             tracemalloc.start()
-        t0 = time.perf_counter()
+        t0, cpu0 = time.perf_counter(), time.process_time()
         stats = host.run_file(args.file)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
         peak = tracemalloc.get_traced_memory()[1] if not args.no_memory else None
         host.close()
     sim = stats.machine_time_s
     heat_sim = heat.get("sim", 0.0)
-    print(f"print: {sim:.1f} s of machine time in {wall:.1f} s = {sim / wall:.1f}× real time (target ≥ 10×)")
+    print(f"print: {sim:.1f} s of machine time in {wall:.1f} s = {sim / wall:.1f}× real time (target ≥ 30×)")
+    cycles = sim / machine.bus.period_s
+    print(f"  host CPU {cpu:.1f} s = {cpu / cycles * 1e6:.0f} µs per {machine.bus.period_s * 1e3:g} ms cycle "
+          f"(target ≤ 120 µs; heating waits included: the cycles run then too)")
     print(f"  heating waits {heat_sim:.1f} s in {heat['t']:.1f} s; motion {stats.motion_time_s:.1f} s in "
           f"{wall - heat['t']:.1f} s = {stats.motion_time_s / max(wall - heat['t'], 1e-9):.1f}× real time")
     if peak is not None:
