@@ -31,9 +31,10 @@ _MAX_FIXED_POINT = 30
 _CHOL_MIN_PIVOT = 1e-10  # W Wᵀ pivots below this (relative to its largest diagonal) go to the QR path
 
 # Loading the compiled chain costs a fixed time per process (numba's import and its cache: a few tenths of a
-# second, more on a busy machine), which pays only where many poses follow. `robot.py` therefore evaluates the
-# first LOAD_AFTER_POSES poses of a process with numpy and then calls `load()`; a benchmark or a test calls it
-# at once. The results agree to rounding either way (tests/test_model_kernel.py).
+# second, more on a busy machine) and about 100 MiB of memory (LLVM), which pays only where many poses follow.
+# `CableRobot.inverse` therefore evaluates the first LOAD_AFTER_POSES poses of a process with numpy and then
+# calls `load()`; `evaluate` uses the chain only once loaded; a benchmark or a test calls `load()` at once.
+# The results agree to rounding either way (tests/test_model_kernel.py).
 LOAD_AFTER_POSES = 50_000
 
 inverse_chain = None  # the compiled chain once `load()` has run

@@ -335,13 +335,17 @@ class CableRobot:
             return self._inverse_kernel(p, elastic, accel, extra_wrench, tensions_n)
         return self.inverse_numpy(poses, elastic, accel, extra_wrench, tensions_n)
 
-    def _kernel_applies(self, tensions_n, n_poses: int) -> bool:
-        """The compiled chain, once loaded: after kernel.LOAD_AFTER_POSES poses of this process (see kernel.py)."""
+    def _kernel_applies(self, tensions_n, n_poses: int, may_load: bool = True) -> bool:
+        """The compiled chain, once loaded: `inverse` loads it after kernel.LOAD_AFTER_POSES poses of this process
+        (see kernel.py); `evaluate` and `check_poses` (may_load False) use it once loaded and never load it, so that
+        `check` keeps its start-up and memory (numba adds about 100 MiB) unless it loads the chain itself."""
         global _numpy_poses
         if not self.use_kernel or (tensions_n is None and self.method == "closed_form"):
             return False
         if kernel.loaded():
             return True
+        if not may_load:
+            return False
         _numpy_poses += n_poses
         return _numpy_poses > kernel.LOAD_AFTER_POSES and kernel.load()
 
@@ -481,7 +485,7 @@ class CableRobot:
         """One geometry, one tension distribution (bounds shrunk by the margin) and one winch solution per
         pose; returns the limit codes, cables, amounts, the margin used, tensions, torques and winch rates."""
         p = as_poses(poses)
-        if self._kernel_applies(None, len(p)):
+        if self._kernel_applies(None, len(p), may_load=False):
             return self._evaluate_kernel(p, velocities, margin_n)
         return self._evaluate_numpy(poses, velocities, margin_n)
 
