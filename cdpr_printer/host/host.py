@@ -155,6 +155,15 @@ class Host(Streaming, Heating, HostHooks):
             self.planner.set_position(self._tip_of(self.pose), self.gcode.e_m)
             self._sync_gcode_position()
 
+    def _restart_drives(self) -> None:
+        """Start the drives anew (the old bus closed) and re-read the pose, keeping the filament count."""
+        self._stopped_once = False
+        self.reset_motion()
+        self.start()
+        rad_per_m = self.machine.extruder.motor_rad_per_m
+        self.e_motor_offset = float(self.bus.feedback.position_rad[self.n_cables]) - self.gcode.e_m * rad_per_m
+        self.reset_motion()
+
     def reenable(self) -> None:
         """After a coordinated stop: restart the drives (a quick-stopped DriveBus refuses every target by
         design), re-read the pose from the encoders and re-check the preload, keeping the filament count."""
@@ -163,12 +172,7 @@ class Host(Streaming, Heating, HostHooks):
         if self.bus is not None:
             bus, self.bus = self.bus, None
             bus.close()
-        self._stopped_once = False
-        self.reset_motion()
-        self.start()
-        rad_per_m = self.machine.extruder.motor_rad_per_m
-        self.e_motor_offset = float(self.bus.feedback.position_rad[self.n_cables]) - self.gcode.e_m * rad_per_m
-        self.reset_motion()
+        self._restart_drives()
 
     def establish_pose(self) -> None:
         """Pose from the encoders, then the preload check (public for ENABLE)."""
@@ -307,12 +311,7 @@ class Host(Streaming, Heating, HostHooks):
         self.offsets = self.pose = self.preload = None
         self.enabled = False
         self._abort.clear()
-        self._stopped_once = False
-        self.reset_motion()
-        self.start()
-        rad_per_m = self.machine.extruder.motor_rad_per_m
-        self.e_motor_offset = float(self.bus.feedback.position_rad[self.n_cables]) - self.gcode.e_m * rad_per_m
-        self.reset_motion()
+        self._restart_drives()
         LOG.info("SIM_RESET: the simulated platform is back on its fixture at the home pose")
         at = format_pose(np.round(self.pose, 9) + 0.0)  # no "-0.000" for a rounding error
         self.respond(f"simulated world reset: the platform is on its fixture at {at}, "

@@ -39,6 +39,21 @@ def register(host) -> None:
     saved: dict[str, object] = {}
     g = host.gcode
 
+    def move_by(line: GCodeLine, delta_mm: np.ndarray, speed_mm_s: float | None) -> None:
+        """A relative G1 by delta_mm (3,) at speed_mm_s (default: the current feed), the modes kept."""
+        st = g.state
+        params = {a: float(d) for a, d in zip("XYZ", delta_mm, strict=True) if abs(d) > 1e-9}
+        if not params:
+            return
+        modes = tuple(getattr(st, f) for f in _STATE_FIELDS)
+        st.absolute_coord, st.unit_mm = False, 1.0
+        params["F"] = (speed_mm_s if speed_mm_s is not None else st.feed_mm_s) * 60.0
+        try:
+            host.execute(GCodeLine(line.line_no, line.offset, "G1", params))
+        finally:
+            for f, v in zip(_STATE_FIELDS, modes, strict=True):
+                setattr(st, f, v)
+
     def save_state(line: GCodeLine) -> None:
         name = line.params.get("NAME", "default").lower()
         saved[name] = copy.deepcopy(g.state)
@@ -53,17 +68,7 @@ def register(host) -> None:
             speed = g.number(line, "MOVE_SPEED")
             if speed is not None and not speed > 0:
                 raise _error(line, f"MOVE_SPEED={speed:g} must be positive (mm/s)")
-            delta = np.asarray(state.position_mm[:3]) - np.asarray(st.position_mm[:3])
-            params = {a: float(d) for a, d in zip("XYZ", delta, strict=True) if abs(d) > 1e-9}
-            if params:
-                modes = tuple(getattr(st, f) for f in _STATE_FIELDS)
-                st.absolute_coord, st.unit_mm = False, 1.0
-                params["F"] = (speed if speed is not None else st.feed_mm_s) * 60.0
-                try:
-                    host.execute(GCodeLine(line.line_no, line.offset, "G1", params))
-                finally:
-                    for f, v in zip(_STATE_FIELDS, modes, strict=True):
-                        setattr(st, f, v)
+            move_by(line, np.asarray(state.position_mm[:3]) - np.asarray(st.position_mm[:3]), speed)
         for f in _STATE_FIELDS:
             setattr(st, f, getattr(state, f))
 
@@ -95,16 +100,7 @@ def register(host) -> None:
         st.offset_mm[:3] += delta[:3]
         host.homing_origin_mm = new
         if str(line.params.get("MOVE", "0")) not in ("0", "") and np.any(np.abs(delta[:3]) > 1e-9):
-            speed = g.number(line, "MOVE_SPEED")
-            modes = tuple(getattr(st, f) for f in _STATE_FIELDS)
-            st.absolute_coord, st.unit_mm = False, 1.0
-            params = {a: float(d) for a, d in zip("XYZ", delta[:3], strict=True) if abs(d) > 1e-9}
-            params["F"] = (speed if speed is not None else st.feed_mm_s) * 60.0
-            try:
-                host.execute(GCodeLine(line.line_no, line.offset, "G1", params))
-            finally:
-                for f, v in zip(_STATE_FIELDS, modes, strict=True):
-                    setattr(st, f, v)
+            move_by(line, delta[:3], g.number(line, "MOVE_SPEED"))
 
     r = g.register
     r("SAVE_GCODE_STATE", save_state, HELP["SAVE_GCODE_STATE"])
