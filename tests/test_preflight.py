@@ -143,7 +143,7 @@ def test_bundled_disc_passes_clean_with_the_default_machine():
     assert report.moves > 5000 and report.layers == 25 and report.checked_poses > 1000
     assert report.margin_min_n > machine.tension.margin_n
     assert report.part_height_m == pytest.approx(0.005, abs=3e-4)
-    assert report.print_time_s / report.wall_s > 100  # far faster than real time even on a slow runner
+    # its speed is a benchmark's (tools/bench_check.py), not a test's: a loaded runner would fail it
 
 
 def test_a_small_clean_file_passes(machine, tmp_path):
