@@ -52,9 +52,10 @@ from cdpr_printer.model.preload import PRELOAD_MIN_N, preload_distribution
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.motion.trajectory import LINE, SetpointBlock
 from cdpr_printer.twin.body import Twin, TwinParams
-from cdpr_printer.twin.laser_tracker import TRACKER_ACCURACY_M, LaserTracker
+from cdpr_printer.twin.laser_tracker import LaserTracker
 from cdpr_printer.twin.mismatch import Mismatch, perturb
 from cdpr_printer.twin.simulate import instant_heaters
+from cdpr_printer.twin.survey import calibrated_controller
 from cdpr_printer.twin.world import TwinWorld
 
 # Table 5: initial preload levels in N of cables 1..8, estimated on the prototype from the motor torques
@@ -326,25 +327,6 @@ def run_circle(machine: Machine, spec: CircleSpec = CircleSpec()) -> CircleRun:
         lag_s=_lag(time_s, measured, desired, spec.duration_s), modes_hz=modes, substeps=world.substeps,
         period_s=period, commanded_poses=np.concatenate(rec.poses), targets_rad=targets, position_rad=position,
         calibration=calibration, true_radial_m=true_radial, true_height_m=true_m[:, 2] - desired[:, 2])
-
-
-def calibrated_controller(nominal: Machine, true_machine: Machine, spec) -> tuple[Machine, dict]:
-    """The survey on the twin (`twin/survey.py`: tracker poses with the spec's noise, encoders, torques) and
-    the kinematic calibration of the controller's nominal machine from it; the report compares each fitted
-    parameter with the twin's truth (which only the report reads)."""
-    from cdpr_printer.twin.survey import calibrate_on_twin, parameter_errors
-
-    seed = spec.mismatch.seed if spec.mismatch else 0
-    noise = getattr(spec, "tracker_noise_m", TRACKER_ACCURACY_M)  # simulate: the tracker as it is
-    fit, _survey = calibrate_on_twin(nominal, true_machine, spec.params, tracker_noise_m=noise,
-                                     seed=seed + 1000)
-    report = {"poses": fit.n_poses, "slack_readings_left_out": fit.n_slack,
-              "residual_rms_um": round(fit.rms_m * 1e6, 3),
-              "residual_max_um": round(float(np.abs(fit.residual_m).max()) * 1e6, 3),
-              "residual_before_rms_um": round(fit.rms_before_m * 1e6, 3),
-              "tracker_noise_um": noise * 1e6,
-              "errors_vs_twin": parameter_errors(fit, true_machine)}
-    return fit.machine, report
 
 
 def _lag(time_s, measured, desired, duration_s) -> float:
