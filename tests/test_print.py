@@ -183,6 +183,21 @@ def test_drive_fault_mid_print_stops_all_axes_and_saves_the_job(tmp_path):
         h.close()
 
 
+def test_a_print_that_streams_nothing_reports_null_extremes_never_infinity(tmp_path, capsys):
+    (tmp_path / "empty.gcode").write_text("; a slicer's header and nothing else\n")
+
+    def no_constants(name):
+        raise AssertionError(f"{name} in the --json output")
+
+    code = main(["print", str(tmp_path / "empty.gcode"), "--no-check", "--config", str(ROOT / "machine.cfg"),
+                 "--state-dir", str(tmp_path / "st"), "--json", "--quiet"])
+    out = capsys.readouterr()
+    assert code == 0, out.err
+    summary = json.loads(out.out, parse_constant=no_constants)  # strict JSON: no NaN, no Infinity
+    assert summary["tension_min_n"] is None and summary["tension_max_n"] is None
+    assert summary["tension_margin_min_n"] is None and summary["filament_mm"] == 0.0
+
+
 def test_bundled_file_prints_end_to_end_and_summary_matches_the_plan(tmp_path, capsys):
     gfile = ROOT / "gcode" / "disc_short.gcode"
     assert main(["plan", str(gfile), "--config", str(ROOT / "machine.cfg"), "--json"]) == 0

@@ -94,8 +94,11 @@ def run(args) -> int:
             print(f"  print time {stats.machine_time_s:.1f} s, of which {stats.wait_time_s:.1f} s heating; "
                   f"{wall:.1f} s wall ({summary['speed_vs_real_time']:.1f}× real time)")
             print(f"  filament {summary['filament_mm']:.1f} mm")
-            print(f"  cable tension {stats.tension_min_n:.2f} .. {stats.tension_max_n:.2f} N, least margin "
-                  f"{stats.margin_min_n:.2f} N")
+            if stats.samples:
+                print(f"  cable tension {stats.tension_min_n:.2f} .. {stats.tension_max_n:.2f} N, least margin "
+                      f"{stats.margin_min_n:.2f} N")
+            else:
+                print("  nothing streamed: no cable tension to report")
             print(f"  max motor torque {stats.torque_max_nm:.2f} N·m, max following error "
                   f"{summary['following_error_max_um']:.1f} µm of cable")
             if not host.clock.is_virtual:

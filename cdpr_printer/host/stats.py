@@ -33,8 +33,9 @@ class RunStats:
             "file": str(file), "print_time_s": self.machine_time_s, "motion_time_s": self.motion_time_s,
             "heating_wait_s": self.wait_time_s, "wall_time_s": wall_s,
             "speed_vs_real_time": self.machine_time_s / wall_s if wall_s > 0 else None,
-            "filament_mm": self.filament_m * 1e3, "tension_min_n": self.tension_min_n,
-            "tension_max_n": self.tension_max_n, "tension_margin_min_n": self.margin_min_n,
+            # None (JSON null) when nothing streamed: the extremes of no samples, never Infinity
+            "filament_mm": self.filament_m * 1e3, "tension_min_n": _sampled(self.tension_min_n),
+            "tension_max_n": _sampled(self.tension_max_n), "tension_margin_min_n": _sampled(self.margin_min_n),
             "torque_max_nm": self.torque_max_nm, "following_error_max_um": self.following_error_max_m * 1e6,
             "warnings": self.warnings, "log": str(log), "resumed": resumed,
             "resumed_at_line": resumed_at_line,
@@ -42,3 +43,8 @@ class RunStats:
             "bus_cycles": bus.cycle_count, "bus_overruns": bus.overruns,
             "bus_max_lateness_ms": bus.max_lateness_s * 1e3,
         }
+
+
+def _sampled(extreme: float) -> float | None:
+    """An accumulated extreme, or None while it is still the empty accumulator's ±inf."""
+    return extreme if math.isfinite(extreme) else None
