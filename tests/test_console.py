@@ -157,7 +157,7 @@ def test_estop_mid_move_stops_at_once_and_enable_recovers(cfg, tmp_path):
         n = len(con.lines)
         con.wait_for(lambda line: line.endswith("long jog next"))
         con.send("ESTOP")
-        con.wait_for(lambda line: line.startswith("emergency stop:"), start=n)
+        con.wait_for(lambda line: line.startswith("stopped (ESTOP"), start=n)
         n = len(con.lines)
         con.send("STATUS")
         con.wait_for(lambda line: line.startswith("temperatures:"), start=n)

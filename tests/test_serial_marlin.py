@@ -159,6 +159,7 @@ def test_m410_drops_the_queued_motion_without_a_halt(port):
     port.serial.write(b"M400\nM410\n")  # M410 while M400 waits on the stream
     got = port.until_oks(2)
     assert any(x.startswith("echo:M410 quick stop") for x in got), got
+    assert not any("emergency stop" in x for x in got), got  # a quick stop the host asked for, named as one
     assert fatal(port.seen) == []
     assert port.pose_x() < 39.0  # stopped well before the move's end
     refused = port.ask("G1 X1")

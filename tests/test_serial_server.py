@@ -170,7 +170,7 @@ def test_m112_acts_while_another_command_runs():
     assert host.calls[:2] == ["G4 S30", "request_stop M112 from the print host"]
     assert "coordinated_stop M112 from the print host" in host.calls
     lines = out.lines
-    assert lines[0] == "ok" and lines[1].startswith("echo:emergency stop:")
+    assert lines[0] == "ok" and lines[1].startswith("echo:stopped (M112 from the print host): every drive")
     assert lines[2].startswith("!! emergency stop (M112 from the print host)")
     assert lines[3].startswith("Error:Printer halted: emergency stop (M112 from the print host)")
     assert lines[4:] == ["ok"]

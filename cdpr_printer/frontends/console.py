@@ -125,7 +125,7 @@ class Console:
 
     def fault(self, error: CdprError) -> None:
         self.write(f"error: {error}")
-        self.write(console_commands.RECOVERY)
+        self.write(console_commands.recovery("the fault above"))
 
     def refused(self, error: CdprError) -> None:
         # one line at a time at a prompt: the location ("line 3:") says nothing

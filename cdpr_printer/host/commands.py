@@ -40,9 +40,14 @@ HELP = {
     "M115": "Report the firmware name and capabilities",
 }
 
-RECOVERY = ("emergency stop: every drive quick-stopped holding its cable, heaters are off, motion is refused. "
+RECOVERY = ("every drive quick-stopped holding its cable, heaters are off, motion is refused. "
             "To recover: check the machine, then ENABLE (restarts the drives, re-reads the pose from the "
             "encoders and re-checks the preload), then G28 or JOG")
+
+
+def recovery(reason: str) -> str:
+    """What a stop did and how to recover, named by its reason (ESTOP, M112, M410, a fault)."""
+    return f"stopped ({reason}): {RECOVERY}"
 
 FIRMWARE = (f"FIRMWARE_NAME:cdpr-printer {__version__} (Klipper-like CDPR host) "
             "SOURCE_CODE_URL:https://example.invalid/cdpr-printer PROTOCOL_VERSION:1.0 "
@@ -250,4 +255,4 @@ def emergency_stop(host: Host, reason: str) -> None:
     host.coordinated_stop(reason)
     if host.bus is not None and host.pose is not None:
         host.reset_motion()  # the G-code position is where the platform stopped, not where the lines led
-    host.respond(RECOVERY)
+    host.respond(recovery(reason))
