@@ -13,7 +13,7 @@ import pytest
 from test_heater_loop import FAST, faster, full_power_c, shortest_time_s
 
 from cdpr_printer.config.loader import load_machine
-from cdpr_printer.errors import GCodeError
+from cdpr_printer.errors import CdprError, GCodeError
 from cdpr_printer.host.heater_loop import HEATER_PERIOD_S as P
 from cdpr_printer.host.heater_loop import VirtualHeaterLoop, WallHeaterLoop
 from cdpr_printer.host.heaters import HeaterFault, Heaters, SimulatedThermal
@@ -234,3 +234,13 @@ def test_a_stop_mid_job_saves_the_targets_and_the_fan_set_before_it_switched_the
     state = host.load_job()
     assert state.temperatures_c == {"extruder": 0.0, "bed": 60.0}
     assert state.fan == pytest.approx(128 / 255)
+
+
+def test_an_unknown_heater_name_is_refused_not_taken_for_the_extruder(host):
+    with pytest.raises(CdprError, match="unknown heater 'chamber'"):
+        host.set_temperature("chamber", 60.0, wait=False)
+    with pytest.raises(CdprError, match="unknown heater 'hotend2'"):
+        host.wait_temperature("hotend2", 50.0, None)
+    assert host.heaters["extruder"].target_c == 0.0 and host.heaters["bed"].target_c == 0.0
+    host.set_temperature("heater_bed", 60.0, wait=False)  # Klipper's name, and the host's own
+    assert host.heaters["bed"].target_c == 60.0

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import threading
 
+from cdpr_printer.errors import CdprError
 from cdpr_printer.host.heater_loop import HeaterLoop, heater_loop
 from cdpr_printer.host.heaters import HeaterFault
 from cdpr_printer.host.runlog import LOG
@@ -88,8 +89,15 @@ class Heating:
             self.heaters[name].set_target(celsius, self.heat_loop.now())
         LOG.info("%s target %.1f °C", name, celsius)
 
+    def heater_named(self, heater: str) -> str:
+        """The heater a G-code name means ("extruder"; "heater_bed" or "bed"); CdprError for any other."""
+        name = {"extruder": "extruder", "heater_bed": "bed", "bed": "bed"}.get(heater)
+        if name is None:
+            raise CdprError(f"unknown heater {heater[:40]!r}: this printer has extruder and heater_bed")
+        return name
+
     def set_temperature(self, heater: str, celsius: float, wait: bool, tolerance_c: float | None = None):
-        name = "bed" if heater in ("bed", "heater_bed") else "extruder"
+        name = self.heater_named(heater)
         h = self.heaters[name]
         if h.fault and celsius != 0:
             raise HeaterFault(f"{name}: heater is in fault ({h.fault})")

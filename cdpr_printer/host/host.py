@@ -483,7 +483,7 @@ class Host(Streaming, Heating, HostHooks):
 
     def wait_temperature(self, heater: str, minimum_c: float | None, maximum_c: float | None) -> None:
         """HostHooks (TEMPERATURE_WAIT): hold the drives until the heater is within [minimum, maximum]."""
-        name = "bed" if heater in ("bed", "heater_bed") else "extruder"
+        name = self.heater_named(heater)
         h = self.heaters[name]
         lo = -math.inf if minimum_c is None else minimum_c
         hi = math.inf if maximum_c is None else maximum_c
