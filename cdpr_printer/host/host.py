@@ -12,7 +12,8 @@ One `Host` serves `print`, `console`, `serve`, `simulate`. Its pipeline per rele
 (host/stream.py): planner samples (platform poses, E) → machine model (elastic free lengths, exact tension
 distribution) → winch angles − home offsets → CiA-402 targets, the extruder (with pressure advance) as the
 ninth axis → `DriveBus.submit` in chunks of at most `chunk_s`. The heaters have their own fixed-rate
-loop from `start` to `close`, whatever the motion does (host/heating.py, host/heater_loop.py). Any fault
+loop from `start` to `close`, whatever the motion does (host/heating.py, host/heater_loop.py); the preload
+check, SET_PRELOAD and TENSION are host/preloading.py. Any fault
 (drive, heater, E below the minimum extrusion temperature, Ctrl-C, M112) ends in `coordinated_stop`: every
 drive quick-stops in the same cycle holding its cable's tension, heaters go
 off, and the job state (host/job.py) is written atomically so that `print --resume` can finish the job.
@@ -24,7 +25,6 @@ virtual (deterministic, as fast as the CPU allows; `realtime` paces it to the wa
 
 from __future__ import annotations
 
-import logging
 import math
 import threading
 from collections import deque
@@ -49,6 +49,7 @@ from cdpr_printer.host.homing import (
     save_home,
 )
 from cdpr_printer.host.job import JobState, Snapshot, load_job, restore_gcode_state, save_job
+from cdpr_printer.host.preloading import Preloading
 from cdpr_printer.host.pressure_advance import PressureAdvance
 from cdpr_printer.host.runlog import LOG
 from cdpr_printer.host.stats import RunStats
@@ -67,7 +68,7 @@ __all__ = ["Host", "RunStats", "StopRequested"]
 _MOVE_COMMANDS = frozenset(("G0", "G1", "G2", "G3", "G10", "G11", "G28"))
 
 
-class Host(Streaming, Heating, HostHooks):
+class Host(Streaming, Heating, Preloading, HostHooks):
     """The printer host on one machine. See the module docstring."""
 
     def __init__(self, machine: Machine, state_dir: str | Path, *, world: World | None = None,
@@ -245,23 +246,6 @@ class Host(Streaming, Heating, HostHooks):
         st = self.gcode.state
         st.position_mm[:3] = (tip[:3] - self.machine.volume.origin_m) / MM
         st.orientation_deg[:] = np.degrees(tip[3:])
-
-    def _preload_now(self):
-        fb = self.bus.feedback
-        angles = fb.position_rad[: self.n_cables] + self.offsets
-        tol = self.machine.tension
-        return check_preload(self.robot, self.pose, fb.torque_nm, angles, tol.preload_force_tolerance_n,
-                             tol.preload_moment_tolerance_nm)
-
-    def check_preload(self) -> None:
-        chk = self._preload_now()
-        self.preload = chk
-        LOG.log(logging.INFO if chk.ok else logging.WARNING, "preload check %s:\n%s",
-                "passed" if chk.ok else "FAILED", format_preload(chk))
-        if not chk.ok:
-            self.enabled = False
-            raise PreloadError("preload check failed, motion is disabled:\n"
-                               + format_preload(chk))
 
     def home_calibrate(self) -> None:
         """HOME_CALIBRATE: the platform is on its fixture at the home pose; store the encoder offsets.
@@ -507,56 +491,6 @@ class Host(Streaming, Heating, HostHooks):
             r("SIM_RESET", lambda line: self.sim_reset(),
               "Simulated bus only: put the platform back on its fixture at the home pose and calibrate there "
               "(forgets sim_world.json and home.json)")
-
-    def _cmd_set_preload(self, line) -> None:
-        value = self.gcode.number(line, "LEVEL")
-        if value is None:
-            raise GCodeError("SET_PRELOAD: needs LEVEL=<tension in N>", line.line_no, self.gcode.source)
-        lo, hi = self.robot.t_min_n + self.robot.margin_n, self.robot.t_max_n - self.robot.margin_n
-        if not lo <= value <= hi:
-            raise GCodeError(f"SET_PRELOAD: LEVEL={value:g} N is outside [{lo:g}, {hi:g}] N (tension limits "
-                             "less the margin)", line.line_no, self.gcode.source)
-        self.set_preload(value, line.line_no)
-
-    def _preload_refusal(self, inv) -> str | None:
-        """Why the model's answer at a new reference tension cannot be streamed here, or None: a limit of the
-        inverse model (tension, clamp, capacity, torque) or the equilibrium check of model/preload.py on the
-        torques it predicts."""
-        if not inv.feasible[0]:
-            return str(inv.reason[0])
-        tol = self.machine.tension
-        chk = check_preload(self.robot, self.pose, inv.torque_nm[0], inv.motor_angle_rad[0],
-                            tol.preload_force_tolerance_n, tol.preload_moment_tolerance_nm)
-        return None if chk.ok else "; ".join(chk.problems)
-
-    def set_preload(self, level_n: float, line_no: int | None = None) -> None:
-        """Change the reference tension and move the winches so the free lengths match at this pose. The new
-        tensions are checked at this pose first; a level that is not feasible is refused and nothing moves."""
-        self.require_motion()
-        self.flush()
-        load_before = self.robot.inverse(self.pose)
-        old_level = self.robot.t_ref_n
-        self.robot.t_ref_n = float(level_n)
-        inv = self.robot.inverse(self.pose)
-        why = self._preload_refusal(inv)
-        if why is not None:
-            self.robot.t_ref_n = old_level
-            raise GCodeError(f"SET_PRELOAD: LEVEL={level_n:g} N is not feasible at the present pose "
-                             f"{format_pose(self.pose)}: {why}", line_no, self.gcode.source)
-        target = self._last_targets.copy()
-        target[: self.n_cables] = inv.motor_angle_rad[0] - self.offsets
-        steps = max(2, int(round(1.0 / self.period_s)))  # one second, smooth
-        s = 0.5 - 0.5 * np.cos(np.linspace(0, np.pi, steps))[:, None]
-        path = self._last_targets[None, :] + s * (target - self._last_targets)[None, :]
-        torque_before = load_before.torque_nm[0]
-        self._world_load(torque_before + s * (inv.torque_nm[0] - torque_before))
-        self.bus.stream(path)
-        self._last_targets = target
-        self.respond(f"preload reference {level_n:g} N: tensions {np.round(inv.tension_n[0], 2).tolist()} N")
-
-    def tension_report(self) -> str:
-        self._require_bus()
-        return format_preload(self._preload_now())
 
     # --- stopping and resuming ---------------------------------------------------------------------------
 
