@@ -78,6 +78,7 @@ def test_serve_with_a_link_that_cannot_be_made(where, capsys):
     link = where / "plain" / "link"
     line = _fails_with_one_line(["serve", "--fast", "--link", str(link), "--state-dir", str(where / "st")], capsys)
     assert str(where / "plain") in line and "Traceback" not in line
+    assert "cannot create the port's symlink" in line, line  # says what it was making, not only an OSError
 
 
 @pytest.mark.parametrize("command", [["circle-test", "--duration", "0.5"], ["simulate", "PART"]])

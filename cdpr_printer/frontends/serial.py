@@ -154,8 +154,13 @@ class PtyPort:
         elif self.link.exists():
             self.close()
             raise CdprError(f"--link {self.link} exists and is not a symlink: choose another path")
-        self.link.parent.mkdir(parents=True, exist_ok=True)
-        os.symlink(self.name, self.link)
+        try:
+            self.link.parent.mkdir(parents=True, exist_ok=True)
+            os.symlink(self.name, self.link)
+        except OSError as e:
+            self.close()
+            raise CdprError(f"--link {self.link}: cannot create the port's symlink there "
+                            f"({e.strerror or e}): choose a writable path") from e
         self._lock = threading.Lock()
         self._buffer = b""
         self._overflowed = False
