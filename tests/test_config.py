@@ -77,6 +77,14 @@ def test_duplicate_key_is_an_error():
         parse_machine(text, "m.cfg")
 
 
+def test_a_long_duplicate_key_is_cut_in_the_message():
+    key = "k" * 500
+    text = machine_text().replace("  max_jerk: 50000\n", f"  max_jerk: 50000\n  {key}: 1\n  {key}: 2\n")
+    with pytest.raises(ConfigError, match=r"m\.cfg:\d+: duplicate key 'k+…$") as e:
+        parse_machine(text, "m.cfg")
+    assert len(str(e.value)) < 120  # one line of a terminal, not 500 characters of key
+
+
 def test_units_are_converted_once_to_si():
     m = parse_machine(machine_text(), "m.cfg")
     assert m.platform.anchors_m[0] == pytest.approx([0.0487, -0.0393, -0.0248])

@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from cdpr_printer.config.yaml_lines import LineMap
+from cdpr_printer.config.yaml_lines import LineMap, cut
 from cdpr_printer.errors import ConfigError
 from cdpr_printer.units import DEG, MM
 
@@ -35,7 +35,7 @@ class Section:
         self.read: set = set()
 
     def _key_path(self, key) -> str:
-        key = _cut(str(key))  # a key is the user's text too
+        key = cut(str(key))  # a key is the user's text too
         return f"{self.path}.{key}" if self.path else key
 
     def where(self, key) -> str:
@@ -82,7 +82,6 @@ class Section:
             raise ConfigError(f"{self.where(k)}: unknown key (known keys here: {known})")
 
 
-SHOW_CHARS = 80  # a value quoted in a message: enough to recognise it, one line of a terminal at most
 
 
 def show(v) -> str:
@@ -91,11 +90,7 @@ def show(v) -> str:
         return "a mapping"
     if isinstance(v, list):
         return f"a list of {len(v)}"
-    return _cut(repr(v) if isinstance(v, str) else str(v))
-
-
-def _cut(s: str) -> str:
-    return s if len(s) <= SHOW_CHARS else s[: SHOW_CHARS - 1] + "…"
+    return cut(repr(v) if isinstance(v, str) else str(v))
 
 
 # --- value checks: each returns the SI value or raises with the place ----------------------------

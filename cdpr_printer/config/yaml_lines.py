@@ -11,6 +11,13 @@ import yaml
 
 from cdpr_printer.errors import ConfigError
 
+SHOW_CHARS = 80  # a value quoted in a message: enough to recognise it, one line of a terminal at most
+
+
+def cut(s: str) -> str:
+    """s as a message quotes it: at most SHOW_CHARS characters."""
+    return s if len(s) <= SHOW_CHARS else s[: SHOW_CHARS - 1] + "…"
+
 
 class LineMap(dict):
     """A YAML mapping that remembers the line of every key (1-based) and of itself."""
@@ -32,7 +39,7 @@ def _convert(node, loader, src: str):
         for k_node, v_node in node.value:
             key = loader.construct_object(k_node, deep=True)
             if key in out:
-                raise ConfigError(f"{src}:{k_node.start_mark.line + 1}: duplicate key {key!r}")
+                raise ConfigError(f"{src}:{k_node.start_mark.line + 1}: duplicate key {cut(repr(key))}")
             out[key] = _convert(v_node, loader, src)
             # a scalar's line is its value's; a section's is its key's (block style puts them apart)
             at = v_node if isinstance(v_node, yaml.ScalarNode) else k_node
