@@ -126,7 +126,7 @@ def _winch_span(r_e, r_p, d, psi, cfg):
 
 def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
                    anchors, pp, rot, rpl, const_len, cut_len,
-                   prof_th, prof_r, prof_w, prof_sl, prof_n, wrp, wd, wpsi, wcfg, span0, span_tab, layered, theta_end,
+                   th_b, r_b, w_b, sl_b, prof_n, wrp, wd, wpsi, wcfg, span0, span_tab, layered, theta_end,
                    es, weight_n, cog, lo, hi, tref,
                    l_robot_o, l_winch_o, length_o, free_o, tension_o, theta_o, radius_o, layer_o,
                    torque_o, wound_o, status_o, margin_o, u_o, r_o):
@@ -220,16 +220,18 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
                 b[3] = cgy * fz
                 b[4] = -cgx * fz
                 b[5] = 0.0
+            # cable by cable into 6 + 21 independent sums (each a chain of 8 additions, in the same order as
+            # before): the chains overlap instead of waiting on one another's adds
             for k in range(6):
-                s = b[k]
-                for i in range(m):
-                    s += wmat[k, i] * tref[i]
-                b[k] = s
                 for j in range(k + 1):
-                    s = 0.0
-                    for i in range(m):
-                        s += wmat[k, i] * wmat[j, i]
-                    mm[k, j] = s
+                    mm[k, j] = 0.0
+            for i in range(m):
+                ti = tref[i]
+                for k in range(6):
+                    wk = wmat[k, i]
+                    b[k] += wk * ti
+                    for j in range(k + 1):
+                        mm[k, j] += wk * wmat[j, i]
             # Cholesky M = L Lᵀ in the lower triangle of mm
             scale_d = 0.0
             for k in range(6):
@@ -280,7 +282,8 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
             outer = const_len[i] + lr[i]
             target = cut_len[i] - outer * sc_e
             k_n = prof_n[i]
-            th_b, r_b, w_b, sl_b = prof_th, prof_r, prof_w, prof_sl
+            # no array is bound to a new name inside the pose loop: each such binding costs numba an atomic
+            # reference count pair (NRT_incref/decref), which took a third of this loop's time
             rp, d, psi, cfg = wrp[i], wd[i], wpsi[i], wcfg[i]
             # the span is remembered with its radius: on a flat piece of r_e(θ) it is not computed again
             r_last = r_b[i, 0]
