@@ -75,39 +75,41 @@ def _bind() -> None:
     inverse_chain = numba.njit(cache=True, nogil=True, error_model="numpy")(_inverse_chain)
 
 
-def _seg(xs, i, k_n, x, hint):
-    """Largest k in [0, k_n − 2] with xs[i, k] ≤ x (searchsorted(side='right') − 1, clipped), tried first at
-    `hint` (the piece found last time: consecutive poses and steps rarely leave it), else a branch-free count
+def _seg(prof, row, i, k_n, x, hint):
+    """Largest k in [0, k_n − 2] with prof[row, i, k] ≤ x (searchsorted(side='right') − 1, clipped), tried first
+    at `hint` (the piece found last time: consecutive poses and steps rarely leave it), else a branch-free count
     over the ~20 breakpoints of a winch. The answer is the same either way."""
-    if (hint == 0 or xs[i, hint] <= x) and (hint == k_n - 2 or x < xs[i, hint + 1]):
+    if (hint == 0 or prof[row, i, hint] <= x) and (hint == k_n - 2 or x < prof[row, i, hint + 1]):
         return hint
     k = 0
     for j in range(1, k_n - 1):
-        k += xs[i, j] <= x
+        k += prof[row, i, j] <= x
     return k
 
 
-def _radius_at(th_b, r_b, sl_b, i, k_n, th, hint):
-    """np.interp(th, th_b[i], r_b[i]): the piecewise-linear r_e(θ) of cable i, clamped at both ends; and the
+# prof (4, 8, K): per cable the breakpoints θ, r_e, wound length and each piece's slope dr_e/dθ, as one array:
+# every array a helper receives costs numba an atomic reference count pair per call
+def _radius_at(prof, i, k_n, th, hint):
+    """np.interp(th, θ_b[i], r_b[i]): the piecewise-linear r_e(θ) of cable i, clamped at both ends; and the
     piece (the next hint)."""
-    if th <= th_b[i, 0]:
-        return r_b[i, 0], 0
-    if th >= th_b[i, k_n - 1]:
-        return r_b[i, k_n - 1], k_n - 2
-    k = _seg(th_b, i, k_n, th, hint)
-    return sl_b[i, k] * (th - th_b[i, k]) + r_b[i, k], k
+    if th <= prof[0, i, 0]:
+        return prof[1, i, 0], 0
+    if th >= prof[0, i, k_n - 1]:
+        return prof[1, i, k_n - 1], k_n - 2
+    k = _seg(prof, 0, i, k_n, th, hint)
+    return prof[3, i, k] * (th - prof[0, i, k]) + prof[1, i, k], k
 
 
-def _angle_for_wound(th_b, r_b, w_b, sl_b, i, k_n, w, hint):
+def _angle_for_wound(prof, i, k_n, w, hint):
     """RadiusProfile.angle_for_wound of cable i for one value; and the piece (the next hint)."""
-    k = _seg(w_b, i, k_n, w, hint)
-    t0 = th_b[i, k]
-    r0 = r_b[i, k]
-    if w_b[i, 0] <= w <= w_b[i, k_n - 1]:
-        slope = sl_b[i, k]
+    k = _seg(prof, 2, i, k_n, w, hint)
+    t0 = prof[0, i, k]
+    r0 = prof[1, i, k]
+    if prof[2, i, 0] <= w <= prof[2, i, k_n - 1]:
+        slope = prof[3, i, k]
     else:
         slope = 0.0
-    dw = w - w_b[i, k]
+    dw = w - prof[2, i, k]
     disc = math.sqrt(max(r0 * r0 + 2.0 * slope * dw, 0.0))
     return t0 + 2.0 * dw / (r0 + disc), k
 
@@ -126,7 +128,7 @@ def _winch_span(r_e, r_p, d, psi, cfg):
 
 def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
                    anchors, pp, rot, rpl, const_len, cut_len,
-                   th_b, r_b, w_b, sl_b, prof_n, wrp, wd, wpsi, wcfg, span0, span_tab, layered, theta_end,
+                   prof, prof_n, wrp, wd, wpsi, wcfg, span0, span_tab, layered, theta_end,
                    es, weight_n, cog, lo, hi, tref,
                    l_robot_o, l_winch_o, length_o, free_o, tension_o, theta_o, radius_o, layer_o,
                    torque_o, wound_o, status_o, margin_o, u_o, r_o):
@@ -286,29 +288,34 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
             # reference count pair (NRT_incref/decref), which took a third of this loop's time
             rp, d, psi, cfg = wrp[i], wd[i], wpsi[i], wcfg[i]
             # the span is remembered with its radius: on a flat piece of r_e(θ) it is not computed again
-            r_last = r_b[i, 0]
+            r_last = prof[1, i, 0]
             lw = span0[i]
-            th, kw = _angle_for_wound(th_b, r_b, w_b, sl_b, i, k_n, target - sc_e * lw, hint_w[i])
+            th, kw = _angle_for_wound(prof, i, k_n, target - sc_e * lw, hint_w[i])
             done = False
             kt = hint_t[i]
             for _ in range(_MAX_FIXED_POINT):
-                r, kt = _radius_at(th_b, r_b, sl_b, i, k_n, th, kt)
+                r, kt = _radius_at(prof, i, k_n, th, kt)
                 if r == r_last:  # the next step would repeat this one exactly: θ has converged
                     break
                 # on a flat piece r is that piece's breakpoint radius exactly, whose span is tabulated
-                lw = span_tab[i, kt] if sl_b[i, kt] == 0.0 and r == r_b[i, kt] else _winch_span(r, rp, d, psi, cfg)
+                if prof[3, i, kt] == 0.0 and r == prof[1, i, kt]:
+                    lw = span_tab[i, kt]
+                else:
+                    lw = _winch_span(r, rp, d, psi, cfg)
                 r_last = r
-                th_new, kw = _angle_for_wound(th_b, r_b, w_b, sl_b, i, k_n, target - sc_e * lw, kw)
+                th_new, kw = _angle_for_wound(prof, i, k_n, target - sc_e * lw, kw)
                 moved = abs(th_new - th) >= _THETA_TOL_RAD
                 th = th_new
                 if not moved:
                     done = True
                     break
             if done or _ == _MAX_FIXED_POINT - 1:  # r and lw are those of the θ before the last step
-                r, kt = _radius_at(th_b, r_b, sl_b, i, k_n, th, kt)
+                r, kt = _radius_at(prof, i, k_n, th, kt)
                 if r != r_last:
-                    lw = span_tab[i, kt] if sl_b[i, kt] == 0.0 and r == r_b[i, kt] else _winch_span(r, rp, d, psi,
-                                                                                                   cfg)
+                    if prof[3, i, kt] == 0.0 and r == prof[1, i, kt]:
+                        lw = span_tab[i, kt]
+                    else:
+                        lw = _winch_span(r, rp, d, psi, cfg)
             hint_w[i], hint_t[i] = kw, kt
             theta_o[n, i] = th
             radius_o[n, i] = r

@@ -175,7 +175,7 @@ class CableRobot:
         return (
             c(self.anchors, dtype=float), c(self.pulley_points_m), c(self.rot, dtype=float), c(self.r_p[:, 0]),
             c(self.const_length_m, dtype=float), c(self.cut_length_m, dtype=float),
-            c(prof[0]), c(prof[1]), c(prof[2]), slope,
+            c(np.concatenate([prof, slope[None]])),  # (4, 8, K): θ, r_e, wound, slope
             np.array([len(p.theta) for p in self.profiles], dtype=np.int64),
             c(self.winch_r_p, dtype=float), np.hypot(mx, self.disk_centre[:, 1]),
             np.arctan2(self.disk_centre[:, 1], mx), np.array(self.configuration, dtype=np.int64),
