@@ -129,11 +129,14 @@ def _winch_span(r_e, r_p, d, psi, cfg):
 def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
                    anchors, pp, rot, rpl, const_len, cut_len,
                    prof, prof_n, wrp, wd, wpsi, wcfg, span0, span_tab, layered, theta_end,
-                   es, weight_n, cog, lo, hi, tref,
+                   es, weight_n, cog, lo, hi, tref, capacity, torque_max,
                    l_robot_o, l_winch_o, length_o, free_o, tension_o, theta_o, radius_o, layer_o,
-                   torque_o, wound_o, status_o, margin_o, u_o, r_o):
+                   torque_o, wound_o, status_o, margin_o, u_o, r_o, limit_o, limit_cable_o, limit_excess_o):
     """The whole inverse chain for N poses; see the module text. status_o: 0 done, 1 the distribution's
-    optimum is out of bounds or W Wᵀ is ill-conditioned (tensions left to the caller; winches not solved)."""
+    optimum is out of bounds or W Wᵀ is ill-conditioned (tensions left to the caller; winches not solved).
+    limit_o: the first winch or motor limit the pose breaks, as CableRobot._classify orders them (0 none,
+    2 unwound, 3 capacity, 4 torque), limit_cable_o the worst cable (the first of equals, as np.argmax) and
+    limit_excess_o its excess (m of cable past the clamp or the capacity, N·m over the motor; 0 for none)."""
     n_pose = poses.shape[0]
     m = anchors.shape[0]
     want_geo = u_o.shape[0] > 0
@@ -329,5 +332,26 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
                 layer_o[n, i] = max(int(math.floor((th - theta_end[i]) / (2.0 * math.pi))) + 1, 0)
             else:
                 layer_o[n, i] = 0
+        # the limits in _classify's order: −wound > 0, wound − capacity > 0, torque − torque_max > 0
+        kind = 0
+        worst = -1
+        excess = 0.0
+        for code in range(2, 5):
+            for i in range(m):
+                if code == 2:
+                    e = -wound_o[n, i]
+                elif code == 3:
+                    e = wound_o[n, i] - capacity[i]
+                else:
+                    e = torque_o[n, i] - torque_max
+                if worst < 0 or e > excess:
+                    worst, excess = i, e
+            if excess > 0.0:
+                kind = code
+                break
+            worst = -1
+        limit_o[n] = kind
+        limit_cable_o[n] = worst
+        limit_excess_o[n] = excess if kind else 0.0
 
 

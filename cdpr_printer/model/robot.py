@@ -359,6 +359,9 @@ class CableRobot:
         out["layer"] = np.empty((n, m), dtype=np.int64)
         out["status"] = np.empty(n, dtype=np.int8)
         out["margin"] = np.empty(n)
+        out["limit"] = np.empty(n, dtype=np.int8)
+        out["limit_cable"] = np.empty(n, dtype=np.int64)
+        out["limit_excess"] = np.empty(n)
         gshape = (n, m, 3) if want_geo else (0, m, 3)
         out["u"], out["r"] = np.empty(gshape), np.empty(gshape)
         given = tensions is not None
@@ -369,15 +372,17 @@ class CableRobot:
         c = self._kernel_consts
         kernel.inverse_chain(
             np.ascontiguousarray(p), tens, wext, given, has_wext, bool(elastic), *c, float(lo), float(hi), tref,
+            np.ascontiguousarray(self.capacity_m, dtype=float), float(self.torque_max_nm),
             out["l_robot"], out["l_winch"], out["length"], out["free"], out["tension"], out["theta"],
             out["radius"], out["layer"], out["torque"], out["wound"], out["status"], out["margin"],
-            out["u"], out["r"])
+            out["u"], out["r"], out["limit"], out["limit_cable"], out["limit_excess"])
         return out
 
     def _kernel_tensions(self, p, accel, extra_wrench, elastic, margin_n, want_geo=False):
         """The compiled chain with the exact distribution; the poses whose optimum leaves the bounds get
         `tension.exact` (the projection onto the polygon) and a second kernel pass with those tensions.
-        Returns (out, feasible (N,), margin (N,), limiting (N, 8))."""
+        Returns (out, feasible (N,), margin (N,), limiting (N, 8), set only where the optimum was projected: a
+        pose the kernel finished is feasible, and _kernel_classify reads limiting only where one is not)."""
         lo, hi = self.t_min_n + margin_n, self.t_max_n - margin_n
         t_ref = np.clip(self.t_ref_n, lo, hi)
         w_ext = None
@@ -388,7 +393,7 @@ class CableRobot:
         feasible = np.ones(n, dtype=bool)
         margin = out["margin"]
         t = out["tension"]
-        limiting = (t <= lo + 1e-6) | (t >= hi - 1e-6)
+        limiting = np.zeros(t.shape, dtype=bool)
         bad = np.flatnonzero(out["status"])
         if bad.size:
             pb = p[bad]
@@ -416,7 +421,7 @@ class CableRobot:
             margin = np.minimum(t - self.t_min_n, self.t_max_n - t).min(axis=1)
             limiting = (t <= self.t_min_n) | (t >= self.t_max_n)
         wound, torque = out["wound"], out["torque"]
-        kind, _cable, _amount = self._classify(feasible, limiting, np.zeros(len(p)), wound.T, torque.T)
+        kind, _cable, _amount = self._kernel_classify(out, feasible, limiting, None)
         reason = self._reason_texts(kind)
         return InverseResult(
             l_robot_m=out["l_robot"], l_winch_m=out["l_winch"], length_m=out["length"],
@@ -450,6 +455,22 @@ class CableRobot:
             l_robot_m=g.l_robot_m.T, l_winch_m=l_w.T, length_m=length.T, free_length_m=np.asarray(free).T,
             tension_n=t, motor_angle_rad=theta.T, radius_m=radius.T, layer=layer.T, torque_nm=torque.T,
             wound_m=wound.T, feasible=reason == "", margin_n=margin, reason=reason)
+
+    def _kernel_classify(self, out, tension_ok, limiting, margin_n):
+        """_classify for the compiled chain: the kernel has found each pose's first winch or motor limit
+        (out["limit"], its cable and excess); a tension failure comes before them. margin_n None: amounts of
+        tension failures are not wanted (inverse)."""
+        kind, cable, amount = out["limit"], out["limit_cable"], out["limit_excess"]
+        in_mm = np.flatnonzero((kind == 2) | (kind == 3))
+        amount[in_mm] /= MM
+        bad = ~tension_ok
+        if bad.any():
+            idx = np.flatnonzero(bad)
+            flagged = limiting[idx]
+            kind[idx] = 1
+            cable[idx] = np.where(flagged.any(axis=1), np.argmax(flagged, axis=1), -1)
+            amount[idx] = 0.0 if margin_n is None else np.maximum(-margin_n[idx], 0.0)
+        return kind, cable, amount
 
     def _classify(self, tension_ok, limiting, margin_n, wound, torque):
         """The first limit each pose breaks, in the order tension, unwound, capacity, torque: kind code
@@ -495,7 +516,7 @@ class CableRobot:
         want = velocities is not None
         out, feasible, margin, limiting = self._kernel_tensions(p, None, None, True, m, want_geo=want)
         torque = out["torque"]
-        kind, cable, amount = self._classify(feasible, limiting, margin, out["wound"].T, torque.T)
+        kind, cable, amount = self._kernel_classify(out, feasible, limiting, margin)
         rates = None
         if want:
             q = as_poses(velocities)
