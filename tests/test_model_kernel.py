@@ -105,3 +105,23 @@ def test_single_poses_and_the_switch_to_the_numpy_path():
     slow = robot.inverse(pose)
     assert_same_inverse(fast, slow)
     assert fast.motor_angle_rad.shape == (1, 8)
+
+
+def test_the_kernels_winch_and_motor_limits_follow_the_reference():
+    """The first limit each pose breaks, its cable and its amount, found inside the kernel, against the
+    reference's _classify, on a machine whose cables are cut short, winches small and motor weak enough that
+    every kind of limit is met (unwound, capacity, torque) beside tension failures and feasible poses."""
+    robot = CableRobot(make_machine("init_x"))
+    robot.cut_length_m = robot.cut_length_m - 0.6
+    robot.capacity_m = np.full(robot.n, 0.75)
+    robot.torque_max_nm = 3.0
+    robot._kernel_consts = robot._pack_kernel_constants()
+    p = poses_from(7, 20000, 0.48, 0.5)
+    for margin_n in (0.0, 5.0):
+        fast = robot._evaluate_kernel(p, None, margin_n)
+        ref = robot._evaluate_numpy(p, None, margin_n)
+        assert set(ref[0].tolist()) == {0, 1, 2, 3, 4}
+        np.testing.assert_array_equal(fast[0], ref[0], err_msg="kind")
+        np.testing.assert_array_equal(fast[1], ref[1], err_msg="cable")
+        np.testing.assert_allclose(fast[2], ref[2], rtol=1e-10, atol=1e-9, err_msg="amount")
+    assert_same_inverse(robot.inverse(p), robot.inverse_numpy(p))
