@@ -419,7 +419,9 @@ class CableRobot:
             out = self._run_kernel(p, t, None, elastic, self.t_min_n, self.t_max_n, self.t_ref_n)
             feasible = np.all((t >= self.t_min_n) & (t <= self.t_max_n), axis=1)
             margin = np.minimum(t - self.t_min_n, self.t_max_n - t).min(axis=1)
-            limiting = (t <= self.t_min_n) | (t >= self.t_max_n)
+            limiting = np.zeros(t.shape, dtype=bool)  # read by _kernel_classify only where not feasible
+            off = np.flatnonzero(~feasible)
+            limiting[off] = (t[off] <= self.t_min_n) | (t[off] >= self.t_max_n)
         wound, torque = out["wound"], out["torque"]
         kind, _cable, _amount = self._kernel_classify(out, feasible, limiting, None)
         reason = self._reason_texts(kind)
@@ -427,7 +429,7 @@ class CableRobot:
             l_robot_m=out["l_robot"], l_winch_m=out["l_winch"], length_m=out["length"],
             free_length_m=out["free"] if elastic else out["length"], tension_n=out["tension"],
             motor_angle_rad=out["theta"], radius_m=out["radius"], layer=out["layer"], torque_nm=torque,
-            wound_m=wound, feasible=reason == "", margin_n=margin, reason=reason)
+            wound_m=wound, feasible=kind == 0, margin_n=margin, reason=reason)  # reason '' exactly where kind 0
 
     def inverse_numpy(self, poses, elastic: bool = True, accel=None, extra_wrench=None,
                       tensions_n: np.ndarray | None = None) -> InverseResult:
