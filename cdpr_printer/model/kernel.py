@@ -142,6 +142,8 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
     want_geo = u_o.shape[0] > 0
     wmat = np.empty((6, m))
     lr = np.empty(m)
+    cb_a = np.empty(m)  # cos β, sin β of each cable's frame pulley wrap
+    sb_a = np.empty(m)
     t = np.empty(m)
     mm = np.empty((6, 6))
     b = np.empty(6)
@@ -182,13 +184,11 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
             c2 = math.sqrt(1.0 - q2 * q2)
             cos_b = q1 * c2 - s1 * q2
             sin_b = s1 * c2 + q1 * q2
-            beta = math.atan2(sin_b, cos_b)
-            if beta < 0.0:
-                beta += 2.0 * math.pi
+            cb_a[i], sb_a[i] = cos_b, sin_b
             sx2 = rho - rp * (1.0 - cos_b)
             sz = z - rp * sin_b
             span = math.sqrt(sx2 * sx2 + sz * sz)
-            lr[i] = rp * beta + span
+            lr[i] = span
             inv = 1.0 / span
             u2 = -sx2 * inv
             uzp = -sz * inv
@@ -202,10 +202,17 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
             wmat[3, i] = ry * uz - rz * uy
             wmat[4, i] = rz * ux - rx * uz
             wmat[5, i] = rx * uy - ry * ux
-            l_robot_o[n, i] = lr[i]
             if want_geo:
                 u_o[n, i, 0], u_o[n, i, 1], u_o[n, i, 2] = ux, uy, uz
                 r_o[n, i, 0], r_o[n, i, 1], r_o[n, i, 2] = rx, ry, rz
+        # the wrap angles in a loop of their own: the loop above then has no call, and its square roots and
+        # divisions of the eight cables overlap
+        for i in range(m):
+            beta = math.atan2(sb_a[i], cb_a[i])
+            if beta < 0.0:
+                beta += 2.0 * math.pi
+            lr[i] = rpl[i] * beta + lr[i]
+            l_robot_o[n, i] = lr[i]
         status = 0
         if given:
             for i in range(m):
