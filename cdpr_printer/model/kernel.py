@@ -75,39 +75,41 @@ def _bind() -> None:
     inverse_chain = numba.njit(cache=True, nogil=True, error_model="numpy")(_inverse_chain)
 
 
-def _seg(xs, i, k_n, x, hint):
-    """Largest k in [0, k_n − 2] with xs[i, k] ≤ x (searchsorted(side='right') − 1, clipped), tried first at
-    `hint` (the piece found last time: consecutive poses and steps rarely leave it), else a branch-free count
+def _seg(prof, row, i, k_n, x, hint):
+    """Largest k in [0, k_n − 2] with prof[row, i, k] ≤ x (searchsorted(side='right') − 1, clipped), tried first
+    at `hint` (the piece found last time: consecutive poses and steps rarely leave it), else a branch-free count
     over the ~20 breakpoints of a winch. The answer is the same either way."""
-    if (hint == 0 or xs[i, hint] <= x) and (hint == k_n - 2 or x < xs[i, hint + 1]):
+    if (hint == 0 or prof[row, i, hint] <= x) and (hint == k_n - 2 or x < prof[row, i, hint + 1]):
         return hint
     k = 0
     for j in range(1, k_n - 1):
-        k += xs[i, j] <= x
+        k += prof[row, i, j] <= x
     return k
 
 
-def _radius_at(th_b, r_b, sl_b, i, k_n, th, hint):
-    """np.interp(th, th_b[i], r_b[i]): the piecewise-linear r_e(θ) of cable i, clamped at both ends; and the
+# prof (4, 8, K): per cable the breakpoints θ, r_e, wound length and each piece's slope dr_e/dθ, as one array:
+# every array a helper receives costs numba an atomic reference count pair per call
+def _radius_at(prof, i, k_n, th, hint):
+    """np.interp(th, θ_b[i], r_b[i]): the piecewise-linear r_e(θ) of cable i, clamped at both ends; and the
     piece (the next hint)."""
-    if th <= th_b[i, 0]:
-        return r_b[i, 0], 0
-    if th >= th_b[i, k_n - 1]:
-        return r_b[i, k_n - 1], k_n - 2
-    k = _seg(th_b, i, k_n, th, hint)
-    return sl_b[i, k] * (th - th_b[i, k]) + r_b[i, k], k
+    if th <= prof[0, i, 0]:
+        return prof[1, i, 0], 0
+    if th >= prof[0, i, k_n - 1]:
+        return prof[1, i, k_n - 1], k_n - 2
+    k = _seg(prof, 0, i, k_n, th, hint)
+    return prof[3, i, k] * (th - prof[0, i, k]) + prof[1, i, k], k
 
 
-def _angle_for_wound(th_b, r_b, w_b, sl_b, i, k_n, w, hint):
+def _angle_for_wound(prof, i, k_n, w, hint):
     """RadiusProfile.angle_for_wound of cable i for one value; and the piece (the next hint)."""
-    k = _seg(w_b, i, k_n, w, hint)
-    t0 = th_b[i, k]
-    r0 = r_b[i, k]
-    if w_b[i, 0] <= w <= w_b[i, k_n - 1]:
-        slope = sl_b[i, k]
+    k = _seg(prof, 2, i, k_n, w, hint)
+    t0 = prof[0, i, k]
+    r0 = prof[1, i, k]
+    if prof[2, i, 0] <= w <= prof[2, i, k_n - 1]:
+        slope = prof[3, i, k]
     else:
         slope = 0.0
-    dw = w - w_b[i, k]
+    dw = w - prof[2, i, k]
     disc = math.sqrt(max(r0 * r0 + 2.0 * slope * dw, 0.0))
     return t0 + 2.0 * dw / (r0 + disc), k
 
@@ -126,17 +128,22 @@ def _winch_span(r_e, r_p, d, psi, cfg):
 
 def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
                    anchors, pp, rot, rpl, const_len, cut_len,
-                   prof_th, prof_r, prof_w, prof_sl, prof_n, wrp, wd, wpsi, wcfg, span0, span_tab, layered, theta_end,
-                   es, weight_n, cog, lo, hi, tref,
+                   prof, prof_n, wrp, wd, wpsi, wcfg, span0, span_tab, layered, theta_end,
+                   es, weight_n, cog, lo, hi, tref, capacity, torque_max,
                    l_robot_o, l_winch_o, length_o, free_o, tension_o, theta_o, radius_o, layer_o,
-                   torque_o, wound_o, status_o, margin_o, u_o, r_o):
+                   torque_o, wound_o, status_o, margin_o, u_o, r_o, limit_o, limit_cable_o, limit_excess_o):
     """The whole inverse chain for N poses; see the module text. status_o: 0 done, 1 the distribution's
-    optimum is out of bounds or W Wᵀ is ill-conditioned (tensions left to the caller; winches not solved)."""
+    optimum is out of bounds or W Wᵀ is ill-conditioned (tensions left to the caller; winches not solved).
+    limit_o: the first winch or motor limit the pose breaks, as CableRobot._classify orders them (0 none,
+    2 unwound, 3 capacity, 4 torque), limit_cable_o the worst cable (the first of equals, as np.argmax) and
+    limit_excess_o its excess (m of cable past the clamp or the capacity, N·m over the motor; 0 for none)."""
     n_pose = poses.shape[0]
     m = anchors.shape[0]
     want_geo = u_o.shape[0] > 0
     wmat = np.empty((6, m))
     lr = np.empty(m)
+    cb_a = np.empty(m)  # cos β, sin β of each cable's frame pulley wrap
+    sb_a = np.empty(m)
     t = np.empty(m)
     mm = np.empty((6, 6))
     b = np.empty(6)
@@ -177,13 +184,11 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
             c2 = math.sqrt(1.0 - q2 * q2)
             cos_b = q1 * c2 - s1 * q2
             sin_b = s1 * c2 + q1 * q2
-            beta = math.atan2(sin_b, cos_b)
-            if beta < 0.0:
-                beta += 2.0 * math.pi
+            cb_a[i], sb_a[i] = cos_b, sin_b
             sx2 = rho - rp * (1.0 - cos_b)
             sz = z - rp * sin_b
             span = math.sqrt(sx2 * sx2 + sz * sz)
-            lr[i] = rp * beta + span
+            lr[i] = span
             inv = 1.0 / span
             u2 = -sx2 * inv
             uzp = -sz * inv
@@ -197,10 +202,17 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
             wmat[3, i] = ry * uz - rz * uy
             wmat[4, i] = rz * ux - rx * uz
             wmat[5, i] = rx * uy - ry * ux
-            l_robot_o[n, i] = lr[i]
             if want_geo:
                 u_o[n, i, 0], u_o[n, i, 1], u_o[n, i, 2] = ux, uy, uz
                 r_o[n, i, 0], r_o[n, i, 1], r_o[n, i, 2] = rx, ry, rz
+        # the wrap angles in a loop of their own: the loop above then has no call, and its square roots and
+        # divisions of the eight cables overlap
+        for i in range(m):
+            beta = math.atan2(sb_a[i], cb_a[i])
+            if beta < 0.0:
+                beta += 2.0 * math.pi
+            lr[i] = rpl[i] * beta + lr[i]
+            l_robot_o[n, i] = lr[i]
         status = 0
         if given:
             for i in range(m):
@@ -220,16 +232,18 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
                 b[3] = cgy * fz
                 b[4] = -cgx * fz
                 b[5] = 0.0
+            # cable by cable into 6 + 21 independent sums (each a chain of 8 additions, in the same order as
+            # before): the chains overlap instead of waiting on one another's adds
             for k in range(6):
-                s = b[k]
-                for i in range(m):
-                    s += wmat[k, i] * tref[i]
-                b[k] = s
                 for j in range(k + 1):
-                    s = 0.0
-                    for i in range(m):
-                        s += wmat[k, i] * wmat[j, i]
-                    mm[k, j] = s
+                    mm[k, j] = 0.0
+            for i in range(m):
+                ti = tref[i]
+                for k in range(6):
+                    wk = wmat[k, i]
+                    b[k] += wk * ti
+                    for j in range(k + 1):
+                        mm[k, j] += wk * wmat[j, i]
             # Cholesky M = L Lᵀ in the lower triangle of mm
             scale_d = 0.0
             for k in range(6):
@@ -280,32 +294,38 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
             outer = const_len[i] + lr[i]
             target = cut_len[i] - outer * sc_e
             k_n = prof_n[i]
-            th_b, r_b, w_b, sl_b = prof_th, prof_r, prof_w, prof_sl
+            # no array is bound to a new name inside the pose loop: each such binding costs numba an atomic
+            # reference count pair (NRT_incref/decref), which took a third of this loop's time
             rp, d, psi, cfg = wrp[i], wd[i], wpsi[i], wcfg[i]
             # the span is remembered with its radius: on a flat piece of r_e(θ) it is not computed again
-            r_last = r_b[i, 0]
+            r_last = prof[1, i, 0]
             lw = span0[i]
-            th, kw = _angle_for_wound(th_b, r_b, w_b, sl_b, i, k_n, target - sc_e * lw, hint_w[i])
+            th, kw = _angle_for_wound(prof, i, k_n, target - sc_e * lw, hint_w[i])
             done = False
             kt = hint_t[i]
             for _ in range(_MAX_FIXED_POINT):
-                r, kt = _radius_at(th_b, r_b, sl_b, i, k_n, th, kt)
+                r, kt = _radius_at(prof, i, k_n, th, kt)
                 if r == r_last:  # the next step would repeat this one exactly: θ has converged
                     break
                 # on a flat piece r is that piece's breakpoint radius exactly, whose span is tabulated
-                lw = span_tab[i, kt] if sl_b[i, kt] == 0.0 and r == r_b[i, kt] else _winch_span(r, rp, d, psi, cfg)
+                if prof[3, i, kt] == 0.0 and r == prof[1, i, kt]:
+                    lw = span_tab[i, kt]
+                else:
+                    lw = _winch_span(r, rp, d, psi, cfg)
                 r_last = r
-                th_new, kw = _angle_for_wound(th_b, r_b, w_b, sl_b, i, k_n, target - sc_e * lw, kw)
+                th_new, kw = _angle_for_wound(prof, i, k_n, target - sc_e * lw, kw)
                 moved = abs(th_new - th) >= _THETA_TOL_RAD
                 th = th_new
                 if not moved:
                     done = True
                     break
             if done or _ == _MAX_FIXED_POINT - 1:  # r and lw are those of the θ before the last step
-                r, kt = _radius_at(th_b, r_b, sl_b, i, k_n, th, kt)
+                r, kt = _radius_at(prof, i, k_n, th, kt)
                 if r != r_last:
-                    lw = span_tab[i, kt] if sl_b[i, kt] == 0.0 and r == r_b[i, kt] else _winch_span(r, rp, d, psi,
-                                                                                                   cfg)
+                    if prof[3, i, kt] == 0.0 and r == prof[1, i, kt]:
+                        lw = span_tab[i, kt]
+                    else:
+                        lw = _winch_span(r, rp, d, psi, cfg)
             hint_w[i], hint_t[i] = kw, kt
             theta_o[n, i] = th
             radius_o[n, i] = r
@@ -319,5 +339,26 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
                 layer_o[n, i] = max(int(math.floor((th - theta_end[i]) / (2.0 * math.pi))) + 1, 0)
             else:
                 layer_o[n, i] = 0
+        # the limits in _classify's order: −wound > 0, wound − capacity > 0, torque − torque_max > 0
+        kind = 0
+        worst = -1
+        excess = 0.0
+        for code in range(2, 5):
+            for i in range(m):
+                if code == 2:
+                    e = -wound_o[n, i]
+                elif code == 3:
+                    e = wound_o[n, i] - capacity[i]
+                else:
+                    e = torque_o[n, i] - torque_max
+                if worst < 0 or e > excess:
+                    worst, excess = i, e
+            if excess > 0.0:
+                kind = code
+                break
+            worst = -1
+        limit_o[n] = kind
+        limit_cable_o[n] = worst
+        limit_excess_o[n] = excess if kind else 0.0
 
 

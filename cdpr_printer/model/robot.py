@@ -175,7 +175,7 @@ class CableRobot:
         return (
             c(self.anchors, dtype=float), c(self.pulley_points_m), c(self.rot, dtype=float), c(self.r_p[:, 0]),
             c(self.const_length_m, dtype=float), c(self.cut_length_m, dtype=float),
-            c(prof[0]), c(prof[1]), c(prof[2]), slope,
+            c(np.concatenate([prof, slope[None]])),  # (4, 8, K): θ, r_e, wound, slope
             np.array([len(p.theta) for p in self.profiles], dtype=np.int64),
             c(self.winch_r_p, dtype=float), np.hypot(mx, self.disk_centre[:, 1]),
             np.arctan2(self.disk_centre[:, 1], mx), np.array(self.configuration, dtype=np.int64),
@@ -359,6 +359,9 @@ class CableRobot:
         out["layer"] = np.empty((n, m), dtype=np.int64)
         out["status"] = np.empty(n, dtype=np.int8)
         out["margin"] = np.empty(n)
+        out["limit"] = np.empty(n, dtype=np.int8)
+        out["limit_cable"] = np.empty(n, dtype=np.int64)
+        out["limit_excess"] = np.empty(n)
         gshape = (n, m, 3) if want_geo else (0, m, 3)
         out["u"], out["r"] = np.empty(gshape), np.empty(gshape)
         given = tensions is not None
@@ -369,15 +372,17 @@ class CableRobot:
         c = self._kernel_consts
         kernel.inverse_chain(
             np.ascontiguousarray(p), tens, wext, given, has_wext, bool(elastic), *c, float(lo), float(hi), tref,
+            np.ascontiguousarray(self.capacity_m, dtype=float), float(self.torque_max_nm),
             out["l_robot"], out["l_winch"], out["length"], out["free"], out["tension"], out["theta"],
             out["radius"], out["layer"], out["torque"], out["wound"], out["status"], out["margin"],
-            out["u"], out["r"])
+            out["u"], out["r"], out["limit"], out["limit_cable"], out["limit_excess"])
         return out
 
     def _kernel_tensions(self, p, accel, extra_wrench, elastic, margin_n, want_geo=False):
         """The compiled chain with the exact distribution; the poses whose optimum leaves the bounds get
         `tension.exact` (the projection onto the polygon) and a second kernel pass with those tensions.
-        Returns (out, feasible (N,), margin (N,), limiting (N, 8))."""
+        Returns (out, feasible (N,), margin (N,), limiting (N, 8), set only where the optimum was projected: a
+        pose the kernel finished is feasible, and _kernel_classify reads limiting only where one is not)."""
         lo, hi = self.t_min_n + margin_n, self.t_max_n - margin_n
         t_ref = np.clip(self.t_ref_n, lo, hi)
         w_ext = None
@@ -388,7 +393,7 @@ class CableRobot:
         feasible = np.ones(n, dtype=bool)
         margin = out["margin"]
         t = out["tension"]
-        limiting = (t <= lo + 1e-6) | (t >= hi - 1e-6)
+        limiting = np.zeros(t.shape, dtype=bool)
         bad = np.flatnonzero(out["status"])
         if bad.size:
             pb = p[bad]
@@ -414,15 +419,17 @@ class CableRobot:
             out = self._run_kernel(p, t, None, elastic, self.t_min_n, self.t_max_n, self.t_ref_n)
             feasible = np.all((t >= self.t_min_n) & (t <= self.t_max_n), axis=1)
             margin = np.minimum(t - self.t_min_n, self.t_max_n - t).min(axis=1)
-            limiting = (t <= self.t_min_n) | (t >= self.t_max_n)
+            limiting = np.zeros(t.shape, dtype=bool)  # read by _kernel_classify only where not feasible
+            off = np.flatnonzero(~feasible)
+            limiting[off] = (t[off] <= self.t_min_n) | (t[off] >= self.t_max_n)
         wound, torque = out["wound"], out["torque"]
-        kind, _cable, _amount = self._classify(feasible, limiting, np.zeros(len(p)), wound.T, torque.T)
+        kind, _cable, _amount = self._kernel_classify(out, feasible, limiting, None)
         reason = self._reason_texts(kind)
         return InverseResult(
             l_robot_m=out["l_robot"], l_winch_m=out["l_winch"], length_m=out["length"],
             free_length_m=out["free"] if elastic else out["length"], tension_n=out["tension"],
             motor_angle_rad=out["theta"], radius_m=out["radius"], layer=out["layer"], torque_nm=torque,
-            wound_m=wound, feasible=reason == "", margin_n=margin, reason=reason)
+            wound_m=wound, feasible=kind == 0, margin_n=margin, reason=reason)  # reason '' exactly where kind 0
 
     def inverse_numpy(self, poses, elastic: bool = True, accel=None, extra_wrench=None,
                       tensions_n: np.ndarray | None = None) -> InverseResult:
@@ -450,6 +457,22 @@ class CableRobot:
             l_robot_m=g.l_robot_m.T, l_winch_m=l_w.T, length_m=length.T, free_length_m=np.asarray(free).T,
             tension_n=t, motor_angle_rad=theta.T, radius_m=radius.T, layer=layer.T, torque_nm=torque.T,
             wound_m=wound.T, feasible=reason == "", margin_n=margin, reason=reason)
+
+    def _kernel_classify(self, out, tension_ok, limiting, margin_n):
+        """_classify for the compiled chain: the kernel has found each pose's first winch or motor limit
+        (out["limit"], its cable and excess); a tension failure comes before them. margin_n None: amounts of
+        tension failures are not wanted (inverse)."""
+        kind, cable, amount = out["limit"], out["limit_cable"], out["limit_excess"]
+        in_mm = np.flatnonzero((kind == 2) | (kind == 3))
+        amount[in_mm] /= MM
+        bad = ~tension_ok
+        if bad.any():
+            idx = np.flatnonzero(bad)
+            flagged = limiting[idx]
+            kind[idx] = 1
+            cable[idx] = np.where(flagged.any(axis=1), np.argmax(flagged, axis=1), -1)
+            amount[idx] = 0.0 if margin_n is None else np.maximum(-margin_n[idx], 0.0)
+        return kind, cable, amount
 
     def _classify(self, tension_ok, limiting, margin_n, wound, torque):
         """The first limit each pose breaks, in the order tension, unwound, capacity, torque: kind code
@@ -495,7 +518,7 @@ class CableRobot:
         want = velocities is not None
         out, feasible, margin, limiting = self._kernel_tensions(p, None, None, True, m, want_geo=want)
         torque = out["torque"]
-        kind, cable, amount = self._classify(feasible, limiting, margin, out["wound"].T, torque.T)
+        kind, cable, amount = self._kernel_classify(out, feasible, limiting, margin)
         rates = None
         if want:
             q = as_poses(velocities)
