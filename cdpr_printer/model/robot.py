@@ -465,13 +465,7 @@ class CableRobot:
         kind, cable, amount = out["limit"], out["limit_cable"], out["limit_excess"]
         in_mm = np.flatnonzero((kind == 2) | (kind == 3))
         amount[in_mm] /= MM
-        bad = ~tension_ok
-        if bad.any():
-            idx = np.flatnonzero(bad)
-            flagged = limiting[idx]
-            kind[idx] = 1
-            cable[idx] = np.where(flagged.any(axis=1), np.argmax(flagged, axis=1), -1)
-            amount[idx] = 0.0 if margin_n is None else np.maximum(-margin_n[idx], 0.0)
+        _mark_tension_failures(kind, cable, amount, tension_ok, limiting, margin_n)
         return kind, cable, amount
 
     def _classify(self, tension_ok, limiting, margin_n, wound, torque):
@@ -481,13 +475,7 @@ class CableRobot:
         kind = np.zeros(n, dtype=np.int8)
         cable = np.full(n, -1)
         amount = np.zeros(n)
-        bad = ~tension_ok
-        if bad.any():
-            idx = np.flatnonzero(bad)
-            flagged = limiting[idx]
-            kind[idx] = 1
-            cable[idx] = np.where(flagged.any(axis=1), np.argmax(flagged, axis=1), -1)
-            amount[idx] = np.maximum(-margin_n[idx], 0.0)  # how far the best tensions miss the bounds
+        _mark_tension_failures(kind, cable, amount, tension_ok, limiting, margin_n)
         capacity = self.capacity_m[:, None]
         for code, excess, unit in ((2, -wound, MM), (3, wound - capacity, MM),
                                    (4, torque - self.torque_max_nm, 1.0)):
@@ -621,3 +609,16 @@ def format_pose(pose) -> str:
     p = np.asarray(pose, dtype=float)
     return (f"X{p[0] / MM:.3f} Y{p[1] / MM:.3f} Z{p[2] / MM:.3f} "
             f"A{p[3] / DEG:.3f} B{p[4] / DEG:.3f} C{p[5] / DEG:.3f}")
+
+
+def _mark_tension_failures(kind, cable, amount, tension_ok, limiting, margin_n) -> None:
+    """A tension failure is a pose's first limit (kind 1): its cable the first one flagged as limiting (-1 if
+    none is singled out), its amount how far the best tensions miss the bounds (0 when margin_n is None)."""
+    bad = ~tension_ok
+    if not bad.any():
+        return
+    idx = np.flatnonzero(bad)
+    flagged = limiting[idx]
+    kind[idx] = 1
+    cable[idx] = np.where(flagged.any(axis=1), np.argmax(flagged, axis=1), -1)
+    amount[idx] = 0.0 if margin_n is None else np.maximum(-margin_n[idx], 0.0)
