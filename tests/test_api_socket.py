@@ -8,8 +8,6 @@ from __future__ import annotations
 import json
 import re
 import socket
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -19,6 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from machines import machine_text, modified
+from serve_process import start_serve
 
 from cdpr_printer.config.loader import load_machine
 from cdpr_printer.frontends.api_socket import ETX, Framer, encode, jsonable
@@ -293,17 +292,8 @@ class Serve:
         self.sock = tmp / "klippy.sock"
         self.link = tmp / "printer"
         self.state = tmp / "state"
-        self.proc = subprocess.Popen([sys.executable, "-m", "cdpr_printer", "serve", "--fast", "--link", str(self.link),
-                                      "--api-socket", str(self.sock), "--config", str(cfg), "--state-dir",
-                                      str(self.state), *extra], stderr=subprocess.PIPE, text=True)
-        self.log: list[str] = []
-        for line in self.proc.stderr:
-            self.log.append(line)
-            if "serving the Marlin protocol" in line:
-                break
-        else:
-            raise AssertionError("serve did not start:\n" + "".join(self.log))
-        threading.Thread(target=lambda: self.log.extend(self.proc.stderr), daemon=True).start()
+        self.proc, self.log = start_serve(["--fast", "--link", str(self.link), "--api-socket", str(self.sock),
+                                           "--config", str(cfg), "--state-dir", str(self.state), *extra])
 
     def close(self) -> None:
         self.proc.terminate()

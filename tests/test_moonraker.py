@@ -14,7 +14,6 @@ import os
 import queue
 import socket
 import subprocess
-import sys
 import threading
 import time
 import urllib.error
@@ -25,6 +24,7 @@ from pathlib import Path
 
 import pytest
 from machines import machine_text, modified
+from serve_process import start_serve
 
 ROOT = Path(__file__).resolve().parent.parent
 SHORT = Path(__file__).resolve().parent / "gcode" / "short_print.gcode"
@@ -108,19 +108,9 @@ class Stack:
         # the G-code directory from machine.cfg's gcode_dir, relative to the file: Moonraker's <data>/gcodes
         self.cfg.write_text(machine_text(modified(quick_heaters)) + "\ngcode_dir: ../gcodes\n")
         (self.data / "config" / "moonraker.conf").write_text(MOONRAKER_CONF.format(port=self.port, sock=self.sock))
-        self.serve_log: list[str] = []
-        self.serve = subprocess.Popen(
-            [sys.executable, "-m", "cdpr_printer", "serve", "--fast", "--link", str(tmp / "printer"),
-             "--api-socket", str(self.sock), "--config", str(self.cfg), "--state-dir", str(tmp / "state"),
-             "--log", str(self.data / "logs" / "klippy.log")],
-            stderr=subprocess.PIPE, text=True, cwd=tmp)
-        for line in self.serve.stderr:
-            self.serve_log.append(line)
-            if "serving the Marlin protocol" in line:
-                break
-        else:
-            raise AssertionError("serve did not start:\n" + "".join(self.serve_log))
-        threading.Thread(target=lambda: self.serve_log.extend(self.serve.stderr), daemon=True).start()
+        self.serve, self.serve_log = start_serve(
+            ["--fast", "--link", str(tmp / "printer"), "--api-socket", str(self.sock), "--config", str(self.cfg),
+             "--state-dir", str(tmp / "state"), "--log", str(self.data / "logs" / "klippy.log")], cwd=tmp)
         self.moonraker = subprocess.Popen(
             [str(venv / "bin" / "moonraker"), "-d", str(self.data), "-c", str(self.data / "config" / "moonraker.conf"),
              "-l", str(self.data / "logs" / "moonraker.log")],

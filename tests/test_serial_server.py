@@ -6,7 +6,6 @@ import math
 import os
 import re
 import subprocess
-import sys
 import threading
 import time
 import types
@@ -15,6 +14,7 @@ from pathlib import Path
 import pytest
 import serial
 from machines import machine_text, modified
+from serve_process import start_serve
 
 from cdpr_printer.errors import GCodeError, GCodeErrorKind
 from cdpr_printer.frontends.serial import LineFramer, SerialServer
@@ -22,7 +22,6 @@ from cdpr_printer.gcode.parser import checksum, command_word
 
 ROOT = Path(__file__).resolve().parent.parent
 DISC = ROOT / "gcode" / "disc_short.gcode"
-READY = "serving the Marlin protocol"
 
 
 def numbered(n: int, command: str) -> str:
@@ -307,17 +306,8 @@ class Server:
 
     def __init__(self, cfg: Path, tmp_path: Path, name: str, fast: bool = True):
         self.link = tmp_path / f"{name}-printer"
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "cdpr_printer", "serve", *(["--fast"] if fast else []), "--link", str(self.link),
-             "--config", str(cfg), "--state-dir", str(tmp_path / f"{name}-state")], stderr=subprocess.PIPE, text=True)
-        self.log: list[str] = []
-        for line in self.proc.stderr:
-            self.log.append(line)
-            if READY in line:
-                break
-        else:
-            raise AssertionError("serve did not start:\n" + "".join(self.log))
-        threading.Thread(target=lambda: self.log.extend(self.proc.stderr), daemon=True).start()
+        self.proc, self.log = start_serve([*(["--fast"] if fast else []), "--link", str(self.link),
+                                           "--config", str(cfg), "--state-dir", str(tmp_path / f"{name}-state")])
 
     def close(self) -> None:
         self.proc.terminate()
