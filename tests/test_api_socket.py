@@ -20,7 +20,7 @@ from machines import machine_text, modified
 from serve_process import start_serve
 
 from cdpr_printer.config.loader import load_machine
-from cdpr_printer.frontends.api_socket import ETX, Framer, encode, jsonable
+from cdpr_printer.frontends.api_wire import ETX, Framer, encode, jsonable
 from cdpr_printer.host import print_job as print_job_module
 from cdpr_printer.host import ui_commands
 from cdpr_printer.host.print_job import PAUSE_LIFT_M, PrintJob, filename_param

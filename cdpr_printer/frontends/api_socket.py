@@ -25,7 +25,6 @@ Moonraker reconnects and re-initialises), restarts stopped drives and re-reads t
 from __future__ import annotations
 
 import json
-import math
 import os
 import queue
 import socket
@@ -34,17 +33,15 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
 from cdpr_printer import __version__
 from cdpr_printer.errors import CdprError, GCodeError, GCodeErrorKind
+from cdpr_printer.frontends.api_wire import Connection, RequestError, jsonable
 from cdpr_printer.gcode.parser import GCodeLine, command_word, parse_line
 from cdpr_printer.host import commands as host_commands
 from cdpr_printer.host.printer_objects import PrinterObjects, klipper_path_dirs
 from cdpr_printer.host.runlog import LOG
 from cdpr_printer.host.session import Session
 
-ETX = b"\x03"
 SUBSCRIPTION_REFRESH_S = 0.25  # Klipper's SUBSCRIPTION_REFRESH_TIME
 READY_MESSAGE = "Printer is ready"
 SHUTDOWN_HELP = ('Once the underlying issue is corrected, use the "FIRMWARE_RESTART" command to restart the drives '
@@ -55,108 +52,6 @@ ENDPOINTS = ("list_endpoints", "info", "emergency_stop", "register_remote_method
              "gcode/restart", "gcode/firmware_restart", "gcode/subscribe_output", "objects/list", "objects/query",
              "objects/subscribe", "pause_resume/cancel", "pause_resume/pause", "pause_resume/resume")
 _RAW_PREFIXES = ("//", "!!", "echo:", "ok", "File opened:", "File selected", "Done printing file")
-
-
-class RequestError(Exception):
-    """A request that fails: its message goes back to the client as Klipper's WebRequestError."""
-
-
-def jsonable(value):
-    """value with numpy types as Python ones and NaN/inf as None (JSON that a browser can parse)."""
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return [jsonable(v) for v in value.tolist()]
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        v = float(value)
-        return v if math.isfinite(v) else None
-    return value
-
-
-def encode(message: dict) -> bytes:
-    return json.dumps(jsonable(message), allow_nan=False, separators=(",", ":")).encode() + ETX
-
-
-class Framer:
-    """Split a byte stream on ETX, keeping the unfinished tail."""
-
-    def __init__(self):
-        self._tail = b""
-
-    def feed(self, data: bytes) -> list[bytes]:
-        *frames, self._tail = (self._tail + data).split(ETX)
-        return [f for f in frames if f.strip()]
-
-
-class Connection:
-    """One client: its socket, subscription and templates (Klipper keeps them per connection)."""
-
-    def __init__(self, sock: socket.socket, server: ApiServer, number: int):
-        self.sock = sock
-        self.server = server
-        self.number = number
-        self._send_lock = threading.Lock()
-        self.closed = threading.Event()
-        self.subscription: dict | None = None  # name -> fields (None: all)
-        self.status_template: dict | None = None
-        self.last_sent: dict = {}
-        self.gcode_template: dict | None = None
-        self.remote_methods: dict[str, dict] = {}
-
-    def send(self, message: dict) -> None:
-        if self.closed.is_set():
-            return
-        data = encode(message)
-        try:
-            with self._send_lock:
-                self.sock.sendall(data)
-        except OSError:
-            self.close()
-
-    def reply(self, req_id, result=None, error: str | None = None) -> None:
-        if req_id is None:
-            return  # a notification to the host gets no answer
-        if error is not None:
-            self.send({"id": req_id, "error": {"error": "WebRequestError", "message": error}})
-        else:
-            self.send({"id": req_id, "result": result if result is not None else {}})
-
-    def notify(self, template: dict, params) -> None:
-        message = dict(template)
-        message["params"] = params
-        self.send(message)
-
-    def close(self) -> None:
-        if self.closed.is_set():
-            return
-        self.closed.set()
-        try:
-            self.sock.shutdown(socket.SHUT_RDWR)
-        except OSError:
-            pass
-        self.sock.close()
-
-    def read_loop(self) -> None:
-        framer = Framer()
-        try:
-            while not self.closed.is_set():
-                try:
-                    data = self.sock.recv(65536)
-                except OSError:
-                    break
-                if not data:
-                    break
-                for frame in framer.feed(data):
-                    self.server.handle(self, frame)
-        finally:
-            self.close()
-            self.server.forget(self)
 
 
 class _ScriptReplies:
