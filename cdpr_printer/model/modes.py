@@ -1,0 +1,213 @@
+"""The platform's modes across the workspace: frequency, damping and shape of its small oscillations on the cables.
+
+    platform_modes(robot, poses (N, 6), tensions_n (N, 8) = None) -> PlatformModes     exact, batched
+        .freq_hz (N, 6) ascending, .damping_ratio (N, 6), .shapes (N, 6, 6) [pose, mode, axis],
+        .participation (N, 6, 6) [pose, mode, axis]: effective modal mass of each mode for an acceleration
+        along each platform axis x y z a b c (kg, kg·m²), .axis_mode (N, 6) the mode each axis excites most
+    stiffness_matrix(robot, poses, tensions_n, free_length_m) -> (elastic (N, 6, 6), geometric (N, 6, 6))
+    mass_matrix(platform, poses) -> (N, 6, 6)
+    ModeMap.build(machine, *, tensions="preload", grid=DEFAULT_GRID, preload_n=None) -> ModeMap
+        .axis_modes(poses (N, 6)) -> (freq_hz (N, 6), damping_ratio (N, 6))   interpolated, per axis
+        .modes_at(pose (6,)) -> (freq_hz (6,), damping (6,), shapes (6, 6))     exact, all six modes
+
+The model (docs/twin.md, "Modes across the workspace"). Coordinates q = [δc, δφ]: the centre of gravity's
+displacement and a world rotation vector, in which the mass matrix is diag(m I, R I_b Rᵀ) and gravity (at the
+CoG) adds no stiffness. The motors are locked: each cable is a spring k_i = ES / l_0,i over its free length
+l_0 = cut − W(θ) (eq. 22; from the clamp on the disk to the anchor: the winch side, l_const and l_robot all
+stretch), carrying the tension t_i of the distribution the host streams (`CableRobot.inverse` at rest).
+The cables' wrench about the CoG is w = Σ t_i w_i, w_i = [u_i; r_i × u_i] (eq. 24, r_i = R (a_i − cog)), so
+
+    K = −∂w/∂q = W diag(k) Wᵀ + Σ t_i [[H_i, −H_i [r_i]×], [[r_i]× H_i, −[r_i]× H_i [r_i]× − [u_i]× [r_i]×]]
+
+with H_i = ∂²l_robot/∂B² = −∂u_i/∂B the Hessian of the cable length past the swivelling frame pulley (eqs.
+1–11): in the pulley's plane the cable leaves a circle, (I − e eᵀ)/|AB| = f fᵀ / |AB|; across it the plane
+swivels about the pulley axis, (∂l/∂ρ)/ρ · τ τᵀ, ρ the anchor's distance from that axis. The last term is
+symmetrised: its antisymmetric part is the net cable torque about the CoG, zero at rest. Modes: K φ = ω² M φ.
+
+Damping: the twin's ropes have a rate-independent loss factor η (machine.cfg `twin.cable_loss_factor`) on
+their elastic stiffness only; the tension (geometric) part is lossless, so mode n has
+ζ_n = η/2 · φ_nᵀ K_el φ_n / φ_nᵀ K φ_n (η/2 where the geometric part is negligible; a little less in roll).
+
+Platform axes: the pose p = [x, y, z, a, b, c] of the platform origin; q = T p locally with
+T = [[I, −[R cog]× E], [0, E]] (E the Euler-rate → angular-velocity map of `pose.angular_velocity`). Mode n's
+participation in an acceleration along axis j is Γ_nj = φ_nᵀ M T e_j and its effective modal mass Γ_nj²
+(Σ_n Γ_nj² = (Tᵀ M T)_jj); shapes are φ_n in pose coordinates, T⁻¹ φ_n, scaled to a largest entry of 1.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from cdpr_printer.config.machine import Machine, Platform
+from cdpr_printer.model.robot import CableRobot
+from cdpr_printer.pose import as_poses, rotation_matrices
+
+AXES = ("x", "y", "z", "a", "b", "c")
+TENSION_CHOICES = ("preload",)
+# grid points along x, y, z of the platform's box at orientation 0: 50 mm steps over machine.cfg's 300 mm box
+DEFAULT_GRID = (7, 7, 7)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(..., 3) vectors -> (..., 3, 3) cross-product matrices [v]×."""
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
+def _cable_geometry(robot: CableRobot, poses: np.ndarray):
+    """u (N, 8, 3), arms from the CoG r (N, 8, 3) and length Hessians H (N, 8, 3, 3), robot frame."""
+    g, (rx, ry, rz) = robot.geometry(poses)
+    u = np.stack([g.ux.T, g.uy.T, g.uz.T], axis=-1)  # (N, 8, 3)
+    cog = rotation_matrices(poses) @ np.asarray(robot.machine.platform.cog_m, dtype=float)  # (N, 3)
+    arm = np.stack([rx.T, ry.T, rz.T], axis=-1) - cog[:, None, :]
+    rot = robot.rot  # (8, 3, 3): world -> pulley frame
+    u_p = np.einsum("ckj,ncj->nck", rot, u)  # u in the pulley frame
+    ca, sa = np.cos(g.alpha.T), np.sin(g.alpha.T)  # (N, 8)
+    e_rho = -(ca * u_p[..., 0] + sa * u_p[..., 1])  # e = (B − A)/|AB|: its components along ρ and z
+    e_z = -u_p[..., 2]
+    span = g.span_m.T
+    rho = span * e_rho + robot.r_p[:, 0] * (1.0 - np.cos(g.beta.T))
+    zero = np.zeros_like(ca)
+    f_p = np.stack([e_z * ca, e_z * sa, -e_rho], axis=-1)  # in the pulley's plane, ⊥ e
+    tau_p = np.stack([-sa, ca, zero], axis=-1)  # across it: the swivel direction
+    f = np.einsum("ckj,nck->ncj", rot, f_p)
+    tau = np.einsum("ckj,nck->ncj", rot, tau_p)
+    hess = (f[..., :, None] * f[..., None, :] / span[..., None, None]
+            + (e_rho / rho)[..., None, None] * tau[..., :, None] * tau[..., None, :])
+    return u, arm, hess
+
+
+def stiffness_matrix(robot: CableRobot, poses, tensions_n, free_length_m):
+    """(elastic (N, 6, 6), geometric (N, 6, 6)) stiffness −∂wrench/∂[δc, δφ] in N/m, N, N·m/rad with the
+    motors locked: tensions_n (N, 8) N carried by cables of free length free_length_m (N, 8) m."""
+    p = as_poses(poses)
+    t = np.asarray(tensions_n, dtype=float)
+    u, arm, hess = _cable_geometry(robot, p)
+    w = np.concatenate([u, np.cross(arm, u)], axis=-1)  # (N, 8, 6): eq. 24 about the CoG
+    k = robot.es_n / np.asarray(free_length_m, dtype=float)
+    elastic = np.einsum("nci,nc,ncj->nij", w, k, w)
+    sr, su = _skew(arm), _skew(u)
+    h_sr = hess @ sr
+    geo = np.empty(u.shape[:2] + (6, 6))
+    geo[..., :3, :3] = hess
+    geo[..., :3, 3:] = -h_sr
+    geo[..., 3:, :3] = sr @ hess
+    geo[..., 3:, 3:] = -sr @ h_sr - su @ sr
+    geometric = np.einsum("nc,ncij->nij", t, geo)
+    return elastic, 0.5 * (geometric + np.transpose(geometric, (0, 2, 1)))
+
+
+def _inertia_world(platform: Platform, rot: np.ndarray) -> np.ndarray:
+    return rot @ np.asarray(platform.inertia_kg_m2, dtype=float) @ np.transpose(rot, (0, 2, 1))
+
+
+def mass_matrix(platform: Platform, poses) -> np.ndarray:
+    """(N, 6, 6) the platform's mass matrix in [δc, δφ]: diag(m I, R I_b Rᵀ) (kg, kg·m²)."""
+    rot = rotation_matrices(poses)
+    m = np.zeros((len(rot), 6, 6))
+    m[:, :3, :3] = platform.mass_kg * np.eye(3)
+    m[:, 3:, 3:] = _inertia_world(platform, rot)
+    return m
+
+
+def pose_jacobian(platform: Platform, poses) -> np.ndarray:
+    """(N, 6, 6) T = ∂[c, φ]/∂[x, y, z, a, b, c]: pose increments → CoG displacement and rotation vector."""
+    p = as_poses(poses)
+    b, c = p[:, 4], p[:, 5]
+    cb, sb, cc, sc = np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    e = np.zeros((len(p), 3, 3))  # ω = E [ȧ, ḃ, ċ] (pose.angular_velocity)
+    e[:, 0, 0], e[:, 1, 0], e[:, 2, 0] = cc * cb, sc * cb, -sb
+    e[:, 0, 1], e[:, 1, 1] = -sc, cc
+    e[:, 2, 2] = 1.0
+    cog = rotation_matrices(p) @ np.asarray(platform.cog_m, dtype=float)
+    t = np.zeros((len(p), 6, 6))
+    t[:, :3, :3] = np.eye(3)
+    t[:, :3, 3:] = -_skew(cog) @ e
+    t[:, 3:, 3:] = e
+    return t
+
+
+def servo_stiffness(machine: Machine, omega_rad_s) -> np.ndarray:
+    """The drive's dynamic stiffness at its shaft, holding a constant target (N·m/rad, complex, shape of
+    omega_rad_s): Figure 15's position P and velocity PI with an ideal current loop, the rotor inertia and
+    the twin's velocity-loop dead time τ as a phase lag,
+        Z(jω) = kv kt (1 + 1/(jω tv)) (jω + kp) e^{−jωτ} − J ω².
+    Im Z < 0 below √(kp/tv): a lagging spring that feeds negative damping into the platform's modes."""
+    w = np.asarray(omega_rad_s, dtype=float)
+    sv, mot = machine.servo, machine.motor
+    jw = 1j * np.maximum(w, 1e-9)
+    loop = sv.kv_a_per_rad_s * mot.torque_constant_nm_per_a * (1.0 + 1.0 / (jw * sv.tv_s)) * (jw + sv.kp_per_s)
+    return loop * np.exp(-jw * machine.twin.drive_dead_time_s) - mot.rotor_inertia_kg_m2 * w**2
+
+
+@dataclass(frozen=True)
+class PlatformModes:
+    """The six modes at N poses, ascending in frequency; see the module docstring.
+
+    freq_hz, damping_ratio (N, 6); shapes (N, 6, 6) [pose, mode, axis] in pose coordinates, largest |entry| 1;
+    participation (N, 6, 6) [pose, mode, axis] effective modal mass Γ² (kg for x y z, kg·m² for a b c);
+    axis_mode (N, 6) int: for each axis the mode of largest effective mass."""
+
+    freq_hz: np.ndarray
+    damping_ratio: np.ndarray
+    shapes: np.ndarray
+    participation: np.ndarray
+    locked_damping_ratio: np.ndarray
+
+    @property
+    def axis_mode(self) -> np.ndarray:
+        return np.argmax(self.participation, axis=1)
+
+    def per_axis(self) -> tuple[np.ndarray, np.ndarray]:
+        """(freq_hz (N, 6), damping_ratio (N, 6)) of the mode each axis excites most."""
+        pick = self.axis_mode
+        return (np.take_along_axis(self.freq_hz, pick, axis=1),
+                np.take_along_axis(self.damping_ratio, pick, axis=1))
+
+
+def platform_modes(robot: CableRobot, poses, tensions_n=None, loss_factor: float | None = None) -> PlatformModes:
+    """The exact modes at N poses (N, 6) with tensions_n (N, 8) (None: the distribution `robot.inverse` streams
+    at rest there); loss_factor η of the ropes (None: machine.cfg's `twin.cable_loss_factor`)."""
+    p = as_poses(poses)
+    inv = robot.inverse(p, tensions_n=None if tensions_n is None else np.asarray(tensions_n, dtype=float))
+    elastic, geometric = stiffness_matrix(robot, p, inv.tension_n, inv.free_length_m)
+    k = elastic + geometric
+    plat = robot.machine.platform
+    rot = rotation_matrices(p)
+    # M^{-1/2} and M^{1/2}: block-diagonal, the rotational block R I_b^{∓1/2} Rᵀ
+    j, v = np.linalg.eigh(np.asarray(plat.inertia_kg_m2, dtype=float))
+    n = len(p)
+    s_inv = np.zeros((n, 6, 6))
+    s_half = np.zeros((n, 6, 6))
+    s_inv[:, :3, :3] = np.eye(3) / math.sqrt(plat.mass_kg)
+    s_half[:, :3, :3] = np.eye(3) * math.sqrt(plat.mass_kg)
+    rv = rot @ v
+    s_inv[:, 3:, 3:] = (rv / np.sqrt(j)) @ np.transpose(rv, (0, 2, 1))
+    s_half[:, 3:, 3:] = (rv * np.sqrt(j)) @ np.transpose(rv, (0, 2, 1))
+    lam, vec = np.linalg.eigh(s_inv @ k @ s_inv)  # columns: mass-normalised modes in M^{1/2} q
+    phi = s_inv @ vec  # (N, 6, 6) columns φ_n in q, φᵀ M φ = I
+    freq = np.sqrt(np.maximum(lam, 0.0)) / (2.0 * math.pi)
+    eta = robot.machine.twin.cable_loss_factor if loss_factor is None else loss_factor
+    # each mode's cable stiffness φᵀ W diag(k_c) Wᵀ φ for per-cable complex stiffnesses k_c (N, 6 modes, 8)
+    u, arm, _ = _cable_geometry(robot, p)
+    wphi = np.einsum("nci,nim->nmc", np.concatenate([u, np.cross(arm, u)], axis=-1), phi) ** 2
+    k = robot.es_n / inv.free_length_m  # (N, 8)
+    lam_geo = lam - np.einsum("nmc,nc->nm", wphi, k)  # the tensions' (lossless) share of ω²
+    locked = 0.5 * eta * (lam - lam_geo) / np.maximum(lam, 1e-300)
+    k_c = k[:, None, :] * (1.0 + 1j * eta)
+    z_cable = servo_stiffness(robot.machine, 2.0 * math.pi * freq)[..., None] / inv.radius_m[:, None, :] ** 2
+    k_series = 1.0 / (1.0 / k_c + 1.0 / z_cable)  # rope and servo in series, seen along the cable
+    k_mode = lam_geo + np.einsum("nmc,nmc->nm", wphi, k_series)
+    zeta = 0.5 * k_mode.imag / np.maximum(k_mode.real, 1e-300)
+    tj = pose_jacobian(plat, p)
+    gamma = np.transpose(vec, (0, 2, 1)) @ s_half @ tj  # (N, mode, axis): φᵀ M T = vᵀ M^{1/2} T
+    shapes = np.transpose(np.linalg.solve(tj, phi), (0, 2, 1))  # rows: T⁻¹ φ_n
+    big = np.take_along_axis(shapes, np.argmax(np.abs(shapes), axis=2)[..., None], axis=2)
+    return PlatformModes(freq_hz=freq, damping_ratio=zeta, shapes=shapes / big, participation=gamma**2,
+                         locked_damping_ratio=locked)
