@@ -25,8 +25,14 @@ swivels about the pulley axis, (∂l/∂ρ)/ρ · τ τᵀ, ρ the anchor's dist
 symmetrised: its antisymmetric part is the net cable torque about the CoG, zero at rest. Modes: K φ = ω² M φ.
 
 Damping: the twin's ropes have a rate-independent loss factor η (machine.cfg `twin.cable_loss_factor`) on
-their elastic stiffness only; the tension (geometric) part is lossless, so mode n has
-ζ_n = η/2 · φ_nᵀ K_el φ_n / φ_nᵀ K φ_n (η/2 where the geometric part is negligible; a little less in roll).
+their elastic stiffness only; the tension (geometric) part is lossless, so with the motors locked mode n has
+ζ_n = η/2 · φ_nᵀ K_el φ_n / φ_nᵀ K φ_n (`locked_damping_ratio`). The drives are not locked, though: each
+holds its angle through Figure 15's cascade, a dynamic stiffness Z(jω) (`servo_stiffness`) in series with its
+rope, which lags below √(kp/tv) ≈ 29 Hz and takes ≈ 1 % of ζ from the low modes (and adds above). So
+`damping_ratio` is ζ_n = ½ Im κ_n / Re κ_n with κ_n = φ_nᵀ (K_geo + W diag(k_s) Wᵀ) φ_n,
+1/k_s = 1/(k (1 + iη)) + r_e² / Z(iω_n): within 0.15 % of ζ of the twin's linearised closed loop
+(`twin.stability.closed_loop_modes`). The frequencies stay the locked ones: the servo's softening and the
+rope's dynamic stiffening (Kramers–Kronig) cancel to 0.5 %.
 
 Platform axes: the pose p = [x, y, z, a, b, c] of the platform origin; q = T p locally with
 T = [[I, −[R cog]× E], [0, E]] (E the Euler-rate → angular-velocity map of `pose.angular_velocity`). Mode n's
@@ -47,8 +53,9 @@ from cdpr_printer.pose import as_poses, rotation_matrices
 
 AXES = ("x", "y", "z", "a", "b", "c")
 TENSION_CHOICES = ("preload",)
-# grid points along x, y, z of the platform's box at orientation 0: 50 mm steps over machine.cfg's 300 mm box
-DEFAULT_GRID = (7, 7, 7)
+# grid nodes along x, y, z of the platform's box at orientation 0: 25 mm steps over machine.cfg's 300 mm box (≤ 0.015 Hz
+# interpolation error, 0.15 s to build; 50 mm steps: 0.06 Hz, 30 ms)
+DEFAULT_GRID = (13, 13, 13)
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -171,28 +178,41 @@ class PlatformModes:
                 np.take_along_axis(self.damping_ratio, pick, axis=1))
 
 
+def modal_analysis(platform: Platform, poses, stiffness) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """K φ = ω² M φ at N poses for stiffness (N, 6, 6) in [δc, δφ] -> (freq_hz (N, 6) ascending, shapes (N, 6, 6)
+    [pose, mode, axis] in pose coordinates with largest |entry| 1, participation (N, 6, 6) [pose, mode, axis]
+    effective modal mass Γ², phi (N, 6, 6) columns: the mass-normalised modes in [δc, δφ])."""
+    p = as_poses(poses)
+    rot = rotation_matrices(p)
+    # M^{-1/2} and M^{1/2}: block-diagonal, the rotational block R I_b^{∓1/2} Rᵀ
+    j, v = np.linalg.eigh(np.asarray(platform.inertia_kg_m2, dtype=float))
+    n = len(p)
+    s_inv = np.zeros((n, 6, 6))
+    s_half = np.zeros((n, 6, 6))
+    s_inv[:, :3, :3] = np.eye(3) / math.sqrt(platform.mass_kg)
+    s_half[:, :3, :3] = np.eye(3) * math.sqrt(platform.mass_kg)
+    rv = rot @ v
+    s_inv[:, 3:, 3:] = (rv / np.sqrt(j)) @ np.transpose(rv, (0, 2, 1))
+    s_half[:, 3:, 3:] = (rv * np.sqrt(j)) @ np.transpose(rv, (0, 2, 1))
+    lam, vec = np.linalg.eigh(s_inv @ np.asarray(stiffness, dtype=float) @ s_inv)  # modes in M^{1/2} q
+    phi = s_inv @ vec  # φᵀ M φ = I
+    freq = np.sqrt(np.maximum(lam, 0.0)) / (2.0 * math.pi)
+    tj = pose_jacobian(platform, p)
+    gamma = np.transpose(vec, (0, 2, 1)) @ s_half @ tj  # (N, mode, axis): φᵀ M T = vᵀ M^{1/2} T
+    shapes = np.transpose(np.linalg.solve(tj, phi), (0, 2, 1))  # rows: T⁻¹ φ_n
+    big = np.take_along_axis(shapes, np.argmax(np.abs(shapes), axis=2)[..., None], axis=2)
+    return freq, shapes / big, gamma**2, phi
+
+
 def platform_modes(robot: CableRobot, poses, tensions_n=None, loss_factor: float | None = None) -> PlatformModes:
     """The exact modes at N poses (N, 6) with tensions_n (N, 8) (None: the distribution `robot.inverse` streams
     at rest there); loss_factor η of the ropes (None: machine.cfg's `twin.cable_loss_factor`)."""
     p = as_poses(poses)
     inv = robot.inverse(p, tensions_n=None if tensions_n is None else np.asarray(tensions_n, dtype=float))
     elastic, geometric = stiffness_matrix(robot, p, inv.tension_n, inv.free_length_m)
-    k = elastic + geometric
-    plat = robot.machine.platform
-    rot = rotation_matrices(p)
-    # M^{-1/2} and M^{1/2}: block-diagonal, the rotational block R I_b^{∓1/2} Rᵀ
-    j, v = np.linalg.eigh(np.asarray(plat.inertia_kg_m2, dtype=float))
-    n = len(p)
-    s_inv = np.zeros((n, 6, 6))
-    s_half = np.zeros((n, 6, 6))
-    s_inv[:, :3, :3] = np.eye(3) / math.sqrt(plat.mass_kg)
-    s_half[:, :3, :3] = np.eye(3) * math.sqrt(plat.mass_kg)
-    rv = rot @ v
-    s_inv[:, 3:, 3:] = (rv / np.sqrt(j)) @ np.transpose(rv, (0, 2, 1))
-    s_half[:, 3:, 3:] = (rv * np.sqrt(j)) @ np.transpose(rv, (0, 2, 1))
-    lam, vec = np.linalg.eigh(s_inv @ k @ s_inv)  # columns: mass-normalised modes in M^{1/2} q
-    phi = s_inv @ vec  # (N, 6, 6) columns φ_n in q, φᵀ M φ = I
-    freq = np.sqrt(np.maximum(lam, 0.0)) / (2.0 * math.pi)
+    stiffness = elastic + geometric
+    freq, shapes, participation, phi = modal_analysis(robot.machine.platform, p, stiffness)
+    lam = np.einsum("nim,nij,njm->nm", phi, stiffness, phi)  # ω² of each mode (< 0: statically unstable)
     eta = robot.machine.twin.cable_loss_factor if loss_factor is None else loss_factor
     # each mode's cable stiffness φᵀ W diag(k_c) Wᵀ φ for per-cable complex stiffnesses k_c (N, 6 modes, 8)
     u, arm, _ = _cable_geometry(robot, p)
@@ -205,9 +225,89 @@ def platform_modes(robot: CableRobot, poses, tensions_n=None, loss_factor: float
     k_series = 1.0 / (1.0 / k_c + 1.0 / z_cable)  # rope and servo in series, seen along the cable
     k_mode = lam_geo + np.einsum("nmc,nmc->nm", wphi, k_series)
     zeta = 0.5 * k_mode.imag / np.maximum(k_mode.real, 1e-300)
-    tj = pose_jacobian(plat, p)
-    gamma = np.transpose(vec, (0, 2, 1)) @ s_half @ tj  # (N, mode, axis): φᵀ M T = vᵀ M^{1/2} T
-    shapes = np.transpose(np.linalg.solve(tj, phi), (0, 2, 1))  # rows: T⁻¹ φ_n
-    big = np.take_along_axis(shapes, np.argmax(np.abs(shapes), axis=2)[..., None], axis=2)
-    return PlatformModes(freq_hz=freq, damping_ratio=zeta, shapes=shapes / big, participation=gamma**2,
+    return PlatformModes(freq_hz=freq, damping_ratio=zeta, shapes=shapes, participation=participation,
                          locked_damping_ratio=locked)
+
+
+def printing_box(machine: Machine) -> tuple[np.ndarray, np.ndarray]:
+    """(lo (3,), hi (3,)) m: where the platform origin is while the nozzle is in the printing box at
+    orientation 0 (machine.cfg's `print_volume` box minus the tool offset)."""
+    off = np.asarray(machine.platform.tool_offset_m, dtype=float)
+    lo = np.asarray(machine.volume.box_min_m, dtype=float)
+    return lo - off, np.asarray(machine.volume.box_max_m, dtype=float) - off
+
+
+class ModeMap:
+    """The modes on a grid over the printing box at orientation 0, trilinearly interpolated.
+
+    Each grid node holds the six modes in ascending order: frequency, damping ratio and, per platform axis,
+    the mode's share of the axis's effective mass (Γ²_nj / Σ_n Γ²_nj). A query interpolates all of them and
+    picks per axis the mode with the largest interpolated share, so where two modes trade places the
+    switch falls between nodes as it does in the exact model, not smeared into a frequency neither has.
+    Positions outside the box are clamped to it; the orientation is not a grid axis: a tilted pose gets
+    the modes at orientation 0 at its position (docs/twin.md, "Modes across the workspace": the error
+    at a few degrees). `modes_at` is the exact model at any pose."""
+
+    def __init__(self, robot: CableRobot, axes_m: tuple[np.ndarray, np.ndarray, np.ndarray], table: np.ndarray):
+        self.robot = robot
+        self.axes_m = tuple(np.asarray(a, dtype=float) for a in axes_m)
+        self.shape = tuple(len(a) for a in self.axes_m)
+        self._table = table.reshape(-1, table.shape[-1])  # (nodes, 6 + 6 + 36), C order over (x, y, z)
+        self._lo = np.array([a[0] for a in self.axes_m])
+        self._step = np.array([(a[-1] - a[0]) / max(len(a) - 1, 1) for a in self.axes_m])
+        self._hi_cell = np.array(self.shape) - 2
+        self._strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1])
+        corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+        self._corners = corners  # (8, 3)
+        self._corner_offsets = corners @ self._strides
+
+    @classmethod
+    def build(cls, machine: Machine, *, tensions: str = "preload", grid: int | tuple = DEFAULT_GRID,
+              preload_n: float | np.ndarray | None = None) -> ModeMap:
+        """The map over machine.cfg's printing box. tensions: "preload", the distribution the host streams at
+        rest (`CableRobot.inverse`, about machine.cfg's `tension.reference` or preload_n, SET_PRELOAD's
+        level, N or (8,) N). grid: nodes per axis (int) or (nx, ny, nz), each ≥ 2."""
+        if tensions not in TENSION_CHOICES:
+            raise ValueError(f"ModeMap tensions must be one of {', '.join(TENSION_CHOICES)}, got {tensions!r}")
+        counts = (grid,) * 3 if isinstance(grid, int) else tuple(int(g) for g in grid)
+        if len(counts) != 3 or min(counts) < 2:
+            raise ValueError(f"ModeMap grid must be an int or 3 ints, each at least 2, got {grid!r}")
+        robot = CableRobot(machine)
+        if preload_n is not None:
+            robot.t_ref_n = preload_n
+        lo, hi = printing_box(machine)
+        axes = tuple(np.linspace(lo[i], hi[i], counts[i]) for i in range(3))
+        nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        poses = np.zeros((len(nodes), 6))
+        poses[:, :3] = nodes
+        pm = platform_modes(robot, poses)
+        share = pm.participation / np.maximum(pm.participation.sum(axis=1, keepdims=True), 1e-300)
+        table = np.concatenate([pm.freq_hz, pm.damping_ratio, share.reshape(len(poses), 36)], axis=1)
+        return cls(robot, axes, table.reshape(counts + (table.shape[1],)))
+
+    def interpolate(self, poses) -> np.ndarray:
+        """(N, 48) the grid's values (6 frequencies, 6 damping ratios, 36 shares [mode, axis]) at N poses."""
+        p = as_poses(poses)
+        x = np.clip((p[:, :3] - self._lo) / self._step, 0.0, np.array(self.shape) - 1.0)
+        cell = np.minimum(x.astype(np.intp), self._hi_cell)
+        frac = x - cell
+        base = cell @ self._strides
+        c = self._corners
+        # trilinear weights of the 8 corners: Π over axes of frac or 1 − frac
+        w = np.prod(np.where(c[None, :, :] == 1, frac[:, None, :], 1.0 - frac[:, None, :]), axis=2)  # (N, 8)
+        vals = self._table[base[:, None] + self._corner_offsets[None, :]]  # (N, 8, 48)
+        return np.einsum("nc,ncv->nv", w, vals)
+
+    def axis_modes(self, poses) -> tuple[np.ndarray, np.ndarray]:
+        """poses (N, 6) platform poses m/rad -> (freq_hz (N, 6), damping_ratio (N, 6)): for each platform axis
+        x y z a b c the mode an acceleration along it excites most, its frequency and damping there."""
+        v = self.interpolate(poses)
+        share = v[:, 12:].reshape(-1, 6, 6)  # [pose, mode, axis]
+        pick = np.argmax(share, axis=1)  # (N, 6 axes)
+        return np.take_along_axis(v[:, :6], pick, axis=1), np.take_along_axis(v[:, 6:12], pick, axis=1)
+
+    def modes_at(self, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Exact (not interpolated) at one pose (6,): (freq_hz (6,) ascending, damping_ratio (6,),
+        shapes (6, 6): row n is mode n in pose coordinates x y z a b c, largest |entry| 1)."""
+        pm = platform_modes(self.robot, np.asarray(pose, dtype=float)[None, :])
+        return pm.freq_hz[0], pm.damping_ratio[0], pm.shapes[0]
