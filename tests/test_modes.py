@@ -1,0 +1,240 @@
+"""The platform's modes across the workspace (model/modes.py): the analytic stiffness against the twin's own
+finite differences, a point mass on symmetric cables by hand, participation on a constructed system, damping
+against the twin's linearised closed loop, and the map's interpolation error against a bound from its spacing."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from machines import machine_dict, machine_text, make_machine
+
+from cdpr_printer.config.loader import parse_machine
+from cdpr_printer.config.machine import Platform
+from cdpr_printer.model.modes import ModeMap, modal_analysis, platform_modes, printing_box, stiffness_matrix
+from cdpr_printer.model.robot import CableRobot
+from cdpr_printer.twin.body import Twin
+from cdpr_printer.twin.stability import closed_loop_modes
+
+PLATFORMS = ("init_x", "optim")
+
+
+@pytest.fixture(scope="module")
+def machines():
+    return {name: make_machine(name) for name in PLATFORMS}
+
+
+def box_pose(machine, frac, tilt_rad=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """A platform pose in the printing box: frac (3,) in [0, 1]³ of the box, orientation tilt_rad."""
+    lo, hi = printing_box(machine)
+    return np.concatenate([lo + (hi - lo) * np.asarray(frac, dtype=float), tilt_rad])
+
+
+unit = st.floats(0.0, 1.0)
+tilt = st.floats(-0.1, 0.1)  # rad, ≈ ±6°
+
+
+@settings(max_examples=20, deadline=None)
+@given(platform=st.sampled_from(PLATFORMS), frac=st.tuples(unit, unit, unit), abc=st.tuples(tilt, tilt, tilt))
+def test_the_analytic_stiffness_is_the_twins_finite_difference(machines, platform, frac, abc):
+    """K = W diag(k) Wᵀ + the pulleys' and tensions' geometric term, against central differences of the twin's
+    own cable wrench (`Twin.stiffness`) with the motors where the host's tensions put them, at random poses."""
+    m = machines[platform]
+    pose = box_pose(m, frac, abc)
+    robot = CableRobot(m)
+    inv = robot.inverse(pose[None, :])
+    elastic, geometric = stiffness_matrix(robot, pose[None, :], inv.tension_n, inv.free_length_m)
+    twin = Twin(m)
+    twin.set_rest(pose, inv.tension_n[0])
+    k_fd = twin.stiffness()
+    scale = np.abs(k_fd).max()
+    # the geometric term is ~1 % of K: a relative error of 1e-7 of the whole checks it to 1e-5 of itself
+    assert np.abs(elastic[0] + geometric[0] - k_fd).max() < 1e-7 * scale
+    assert np.abs(geometric[0]).max() > 1e-3 * scale  # (it is there to be checked)
+
+
+@settings(max_examples=15, deadline=None)
+@given(platform=st.sampled_from(PLATFORMS), frac=st.tuples(unit, unit, unit), abc=st.tuples(tilt, tilt, tilt))
+def test_the_frequencies_are_the_twins_modal_frequencies(machines, platform, frac, abc):
+    m = machines[platform]
+    pose = box_pose(m, frac, abc)
+    robot = CableRobot(m)
+    twin = Twin(m)
+    twin.set_rest(pose, robot.inverse(pose[None, :]).tension_n[0])
+    assert platform_modes(robot, pose[None, :]).freq_hz[0] == pytest.approx(twin.modal_frequencies(), rel=1e-6)
+
+
+def point_mass_machine():
+    """All eight anchors and the CoG at the platform origin, frame pulleys of (almost) no radius at the cube's
+    corners: at the centre each cable runs along a cube diagonal, u_i = ±(1, 1, 1)/√3."""
+    d = machine_dict(pulley_radius=0.01)
+    p = d["platforms"]["init_x"]
+    p["anchors"] = [[0.0, 0.0, 0.0]] * 8
+    p["cog"] = [0.0, 0.0, 0.0]
+    p["tool_offset"] = [0.0, 0.0, 0.0]
+    return parse_machine(machine_text(d), "point.cfg", "init_x")
+
+
+def test_a_point_mass_on_eight_diagonal_cables_rings_at_the_hand_derived_frequency():
+    """By hand: cables 1–4 run along the diagonals of one regular tetrahedron, 5–8 along the other, and four
+    such diagonals give Σ u uᵀ = 4/3 I; a straight cable of length L under tension t adds t (I − u uᵀ)/L.
+    So K = (4/3 (k_1 + k_5) + 16/3 t/L) I (the two sets' winches differ, so do their free lengths and k) and
+    f = √(K/m)/2π thrice; the rotations have no lever and no stiffness. Equal tensions t balance at the
+    centre (gravity is the distribution's business, not this)."""
+    m = point_mass_machine()
+    robot = CableRobot(m)
+    pose = np.zeros((1, 6))
+    t = np.full((1, 8), 30.0)
+    free = robot.inverse(pose, tensions_n=t).free_length_m[0]
+    assert np.ptp(free[:4]) < 1e-9 and np.ptp(free[4:]) < 1e-9
+    k1, k5 = m.material.axial_stiffness_n / free[0], m.material.axial_stiffness_n / free[4]
+    span = math.sqrt(3.0) * 0.5  # anchor to a corner of the 1 m cube
+    k_el = 4.0 / 3.0 * (k1 + k5)
+    k_hand = k_el + 16.0 / 3.0 * 30.0 / span
+    f_hand = math.sqrt(k_hand / m.platform.mass_kg) / (2 * math.pi)
+    pm = platform_modes(robot, pose, tensions_n=t)
+    r_p = float(robot.r_p[0, 0])  # with the cable's radius: the tangent point is off the corner by about that
+    assert pm.freq_hz[0, 3:] == pytest.approx(f_hand, rel=5 * r_p / span)
+    assert np.all(pm.freq_hz[0, :3] < 1e-3 * f_hand)
+    # locked damping, by hand: the loss acts on the elastic part only
+    eta = m.twin.cable_loss_factor
+    assert pm.locked_damping_ratio[0, 3:] == pytest.approx(0.5 * eta * k_el / k_hand, rel=1e-3)
+    # the translations: each mode all x y z, no rotation; an acceleration along x excites x's whole mass
+    assert np.abs(pm.shapes[0, 3:, 3:]).max() < 1e-6
+    assert pm.participation[0, 3:, :3].sum(axis=0) == pytest.approx(m.platform.mass_kg, rel=1e-9)
+
+
+def constructed_platform(cog=(0.0, 0.0, 0.0)) -> Platform:
+    return Platform(name="test", mass_kg=2.0, cog_m=np.array(cog), inertia_kg_m2=np.diag([0.01, 0.02, 0.03]),
+                    anchors_m=np.zeros((8, 3)), tool_offset_m=np.zeros(3))
+
+
+def test_participation_picks_the_mode_that_carries_most_of_an_axis():
+    """A constructed system: modes A (10 Hz) and B (40 Hz) share x and b, mass-normalised shapes
+    (cos θ, sin θ) and (−sin θ, cos θ) in M^{1/2} coordinates, θ = 30°, the other axes alone. By hand:
+    x's effective mass is m cos²θ = 0.75 m in A and 0.25 m in B, b's is I_yy sin²θ in A and I_yy cos²θ in B:
+    x picks A, b picks B, although A is lower for both."""
+    plat = constructed_platform()
+    th = math.radians(30.0)
+    v = np.eye(6)
+    v[[0, 4], 0] = math.cos(th), math.sin(th)  # mode A
+    v[[0, 4], 4] = -math.sin(th), math.cos(th)  # mode B
+    omega2 = (2 * math.pi * np.array([10.0, 20.0, 25.0, 30.0, 40.0, 50.0])) ** 2
+    m_half = np.diag(np.sqrt([2.0, 2.0, 2.0, 0.01, 0.02, 0.03]))
+    k = m_half @ v @ np.diag(omega2) @ v.T @ m_half
+    freq, _shapes, part, _phi = modal_analysis(plat, np.zeros((1, 6)), k[None])
+    assert freq[0] == pytest.approx([10.0, 20.0, 25.0, 30.0, 40.0, 50.0])
+    assert part[0, 0, 0] == pytest.approx(0.75 * 2.0) and part[0, 4, 0] == pytest.approx(0.25 * 2.0)
+    assert part[0, 0, 4] == pytest.approx(0.25 * 0.02) and part[0, 4, 4] == pytest.approx(0.75 * 0.02)
+    pick = np.argmax(part[0], axis=0)
+    assert pick[0] == 0 and pick[4] == 4 and list(pick[[1, 2, 3, 5]]) == [1, 2, 3, 5]
+
+
+def test_an_offset_cog_gives_roll_the_parallel_axis_mass():
+    """Σ_n Γ²_n,a (all modes' effective mass for an acceleration in roll about the platform origin) is the
+    roll inertia about the origin, I_xx + m h² for a CoG h above it (parallel axes), whatever K is."""
+    h = 0.031
+    plat = constructed_platform(cog=(0.0, 0.0, h))
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(6, 6))
+    _f, _s, part, _phi = modal_analysis(plat, np.zeros((1, 6)), (a @ a.T + 6 * np.eye(6))[None])
+    total = part[0].sum(axis=0)
+    assert total[3] == pytest.approx(0.01 + 2.0 * h * h, rel=1e-9)
+    assert total[4] == pytest.approx(0.02 + 2.0 * h * h, rel=1e-9)
+    assert total[5] == pytest.approx(0.03, rel=1e-9) and total[:3] == pytest.approx([2.0, 2.0, 2.0], rel=1e-9)
+
+
+@pytest.mark.parametrize("platform", PLATFORMS)
+def test_damping_and_frequencies_follow_the_twins_closed_loop(machines, platform):
+    """The twin's linearised loop (platform, ropes with their loss branches, Table 3's cascade, CSP hold)
+    rings at the locked frequencies within 1 % and with the damping the series rope–servo model gives,
+    within 0.2 % of ζ (the servo takes ≈ 1 % from the modes below 29 Hz: η/2 would be 2 %)."""
+    m = machines[platform]
+    robot = CableRobot(m)
+    for frac in ((0.5, 0.5, 0.5), (1.0, 0.0, 0.0)):
+        pose = box_pose(m, frac)
+        pm = platform_modes(robot, pose[None, :])
+        closed = np.array(closed_loop_modes(m, pose).modes(max_hz=100.0))
+        closed = closed[closed[:, 1] < 0.1]  # the platform's; the servo's own poles are damped ≈ 0.7
+        assert len(closed) == 6
+        assert closed[:, 0] == pytest.approx(pm.freq_hz[0], rel=0.01)
+        assert np.abs(closed[:, 1] - pm.damping_ratio[0]).max() < 0.002, (closed[:, 1], pm.damping_ratio[0])
+        assert pm.damping_ratio[0, 0] < 0.015 < pm.locked_damping_ratio[0, 0]
+
+
+@pytest.fixture(scope="module")
+def coarse_maps(machines):
+    return {name: ModeMap.build(m, grid=(7, 6, 7)) for name, m in machines.items()}
+
+
+def curvature_bound(robot, lo_corner, step):
+    """(6 modes,) Σ_i h_i²/8 · max |∂²f/∂x_i²| over one cell (trilinear interpolation's error bound), the second
+    derivatives from the exact model's second differences (step h_i/2) on the 9 lines of the cell along each
+    axis; per sorted mode, and the exact axis modes at the cell's 27 points."""
+    g = np.stack(np.meshgrid(*[lo_corner[i] + step[i] * np.array([0.0, 0.5, 1.0]) for i in range(3)],
+                             indexing="ij"), axis=-1).reshape(-1, 3)
+    poses = np.zeros((27, 6))
+    poses[:, :3] = g
+    pm = platform_modes(robot, poses)
+    f = pm.freq_hz.reshape(3, 3, 3, 6)
+    bound = np.zeros(6)
+    for i in range(3):
+        fi = np.moveaxis(f, i, 0)
+        d2 = np.abs(fi[0] - 2 * fi[1] + fi[2]) / (0.5 * step[i]) ** 2
+        bound += step[i] ** 2 / 8.0 * d2.max(axis=(0, 1))
+    return 2.0 * bound + 1e-6, pm.axis_mode  # 2: the curvature varies inside the cell
+
+
+@settings(max_examples=25, deadline=None)
+@given(platform=st.sampled_from(PLATFORMS), frac=st.tuples(unit, unit, unit))
+def test_the_interpolation_error_stays_below_the_bound_of_the_grid_spacing(machines, coarse_maps, platform, frac):
+    """Between the nodes of a 50 mm grid the interpolated frequencies (the six sorted modes, and each axis's
+    mode where the exact model picks the same mode at all of the cell's points) are within the trilinear
+    bound Σ h²/8 · |f''| of the exact model. The bound is 0.1–4 % of the frequency (largest where two modes
+    pass close); the error measured at 80 random poses is at most 0.44 of it, 0.18 in the median."""
+    m = machines[platform]
+    mm = coarse_maps[platform]
+    pose = box_pose(m, frac)
+    cell = np.minimum(((pose[:3] - mm._lo) / mm._step).astype(int), np.array(mm.shape) - 2)
+    bound, picks = curvature_bound(mm.robot, mm._lo + cell * mm._step, mm._step)
+    exact = platform_modes(mm.robot, pose[None, :])
+    sorted_err = np.abs(mm.interpolate(pose[None, :])[0, :6] - exact.freq_hz[0])
+    assert np.all(sorted_err <= bound), (sorted_err, bound)
+    assert np.all(bound < 0.05 * exact.freq_hz[0])  # a useful map at 50 mm
+    f_map, z_map = mm.axis_modes(pose[None, :])
+    f_exact, z_exact = exact.per_axis()
+    steady = np.all(picks == picks[0], axis=0)  # axes whose mode does not change inside this cell
+    mode = exact.axis_mode[0]
+    assert np.all(np.abs(f_map[0] - f_exact[0])[steady] <= bound[mode][steady])
+    assert np.all(np.abs(z_map[0] - z_exact[0])[steady] < 5e-4)
+
+
+def test_at_the_nodes_the_map_is_the_exact_model(machines, coarse_maps):
+    for name, mm in coarse_maps.items():
+        lo, hi = printing_box(machines[name])
+        nodes = np.stack(np.meshgrid(*mm.axes_m, indexing="ij"), axis=-1).reshape(-1, 3)[::7]
+        poses = np.zeros((len(nodes), 6))
+        poses[:, :3] = nodes
+        f_exact, z_exact = platform_modes(mm.robot, poses).per_axis()
+        f_map, z_map = mm.axis_modes(poses)
+        assert f_map == pytest.approx(f_exact, abs=1e-9) and z_map == pytest.approx(z_exact, abs=1e-12)
+        assert mm.axes_m[0][0] == lo[0] and mm.axes_m[2][-1] == hi[2]
+        freq, zeta, shapes = mm.modes_at(poses[3])
+        assert freq == pytest.approx(np.sort(freq)) and shapes.shape == (6, 6) and zeta.shape == (6,)
+
+
+def test_outside_the_box_the_map_holds_its_edge_value(coarse_maps):
+    mm = coarse_maps["optim"]
+    edge = np.array([[mm.axes_m[0][-1], 0.0, mm.axes_m[2][0], 0.0, 0.0, 0.0]])
+    out = edge + np.array([[0.2, 0.0, -0.3, 0.0, 0.0, 0.0]])
+    assert mm.axis_modes(out)[0] == pytest.approx(mm.axis_modes(edge)[0])
+
+
+def test_build_names_what_it_accepts(machines):
+    with pytest.raises(ValueError, match="preload"):
+        ModeMap.build(machines["optim"], tensions="dynamic")
+    with pytest.raises(ValueError, match="at least 2"):
+        ModeMap.build(machines["optim"], grid=(7, 1, 7))
