@@ -16,7 +16,9 @@ from cdpr_printer.config.loader import parse_machine
 from cdpr_printer.config.machine import Platform
 from cdpr_printer.model.modes import ModeMap, modal_analysis, platform_modes, printing_box, stiffness_matrix
 from cdpr_printer.model.robot import CableRobot
+from cdpr_printer.pose import angular_velocity
 from cdpr_printer.twin.body import Twin
+from cdpr_printer.twin.coupling import DirectDrives
 from cdpr_printer.twin.stability import closed_loop_modes
 
 PLATFORMS = ("init_x", "optim")
@@ -238,3 +240,74 @@ def test_build_names_what_it_accepts(machines):
         ModeMap.build(machines["optim"], tensions="dynamic")
     with pytest.raises(ValueError, match="at least 2"):
         ModeMap.build(machines["optim"], grid=(7, 1, 7))
+
+
+def kick_response(machine, pose, axis: int, rate: float, duration_s: float = 1.6):
+    """The twin at rest at `pose` with its drives holding (Table 3 cascade, DirectDrives), kicked with a pose
+    rate `rate` (m/s or rad/s) along `axis`: that pose coordinate's deviation every bus period, and the period."""
+    twin = Twin(machine)
+    theta = twin.set_rest(pose, twin.robot.inverse(pose[None, :]).tension_n[0])
+    drv = DirectDrives(machine, twin)
+    drv.hold_at(theta)
+    hold = drv.position_rad
+    for _ in range(25):
+        drv.cycle(hold)
+    p0 = twin.pose.copy()
+    rates = np.zeros(6)
+    rates[axis] = rate
+    w = angular_velocity(p0[None, :], rates[None, :])[0]
+    twin.w_b = twin.w_b + twin.R.T @ w
+    twin.v = twin.v + rates[:3] + np.cross(w, twin.R @ twin.cog_b)
+    out = []
+    for _ in range(int(round(duration_s / drv.period_s))):
+        drv.cycle(hold)
+        out.append(twin.pose[axis] - p0[axis])
+    return np.array(out), drv.period_s
+
+
+def damped_components(y, dt_s, order: int = 12):
+    """Matrix pencil: the damped sinusoids in y (T,): (freq_hz, ζ, amplitude) of each above 5 Hz, strongest first."""
+    y = y - y.mean()
+    n = len(y)
+    rows = n // 3
+    hankel = np.lib.stride_tricks.sliding_window_view(y, rows + 1)
+    v = np.linalg.svd(hankel, full_matrices=False)[2][:order].conj().T
+    s = np.log(np.linalg.eigvals(np.linalg.pinv(v[:-1]) @ v[1:]).astype(complex)) / dt_s
+    s = s[s.imag > 2 * math.pi * 5.0]
+    t = np.arange(n) * dt_s
+    basis = np.concatenate([np.exp(np.outer(t, s)), np.exp(np.outer(t, s.conj()))], axis=1)
+    amp = np.abs(np.linalg.lstsq(basis, y, rcond=None)[0][:len(s)])
+    order_ = np.argsort(-amp)
+    return [(float(s[i].imag / (2 * math.pi)), float(-s[i].real / abs(s[i])), float(amp[i])) for i in order_]
+
+
+def test_a_kicked_platform_rings_at_the_maps_frequency_and_damping(machines):
+    """The nonlinear twin with its drives, kicked along x: init_x rings at the one mode the map gives for x;
+    optim's x splits between its two lowest modes (12 and 15 Hz, the two largest shares of `all_modes`). The
+    components' frequency and damping, read from the pose by a matrix pencil, are the map's within 1 % and
+    0.2 % of ζ: the closed-loop modes, not the locked ζ = η/2 = 2 %."""
+    for name, n_modes in (("init_x", 1), ("optim", 2)):
+        m = machines[name]
+        mm = ModeMap.build(m)
+        pose = box_pose(m, (0.5, 0.5, 0.5))
+        y, dt = kick_response(m, pose, 0, 2e-3)
+        rings = damped_components(y, dt)[:n_modes]
+        freq, zeta, share = mm.all_modes(pose[None, :])
+        strongest = np.argsort(-share[0, :, 0])[:n_modes]
+        for (f, z, _a), k in zip(sorted(rings), sorted(strongest), strict=True):
+            assert f == pytest.approx(freq[0, k], rel=0.01)
+            assert abs(z - zeta[0, k]) < 0.002
+        if n_modes == 1:
+            assert mm.axis_modes(pose[None, :])[0][0, 0] == pytest.approx(rings[0][0], rel=0.01)
+
+
+def test_all_modes_shares_sum_to_one_and_agree_with_axis_modes(coarse_maps, machines):
+    mm = coarse_maps["optim"]
+    rng = np.random.default_rng(7)
+    poses = np.array([box_pose(machines["optim"], f) for f in rng.random((50, 3))])
+    freq, zeta, share = mm.all_modes(poses)
+    assert share.sum(axis=1) == pytest.approx(np.ones((50, 6)), abs=1e-9)
+    pick = np.argmax(share, axis=1)
+    f_axis, z_axis = mm.axis_modes(poses)
+    assert f_axis == pytest.approx(np.take_along_axis(freq, pick, axis=1))
+    assert z_axis == pytest.approx(np.take_along_axis(zeta, pick, axis=1))

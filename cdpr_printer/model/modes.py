@@ -8,6 +8,7 @@
     mass_matrix(platform, poses) -> (N, 6, 6)
     ModeMap.build(machine, *, tensions="preload", grid=DEFAULT_GRID, preload_n=None) -> ModeMap
         .axis_modes(poses (N, 6)) -> (freq_hz (N, 6), damping_ratio (N, 6))   interpolated, per axis
+        .all_modes(poses (N, 6)) -> (freq_hz (N, 6), damping_ratio (N, 6), share (N, 6, 6))   interpolated
         .modes_at(pose (6,)) -> (freq_hz (6,), damping (6,), shapes (6, 6))     exact, all six modes
 
 The model (docs/twin.md, "Modes across the workspace"). Coordinates q = [δc, δφ]: the centre of gravity's
@@ -292,11 +293,13 @@ class ModeMap:
         cell = np.minimum(x.astype(np.intp), self._hi_cell)
         frac = x - cell
         base = cell @ self._strides
-        c = self._corners
-        # trilinear weights of the 8 corners: Π over axes of frac or 1 − frac
-        w = np.prod(np.where(c[None, :, :] == 1, frac[:, None, :], 1.0 - frac[:, None, :]), axis=2)  # (N, 8)
-        vals = self._table[base[:, None] + self._corner_offsets[None, :]]  # (N, 8, 48)
-        return np.einsum("nc,ncv->nv", w, vals)
+        lower, upper = 1.0 - frac, frac
+        out = np.zeros((len(p), self._table.shape[1]))
+        for (i, j, k), offset in zip(self._corners, self._corner_offsets, strict=True):
+            # trilinear weight of this corner: frac on the axes where it is the upper node, 1 − frac elsewhere
+            w = (upper if i else lower)[:, 0] * (upper if j else lower)[:, 1] * (upper if k else lower)[:, 2]
+            out += w[:, None] * self._table[base + offset]
+        return out
 
     def axis_modes(self, poses) -> tuple[np.ndarray, np.ndarray]:
         """poses (N, 6) platform poses m/rad -> (freq_hz (N, 6), damping_ratio (N, 6)): for each platform axis
@@ -305,6 +308,13 @@ class ModeMap:
         share = v[:, 12:].reshape(-1, 6, 6)  # [pose, mode, axis]
         pick = np.argmax(share, axis=1)  # (N, 6 axes)
         return np.take_along_axis(v[:, :6], pick, axis=1), np.take_along_axis(v[:, 6:12], pick, axis=1)
+
+    def all_modes(self, poses) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Interpolated, all six: (freq_hz (N, 6) ascending, damping_ratio (N, 6), share (N, 6, 6) [pose, mode,
+        axis]: each mode's fraction of the axis's effective mass). For a shaper that follows more than the
+        strongest mode of an axis (optim's x and y each split between its 12 and 15 Hz modes)."""
+        v = self.interpolate(poses)
+        return v[:, :6], v[:, 6:12], v[:, 12:].reshape(-1, 6, 6)
 
     def modes_at(self, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Exact (not interpolated) at one pose (6,): (freq_hz (6,) ascending, damping_ratio (6,),
