@@ -14,10 +14,17 @@ from machines import machine_dict, machine_text, make_machine
 
 from cdpr_printer.config.loader import parse_machine
 from cdpr_printer.config.machine import Platform
-from cdpr_printer.model.modes import ModeMap, modal_analysis, platform_modes, printing_box, stiffness_matrix
+from cdpr_printer.model.modes import (
+    ModeMap,
+    modal_analysis,
+    platform_modes,
+    pose_jacobian,
+    printing_box,
+    stiffness_matrix,
+)
 from cdpr_printer.model.robot import CableRobot
-from cdpr_printer.pose import angular_velocity
-from cdpr_printer.twin.body import Twin
+from cdpr_printer.pose import angular_velocity, rotation_matrices
+from cdpr_printer.twin.body import Twin, rotation_vector
 from cdpr_printer.twin.coupling import DirectDrives
 from cdpr_printer.twin.stability import closed_loop_modes
 
@@ -311,3 +318,24 @@ def test_all_modes_shares_sum_to_one_and_agree_with_axis_modes(coarse_maps, mach
     f_axis, z_axis = mm.axis_modes(poses)
     assert f_axis == pytest.approx(np.take_along_axis(freq, pick, axis=1))
     assert z_axis == pytest.approx(np.take_along_axis(zeta, pick, axis=1))
+
+
+@settings(max_examples=20, deadline=None)
+@given(abc=st.tuples(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(-1.0, 1.0)))
+def test_the_pose_jacobian_is_the_derivative_of_cog_and_rotation(abc):
+    """T = ∂[c, φ]/∂p against central differences of the CoG position p[:3] + R(p) cog and of the rotation
+    vector of R(p + δ) R(p)ᵀ (`twin.body.rotation_vector`), at tilted poses where E is not the identity."""
+    plat = constructed_platform(cog=(0.01, -0.02, 0.031))
+    pose = np.array([0.1, -0.05, 0.02, *abc])
+    rot = rotation_matrices(pose[None, :])[0]
+    eps = 1e-6
+    fd = np.empty((6, 6))
+    for j in range(6):
+        cols = []
+        for sgn in (1.0, -1.0):
+            q = pose.copy()
+            q[j] += sgn * eps
+            r = rotation_matrices(q[None, :])[0]
+            cols.append(np.concatenate([q[:3] + r @ plat.cog_m, rotation_vector(r @ rot.T)]))
+        fd[:, j] = (cols[0] - cols[1]) / (2 * eps)
+    assert pose_jacobian(plat, pose[None, :])[0] == pytest.approx(fd, abs=1e-8)

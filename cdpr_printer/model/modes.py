@@ -5,7 +5,8 @@
         .participation (N, 6, 6) [pose, mode, axis]: effective modal mass of each mode for an acceleration
         along each platform axis x y z a b c (kg, kg·m²), .axis_mode (N, 6) the mode each axis excites most
     stiffness_matrix(robot, poses, tensions_n, free_length_m) -> (elastic (N, 6, 6), geometric (N, 6, 6))
-    mass_matrix(platform, poses) -> (N, 6, 6)
+    modal_analysis(platform, poses, stiffness (N, 6, 6)) -> (freq_hz, shapes, participation, phi)
+    servo_stiffness(machine, omega_rad_s) -> the drive's dynamic stiffness at its shaft (N·m/rad, complex)
     ModeMap.build(machine, *, tensions="preload", grid=DEFAULT_GRID, preload_n=None) -> ModeMap
         .axis_modes(poses (N, 6)) -> (freq_hz (N, 6), damping_ratio (N, 6))   interpolated, per axis
         .all_modes(poses (N, 6)) -> (freq_hz (N, 6), damping_ratio (N, 6), share (N, 6, 6))   interpolated
@@ -54,8 +55,8 @@ from cdpr_printer.pose import as_poses, rotation_matrices
 
 AXES = ("x", "y", "z", "a", "b", "c")
 TENSION_CHOICES = ("preload",)
-# grid nodes along x, y, z of the platform's box at orientation 0: 25 mm steps over machine.cfg's 300 mm box (≤ 0.015 Hz
-# interpolation error, 0.15 s to build; 50 mm steps: 0.06 Hz, 30 ms)
+# grid nodes along x, y, z of the platform's box at orientation 0: 25 mm steps over machine.cfg's 300 mm box
+# (≤ 0.015 Hz interpolation error, ≈ 0.2 s to build; 50 mm steps: 0.06 Hz, 30 ms)
 DEFAULT_GRID = (13, 13, 13)
 
 
@@ -109,19 +110,6 @@ def stiffness_matrix(robot: CableRobot, poses, tensions_n, free_length_m):
     geo[..., 3:, 3:] = -sr @ h_sr - su @ sr
     geometric = np.einsum("nc,ncij->nij", t, geo)
     return elastic, 0.5 * (geometric + np.transpose(geometric, (0, 2, 1)))
-
-
-def _inertia_world(platform: Platform, rot: np.ndarray) -> np.ndarray:
-    return rot @ np.asarray(platform.inertia_kg_m2, dtype=float) @ np.transpose(rot, (0, 2, 1))
-
-
-def mass_matrix(platform: Platform, poses) -> np.ndarray:
-    """(N, 6, 6) the platform's mass matrix in [δc, δφ]: diag(m I, R I_b Rᵀ) (kg, kg·m²)."""
-    rot = rotation_matrices(poses)
-    m = np.zeros((len(rot), 6, 6))
-    m[:, :3, :3] = platform.mass_kg * np.eye(3)
-    m[:, 3:, 3:] = _inertia_world(platform, rot)
-    return m
 
 
 def pose_jacobian(platform: Platform, poses) -> np.ndarray:
