@@ -339,3 +339,19 @@ def test_the_pose_jacobian_is_the_derivative_of_cog_and_rotation(abc):
             cols.append(np.concatenate([q[:3] + r @ plat.cog_m, rotation_vector(r @ rot.T)]))
         fd[:, j] = (cols[0] - cols[1]) / (2 * eps)
     assert pose_jacobian(plat, pose[None, :])[0] == pytest.approx(fd, abs=1e-8)
+
+
+def test_a_preload_level_is_the_twins_modes_at_that_level(machines):
+    """ModeMap.build(preload_n=…) (a SET_PRELOAD level) uses the distribution about that reference: its exact
+    modes are the twin's at rest with the tensions a robot at that level streams, and they differ from 30 N's
+    (the tensions' geometric stiffness moves the rotational modes)."""
+    m = machines["init_x"]
+    pose = box_pose(m, (0.3, 0.6, 0.4))
+    robot = CableRobot(m)
+    robot.t_ref_n = 60.0
+    t60 = robot.inverse(pose[None, :]).tension_n[0]
+    twin = Twin(m)
+    twin.set_rest(pose, t60)
+    high = ModeMap.build(m, grid=2, preload_n=60.0).modes_at(pose)[0]
+    assert high == pytest.approx(twin.modal_frequencies(), rel=1e-6)
+    assert np.abs(high - ModeMap.build(m, grid=2).modes_at(pose)[0]).max() > 0.05
