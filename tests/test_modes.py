@@ -200,7 +200,7 @@ def curvature_bound(robot, lo_corner, step):
 @settings(max_examples=25, deadline=None)
 @given(platform=st.sampled_from(PLATFORMS), frac=st.tuples(unit, unit, unit))
 def test_the_interpolation_error_stays_below_the_bound_of_the_grid_spacing(machines, coarse_maps, platform, frac):
-    """Between the nodes of a 50 mm grid the interpolated frequencies (the six sorted modes, and each axis's
+    """Between the nodes of a 50 × 60 × 50 mm grid the interpolated frequencies (the six sorted modes, and each axis's
     mode where the exact model picks the same mode at all of the cell's points) are within the trilinear
     bound Σ h²/8 · |f''| of the exact model. The bound is 0.1–4 % of the frequency (largest where two modes
     pass close); the error measured at 80 random poses is at most 0.44 of it, 0.18 in the median."""
