@@ -33,8 +33,8 @@ holds its angle through Figure 15's cascade, a dynamic stiffness Z(jω) (`servo_
 rope, which lags below √(kp/tv) ≈ 29 Hz and takes ≈ 1 % of ζ from the low modes (and adds above). So
 `damping_ratio` is ζ_n = ½ Im κ_n / Re κ_n with κ_n = φ_nᵀ (K_geo + W diag(k_s) Wᵀ) φ_n,
 1/k_s = 1/(k (1 + iη)) + r_e² / Z(iω_n): within 0.15 % of ζ of the twin's linearised closed loop
-(`twin.stability.closed_loop_modes`). The frequencies stay the locked ones: the servo's softening and the
-rope's dynamic stiffening (Kramers–Kronig) cancel to 0.5 %.
+(`twin.stability.closed_loop_modes`) below 35 Hz, 0.3 % above. The frequencies stay the locked ones: the
+servo's softening and the rope's dynamic stiffening (Kramers–Kronig) cancel to 0.5 %.
 
 Platform axes: the pose p = [x, y, z, a, b, c] of the platform origin; q = T p locally with
 T = [[I, −[R cog]× E], [0, E]] (E the Euler-rate → angular-velocity map of `pose.angular_velocity`). Mode n's
