@@ -1,0 +1,311 @@
+"""The platform's modes across the workspace: frequency, damping and shape of its small oscillations on the cables.
+
+    platform_modes(robot, poses (N, 6), tensions_n (N, 8) = None) -> PlatformModes     exact, batched
+        .freq_hz (N, 6) ascending, .damping_ratio (N, 6), .shapes (N, 6, 6) [pose, mode, axis],
+        .participation (N, 6, 6) [pose, mode, axis]: effective modal mass of each mode for an acceleration
+        along each platform axis x y z a b c (kg, kg·m²), .axis_mode (N, 6) the mode each axis excites most
+    stiffness_matrix(robot, poses, tensions_n, free_length_m) -> (elastic (N, 6, 6), geometric (N, 6, 6))
+    modal_analysis(platform, poses, stiffness (N, 6, 6)) -> (freq_hz, shapes, participation, phi)
+    servo_stiffness(machine, omega_rad_s) -> the drive's dynamic stiffness at its shaft (N·m/rad, complex)
+    ModeMap.build(machine, *, tensions="preload", grid=DEFAULT_GRID, preload_n=None) -> ModeMap
+        .axis_modes(poses (N, 6)) -> (freq_hz (N, 6), damping_ratio (N, 6))   interpolated, per axis
+        .all_modes(poses (N, 6)) -> (freq_hz (N, 6), damping_ratio (N, 6), share (N, 6, 6))   interpolated
+        .modes_at(pose (6,)) -> (freq_hz (6,), damping (6,), shapes (6, 6))     exact, all six modes
+
+The model (docs/twin.md, "Modes across the workspace"). Coordinates q = [δc, δφ]: the centre of gravity's
+displacement and a world rotation vector, in which the mass matrix is diag(m I, R I_b Rᵀ) and gravity (at the
+CoG) adds no stiffness. The motors are locked: each cable is a spring k_i = ES / l_0,i over its free length
+l_0 = cut − W(θ) (eq. 22; from the clamp on the disk to the anchor: the winch side, l_const and l_robot all
+stretch), carrying the tension t_i of the distribution the host streams (`CableRobot.inverse` at rest).
+The cables' wrench about the CoG is w = Σ t_i w_i, w_i = [u_i; r_i × u_i] (eq. 24, r_i = R (a_i − cog)), so
+
+    K = −∂w/∂q = W diag(k) Wᵀ + Σ t_i [[H_i, −H_i [r_i]×], [[r_i]× H_i, −[r_i]× H_i [r_i]× − [u_i]× [r_i]×]]
+
+with H_i = ∂²l_robot/∂B² = −∂u_i/∂B the Hessian of the cable length past the swivelling frame pulley (eqs.
+1–11): in the pulley's plane the cable leaves a circle, (I − e eᵀ)/|AB| = f fᵀ / |AB|; across it the plane
+swivels about the pulley axis, (∂l/∂ρ)/ρ · τ τᵀ, ρ the anchor's distance from that axis. The last term is
+symmetrised: its antisymmetric part is the net cable torque about the CoG, zero at rest. Modes: K φ = ω² M φ.
+
+Damping: the twin's ropes have a rate-independent loss factor η (machine.cfg `twin.cable_loss_factor`) on
+their elastic stiffness only; the tension (geometric) part is lossless, so with the motors locked mode n has
+ζ_n = η/2 · φ_nᵀ K_el φ_n / φ_nᵀ K φ_n (`locked_damping_ratio`). The drives are not locked, though: each
+holds its angle through Figure 15's cascade, a dynamic stiffness Z(jω) (`servo_stiffness`) in series with its
+rope, which lags below √(kp/tv) ≈ 29 Hz and takes ≈ 1 % of ζ from the low modes (and adds above). So
+`damping_ratio` is ζ_n = ½ Im κ_n / Re κ_n with κ_n = φ_nᵀ (K_geo + W diag(k_s) Wᵀ) φ_n,
+1/k_s = 1/(k (1 + iη)) + r_e² / Z(iω_n): within 0.15 % of ζ of the twin's linearised closed loop
+(`twin.stability.closed_loop_modes`) below 35 Hz, 0.3 % above. The frequencies stay the locked ones: the
+servo's softening and the rope's dynamic stiffening (Kramers–Kronig) cancel to 0.5 %.
+
+Platform axes: the pose p = [x, y, z, a, b, c] of the platform origin; q = T p locally with
+T = [[I, −[R cog]× E], [0, E]] (E the Euler-rate → angular-velocity map of `pose.angular_velocity`). Mode n's
+participation in an acceleration along axis j is Γ_nj = φ_nᵀ M T e_j and its effective modal mass Γ_nj²
+(Σ_n Γ_nj² = (Tᵀ M T)_jj); shapes are φ_n in pose coordinates, T⁻¹ φ_n, scaled to a largest entry of 1.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from cdpr_printer.config.machine import Machine, Platform
+from cdpr_printer.model.robot import CableRobot
+from cdpr_printer.pose import as_poses, rotation_matrices
+
+AXES = ("x", "y", "z", "a", "b", "c")
+TENSION_CHOICES = ("preload",)
+# grid nodes along x, y, z of the platform's box at orientation 0: 25 mm steps over machine.cfg's 300 mm box
+# (≤ 0.015 Hz interpolation error, ≈ 0.2 s to build; 50 mm steps: 0.06 Hz, 30 ms)
+DEFAULT_GRID = (13, 13, 13)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(..., 3) vectors -> (..., 3, 3) cross-product matrices [v]×."""
+    out = np.zeros(v.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -v[..., 1], v[..., 0]
+    return out
+
+
+def _cable_geometry(robot: CableRobot, poses: np.ndarray):
+    """u (N, 8, 3), arms from the CoG r (N, 8, 3) and length Hessians H (N, 8, 3, 3), robot frame."""
+    g, (rx, ry, rz) = robot.geometry(poses)
+    u = np.stack([g.ux.T, g.uy.T, g.uz.T], axis=-1)  # (N, 8, 3)
+    cog = rotation_matrices(poses) @ np.asarray(robot.machine.platform.cog_m, dtype=float)  # (N, 3)
+    arm = np.stack([rx.T, ry.T, rz.T], axis=-1) - cog[:, None, :]
+    rot = robot.rot  # (8, 3, 3): world -> pulley frame
+    u_p = np.einsum("ckj,ncj->nck", rot, u)  # u in the pulley frame
+    ca, sa = np.cos(g.alpha.T), np.sin(g.alpha.T)  # (N, 8)
+    e_rho = -(ca * u_p[..., 0] + sa * u_p[..., 1])  # e = (B − A)/|AB|: its components along ρ and z
+    e_z = -u_p[..., 2]
+    span = g.span_m.T
+    rho = span * e_rho + robot.r_p[:, 0] * (1.0 - np.cos(g.beta.T))
+    zero = np.zeros_like(ca)
+    f_p = np.stack([e_z * ca, e_z * sa, -e_rho], axis=-1)  # in the pulley's plane, ⊥ e
+    tau_p = np.stack([-sa, ca, zero], axis=-1)  # across it: the swivel direction
+    f = np.einsum("ckj,nck->ncj", rot, f_p)
+    tau = np.einsum("ckj,nck->ncj", rot, tau_p)
+    hess = (f[..., :, None] * f[..., None, :] / span[..., None, None]
+            + (e_rho / rho)[..., None, None] * tau[..., :, None] * tau[..., None, :])
+    return u, arm, hess
+
+
+def stiffness_matrix(robot: CableRobot, poses, tensions_n, free_length_m):
+    """(elastic (N, 6, 6), geometric (N, 6, 6)) stiffness −∂wrench/∂[δc, δφ] in N/m, N, N·m/rad with the
+    motors locked: tensions_n (N, 8) N carried by cables of free length free_length_m (N, 8) m."""
+    p = as_poses(poses)
+    t = np.asarray(tensions_n, dtype=float)
+    u, arm, hess = _cable_geometry(robot, p)
+    w = np.concatenate([u, np.cross(arm, u)], axis=-1)  # (N, 8, 6): eq. 24 about the CoG
+    k = robot.es_n / np.asarray(free_length_m, dtype=float)
+    elastic = np.einsum("nci,nc,ncj->nij", w, k, w)
+    sr, su = _skew(arm), _skew(u)
+    h_sr = hess @ sr
+    geo = np.empty(u.shape[:2] + (6, 6))
+    geo[..., :3, :3] = hess
+    geo[..., :3, 3:] = -h_sr
+    geo[..., 3:, :3] = sr @ hess
+    geo[..., 3:, 3:] = -sr @ h_sr - su @ sr
+    geometric = np.einsum("nc,ncij->nij", t, geo)
+    return elastic, 0.5 * (geometric + np.transpose(geometric, (0, 2, 1)))
+
+
+def pose_jacobian(platform: Platform, poses) -> np.ndarray:
+    """(N, 6, 6) T = ∂[c, φ]/∂[x, y, z, a, b, c]: pose increments → CoG displacement and rotation vector."""
+    p = as_poses(poses)
+    b, c = p[:, 4], p[:, 5]
+    cb, sb, cc, sc = np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    e = np.zeros((len(p), 3, 3))  # ω = E [ȧ, ḃ, ċ] (pose.angular_velocity)
+    e[:, 0, 0], e[:, 1, 0], e[:, 2, 0] = cc * cb, sc * cb, -sb
+    e[:, 0, 1], e[:, 1, 1] = -sc, cc
+    e[:, 2, 2] = 1.0
+    cog = rotation_matrices(p) @ np.asarray(platform.cog_m, dtype=float)
+    t = np.zeros((len(p), 6, 6))
+    t[:, :3, :3] = np.eye(3)
+    t[:, :3, 3:] = -_skew(cog) @ e
+    t[:, 3:, 3:] = e
+    return t
+
+
+def servo_stiffness(machine: Machine, omega_rad_s) -> np.ndarray:
+    """The drive's dynamic stiffness at its shaft, holding a constant target (N·m/rad, complex, shape of
+    omega_rad_s): Figure 15's position P and velocity PI with an ideal current loop, the rotor inertia and
+    the twin's velocity-loop dead time τ as a phase lag,
+        Z(jω) = kv kt (1 + 1/(jω tv)) (jω + kp) e^{−jωτ} − J ω².
+    Im Z < 0 below √(kp/tv): a lagging spring that feeds negative damping into the platform's modes."""
+    w = np.asarray(omega_rad_s, dtype=float)
+    sv, mot = machine.servo, machine.motor
+    jw = 1j * np.maximum(w, 1e-9)
+    loop = sv.kv_a_per_rad_s * mot.torque_constant_nm_per_a * (1.0 + 1.0 / (jw * sv.tv_s)) * (jw + sv.kp_per_s)
+    return loop * np.exp(-jw * machine.twin.drive_dead_time_s) - mot.rotor_inertia_kg_m2 * w**2
+
+
+@dataclass(frozen=True)
+class PlatformModes:
+    """The six modes at N poses, ascending in frequency; see the module docstring.
+
+    freq_hz, damping_ratio (N, 6); shapes (N, 6, 6) [pose, mode, axis] in pose coordinates, largest |entry| 1;
+    participation (N, 6, 6) [pose, mode, axis] effective modal mass Γ² (kg for x y z, kg·m² for a b c);
+    axis_mode (N, 6) int: for each axis the mode of largest effective mass."""
+
+    freq_hz: np.ndarray
+    damping_ratio: np.ndarray
+    shapes: np.ndarray
+    participation: np.ndarray
+    locked_damping_ratio: np.ndarray
+
+    @property
+    def axis_mode(self) -> np.ndarray:
+        return np.argmax(self.participation, axis=1)
+
+    def per_axis(self) -> tuple[np.ndarray, np.ndarray]:
+        """(freq_hz (N, 6), damping_ratio (N, 6)) of the mode each axis excites most."""
+        pick = self.axis_mode
+        return (np.take_along_axis(self.freq_hz, pick, axis=1),
+                np.take_along_axis(self.damping_ratio, pick, axis=1))
+
+
+def modal_analysis(platform: Platform, poses, stiffness) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """K φ = ω² M φ at N poses for stiffness (N, 6, 6) in [δc, δφ] -> (freq_hz (N, 6) ascending, shapes (N, 6, 6)
+    [pose, mode, axis] in pose coordinates with largest |entry| 1, participation (N, 6, 6) [pose, mode, axis]
+    effective modal mass Γ², phi (N, 6, 6) columns: the mass-normalised modes in [δc, δφ])."""
+    p = as_poses(poses)
+    rot = rotation_matrices(p)
+    # M^{-1/2} and M^{1/2}: block-diagonal, the rotational block R I_b^{∓1/2} Rᵀ
+    j, v = np.linalg.eigh(np.asarray(platform.inertia_kg_m2, dtype=float))
+    n = len(p)
+    s_inv = np.zeros((n, 6, 6))
+    s_half = np.zeros((n, 6, 6))
+    s_inv[:, :3, :3] = np.eye(3) / math.sqrt(platform.mass_kg)
+    s_half[:, :3, :3] = np.eye(3) * math.sqrt(platform.mass_kg)
+    rv = rot @ v
+    s_inv[:, 3:, 3:] = (rv / np.sqrt(j)) @ np.transpose(rv, (0, 2, 1))
+    s_half[:, 3:, 3:] = (rv * np.sqrt(j)) @ np.transpose(rv, (0, 2, 1))
+    lam, vec = np.linalg.eigh(s_inv @ np.asarray(stiffness, dtype=float) @ s_inv)  # modes in M^{1/2} q
+    phi = s_inv @ vec  # φᵀ M φ = I
+    freq = np.sqrt(np.maximum(lam, 0.0)) / (2.0 * math.pi)
+    tj = pose_jacobian(platform, p)
+    gamma = np.transpose(vec, (0, 2, 1)) @ s_half @ tj  # (N, mode, axis): φᵀ M T = vᵀ M^{1/2} T
+    shapes = np.transpose(np.linalg.solve(tj, phi), (0, 2, 1))  # rows: T⁻¹ φ_n
+    big = np.take_along_axis(shapes, np.argmax(np.abs(shapes), axis=2)[..., None], axis=2)
+    return freq, shapes / big, gamma**2, phi
+
+
+def platform_modes(robot: CableRobot, poses, tensions_n=None, loss_factor: float | None = None) -> PlatformModes:
+    """The exact modes at N poses (N, 6) with tensions_n (N, 8) (None: the distribution `robot.inverse` streams
+    at rest there); loss_factor η of the ropes (None: machine.cfg's `twin.cable_loss_factor`)."""
+    p = as_poses(poses)
+    inv = robot.inverse(p, tensions_n=None if tensions_n is None else np.asarray(tensions_n, dtype=float))
+    elastic, geometric = stiffness_matrix(robot, p, inv.tension_n, inv.free_length_m)
+    stiffness = elastic + geometric
+    freq, shapes, participation, phi = modal_analysis(robot.machine.platform, p, stiffness)
+    lam = np.einsum("nim,nij,njm->nm", phi, stiffness, phi)  # ω² of each mode (< 0: statically unstable)
+    eta = robot.machine.twin.cable_loss_factor if loss_factor is None else loss_factor
+    # each mode's cable stiffness φᵀ W diag(k_c) Wᵀ φ for per-cable complex stiffnesses k_c (N, 6 modes, 8)
+    u, arm, _ = _cable_geometry(robot, p)
+    wphi = np.einsum("nci,nim->nmc", np.concatenate([u, np.cross(arm, u)], axis=-1), phi) ** 2
+    k = robot.es_n / inv.free_length_m  # (N, 8)
+    lam_geo = lam - np.einsum("nmc,nc->nm", wphi, k)  # the tensions' (lossless) share of ω²
+    locked = 0.5 * eta * (lam - lam_geo) / np.maximum(lam, 1e-300)
+    k_c = k[:, None, :] * (1.0 + 1j * eta)
+    z_cable = servo_stiffness(robot.machine, 2.0 * math.pi * freq)[..., None] / inv.radius_m[:, None, :] ** 2
+    k_series = 1.0 / (1.0 / k_c + 1.0 / z_cable)  # rope and servo in series, seen along the cable
+    k_mode = lam_geo + np.einsum("nmc,nmc->nm", wphi, k_series)
+    zeta = 0.5 * k_mode.imag / np.maximum(k_mode.real, 1e-300)
+    return PlatformModes(freq_hz=freq, damping_ratio=zeta, shapes=shapes, participation=participation,
+                         locked_damping_ratio=locked)
+
+
+def printing_box(machine: Machine) -> tuple[np.ndarray, np.ndarray]:
+    """(lo (3,), hi (3,)) m: where the platform origin is while the nozzle is in the printing box at
+    orientation 0 (machine.cfg's `print_volume` box minus the tool offset)."""
+    off = np.asarray(machine.platform.tool_offset_m, dtype=float)
+    lo = np.asarray(machine.volume.box_min_m, dtype=float)
+    return lo - off, np.asarray(machine.volume.box_max_m, dtype=float) - off
+
+
+class ModeMap:
+    """The modes on a grid over the printing box at orientation 0, trilinearly interpolated.
+
+    Each grid node holds the six modes in ascending order: frequency, damping ratio and, per platform axis,
+    the mode's share of the axis's effective mass (Γ²_nj / Σ_n Γ²_nj). A query interpolates all of them and
+    picks per axis the mode with the largest interpolated share, so where two modes trade places the
+    switch falls between nodes as it does in the exact model, not smeared into a frequency neither has.
+    Positions outside the box are clamped to it; the orientation is not a grid axis: a tilted pose gets
+    the modes at orientation 0 at its position (docs/twin.md, "Modes across the workspace": the error
+    at a few degrees). `modes_at` is the exact model at any pose."""
+
+    def __init__(self, robot: CableRobot, axes_m: tuple[np.ndarray, np.ndarray, np.ndarray], table: np.ndarray):
+        self.robot = robot
+        self.axes_m = tuple(np.asarray(a, dtype=float) for a in axes_m)
+        self.shape = tuple(len(a) for a in self.axes_m)
+        self._table = table.reshape(-1, table.shape[-1])  # (nodes, 6 + 6 + 36), C order over (x, y, z)
+        self._lo = np.array([a[0] for a in self.axes_m])
+        self._step = np.array([(a[-1] - a[0]) / max(len(a) - 1, 1) for a in self.axes_m])
+        self._hi_cell = np.array(self.shape) - 2
+        self._strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1])
+        corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+        self._corners = corners  # (8, 3)
+        self._corner_offsets = corners @ self._strides
+
+    @classmethod
+    def build(cls, machine: Machine, *, tensions: str = "preload", grid: int | tuple = DEFAULT_GRID,
+              preload_n: float | np.ndarray | None = None) -> ModeMap:
+        """The map over machine.cfg's printing box. tensions: "preload", the distribution the host streams at
+        rest (`CableRobot.inverse`, about machine.cfg's `tension.reference` or preload_n, SET_PRELOAD's
+        level, N or (8,) N). grid: nodes per axis (int) or (nx, ny, nz), each ≥ 2."""
+        if tensions not in TENSION_CHOICES:
+            raise ValueError(f"ModeMap tensions must be one of {', '.join(TENSION_CHOICES)}, got {tensions!r}")
+        counts = (grid,) * 3 if isinstance(grid, int) else tuple(int(g) for g in grid)
+        if len(counts) != 3 or min(counts) < 2:
+            raise ValueError(f"ModeMap grid must be an int or 3 ints, each at least 2, got {grid!r}")
+        robot = CableRobot(machine)
+        if preload_n is not None:
+            robot.t_ref_n = preload_n
+        lo, hi = printing_box(machine)
+        axes = tuple(np.linspace(lo[i], hi[i], counts[i]) for i in range(3))
+        nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        poses = np.zeros((len(nodes), 6))
+        poses[:, :3] = nodes
+        pm = platform_modes(robot, poses)
+        share = pm.participation / np.maximum(pm.participation.sum(axis=1, keepdims=True), 1e-300)
+        table = np.concatenate([pm.freq_hz, pm.damping_ratio, share.reshape(len(poses), 36)], axis=1)
+        return cls(robot, axes, table.reshape(counts + (table.shape[1],)))
+
+    def interpolate(self, poses) -> np.ndarray:
+        """(N, 48) the grid's values (6 frequencies, 6 damping ratios, 36 shares [mode, axis]) at N poses."""
+        p = as_poses(poses)
+        x = np.clip((p[:, :3] - self._lo) / self._step, 0.0, np.array(self.shape) - 1.0)
+        cell = np.minimum(x.astype(np.intp), self._hi_cell)
+        frac = x - cell
+        base = cell @ self._strides
+        lower, upper = 1.0 - frac, frac
+        out = np.zeros((len(p), self._table.shape[1]))
+        for (i, j, k), offset in zip(self._corners, self._corner_offsets, strict=True):
+            # trilinear weight of this corner: frac on the axes where it is the upper node, 1 − frac elsewhere
+            w = (upper if i else lower)[:, 0] * (upper if j else lower)[:, 1] * (upper if k else lower)[:, 2]
+            out += w[:, None] * self._table[base + offset]
+        return out
+
+    def axis_modes(self, poses) -> tuple[np.ndarray, np.ndarray]:
+        """poses (N, 6) platform poses m/rad -> (freq_hz (N, 6), damping_ratio (N, 6)): for each platform axis
+        x y z a b c the mode an acceleration along it excites most, its frequency and damping there."""
+        v = self.interpolate(poses)
+        share = v[:, 12:].reshape(-1, 6, 6)  # [pose, mode, axis]
+        pick = np.argmax(share, axis=1)  # (N, 6 axes)
+        return np.take_along_axis(v[:, :6], pick, axis=1), np.take_along_axis(v[:, 6:12], pick, axis=1)
+
+    def all_modes(self, poses) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Interpolated, all six: (freq_hz (N, 6) ascending, damping_ratio (N, 6), share (N, 6, 6) [pose, mode,
+        axis]: each mode's fraction of the axis's effective mass). For a shaper that follows more than the
+        strongest mode of an axis (optim's x and y each split between its 12 and 15 Hz modes)."""
+        v = self.interpolate(poses)
+        return v[:, :6], v[:, 6:12], v[:, 12:].reshape(-1, 6, 6)
+
+    def modes_at(self, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Exact (not interpolated) at one pose (6,): (freq_hz (6,) ascending, damping_ratio (6,),
+        shapes (6, 6): row n is mode n in pose coordinates x y z a b c, largest |entry| 1)."""
+        pm = platform_modes(self.robot, np.asarray(pose, dtype=float)[None, :])
+        return pm.freq_hz[0], pm.damping_ratio[0], pm.shapes[0]
