@@ -1,0 +1,337 @@
+"""Input shaping of the planned platform trajectory, all six axes, with modes that may follow the pose.
+
+    impulses(kind, freq_hz (...), damping (...)) -> (amplitudes (..., n), times_s (..., n))
+    residual_vibration(amplitudes, times_s, freq_hz, damping) -> V   (Singer–Seering percentage vibration)
+    duration_s(kind, freq_hz, damping) -> the shaper's length, the time from its first impulse to its last
+    FixedModes(freq_hz (6,), damping (6,))   a `ModeSource` (motion/protocols.py) with one mode per axis
+    InputShaper(sink, period_s, kind="none", modes=None, min_freq_hz=MIN_FREQ_HZ)
+        a planner sink: shapes each `SetpointBlock` and hands it on to `sink`
+        .configure(kind, modes)   at rest only (after a flush); .at_rest ; .reset() ; .tail_s ; .describe()
+
+The families are Klipper's names for the classic shapers (Singer & Seering; Singhose): for a mode of natural
+frequency f and damping ζ, with the damped period T_d = 1 / (f √(1 − ζ²)), a shaper is a few positive impulses
+A_i at t_i (Σ A_i = 1) whose response cancels the mode's residual vibration:
+
+    ZV    V(f) = 0:                     A ∝ [1, K],          t = [0, T_d/2],            K = exp(−ζπ/√(1−ζ²))
+    MZV   V(f) = 0 at 3/8-period steps: A ∝ [1, √2·K, K²],   t = [0, 3/8, 3/4]·T_d,     K = exp(−¾ζπ/√(1−ζ²))
+    EI    V(f) = 5 % and dV/df(f) = 0, with V = 0 at a frequency on either side (solved below, tabled in ζ)
+
+(MZV: the three impulse vectors 3π/4 apart cancel when A1 : A2 : A3 = r² : −2r·cos(3π/4) : 1 in the damped
+frame, r = 1/K.) The shaped trajectory of axis j is the causal convolution y(t) = Σ_i A_ij(t) x_j(t − t_ij(t))
+on the control period, the impulse times fractional (linear interpolation between samples); each sample's
+shaper comes from the modes at its own pose (`ModeSource.axis_modes`), so frequencies may follow the pose.
+Velocities are shaped with the same impulses. The shaper is causal: it delays the path by its centroid and
+needs no look-ahead, only a history of the longest shaper's length. When a block ends at rest (the planner's
+final release: the last sample's velocities and path rate zero) the shaper appends the tail that lets every
+impulse reach the rest pose, so the last sample is the commanded pose exactly with zero velocity; the
+stream then runs `tail_s` longer than the planner's clock.
+
+Extruder: E is shaped with the tip-speed-weighted mix of the X, Y, Z shapers (weights |v_j| / Σ|v_xyz| of the
+sample), so with equal X, Y, Z modes the shaped E follows the shaped tip exactly on straight lines (the
+shaped tip stays on the line and E ∝ path parameter there); Σ weights = 1 keeps the total E exact.
+
+Each axis is a convex combination of its own values over the shaper's window (all amplitudes positive), so
+a shaped pose lies inside the axis-aligned box of the unshaped poses of that window: the printing box holds.
+Cable tensions are not convex in the pose; the stream evaluates the model at every shaped pose (host/stream.py).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cache
+
+import numpy as np
+
+from cdpr_printer.errors import CdprError
+from cdpr_printer.motion.trajectory import SetpointBlock
+
+KINDS = ("none", "zv", "mzv", "ei")
+EI_VIBRATION = 0.05  # the EI shaper's tolerated residual vibration at its design frequency (Klipper's 1/20)
+MAX_DAMPING = 0.5  # damping ratios beyond this are refused (the EI table ends here)
+MIN_FREQ_HZ = 5.0  # modes below this are shaped as if at this frequency (bounds the history a shaper holds)
+AXES = "xyzabc"
+_REST_TOL = 1e-9  # m/s, rad/s: a block whose last sample moves slower than this ends at rest
+
+# --- the shaper families -------------------------------------------------------------------------------
+
+
+def _damped_factor(damping: np.ndarray) -> np.ndarray:
+    return np.sqrt(1.0 - damping * damping)
+
+
+def residual_vibration(amplitudes, times_s, freq_hz, damping) -> np.ndarray:
+    """V = residual vibration amplitude of a mode (freq_hz, damping) after the impulses, relative to that of
+    a single unit impulse at the last impulse time (Singer & Seering's percentage vibration / 100).
+    amplitudes, times_s (..., n); freq_hz, damping broadcast against (...)."""
+    a = np.asarray(amplitudes, dtype=float)
+    t = np.asarray(times_s, dtype=float)
+    w = 2.0 * math.pi * np.asarray(freq_hz, dtype=float)[..., None]
+    z = np.asarray(damping, dtype=float)[..., None]
+    wd = w * np.sqrt(1.0 - z * z)
+    decay = np.exp(z * w * (t - t[..., -1:]))
+    return np.abs((a * decay * np.exp(1j * wd * t)).sum(axis=-1))
+
+
+def _ei_equations(x: np.ndarray, damping: float) -> np.ndarray:
+    """EI conditions at the design frequency 1 Hz (times in units of T_d): unknowns A1, A2, A3, t2, t3 and the
+    two frequencies f_lo, f_hi where the residual vibration is zero."""
+    a = x[:3]
+    t = np.array([0.0, x[3], x[4]]) / math.sqrt(1.0 - damping * damping)  # in s at 1 Hz
+
+    c = damping + 1j * math.sqrt(1.0 - damping * damping)
+
+    def s(f):  # the residual vibration vector (complex) at frequency f, and its derivative in ω
+        e = a * np.exp(2.0 * math.pi * f * c * t)
+        return e.sum(), (e * c * t).sum()
+
+    s0, ds0 = s(1.0)
+    w0 = 2.0 * math.pi
+    decay = math.exp(-damping * w0 * t[-1])
+    mag = abs(s0)
+    dv = decay * (-damping * t[-1] * mag + (s0.conjugate() * ds0).real / mag)
+    lo, hi = s(x[5])[0], s(x[6])[0]
+    return np.array([a.sum() - 1.0, decay * mag - EI_VIBRATION, dv, lo.real, lo.imag, hi.real, hi.imag])
+
+
+@cache
+def _ei_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(damping (K,), amplitudes (K, 3), times (K, 3) in units of T_d): EI solved on a grid of ζ by
+    continuation from the undamped closed form A = [(1+V)/4, (1−V)/2, (1+V)/4], t = [0, ½, 1]·T_d."""
+    from scipy.optimize import root
+
+    v = EI_VIBRATION
+    off = math.acos((1.0 - v) / (1.0 + v)) / math.pi  # the undamped zeros at f (1 ± off)
+    x = np.array([(1 + v) / 4, (1 - v) / 2, (1 + v) / 4, 0.5, 1.0, 1.0 - off, 1.0 + off])
+    grid = np.linspace(0.0, MAX_DAMPING, 101)
+    amps, times = np.empty((grid.size, 3)), np.empty((grid.size, 3))
+    for k, zeta in enumerate(grid):
+        sol = root(_ei_equations, x, args=(float(zeta),), method="lm", options={"xtol": 1e-14, "ftol": 1e-14})
+        x = sol.x
+        if np.abs(_ei_equations(x, float(zeta))).max() > 1e-10:
+            raise RuntimeError(f"EI shaper at damping {zeta:g}: {sol.message}")
+        amps[k] = x[:3]
+        times[k] = [0.0, x[3], x[4]]
+    return grid, amps, times
+
+
+def impulses(kind: str, freq_hz, damping) -> tuple[np.ndarray, np.ndarray]:
+    """Amplitudes (..., n) summing to 1 and times (..., n) in s of the shaper `kind` for modes freq_hz,
+    damping (arrays of one shape, or scalars); "none" is one unit impulse at 0."""
+    f = np.asarray(freq_hz, dtype=float)
+    z = np.asarray(damping, dtype=float)
+    f, z = np.broadcast_arrays(f, z)
+    td = 1.0 / (f * _damped_factor(z))
+    if kind == "none":
+        return np.ones(f.shape + (1,)), np.zeros(f.shape + (1,))
+    if kind == "zv":
+        k = np.exp(-z * math.pi / _damped_factor(z))
+        amps = np.stack([np.ones_like(k), k], axis=-1)
+        unit_times = np.array([0.0, 0.5])
+    elif kind == "mzv":
+        k = np.exp(-0.75 * z * math.pi / _damped_factor(z))
+        amps = np.stack([np.ones_like(k), math.sqrt(2.0) * k, k * k], axis=-1)
+        unit_times = np.array([0.0, 0.375, 0.75])
+    elif kind == "ei":
+        grid, table_a, table_t = _ei_table()
+        pos = np.clip(z / grid[-1] * (grid.size - 1), 0.0, grid.size - 1)
+        i0 = np.minimum(pos.astype(int), grid.size - 2)
+        frac = (pos - i0)[..., None]
+        amps = table_a[i0] * (1.0 - frac) + table_a[i0 + 1] * frac
+        times = table_t[i0] * (1.0 - frac) + table_t[i0 + 1] * frac
+        return amps / amps.sum(axis=-1, keepdims=True), times * td[..., None]
+    else:
+        raise ValueError(f"unknown shaper kind {kind!r}; expected one of {', '.join(KINDS)}")
+    return amps / amps.sum(axis=-1, keepdims=True), unit_times * td[..., None]
+
+
+def duration_s(kind: str, freq_hz, damping) -> np.ndarray:
+    """The time from the first impulse to the last."""
+    return impulses(kind, freq_hz, damping)[1][..., -1]
+
+
+# --- where the modes come from ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FixedModes:
+    """One mode per axis whatever the pose: freq_hz (6,) Hz and damping (6,) ratios for x, y, z, a, b, c."""
+
+    freq_hz: tuple
+    damping: tuple
+
+    @classmethod
+    def of(cls, freq_hz, damping) -> FixedModes:
+        f = np.broadcast_to(np.asarray(freq_hz, dtype=float), (6,))
+        z = np.broadcast_to(np.asarray(damping, dtype=float), (6,))
+        return cls(tuple(float(x) for x in f), tuple(float(x) for x in z))
+
+    def axis_modes(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = poses.shape[0]
+        return np.tile(np.array(self.freq_hz), (n, 1)), np.tile(np.array(self.damping), (n, 1))
+
+
+# --- the streaming shaper --------------------------------------------------------------------------------
+
+_FIELDS = tuple(SetpointBlock.__dataclass_fields__)
+
+
+def _rows(block: SetpointBlock, sl) -> SetpointBlock:
+    return SetpointBlock(**{n: getattr(block, n)[sl] for n in _FIELDS})
+
+
+def _hold(block: SetpointBlock, k: int, period_s: float) -> SetpointBlock:
+    """k samples at rest on the last sample of block, on the grid after it."""
+    last = _rows(block, slice(-1, None))
+    rep = SetpointBlock(**{n: np.repeat(getattr(last, n), k, axis=0) for n in _FIELDS})
+    rep.t_s = last.t_s[0] + period_s * np.arange(1, k + 1)
+    for name in ("velocities", "e_velocity_m_s", "path_rate", "path_accel", "path_jerk"):
+        getattr(rep, name)[...] = 0.0
+    return rep
+
+
+class InputShaper:
+    """A planner sink that shapes the platform trajectory and E, then hands each block to `sink`.
+
+    kind: one of KINDS; modes: a `ModeSource` (FixedModes, or a pose-following one). period_s: the control
+    period of the blocks. min_freq_hz: modes below it are shaped as at it (the history is sized by it).
+    Change the shaper with `configure` only at rest (the host flushes the planner first).
+    """
+
+    def __init__(self, sink, period_s: float, kind: str = "none", modes=None, min_freq_hz: float = MIN_FREQ_HZ):
+        self.sink = sink
+        self.period_s = float(period_s)
+        self.min_freq_hz = float(min_freq_hz)
+        self.kind = "none"
+        self.modes = None
+        self.tail_s = 0.0  # time the tails added to the stream beyond the planner's clock
+        self._history: SetpointBlock | None = None  # the last samples seen, at least one once anything came
+        self._moving = False  # the history holds motion: the shaped output is not yet at rest
+        self.configure(kind, modes)
+
+    # --- settings ---------------------------------------------------------------------------------------
+
+    @property
+    def at_rest(self) -> bool:
+        """True when everything handed in has been handed on and the output rests on the last input pose."""
+        return not self._moving
+
+    def configure(self, kind: str, modes=None) -> None:
+        """Use shaper `kind` with `modes` for the samples from now on; only at rest."""
+        if kind not in KINDS:
+            raise ValueError(f"unknown shaper kind {kind!r}; expected one of {', '.join(KINDS)}")
+        if kind != "none" and modes is None:
+            raise ValueError(f"shaper {kind} needs modes")
+        if not self.at_rest:
+            raise CdprError("the input shaper can change only at rest (flush the queued moves first)")
+        self.kind, self.modes = kind, modes
+        self._history = None if self._history is None else _rows(self._history, slice(-1, None))
+
+    def reset(self) -> None:
+        """Forget the history (a new planner after a stop: the stream restarts where the platform is)."""
+        self._history = None
+        self._moving = False
+
+    def describe(self) -> str:
+        """The setting in a line, Hz at the edge."""
+        if self.kind == "none":
+            return "input shaper: none"
+        fixed = isinstance(self.modes, FixedModes)
+        if fixed:
+            f = " ".join(f"{a}={x:g}" for a, x in zip(AXES, self.modes.freq_hz, strict=True))
+            z = " ".join(f"{a}={x:g}" for a, x in zip(AXES, self.modes.damping, strict=True))
+            return f"input shaper: {self.kind}, frequency (Hz) {f}, damping ratio {z}"
+        return f"input shaper: {self.kind}, modes following the pose ({type(self.modes).__name__})"
+
+    # --- the sink ---------------------------------------------------------------------------------------
+
+    def __call__(self, block: SetpointBlock) -> None:
+        n = len(block)
+        if n == 0:
+            return
+        if self.kind == "none":
+            self._history = _rows(block, slice(-1, None))
+            self.sink(block)
+            return
+        if self._history is None:  # the platform rests on the first pose before the first sample
+            first = _rows(block, slice(0, 1))
+            first.velocities = np.zeros_like(first.velocities)
+            first.e_velocity_m_s = np.zeros_like(first.e_velocity_m_s)
+            self._history = first
+        ends_at_rest = (np.abs(block.velocities[-1]).max() <= _REST_TOL
+                        and abs(block.path_rate[-1]) <= _REST_TOL and abs(block.e_velocity_m_s[-1]) <= _REST_TOL)
+        moving = bool(np.abs(block.velocities).max() > 0.0 or np.abs(block.e_velocity_m_s).max() > 0.0
+                      or np.any(block.poses != block.poses[-1]) or np.any(block.e_m != block.e_m[-1]))
+        if not (self._moving or moving):  # at rest, and stays there: nothing to shape
+            self._history = _rows(block, slice(-1, None))
+            self.sink(block)
+            return
+        parts = [self._history, block]
+        if ends_at_rest:
+            f, z = self._modes(block.poses[-1:])
+            tail = int(math.ceil(impulses(self.kind, f, z)[1][0].max() / self.period_s)) + 1
+            parts.append(_hold(block, tail, self.period_s))
+        buf = SetpointBlock.concatenate(parts)
+        h = len(self._history)
+        out = self._shape(buf, h)
+        out.t_s = out.t_s + self.tail_s
+        if ends_at_rest:
+            self.tail_s += (len(buf) - h - n) * self.period_s
+            self._moving = False
+        else:
+            self._moving = True
+        keep = self._history_rows()
+        self._history = _rows(buf, slice(max(0, len(buf) - keep), None))
+        self.sink(out)
+
+    def _modes(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        f, z = self.modes.axis_modes(poses)
+        return np.maximum(np.asarray(f, dtype=float), self.min_freq_hz), \
+            np.clip(np.asarray(z, dtype=float), 0.0, MAX_DAMPING)
+
+    def _history_rows(self) -> int:
+        """Samples of history the longest shaper can reach back (at the lowest frequency, highest damping)."""
+        longest = float(impulses(self.kind, self.min_freq_hz, MAX_DAMPING)[1].max()) if self.kind != "none" else 0.0
+        if isinstance(self.modes, FixedModes):
+            f, z = self._modes(np.zeros((1, 6)))
+            longest = float(impulses(self.kind, f, z)[1].max())
+        return int(math.ceil(longest / self.period_s)) + 2
+
+    def _shape(self, buf: SetpointBlock, h: int) -> SetpointBlock:
+        """Rows h.. of buf shaped, reaching back into rows 0..h−1 (the history)."""
+        length = len(buf)
+        k = np.arange(h, length)
+        f, z = self._modes(buf.poses[h:])
+        amps, times = impulses(self.kind, f, z)  # (N, 6, n)
+        pos = k[:, None, None] - times / self.period_s
+        np.clip(pos, 0.0, length - 1, out=pos)
+        i0 = np.floor(pos).astype(np.int64)
+        frac = pos - i0
+        i1 = np.minimum(i0 + 1, length - 1)
+        axis = np.arange(6)[None, :, None]
+
+        def taps(x: np.ndarray) -> np.ndarray:
+            """x (L, 6) at the impulse times, relative to each row's own sample: (N, 6, n)."""
+            a, b = x[i0, axis], x[i1, axis]
+            return a + frac * (b - a) - x[k][:, :, None]
+
+        out = _rows(buf, slice(h, None))
+        out.poses = buf.poses[h:] + (amps * taps(buf.poses)).sum(axis=2)
+        out.velocities = buf.velocities[h:] + (amps * taps(buf.velocities)).sum(axis=2)
+        # E: the mix of the X, Y, Z shapers weighted by each sample's tip speed along them
+        speed = np.abs(buf.velocities[h:, :3])
+        total = speed.sum(axis=1, keepdims=True)
+        w = np.where(total > 0.0, speed / np.where(total > 0.0, total, 1.0), 1.0 / 3.0)
+        wa = amps[:, :3] * w[:, :, None]  # (N, 3, n), sums to 1 per row
+        for name, vel in (("e_m", "e_velocity_m_s"),):
+            for field in (name, vel):
+                x = getattr(buf, field)
+                ea, eb = x[i0[:, :3]], x[i1[:, :3]]
+                d = ea + frac[:, :3] * (eb - ea) - x[k][:, None, None]
+                setattr(out, field, x[h:] + (wa * d).sum(axis=(1, 2)))
+        # what the sample belongs to: the input sample at the shaper's centroid
+        centroid = (wa * times[:, :3]).sum(axis=(1, 2))
+        src = np.clip(k - np.rint(centroid / self.period_s).astype(np.int64), 0, length - 1)
+        for name in ("line_no", "offset", "path_rate", "path_accel", "path_jerk", "segment", "kind"):
+            setattr(out, name, getattr(buf, name)[src])
+        return out
