@@ -65,4 +65,5 @@ def machine_to_dict(machine: Machine) -> dict:
         "gcode_dir": m.gcode_dir,
 
         "twin": _fields(m.twin),
+        "input_shaper": _fields(m.input_shaper),
     }

@@ -24,6 +24,7 @@ from cdpr_printer.config.machine import (
     DriveAxis,
     Extruder,
     HeaterConfig,
+    InputShaperConfig,
     Machine,
     Motion,
     Motor,
@@ -68,6 +69,39 @@ def _extrusion_limits(es: Section) -> dict:
                                                    scaled(MM * MM, "an area in mm² > 0", positive=True),
                                                    4.0 * nozzle_m * nozzle_m),
             "max_extrude_only_distance_m": es.get("max_extrude_only_distance", POS_MM, 50.0 * MM)}
+
+
+def _or_none(conv):
+    """conv, or math.inf for `none` (no limit: motion.max_jerk, motion.max_angular_jerk)."""
+    def either(v, where):
+        return np.inf if v == "none" else conv(v, where)
+    return either
+
+
+def _per_axis(what: str, lo: float, hi: float):
+    """`follow` (None), one number for every axis, or six for x, y, z, a, b, c: a (6,) tuple."""
+    def conv(v, where):
+        if v == "follow":
+            return None
+        values = v if isinstance(v, list) else [v]
+        if len(values) not in (1, 6) or any(isinstance(x, bool) or not isinstance(x, int | float)
+                                            or not lo <= x <= hi for x in values):
+            raise ConfigError(f"{where}: expected follow, {what}, or a list of six for x, y, z, a, b, c, "
+                              f"got {show(v)}")
+        return tuple(float(x) for x in values) * (6 // len(values))
+    return conv
+
+
+def _input_shaper(s: Section) -> InputShaperConfig:
+    """`input_shaper:` type, frequency (Hz) and damping_ratio; each may be `follow` (the pose's modes)."""
+    d = InputShaperConfig()
+    cfg = InputShaperConfig(
+        kind=s.get("type", choice("none", "zv", "mzv", "ei"), d.kind),
+        freq_hz=s.get("frequency", _per_axis("a frequency in Hz within [1, 500]", 1.0, 500.0), d.freq_hz),
+        damping=s.get("damping_ratio", _per_axis("a damping ratio within [0, 0.5]", 0.0, 0.5), d.damping),
+    )
+    s.done()
+    return cfg
 
 
 def _platform(s: Section, name: str) -> Platform:
@@ -400,12 +434,13 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
     motion = Motion(
         max_velocity_m_s=mo.get("max_velocity", vel),
         max_accel_m_s2=mo.get("max_accel", scaled(MM, "an acceleration in mm/s² > 0", positive=True)),
-        max_jerk_m_s3=mo.get("max_jerk", scaled(MM, "a jerk in mm/s³ > 0", positive=True)),
+        max_jerk_m_s3=mo.get("max_jerk", _or_none(scaled(MM, "a jerk in mm/s³ > 0, or none", positive=True))),
         square_corner_velocity_m_s=mo.get("square_corner_velocity", scaled(MM, "a speed in mm/s ≥ 0",
                                                                            nonneg=True)),
         max_angular_velocity_rad_s=mo.get("max_angular_velocity", scaled(DEG, "deg/s > 0", positive=True)),
         max_angular_accel_rad_s2=mo.get("max_angular_accel", scaled(DEG, "deg/s² > 0", positive=True)),
-        max_angular_jerk_rad_s3=mo.get("max_angular_jerk", scaled(DEG, "deg/s³ > 0", positive=True)),
+        max_angular_jerk_rad_s3=mo.get("max_angular_jerk", _or_none(scaled(DEG, "deg/s³ > 0, or none",
+                                                                            positive=True))),
         blend_tolerance_m=mo.get("blend_tolerance", NONNEG_MM),
         arc_tolerance_m=mo.get("arc_tolerance", POS_MM),
         lookahead_moves=mo.get("lookahead_moves", integer("a count 2..100000", lo=2, hi=100_000)),
@@ -449,6 +484,7 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
                                  0.0),
     )
     tw.done()
+    input_shaper = _input_shaper(top.section("input_shaper", default=None))
     top.done()
     return Machine(
         source=src,
@@ -469,4 +505,5 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
         gcode_dir=gcode_dir,
 
         twin=twin,
+        input_shaper=input_shaper,
     )

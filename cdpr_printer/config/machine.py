@@ -186,6 +186,17 @@ class PrintVolume:
 
 
 @dataclass(frozen=True)
+class InputShaperConfig:
+    """machine.cfg `input_shaper:` (motion/input_shaper.py; docs/config.md). kind: none, zv, mzv or ei.
+    freq_hz: (6,) Hz for x, y, z, a, b, c, or None to follow the platform's modes along the path;
+    damping: (6,) ratios, or None to follow the modes' damping."""
+
+    kind: str = "none"
+    freq_hz: tuple | None = (40.0,) * 6
+    damping: tuple | None = (0.1,) * 6
+
+
+@dataclass(frozen=True)
 class Motion:
     """Cartesian and joint limits for the planner (SI)."""
 
@@ -299,6 +310,7 @@ class Machine:
     gcode_dir: str | None = None  # `gcode_dir`: where print jobs are read from (serve --api-socket), as written
 
     twin: TwinOptions = field(default_factory=TwinOptions)  # machine.cfg `twin:` (the digital twin only)
+    input_shaper: InputShaperConfig = field(default_factory=InputShaperConfig)  # machine.cfg `input_shaper:`
 
     @property
     def n_cables(self) -> int:
