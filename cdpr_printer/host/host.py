@@ -40,6 +40,8 @@ from cdpr_printer.gcode.interpreter import GCodeInterpreter, HostHooks
 from cdpr_printer.gcode.parser import parse_line, read_file
 from cdpr_printer.host.heaters import HeaterFault, Heaters, heaters_for
 from cdpr_printer.host.heating import Heating
+from cdpr_printer.host.input_shaping import ShaperSettings
+from cdpr_printer.host.input_shaping import register as register_input_shaper
 from cdpr_printer.host.homing import (
     PreloadError,
     home_offsets,
@@ -58,6 +60,7 @@ from cdpr_printer.host.world import BusLink, World, axis_speed_limits, open_driv
 from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.preload import check_preload, format_preload
 from cdpr_printer.model.robot import CableRobot, format_pose
+from cdpr_printer.motion.input_shaper import InputShaper
 from cdpr_printer.motion.planner import Planner
 from cdpr_printer.motion.trajectory import SetpointBlock, platform_to_tip
 from cdpr_printer.paths import input_file
@@ -102,6 +105,11 @@ class Host(Streaming, Heating, Preloading, HostHooks):
         self.stats = RunStats()
         self.pa = self._new_pressure_advance()
         self.planner_options: dict = {}  # Planner options of every planner made (serve bounds its look-ahead)
+        # the planner's sink: the input shaper (host/input_shaping.py), then the stream
+        self.shaper_settings = ShaperSettings.of(machine.input_shaper)
+        self.mode_cache: dict = {}
+        self.shaper = InputShaper(self._on_block, self.period_s, self.shaper_settings.kind,
+                                  self.shaper_settings.modes(machine, self.mode_cache))
         self.planner = self._make_planner()
         self.gcode = GCodeInterpreter.of(machine, self.planner, self)
         self._register_host_commands()
@@ -124,7 +132,8 @@ class Host(Streaming, Heating, Preloading, HostHooks):
         self.homing_origin_mm = np.zeros(4)  # SET_GCODE_OFFSET (host/ui_commands.py), gcode_move.homing_origin
 
     def _make_planner(self, source: str | None = None) -> Planner:
-        return Planner.of(self.machine, CableRobotLimits.of(self.robot), sink=self._on_block, source=source,
+        self.shaper.reset()  # a new planner starts at rest where the platform is
+        return Planner.of(self.machine, CableRobotLimits.of(self.robot), sink=self.shaper, source=source,
                           **self.planner_options)
 
     def bound_lookahead(self, moves: int, commit_moves: int = 1) -> None:
@@ -487,6 +496,7 @@ class Host(Streaming, Heating, Preloading, HostHooks):
           "Set the reference cable tension LEVEL=<N> used by the tension distribution (changes free lengths)")
         r("TENSION", lambda line: self.respond(self.tension_report()),
           "Report cable tensions from motor torques and the force and moment sums (Table 6 form)")
+        register_input_shaper(self)
         if self.world is not None and hasattr(self.world, "reset"):
             r("SIM_RESET", lambda line: self.sim_reset(),
               "Simulated bus only: put the platform back on its fixture at the home pose and calibrate there "

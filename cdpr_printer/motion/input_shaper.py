@@ -335,3 +335,21 @@ class InputShaper:
         for name in ("line_no", "offset", "path_rate", "path_accel", "path_jerk", "segment", "kind"):
             setattr(out, name, getattr(buf, name)[src])
         return out
+
+
+@dataclass(frozen=True)
+class OverrideModes:
+    """A `ModeSource` that takes the pose-following modes of `source` and replaces their frequencies
+    (freq_hz (6,)) or damping ratios (damping (6,)) by fixed ones where given (None: keep the source's)."""
+
+    source: object
+    freq_hz: tuple | None = None
+    damping: tuple | None = None
+
+    def axis_modes(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        f, z = self.source.axis_modes(poses)
+        if self.freq_hz is not None:
+            f = np.broadcast_to(np.array(self.freq_hz), np.shape(f))
+        if self.damping is not None:
+            z = np.broadcast_to(np.array(self.damping), np.shape(z))
+        return f, z

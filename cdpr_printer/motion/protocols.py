@@ -64,3 +64,13 @@ class MotionModel(Protocol):
     def limit_moves(self, samples: PathSamples) -> MoveLimits:
         """Check the sampled poses and cap each move's path speed and acceleration by the joint limits."""
         ...
+
+
+class ModeSource(Protocol):
+    """The platform's modes as the input shaper sees them (motion/input_shaper.py): for platform poses
+    (N, 6) [x, y, z, a, b, c] m and rad, the frequency (N, 6) Hz and damping ratio (N, 6) of the mode the
+    shaper cancels on each axis x, y, z, a, b, c at that pose. FixedModes is one mode per axis everywhere;
+    a pose-following one (the stiffness and mass model) lets the shaper follow the modes along the path."""
+
+    def axis_modes(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ...

@@ -1,0 +1,121 @@
+"""The host's input shaper: machine.cfg `input_shaper:` to a shaper on the planner's sink, and SET_INPUT_SHAPER.
+
+    ShaperSettings.of(config: InputShaperConfig)   kind, freq_hz (6,), damping (6,), follow_freq, follow_damping
+        .modes(machine, cache) -> ModeSource | None   FixedModes, or the pose-following ModeMap (model/modes.py)
+    register(host)   SET_INPUT_SHAPER on the host's G-code registry
+    HELP             its help text (docs/gcode.md)
+
+SET_INPUT_SHAPER waits for the queued moves (the planner ends them at rest and the shaper plays its tail),
+so a change never moves the platform under samples already shaped; it applies to the moves queued after it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from cdpr_printer.config.machine import InputShaperConfig
+from cdpr_printer.errors import ConfigError
+from cdpr_printer.gcode.parser import GCodeLine
+from cdpr_printer.motion.input_shaper import AXES, KINDS, MAX_DAMPING, FixedModes, OverrideModes
+
+HELP = ("Set or report the input shaper: SHAPER_TYPE=none|zv|mzv|ei, SHAPER_FREQ_X= _Y= _Z= _A= _B= _C= (Hz), "
+        "DAMPING_RATIO_X= … _C=, FOLLOW=1 (the platform's modes along the path) or 0; after the queued moves")
+FREQ_RANGE_HZ = (1.0, 500.0)  # as machine.cfg accepts (config/loader.py)
+_DEFAULT = InputShaperConfig()
+
+
+@dataclass(frozen=True)
+class ShaperSettings:
+    """What the shaper is set to: the fixed values stay known while following, for FOLLOW=0."""
+
+    kind: str
+    freq_hz: tuple
+    damping: tuple
+    follow_freq: bool
+    follow_damping: bool
+
+    @classmethod
+    def of(cls, cfg: InputShaperConfig) -> ShaperSettings:
+        return cls(cfg.kind, cfg.freq_hz or _DEFAULT.freq_hz, cfg.damping or _DEFAULT.damping,
+                   cfg.freq_hz is None, cfg.damping is None)
+
+    def modes(self, machine, cache: dict):
+        """The ModeSource of these settings (None for `none`); the pose-following map is built once into
+        cache["map"]."""
+        if self.kind == "none":
+            return None
+        if not (self.follow_freq or self.follow_damping):
+            return FixedModes.of(self.freq_hz, self.damping)
+        if "map" not in cache:
+            try:
+                from cdpr_printer.model.modes import ModeMap
+            except ImportError as e:  # the pose-following mode map is model/modes.py (issue 17 item 1)
+                raise ConfigError(f"{machine.source}: input_shaper: follow needs the platform's mode map "
+                                  f"(cdpr_printer/model/modes.py): {e}") from None
+            cache["map"] = ModeMap.build(machine)
+        return OverrideModes(cache["map"], None if self.follow_freq else self.freq_hz,
+                             None if self.follow_damping else self.damping)
+
+    def describe(self) -> str:
+        if self.kind == "none":
+            return "input shaper: none"
+        f = "following the modes" if self.follow_freq else " ".join(
+            f"{a}={x:g}" for a, x in zip(AXES, self.freq_hz, strict=True))
+        z = "following the modes" if self.follow_damping else " ".join(
+            f"{a}={x:g}" for a, x in zip(AXES, self.damping, strict=True))
+        return f"input shaper: {self.kind}; frequency (Hz) {f}; damping ratio {z}"
+
+
+def register(host) -> None:
+    """SET_INPUT_SHAPER on the host (host.shaper, host.shaper_settings, host.flush)."""
+    host.gcode.register("SET_INPUT_SHAPER", lambda line: set_input_shaper(host, line), HELP)
+
+
+def _axis_values(gcode, line: GCodeLine, prefix: str, old: tuple, lo: float, hi: float, what: str) -> tuple:
+    values = list(old)
+    for i, a in enumerate(AXES):
+        v = gcode.number(line, f"{prefix}_{a.upper()}")
+        if v is None:
+            continue
+        if not lo <= v <= hi:
+            raise gcode.error(line, f"{prefix}_{a.upper()}={v:g} must be {what} within [{lo:g}, {hi:g}]")
+        values[i] = v
+    return tuple(values)
+
+
+def set_input_shaper(host, line: GCodeLine) -> None:
+    gcode = host.gcode
+    names = {"SHAPER_TYPE", "FOLLOW"} | {f"{p}_{a.upper()}" for p in ("SHAPER_FREQ", "DAMPING_RATIO") for a in AXES}
+    unknown = sorted(set(line.params) - names)
+    if unknown:
+        raise gcode.error(line, f"unknown parameter {unknown[0]}; takes SHAPER_TYPE, SHAPER_FREQ_X…_C, "
+                                "DAMPING_RATIO_X…_C, FOLLOW (one shaper type for every axis)")
+    old = host.shaper_settings
+    if not line.params:
+        host.respond(old.describe())
+        return
+    kind = line.params.get("SHAPER_TYPE", old.kind)
+    kind = str(kind).lower()
+    if kind not in KINDS:
+        raise gcode.error(line, f"SHAPER_TYPE={str(line.params['SHAPER_TYPE'])[:40]!r} is not one of {', '.join(KINDS)}")
+    freq = _axis_values(gcode, line, "SHAPER_FREQ", old.freq_hz, *FREQ_RANGE_HZ, "a frequency in Hz")
+    damping = _axis_values(gcode, line, "DAMPING_RATIO", old.damping, 0.0, MAX_DAMPING, "a damping ratio")
+    follow = gcode.number(line, "FOLLOW")
+    if follow not in (None, 0.0, 1.0):
+        raise gcode.error(line, f"FOLLOW={follow:g} must be 0 or 1")
+    new = replace(old, kind=kind, freq_hz=freq, damping=damping)
+    if follow is not None:
+        new = replace(new, follow_freq=bool(follow), follow_damping=bool(follow))
+    # a frequency or damping given explicitly is fixed from now on, whatever FOLLOW was
+    if any(f"SHAPER_FREQ_{a.upper()}" in line.params for a in AXES) and follow is None:
+        new = replace(new, follow_freq=False)
+    if any(f"DAMPING_RATIO_{a.upper()}" in line.params for a in AXES) and follow is None:
+        new = replace(new, follow_damping=False)
+    try:
+        modes = new.modes(host.machine, host.mode_cache)  # refused before anything waits or changes
+    except ConfigError as e:
+        raise gcode.error(line, str(e)) from None
+    host.flush()  # the queued moves end at rest and the shaper plays its tail
+    host.shaper.configure(new.kind, modes)
+    host.shaper_settings = new
+    host.respond(new.describe())
