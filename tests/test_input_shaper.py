@@ -1,0 +1,368 @@
+"""Input shaping (motion/input_shaper.py): the families' conditions against independent oscillator responses,
+the streamed convolution against its closed form, the extruder in step with the shaped path, a print through
+the simulated host, the `input_shaper:` options and SET_INPUT_SHAPER."""
+
+import dataclasses
+import math
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import signal
+
+from cdpr_printer.config.loader import parse_machine
+from cdpr_printer.config.machine import InputShaperConfig
+from cdpr_printer.errors import ConfigError, GCodeError
+from cdpr_printer.motion.input_shaper import FixedModes, InputShaper, duration_s, impulses
+from cdpr_printer.motion.trajectory import LINE, SetpointBlock
+
+sys.path.insert(0, str(Path(__file__).parent))
+from machines import run_gcode  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+PERIOD = 0.004
+
+
+# --- the families: residual vibration of a damped oscillator after the last impulse ------------------------
+
+def step_response(t, freq_hz, zeta):
+    """Unit-step response of x'' + 2ζωx' + ω²x = ω²u (closed form), 0 for t < 0."""
+    w = 2 * math.pi * freq_hz
+    wd = w * math.sqrt(1 - zeta * zeta)
+    tt = np.maximum(t, 0.0)
+    x = 1 - np.exp(-zeta * w * tt) * (np.cos(wd * tt) + zeta / math.sqrt(1 - zeta * zeta) * np.sin(wd * tt))
+    return np.where(t >= 0, x, 0.0)
+
+
+def residual_ratio(kind, freq_hz, zeta, design_freq_hz=None):
+    """Residual vibration of the shaped step after its last impulse over that of a plain step at the last
+    impulse's time (Singer & Seering's measure, Klipper's too): both are e^(−ζωt)·(α cos ω_d t + β sin ω_d t)
+    there; α, β fitted to the closed-form responses by least squares."""
+    amps, times = impulses(kind, design_freq_hz or freq_hz, zeta)
+    w = 2 * math.pi * freq_hz
+    wd = w * math.sqrt(1 - zeta * zeta)
+    t = times[-1] + np.linspace(0.0, 2.0 / freq_hz, 401)
+    basis = np.exp(-zeta * w * t)[:, None] * np.stack([np.cos(wd * t), np.sin(wd * t)], axis=1)
+
+    def amplitude(x):
+        return np.linalg.norm(np.linalg.lstsq(basis, x - 1, rcond=None)[0])
+
+    shaped = sum(a * step_response(t - ti, freq_hz, zeta) for a, ti in zip(amps, times, strict=True))
+    return amplitude(shaped) / amplitude(step_response(t - times[-1], freq_hz, zeta))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(5.0, 120.0), st.floats(0.0, 0.4), st.sampled_from(["zv", "mzv"]))
+def test_zv_and_mzv_leave_no_vibration_at_their_frequency(freq_hz, zeta, kind):
+    amps, times = impulses(kind, freq_hz, zeta)
+    assert abs(amps.sum() - 1) < 1e-15 and np.all(amps > 0) and times[0] == 0
+    assert residual_ratio(kind, freq_hz, zeta) < 1e-9
+    assert residual_ratio(kind, freq_hz * 1.3, zeta, design_freq_hz=freq_hz) > 1e-3  # the ratio can fail
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(5.0, 120.0), st.floats(0.0, 0.4))
+def test_ei_keeps_vibration_within_five_percent_around_its_frequency(freq_hz, zeta):
+    amps, times = impulses("ei", freq_hz, zeta)
+    assert abs(amps.sum() - 1) < 1e-12 and np.all(amps > 0)
+    at_design = residual_ratio("ei", freq_hz, zeta)
+    assert abs(at_design - 0.05) < 1e-4  # the hump: 5 % at the design frequency (2e-5 off between table rows)
+    for r in (0.9, 0.95, 1.05, 1.1):  # and no more than 5 % beside it (dV/df = 0 there)
+        assert residual_ratio("ei", freq_hz * r, zeta, design_freq_hz=freq_hz) < 0.05 + 1e-4
+    # wider than ZV's: at ±10 % ZV leaves more
+    assert residual_ratio("zv", freq_hz * 0.9, zeta, design_freq_hz=freq_hz * 1.0) > \
+        residual_ratio("ei", freq_hz * 0.9, zeta, design_freq_hz=freq_hz)
+
+
+@pytest.mark.parametrize("kind", ["zv", "mzv"])
+def test_an_lsim_oscillator_rests_after_the_shaped_step(kind):
+    # scipy.signal's exact zero-order-hold simulation; impulse times on its 0.1 ms grid (T_d = 40 ms)
+    zeta, dt = 0.05, 1e-4
+    freq = 1 / (0.04 * math.sqrt(1 - zeta * zeta))
+    amps, times = impulses(kind, freq, zeta)
+    t = np.arange(0, 0.3, dt)
+    u = sum(a * (t >= ti - 1e-9) for a, ti in zip(amps, times, strict=True))
+    w = 2 * math.pi * freq
+    sys_ = signal.lti([w * w], [1, 2 * zeta * w, w * w])
+    _, y, _ = signal.lsim(sys_, u, t, interp=False)
+    after = t > times[-1] + dt
+    _, y0, _ = signal.lsim(sys_, (t >= 0).astype(float), t, interp=False)
+    assert np.abs(y[after] - 1).max() < 1e-9 * np.abs(y0[after] - 1).max() + 1e-12
+    assert np.abs(y0[after] - 1).max() > 0.1
+
+
+# --- the streamed convolution -------------------------------------------------------------------------------
+
+def ramp_block(n_rest=20, n_move=200, n_after=3, speed=(0.05, -0.02, 0.01, 0.1, 0.0, -0.05)):
+    """Rest, constant velocity, rest: a piecewise-linear input whose kinks lie on the sample grid."""
+    n = n_rest + n_move + n_after
+    t = np.arange(n) * PERIOD
+    v = np.zeros((n, 6))
+    v[n_rest:n_rest + n_move] = speed
+    tau = np.clip(t - n_rest * PERIOD, 0, n_move * PERIOD)
+    poses = np.array([0.01, 0.02, 0.3, 0, 0, 0]) + tau[:, None] * np.array(speed)
+    e = 0.001 + 0.03 * tau
+    return SetpointBlock(t_s=t, poses=poses, velocities=v, e_m=e, e_velocity_m_s=np.where(v[:, 0] != 0, 0.03, 0),
+                         line_no=np.arange(n), offset=np.arange(n), path_rate=np.abs(v[:, 0]),
+                         path_accel=np.zeros(n), path_jerk=np.zeros(n), segment=np.zeros(n, int),
+                         kind=np.full(n, LINE))
+
+
+def shape(blocks, kind, modes):
+    out = []
+    sh = InputShaper(out.append, PERIOD, kind, modes)
+    for b in blocks:
+        sh(b)
+    return SetpointBlock.concatenate(out), sh
+
+
+def split(block, cuts):
+    edges = [0, *sorted(set(cuts)), len(block)]
+    names = SetpointBlock.__dataclass_fields__
+    return [SetpointBlock(**{n: getattr(block, n)[a:b] for n in names}) for a, b in zip(edges, edges[1:]) if b > a]
+
+
+FREQS = (23.0, 31.0, 40.0, 17.0, 19.0, 13.0)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.sampled_from(["zv", "mzv", "ei"]), st.lists(st.integers(1, 220), max_size=6))
+def test_a_ramp_streamed_in_any_blocks_is_the_closed_form_convolution(kind, cuts):
+    block = ramp_block()
+    modes = FixedModes.of(FREQS, 0.1)
+    out, sh = shape(split(block, cuts), kind, modes)
+    t_in = block.t_s
+    t_out = np.arange(len(out)) * PERIOD
+    for j in range(6):
+        amps, times = impulses(kind, FREQS[j], 0.1)
+        expect = sum(a * np.interp(t_out - ti, t_in, block.poses[:, j]) for a, ti in zip(amps, times, strict=True))
+        assert np.abs(out.poses[:, j] - expect).max() < 1e-12
+        vexp = sum(a * np.interp(t_out - ti, t_in, block.velocities[:, j]) for a, ti in zip(amps, times, strict=True))
+        assert np.abs(out.velocities[:, j] - vexp).max() < 1e-12
+    # the tail: every impulse reaches the rest pose; the last sample is it exactly, at zero velocity
+    assert np.array_equal(out.poses[-1], block.poses[-1]) and not out.velocities[-1].any()
+    assert out.e_m[-1] == block.e_m[-1]
+    longest = max(duration_s(kind, f, 0.1) for f in FREQS)
+    assert len(out) - len(block) == math.ceil(longest / PERIOD) + 1
+    assert sh.at_rest and abs(sh.tail_s - (len(out) - len(block)) * PERIOD) < 1e-12
+    assert np.all(np.diff(out.t_s) > 0)
+
+
+@pytest.mark.parametrize("kind", ["zv", "mzv", "ei"])
+def test_a_step_shaped_reaches_the_step_and_rests(kind):
+    n = 60
+    block = ramp_block(n_rest=n, n_move=0, n_after=0)
+    block.poses[20:, 0] += 0.001  # a 1 mm step in x at sample 20, nothing else moves
+    out, sh = shape([block], kind, FixedModes.of(25.0, 0.05))
+    x = out.poses[:, 0] - block.poses[0, 0]
+    amps, times = impulses(kind, 25.0, 0.05)
+    assert np.all(np.diff(x) >= 0)  # positive impulses: the shaped step never goes back
+    t_out = np.arange(len(out)) * PERIOD
+    expect = sum(a * np.interp(t_out - ti, block.t_s, block.poses[:, 0] - block.poses[0, 0])
+                 for a, ti in zip(amps, times, strict=True))
+    assert np.abs(x - expect).max() < 1e-15
+    k_last = 20 + math.ceil(times[-1] / PERIOD)
+    assert np.all(out.poses[k_last:] == block.poses[-1]) and sh.at_rest  # at rest on the step from the last impulse
+    assert x[k_last - 1] < 0.001 - 1e-6  # and not before
+
+
+class PoseModes:
+    """A pose-following ModeSource for the test: frequency rises with x, damping with z."""
+
+    def axis_modes(self, poses):
+        f = 20.0 + 400.0 * np.abs(poses[:, :1]) + np.array([0, 3, 6, 9, 12, 15])
+        z = 0.05 + 0.1 * poses[:, 2:3] + np.zeros((1, 6))
+        return f, z
+
+
+def test_modes_that_follow_the_pose_shape_each_sample_with_its_own_shaper():
+    block = ramp_block()
+    out, sh = shape(split(block, [50, 51, 130]), "mzv", PoseModes())
+    f, z = PoseModes().axis_modes(np.concatenate([block.poses, np.repeat(block.poses[-1:], len(out) - len(block), 0)]))
+    t_out = np.arange(len(out)) * PERIOD
+    for j in range(6):
+        amps, times = impulses("mzv", f[:, j], z[:, j])
+        expect = sum(amps[:, i] * np.interp(t_out - times[:, i], block.t_s, block.poses[:, j]) for i in range(3))
+        assert np.abs(out.poses[:, j] - expect).max() < 1e-12
+    assert np.array_equal(out.poses[-1], block.poses[-1]) and sh.at_rest
+    # the frequencies differ along the path: a fixed shaper at the start's modes gives another path
+    fixed, _ = shape([block], "mzv", FixedModes.of(f[0], z[0]))
+    assert np.abs(fixed.poses[:len(out)] - out.poses).max() > 1e-6
+
+
+def test_none_hands_blocks_on_unchanged():
+    block = ramp_block()
+    out, sh = shape([block], "none", None)
+    assert np.array_equal(out.poses, block.poses) and np.array_equal(out.e_m, block.e_m) and sh.tail_s == 0
+
+
+def test_the_shaper_changes_only_at_rest():
+    block = ramp_block()
+    got = []
+    sh = InputShaper(got.append, PERIOD, "zv", FixedModes.of(30.0, 0.1))
+    sh(split(block, [100])[0])
+    assert not sh.at_rest
+    with pytest.raises(Exception, match="only at rest"):
+        sh.configure("ei", FixedModes.of(30.0, 0.1))
+    sh(split(block, [100])[1])
+    sh.configure("ei", FixedModes.of(30.0, 0.1))
+
+
+# --- the planner's output shaped: path, corners, box, extruder ---------------------------------------------
+
+SQUARE = "G90\nM83\nG1 X-10 Y-10 F6000\n" + "".join(
+    f"G1 X{x} Y{y} E{20 * 0.033:.4f} F3000\n" for x, y in ((10, -10), (10, 10), (-10, 10), (-10, -10))) + "M400\n"
+
+
+def planned_and_shaped(kind="zv", modes=None, text=SQUARE):
+    planner, raw, _, _ = run_gcode(text)
+    out, sh = shape([raw], kind, modes or FixedModes.of(30.0, 0.1))
+    return planner, raw, out
+
+
+def test_the_shaped_square_keeps_the_filament_per_mm_and_rounds_corners_within_the_shaper_bound():
+    planner, raw, out = planned_and_shaped()
+    ratio = 0.033  # E per mm of the G-code
+    d = duration_s("zv", 30.0, 0.1)
+    assert np.array_equal(out.poses[-1], raw.poses[-1]) and out.e_m[-1] == raw.e_m[-1]
+    tip = out.poses[:, :3]
+    ds = np.linalg.norm(np.diff(tip, axis=0), axis=1)
+    de = np.diff(out.e_m)
+    # straight where every impulse of a sample falls on one side: the input direction is the same over the
+    # shaper's window, so the shaped tip stays on the line and E follows it exactly
+    n_win = math.ceil(d / PERIOD) + 1
+    v = raw.velocities[:, :3]
+    speed = np.linalg.norm(v, axis=1)
+    unit = np.where(speed[:, None] > 1e-9, v / np.maximum(speed, 1e-300)[:, None], 0)
+    printing = raw.e_velocity_m_s > 0
+    straight = np.zeros(len(out) - 1, bool)
+    for k in range(n_win, len(raw) - 1):
+        w = slice(k - n_win, k + 2)
+        straight[k] = printing[w].all() and np.abs(unit[w] - unit[k]).max() < 1e-12
+    assert straight.sum() > 100
+    assert np.abs(de[straight] / ds[straight] - ratio).max() < 1e-9 * ratio
+    # over the whole printed square: E is exact, and the shaped path is shorter by at most the four corner
+    # cuts: a shaped velocity mixes directions within the corner's cone, |Σ wᵢuᵢ| ≥ cos(θ/2)·Σ wᵢ, during at
+    # most the shaper's duration d at the corner speed ≤ v_max: ΔL ≤ 4 (1 − cos 45°) v_max d
+    on = printing[:-1] | printing[1:]
+    e_total, l_shaped = de[np.r_[on, False][:-1]].sum(), ds[np.r_[on, False][:-1]].sum()
+    l_plain = np.linalg.norm(np.diff(raw.poses[:, :3], axis=0), axis=1)[on[:len(raw) - 1]].sum()
+    v_max = speed.max()
+    assert abs(e_total - 4 * 20 * ratio * 1e-3) < 1e-12
+    assert l_plain - 4 * (1 - math.cos(math.pi / 4)) * v_max * d - 2 * v_max * PERIOD <= l_shaped <= l_plain + 1e-9
+    # every shaped tip lies within v_max·d of the planned path (a mean of the path over the last d)
+    gap = np.min(np.linalg.norm(tip[:, None, :] - raw.poses[None, :, :3], axis=2), axis=1)
+    assert gap.max() <= v_max * d + 1e-12
+    assert gap.max() > 0.05 * v_max * d  # the corners are rounded, not followed
+
+
+def test_shaped_poses_stay_inside_the_box_of_their_window():
+    # each axis is a convex mix of its own values over the shaper's window: the printing box (axis-aligned)
+    # holds for shaped poses wherever it held for the planned ones
+    _, raw, out = planned_and_shaped("ei", FixedModes.of((20, 25, 30, 12, 14, 16), 0.15))
+    n_win = math.ceil(duration_s("ei", 12.0, 0.15) / PERIOD) + 2
+    padded = np.concatenate([np.repeat(raw.poses[:1], n_win, 0), raw.poses,
+                             np.repeat(raw.poses[-1:], len(out) - len(raw), 0)])
+    for k in range(len(out)):
+        w = padded[k:k + n_win + 1]
+        assert np.all(out.poses[k] >= w.min(axis=0) - 1e-15) and np.all(out.poses[k] <= w.max(axis=0) + 1e-15)
+
+
+def test_no_jerk_limit_plans_trapezoids_that_are_faster():
+    from machines import make_motion
+
+    slow, raw_j, _, _ = run_gcode(SQUARE, motion=make_motion(max_jerk_m_s3=20.0))
+    fast, raw_inf, _, _ = run_gcode(SQUARE, motion=make_motion(max_jerk_m_s3=math.inf))
+    assert fast.stats.print_time_s < slow.stats.print_time_s
+    assert np.array_equal(raw_inf.poses[-1], raw_j.poses[-1])
+    acc = np.diff(raw_inf.path_rate) / PERIOD
+    assert np.abs(acc).max() <= 3.0 * (1 + 1e-6)  # max_accel holds without a jerk limit
+    assert np.all(raw_inf.path_jerk == 0)
+
+
+# --- machine.cfg and SET_INPUT_SHAPER through the host -----------------------------------------------------
+
+def test_input_shaper_options_and_their_errors():
+    text = (ROOT / "machine.cfg").read_text()
+    m = parse_machine(text, "machine.cfg")
+    assert m.input_shaper.kind == "none"
+    cfg = re.sub(r"\n  type: none", "\n  type: ei", text)
+    cfg = re.sub(r"\n  frequency: 40", "\n  frequency: [30, 31, 32, 10, 11, 12]", cfg)
+    cfg = re.sub(r"\n  damping_ratio: 0.1", "\n  damping_ratio: follow", cfg)
+    m = parse_machine(cfg, "machine.cfg")
+    assert m.input_shaper == InputShaperConfig("ei", (30.0, 31.0, 32.0, 10.0, 11.0, 12.0), None)
+    line = text[:text.index("\n  frequency: 40")].count("\n") + 2
+    with pytest.raises(ConfigError, match=rf"^machine.cfg:{line}: input_shaper.frequency: .* got 0.5$"):
+        parse_machine(text.replace("\n  frequency: 40", "\n  frequency: 0.5"), "machine.cfg")
+    with pytest.raises(ConfigError, match=r"input_shaper.type: expected one of none, zv, mzv, ei, got 'zx'"):
+        parse_machine(text.replace("\n  type: none", "\n  type: zx"), "machine.cfg")
+    assert parse_machine(text.replace("max_jerk: 50000", "max_jerk: none"), "m.cfg").motion.max_jerk_m_s3 == math.inf
+
+
+def _host(tmp_path, kind="none"):
+    from test_print import MACHINE
+
+    from cdpr_printer.launch import make_host
+
+    m = dataclasses.replace(MACHINE, input_shaper=InputShaperConfig(kind, (30.0,) * 6, (0.1,) * 6))
+    h = make_host(m, tmp_path)
+    h.start()
+    return h
+
+
+def test_set_input_shaper_reports_changes_after_the_queued_moves_and_refuses_bad_values(tmp_path):
+    h = _host(tmp_path)
+    said = []
+    h.respond_fn = said.append
+    try:
+        h.run_line("SET_INPUT_SHAPER")
+        assert said[-1] == "input shaper: none"
+        h.run_line("G28")
+        h.run_line("G1 X10 Y5 F6000")
+        assert h.planner.queued_moves == 1
+        h.run_line("SET_INPUT_SHAPER SHAPER_TYPE=MZV SHAPER_FREQ_X=35 SHAPER_FREQ_Y=33.5 DAMPING_RATIO_Z=0.2")
+        assert h.planner.queued_moves == 0 and h.shaper.at_rest  # the move ran before the change
+        assert h.shaper.kind == "mzv" and h.shaper.modes.freq_hz[:3] == (35.0, 33.5, 30.0)
+        assert h.shaper.modes.damping[2] == 0.2
+        assert said[-1].startswith("input shaper: mzv; frequency (Hz) x=35 y=33.5 z=30")
+        for bad, msg in (("SHAPER_TYPE=foo", "not one of none, zv, mzv, ei"),
+                         ("SHAPER_FREQ_X=0", r"SHAPER_FREQ_X=0 must be a frequency in Hz within \[1, 500\]"),
+                         ("DAMPING_RATIO_B=0.7", "must be a damping ratio"), ("FOLLOW=2", "must be 0 or 1"),
+                         ("SHAPER_TYPE_X=zv", "unknown parameter SHAPER_TYPE_X")):
+            with pytest.raises(GCodeError, match=msg):
+                h.run_line(f"SET_INPUT_SHAPER {bad}")
+        assert h.shaper.kind == "mzv" and h.shaper.modes.freq_hz[0] == 35.0  # nothing changed
+        h.run_line("G1 X-10 F6000")
+        h.flush()
+        assert np.allclose(h._tip_of(h.pose), h.planner.position, atol=1e-12)  # the shaped stream ended there
+    finally:
+        h.close()
+
+
+def test_a_print_with_the_shaper_ends_on_the_commanded_pose_with_the_same_filament(tmp_path):
+    from test_print import square_layers
+
+    gcode = square_layers(tmp_path / "sq.gcode", layers=2)
+    runs = {}
+    for kind in ("none", "zv"):
+        h = _host(tmp_path / kind, kind)
+        tips = []
+        h.chunk_observer = lambda c, r, h=h, tips=tips: tips.append(h._tip_of(c.block.poses[c.start:c.stop]))
+        try:
+            stats = h.run_file(gcode)
+            runs[kind] = (stats, h.pose.copy(), np.concatenate(tips), h.shaper.tail_s)
+        finally:
+            h.close()
+    (s0, p0, t0, _), (s1, p1, t1, tail) = runs["none"], runs["zv"]
+    assert np.array_equal(p0, p1)
+    assert abs(s1.filament_m - s0.filament_m) < 1e-12 and s0.filament_m > 0
+    assert tail > 0 and abs(s1.motion_time_s - (s0.motion_time_s + tail)) < 1e-9
+    assert s1.margin_min_n > 0  # the stream evaluated the model at every shaped pose, all feasible
+    d = duration_s("zv", 30.0, 0.1)
+    v_max = np.linalg.norm(np.diff(t0[:, :3], axis=0), axis=1).max() / PERIOD
+    gap = np.min(np.linalg.norm(t1[::3, None, :3] - t0[None, :, :3], axis=2), axis=1)
+    assert gap.max() <= v_max * d + 1e-9
