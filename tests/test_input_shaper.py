@@ -214,8 +214,10 @@ def test_the_shaper_changes_only_at_rest():
 
 # --- the planner's output shaped: path, corners, box, extruder ---------------------------------------------
 
-SQUARE = "G90\nM83\nG1 X-10 Y-10 F6000\n" + "".join(
-    f"G1 X{x} Y{y} E{20 * 0.033:.4f} F3000\n" for x, y in ((10, -10), (10, 10), (-10, 10), (-10, -10))) + "M400\n"
+SIDES = ((10, -10), (10, 10), (-10, 10), (-10, -10))
+SQUARE = "G90\nM83\nG1 X-10 Y-10 F6000\nM400\n" + "".join(
+    f"G1 X{x} Y{y} E{20 * 0.033:.4f} F3000\n" for x, y in SIDES) + "M400\n"
+TRAVEL_SQUARE = "G90\n" + "".join(f"G1 X{x} Y{y} F6000\n" for x, y in SIDES) + "M400\n"
 
 
 def planned_and_shaped(kind="zv", modes=None, text=SQUARE):
@@ -225,37 +227,49 @@ def planned_and_shaped(kind="zv", modes=None, text=SQUARE):
 
 
 def test_the_shaped_square_keeps_the_filament_per_mm_and_rounds_corners_within_the_shaper_bound():
-    planner, raw, out = planned_and_shaped()
+    _, raw, _, _ = run_gcode(SQUARE)
+    travel = raw.line_no <= 3  # the travel to the corner, then M400: at rest there
+    parts = split(raw, [int(travel.sum())])
+    got = []
+    sh = InputShaper(got.append, PERIOD, "zv", FixedModes.of(30.0, 0.1))
+    for p in parts:
+        sh(p)
+    # the printed square from rest to rest, from the rest sample before it; out[k] is shaped from plain[..k]
+    plain, out = (SetpointBlock.concatenate([split(b[0], [len(b[0]) - 1])[-1], b[1]]) for b in (parts, got))
     ratio = 0.033  # E per mm of the G-code
     d = duration_s("zv", 30.0, 0.1)
-    assert np.array_equal(out.poses[-1], raw.poses[-1]) and out.e_m[-1] == raw.e_m[-1]
+    assert np.array_equal(out.poses[-1], plain.poses[-1]) and out.e_m[-1] == plain.e_m[-1]
     tip = out.poses[:, :3]
     ds = np.linalg.norm(np.diff(tip, axis=0), axis=1)
     de = np.diff(out.e_m)
     # straight where every impulse of a sample falls on one side: the input direction is the same over the
     # shaper's window, so the shaped tip stays on the line and E follows it exactly
     n_win = math.ceil(d / PERIOD) + 1
-    v = raw.velocities[:, :3]
+    v = plain.velocities[:, :3]
     speed = np.linalg.norm(v, axis=1)
-    unit = np.where(speed[:, None] > 1e-9, v / np.maximum(speed, 1e-300)[:, None], 0)
-    printing = raw.e_velocity_m_s > 0
+    unit = v / np.maximum(speed, 1e-300)[:, None]
     straight = np.zeros(len(out) - 1, bool)
-    for k in range(n_win, len(raw) - 1):
+    assert len(got[0]) > len(parts[0])  # the first rest had its tail
+    for k in range(n_win, len(plain) - 1):
         w = slice(k - n_win, k + 2)
-        straight[k] = printing[w].all() and np.abs(unit[w] - unit[k]).max() < 1e-12
+        straight[k] = np.all(speed[w] > 1e-6) and np.abs(unit[w] - unit[k]).max() < 1e-12
     assert straight.sum() > 100
     assert np.abs(de[straight] / ds[straight] - ratio).max() < 1e-9 * ratio
-    # over the whole printed square: E is exact, and the shaped path is shorter by at most the four corner
-    # cuts: a shaped velocity mixes directions within the corner's cone, |Σ wᵢuᵢ| ≥ cos(θ/2)·Σ wᵢ, during at
-    # most the shaper's duration d at the corner speed ≤ v_max: ΔL ≤ 4 (1 − cos 45°) v_max d
-    on = printing[:-1] | printing[1:]
-    e_total, l_shaped = de[np.r_[on, False][:-1]].sum(), ds[np.r_[on, False][:-1]].sum()
-    l_plain = np.linalg.norm(np.diff(raw.poses[:, :3], axis=0), axis=1)[on[:len(raw) - 1]].sum()
+    # over the whole square: E is exact, and the shaped path is shorter by at most the three corner cuts: a
+    # shaped velocity mixes directions within the corner's cone, |Σ wᵢuᵢ| ≥ cos(θ/2)·Σ wᵢ, during at most the
+    # shaper's duration d at a speed ≤ v_max: ΔL ≤ 3 (1 − cos 45°) v_max d
+    l_plain = np.linalg.norm(np.diff(plain.poses[:, :3], axis=0), axis=1).sum()
+    l_shaped = ds.sum()
     v_max = speed.max()
-    assert abs(e_total - 4 * 20 * ratio * 1e-3) < 1e-12
-    assert l_plain - 4 * (1 - math.cos(math.pi / 4)) * v_max * d - 2 * v_max * PERIOD <= l_shaped <= l_plain + 1e-9
+    assert abs((out.e_m[-1] - out.e_m[0]) - 80 * ratio * 1e-3) < 1e-15
+    cut = 3 * (1 - math.cos(math.pi / 4)) * v_max * d
+    assert l_plain - cut <= l_shaped <= l_plain + 1e-12
+    assert l_shaped < l_plain - 0.01 * cut  # the corners are cut
+    # so the filament per mm of the whole shaped square lies within [ratio, ratio · L / (L − cut)]
+    per_mm = (out.e_m[-1] - out.e_m[0]) / l_shaped
+    assert ratio <= per_mm <= ratio * 80e-3 / (l_plain - cut)  # l_plain: 80 mm less what the blends cut
     # every shaped tip lies within v_max·d of the planned path (a mean of the path over the last d)
-    gap = np.min(np.linalg.norm(tip[:, None, :] - raw.poses[None, :, :3], axis=2), axis=1)
+    gap = np.min(np.linalg.norm(tip[:, None, :] - plain.poses[None, :, :3], axis=2), axis=1)
     assert gap.max() <= v_max * d + 1e-12
     assert gap.max() > 0.05 * v_max * d  # the corners are rounded, not followed
 
@@ -275,8 +289,8 @@ def test_shaped_poses_stay_inside_the_box_of_their_window():
 def test_no_jerk_limit_plans_trapezoids_that_are_faster():
     from machines import make_motion
 
-    slow, raw_j, _, _ = run_gcode(SQUARE, motion=make_motion(max_jerk_m_s3=20.0))
-    fast, raw_inf, _, _ = run_gcode(SQUARE, motion=make_motion(max_jerk_m_s3=math.inf))
+    slow, raw_j, _, _ = run_gcode(TRAVEL_SQUARE, motion=make_motion(max_jerk_m_s3=20.0))
+    fast, raw_inf, _, _ = run_gcode(TRAVEL_SQUARE, motion=make_motion(max_jerk_m_s3=math.inf))
     assert fast.stats.print_time_s < slow.stats.print_time_s
     assert np.array_equal(raw_inf.poses[-1], raw_j.poses[-1])
     acc = np.diff(raw_inf.path_rate) / PERIOD
