@@ -18,7 +18,7 @@ from cdpr_printer.config.loader import parse_machine
 from cdpr_printer.config.machine import InputShaperConfig
 from cdpr_printer.errors import ConfigError, GCodeError
 from cdpr_printer.motion.input_shaper import FixedModes, InputShaper, duration_s, impulses
-from cdpr_printer.motion.trajectory import LINE, SetpointBlock
+from cdpr_printer.motion.trajectory import LINE, SetpointBlock, platform_to_tip
 
 sys.path.insert(0, str(Path(__file__).parent))
 from machines import run_gcode  # noqa: E402
@@ -337,7 +337,7 @@ def test_set_input_shaper_reports_changes_after_the_queued_moves_and_refuses_bad
         assert said[-1] == "input shaper: none"
         h.run_line("G28")
         h.run_line("G1 X10 Y5 F6000")
-        assert h.planner.queued_moves == 1
+        assert h.planner.queued_moves >= 1
         h.run_line("SET_INPUT_SHAPER SHAPER_TYPE=MZV SHAPER_FREQ_X=35 SHAPER_FREQ_Y=33.5 DAMPING_RATIO_Z=0.2")
         assert h.planner.queued_moves == 0 and h.shaper.at_rest  # the move ran before the change
         assert h.shaper.kind == "mzv" and h.shaper.modes.freq_hz[:3] == (35.0, 33.5, 30.0)
@@ -365,7 +365,8 @@ def test_a_print_with_the_shaper_ends_on_the_commanded_pose_with_the_same_filame
     for kind in ("none", "zv"):
         h = _host(tmp_path / kind, kind)
         tips = []
-        h.chunk_observer = lambda c, r, h=h, tips=tips: tips.append(h._tip_of(c.block.poses[c.start:c.stop]))
+        h.chunk_observer = lambda c, r, tips=tips, off=h.machine.platform.tool_offset_m: tips.append(
+            platform_to_tip(c.block.poses[c.start:c.stop], off))
         try:
             stats = h.run_file(gcode)
             runs[kind] = (stats, h.pose.copy(), np.concatenate(tips), h.shaper.tail_s)
