@@ -123,7 +123,8 @@ def shape(blocks, kind, modes):
 def split(block, cuts):
     edges = [0, *sorted(set(cuts)), len(block)]
     names = SetpointBlock.__dataclass_fields__
-    return [SetpointBlock(**{n: getattr(block, n)[a:b] for n in names}) for a, b in zip(edges, edges[1:]) if b > a]
+    return [SetpointBlock(**{n: getattr(block, n)[a:b] for n in names}) for a, b in zip(edges, edges[1:], strict=False)
+            if b > a]
 
 
 FREQS = (23.0, 31.0, 40.0, 17.0, 19.0, 13.0)
@@ -355,6 +356,13 @@ def test_set_input_shaper_reports_changes_after_the_queued_moves_and_refuses_bad
         assert np.allclose(h._tip_of(h.pose), h.planner.position, atol=1e-12)  # the shaped stream ended there
     finally:
         h.close()
+
+
+def test_set_input_shaper_help_is_in_the_docs():
+    from cdpr_printer.host.input_shaping import HELP
+
+    for doc in ("console.md", "gcode.md"):
+        assert f"| `SET_INPUT_SHAPER` | {HELP} |" in (ROOT / "docs" / doc).read_text()
 
 
 def test_a_print_with_the_shaper_ends_on_the_commanded_pose_with_the_same_filament(tmp_path):

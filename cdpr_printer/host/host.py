@@ -40,8 +40,6 @@ from cdpr_printer.gcode.interpreter import GCodeInterpreter, HostHooks
 from cdpr_printer.gcode.parser import parse_line, read_file
 from cdpr_printer.host.heaters import HeaterFault, Heaters, heaters_for
 from cdpr_printer.host.heating import Heating
-from cdpr_printer.host.input_shaping import ShaperSettings
-from cdpr_printer.host.input_shaping import register as register_input_shaper
 from cdpr_printer.host.homing import (
     PreloadError,
     home_offsets,
@@ -50,6 +48,8 @@ from cdpr_printer.host.homing import (
     pose_from_encoders,
     save_home,
 )
+from cdpr_printer.host.input_shaping import ShaperSettings
+from cdpr_printer.host.input_shaping import register as register_input_shaper
 from cdpr_printer.host.job import JobState, Snapshot, load_job, restore_gcode_state, save_job
 from cdpr_printer.host.preloading import Preloading
 from cdpr_printer.host.pressure_advance import PressureAdvance

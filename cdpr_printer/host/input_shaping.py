@@ -97,7 +97,8 @@ def set_input_shaper(host, line: GCodeLine) -> None:
     kind = line.params.get("SHAPER_TYPE", old.kind)
     kind = str(kind).lower()
     if kind not in KINDS:
-        raise gcode.error(line, f"SHAPER_TYPE={str(line.params['SHAPER_TYPE'])[:40]!r} is not one of {', '.join(KINDS)}")
+        given = str(line.params["SHAPER_TYPE"])[:40]
+        raise gcode.error(line, f"SHAPER_TYPE={given!r} is not one of {', '.join(KINDS)}")
     freq = _axis_values(gcode, line, "SHAPER_FREQ", old.freq_hz, *FREQ_RANGE_HZ, "a frequency in Hz")
     damping = _axis_values(gcode, line, "DAMPING_RATIO", old.damping, 0.0, MAX_DAMPING, "a damping ratio")
     follow = gcode.number(line, "FOLLOW")
