@@ -275,6 +275,41 @@ def test_the_shaped_square_keeps_the_filament_per_mm_and_rounds_corners_within_t
     assert gap.max() > 0.05 * v_max * d  # the corners are rounded, not followed
 
 
+def test_with_unequal_x_and_y_shapers_e_hands_over_gradually_and_stays_exact():
+    # E = Σ_j w_j (S_j * e): per sample ΔE = Σ w_j ΔE_j + Σ Δw_j (E_j − E_x), |ΔE_j| ≤ max planned ΔE (a mix of
+    # planned increments) and |E_j − E_x| ≤ ė_max · W1(S_j, S_x) (Kantorovich–Rubinstein, W1 the shapers'
+    # transport distance). The weights, recomputed here from their definition (squared direction cosines
+    # averaged over the shaper's window, weighted by speed), bound Σ|Δw_j|.
+    _, raw, _, _ = run_gcode(SQUARE)
+    freqs = (20.0, 30.0, 25.0, 20.0, 20.0, 20.0)
+    out, _ = shape([raw], "zv", FixedModes.of(freqs, 0.1))
+    assert out.e_m[-1] == raw.e_m[-1] and np.array_equal(out.poses[-1], raw.poses[-1])
+    amps, times = impulses("zv", np.array(freqs[:3]), 0.1)
+    grid = np.linspace(0, times.max() * 1.01, 20001)
+    cdf = [sum(a * (grid >= t) for a, t in zip(amps[j], times[j], strict=True)) for j in range(3)]
+    w1 = max(np.trapezoid(np.abs(cdf[i] - cdf[j]), grid) for i in range(3) for j in range(3))
+    n = len(out)
+    v = np.concatenate([raw.velocities[:, :3], np.zeros((n - len(raw), 3))])
+    window = math.ceil(times.max() / PERIOD) + 1
+    w = np.full((n, 3), 1 / 3)
+    all_moving = np.zeros(n, bool)
+    for k in range(n):
+        rows = v[max(0, k + 1 - window):k + 1]
+        sp = np.linalg.norm(rows, axis=1)
+        all_moving[k] = k + 1 >= window and np.all(sp > 0)
+        if sp.sum() > 0:
+            w[k] = (rows ** 2 / np.where(sp > 0, sp, 1)[:, None]).sum(axis=0) / sp.sum()
+    dw = np.abs(np.diff(w, axis=0)).sum(axis=1)
+    de_plan = np.abs(np.diff(raw.e_m)).max()
+    edot = np.abs(raw.e_velocity_m_s).max()
+    de = np.abs(np.diff(out.e_m))
+    assert np.all(de <= de_plan + dw * edot * w1 + 1e-15)
+    # while moving (not just leaving or reaching rest, where E_j − E_x is 0) the weights move by a fraction
+    # per sample through the corners, not from one axis's shaper to another's at once
+    turning = all_moving[:-1] & all_moving[1:]
+    assert 0.0 < dw[turning].max() < 0.5
+
+
 def test_shaped_poses_stay_inside_the_box_of_their_window():
     # each axis is a convex mix of its own values over the shaper's window: the printing box (axis-aligned)
     # holds for shaped poses wherever it held for the planned ones

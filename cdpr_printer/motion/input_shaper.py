@@ -26,9 +26,12 @@ final release: the last sample's velocities and path rate zero) the shaper appen
 impulse reach the rest pose, so the last sample is the commanded pose exactly with zero velocity; the
 stream then runs `tail_s` longer than the planner's clock.
 
-Extruder: E is shaped with the tip-speed-weighted mix of the X, Y, Z shapers (weights |v_j| / Σ|v_xyz| of the
-sample), so with equal X, Y, Z modes the shaped E follows the shaped tip exactly on straight lines (the
-shaped tip stays on the line and E ∝ path parameter there); Σ weights = 1 keeps the total E exact.
+Extruder: E is shaped with a mix of the X, Y, Z shapers, weights the squared direction cosines of the tip's
+motion (v_j²/|v|²) averaged over the shaper's window (weighted by speed). With equal X, Y, Z modes the shaped
+E follows the shaped tip exactly on straight lines (the shaped tip stays on the line and E ∝ path parameter
+there); with unequal ones the weights move gradually through a corner, so E has no step where one axis's
+shaper hands over to another's (the flow changes by at most (Σ|Δw|) · ė_max · W1(S_i, S_j) per sample, W1 the
+shapers' transport distance). Σ weights = 1 keeps the total E exact.
 
 Each axis is a convex combination of its own values over the shaper's window (all amplitudes positive), so
 a shaped pose lies inside the axis-aligned box of the unshaped poses of that window: the printing box holds.
@@ -190,6 +193,22 @@ def _hold(block: SetpointBlock, k: int, period_s: float) -> SetpointBlock:
     return rep
 
 
+def _e_weights(v: np.ndarray, rows: np.ndarray, window: np.ndarray) -> np.ndarray:
+    """(N, 3) weights summing to 1 for rows of v (L, 3) tip velocities: Σ v_j²/|v| / Σ |v| over the `window`
+    (N,) samples up to each row; equal weights where nothing moved in the window."""
+    speed = np.linalg.norm(v, axis=1)
+    share = np.where(speed[:, None] > 0, v * v / np.where(speed > 0, speed, 1.0)[:, None], 0.0)
+    c_share = np.concatenate([np.zeros((1, 3)), np.cumsum(share, axis=0)])
+    c_speed = np.concatenate([[0.0], np.cumsum(speed)])
+    lo = np.maximum(rows + 1 - window.astype(np.int64), 0)
+    num = c_share[rows + 1] - c_share[lo]
+    den = c_speed[rows + 1] - c_speed[lo]
+    moving = den > 1e-300
+    w = np.full(num.shape, 1.0 / 3.0)
+    w[moving] = num[moving] / den[moving, None]
+    return w / w.sum(axis=1, keepdims=True)
+
+
 class InputShaper:
     """A planner sink that shapes the platform trajectory and E, then hands each block to `sink`.
 
@@ -318,10 +337,10 @@ class InputShaper:
         out = _rows(buf, slice(h, None))
         out.poses = buf.poses[h:] + (amps * taps(buf.poses)).sum(axis=2)
         out.velocities = buf.velocities[h:] + (amps * taps(buf.velocities)).sum(axis=2)
-        # E: the mix of the X, Y, Z shapers weighted by each sample's tip speed along them
-        speed = np.abs(buf.velocities[h:, :3])
-        total = speed.sum(axis=1, keepdims=True)
-        w = np.where(total > 0.0, speed / np.where(total > 0.0, total, 1.0), 1.0 / 3.0)
+        # E: the mix of the X, Y, Z shapers with weights w_j = v_j² / |v|² (the squared direction cosines of
+        # the tip's motion), averaged over the shaper's window weighted by speed, so that they change
+        # gradually through a corner instead of switching from one axis's shaper to another's at once
+        w = _e_weights(buf.velocities[:, :3], k, np.ceil(times[:, :3, -1].max(axis=1) / self.period_s) + 1)
         wa = amps[:, :3] * w[:, :, None]  # (N, 3, n), sums to 1 per row
         for name, vel in (("e_m", "e_velocity_m_s"),):
             for field in (name, vel):
