@@ -226,6 +226,8 @@ class InputShaper:
         self.tail_s = 0.0  # time the tails added to the stream beyond the planner's clock
         self._history: SetpointBlock | None = None  # the last samples seen, at least one once anything came
         self._moving = False  # the history holds motion: the shaped output is not yet at rest
+        self._fixed = None  # (amplitudes, times) (1, 6, n) of fixed modes
+        self._keep = 1  # rows of history kept
         self.configure(kind, modes)
 
     # --- settings ---------------------------------------------------------------------------------------
@@ -245,6 +247,9 @@ class InputShaper:
             raise CdprError("the input shaper can change only at rest (flush the queued moves first)")
         self.kind, self.modes = kind, modes
         self._history = None if self._history is None else _rows(self._history, slice(-1, None))
+        # fixed modes: one shaper per axis, computed once
+        self._fixed = impulses(kind, *self._modes(np.zeros((1, 6)))) if isinstance(modes, FixedModes) else None
+        self._keep = self._history_rows() if kind != "none" else 1
 
     def reset(self) -> None:
         """Forget the history (a new planner after a stop: the stream restarts where the platform is)."""
@@ -287,8 +292,7 @@ class InputShaper:
             return
         parts = [self._history, block]
         if ends_at_rest:
-            f, z = self._modes(block.poses[-1:])
-            tail = int(math.ceil(impulses(self.kind, f, z)[1][0].max() / self.period_s)) + 1
+            tail = int(math.ceil(self._impulses(block.poses[-1:])[1][0].max() / self.period_s)) + 1
             parts.append(_hold(block, tail, self.period_s))
         buf = SetpointBlock.concatenate(parts)
         h = len(self._history)
@@ -299,7 +303,7 @@ class InputShaper:
             self._moving = False
         else:
             self._moving = True
-        keep = self._history_rows()
+        keep = self._keep
         self._history = _rows(buf, slice(max(0, len(buf) - keep), None))
         self.sink(out)
 
@@ -310,18 +314,24 @@ class InputShaper:
 
     def _history_rows(self) -> int:
         """Samples of history the longest shaper can reach back (at the lowest frequency, highest damping)."""
-        longest = float(impulses(self.kind, self.min_freq_hz, MAX_DAMPING)[1].max()) if self.kind != "none" else 0.0
-        if isinstance(self.modes, FixedModes):
-            f, z = self._modes(np.zeros((1, 6)))
-            longest = float(impulses(self.kind, f, z)[1].max())
+        if self._fixed is not None:
+            longest = float(self._fixed[1].max())
+        else:
+            longest = float(impulses(self.kind, self.min_freq_hz, MAX_DAMPING)[1].max())
         return int(math.ceil(longest / self.period_s)) + 2
+
+    def _impulses(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(amplitudes, times) (N, 6, n) of each pose's shapers."""
+        if self._fixed is not None:
+            shape = (poses.shape[0],) + self._fixed[0].shape[1:]
+            return np.broadcast_to(self._fixed[0], shape), np.broadcast_to(self._fixed[1], shape)
+        return impulses(self.kind, *self._modes(poses))
 
     def _shape(self, buf: SetpointBlock, h: int) -> SetpointBlock:
         """Rows h.. of buf shaped, reaching back into rows 0..h−1 (the history)."""
         length = len(buf)
         k = np.arange(h, length)
-        f, z = self._modes(buf.poses[h:])
-        amps, times = impulses(self.kind, f, z)  # (N, 6, n)
+        amps, times = self._impulses(buf.poses[h:])  # (N, 6, n)
         pos = k[:, None, None] - times / self.period_s
         np.clip(pos, 0.0, length - 1, out=pos)
         i0 = np.floor(pos).astype(np.int64)
