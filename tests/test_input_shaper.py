@@ -424,3 +424,19 @@ def test_a_print_with_the_shaper_ends_on_the_commanded_pose_with_the_same_filame
     v_max = np.linalg.norm(np.diff(t0[:, :3], axis=0), axis=1).max() / PERIOD
     gap = np.min(np.linalg.norm(t1[::3, None, :3] - t0[None, :, :3], axis=2), axis=1)
     assert gap.max() <= v_max * d + 1e-9
+
+
+def test_check_verifies_the_shaped_poses(tmp_path):
+    # `cdpr-printer check` plans through machine.cfg's shaper: its checker gets the shaped stream, tail included
+    from test_print import MACHINE, square_layers
+
+    from cdpr_printer.host.preflight import check_file
+
+    gcode = square_layers(tmp_path / "sq.gcode", layers=1)
+    plain = check_file(MACHINE, gcode)
+    shaped_machine = dataclasses.replace(MACHINE, input_shaper=InputShaperConfig("ei", (20.0,) * 6, (0.1,) * 6))
+    shaped = check_file(shaped_machine, gcode)
+    tail_samples = shaped.samples - plain.samples
+    assert tail_samples > 0 and abs(shaped.print_time_s - plain.print_time_s - tail_samples * PERIOD) < 1e-9
+    assert shaped.violations == plain.violations == []
+    assert shaped.margin_min_n != plain.margin_min_n  # other poses were evaluated

@@ -2,6 +2,7 @@
 
     ShaperSettings.of(config: InputShaperConfig)   kind, freq_hz (6,), damping (6,), follow_freq, follow_damping
         .modes(machine, cache) -> ModeSource | None   FixedModes, or the pose-following ModeMap (model/modes.py)
+    shaper_for(machine, sink, cache=None) -> InputShaper   machine.cfg's shaper in front of a planner sink
     register(host)   SET_INPUT_SHAPER on the host's G-code registry
     HELP             its help text (docs/gcode.md)
 
@@ -16,7 +17,7 @@ from dataclasses import dataclass, replace
 from cdpr_printer.config.machine import InputShaperConfig
 from cdpr_printer.errors import ConfigError
 from cdpr_printer.gcode.parser import GCodeLine
-from cdpr_printer.motion.input_shaper import AXES, KINDS, MAX_DAMPING, FixedModes, OverrideModes
+from cdpr_printer.motion.input_shaper import AXES, KINDS, MAX_DAMPING, FixedModes, InputShaper, OverrideModes
 
 HELP = ("Set or report the input shaper: SHAPER_TYPE=none|zv|mzv|ei, SHAPER_FREQ_X= _Y= _Z= _A= _B= _C= (Hz), "
         "DAMPING_RATIO_X= … _C=, FOLLOW=1 (the platform's modes along the path) or 0; after the queued moves")
@@ -64,6 +65,13 @@ class ShaperSettings:
         z = "following the modes" if self.follow_damping else " ".join(
             f"{a}={x:g}" for a, x in zip(AXES, self.damping, strict=True))
         return f"input shaper: {self.kind}; frequency (Hz) {f}; damping ratio {z}"
+
+
+def shaper_for(machine, sink, cache: dict | None = None) -> InputShaper:
+    """An InputShaper set as machine.cfg `input_shaper:` says, handing its blocks to sink (a planner sink)."""
+    settings = ShaperSettings.of(machine.input_shaper)
+    return InputShaper(sink, machine.bus.period_s, settings.kind, settings.modes(machine, {} if cache is None
+                                                                                else cache))
 
 
 def register(host) -> None:

@@ -41,6 +41,7 @@ from cdpr_printer.gcode import extrusion
 from cdpr_printer.gcode.box import BOX_EPS_M, PrintingBox
 from cdpr_printer.gcode.interpreter import FollowedHeaters, GCodeInterpreter, Refusal
 from cdpr_printer.gcode.parser import read_file
+from cdpr_printer.host.input_shaping import shaper_for
 from cdpr_printer.model.interference import HeightMap, clip_to_box, penetration
 from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.pulley import tangent_points
@@ -460,8 +461,10 @@ def check_file(machine, path, robot: CableRobot | None = None, *, spacing_m: flo
     robot = robot if robot is not None else CableRobot(machine)
     checker = Checker(machine, robot, spacing_m=spacing_m, cell_m=cell_m, tolerance_m=tolerance_m,
                       layer_allowance_m=layer_allowance_m)
-    # The checker verifies every limit on the sampled output, so the planner's model only slows the moves.
-    planner = Planner.of(machine, CableRobotLimits.of(robot, reject_infeasible=False), sink=checker,
+    # The checker verifies every limit on the sampled output, so the planner's model only slows the moves;
+    # it sees the poses the drives would get: shaped by machine.cfg's input shaper
+    shaper = shaper_for(machine, checker)
+    planner = Planner.of(machine, CableRobotLimits.of(robot, reject_infeasible=False), sink=shaper,
                          source=str(path))
     interp = GCodeInterpreter.of(machine, planner, FollowedHeaters.of(machine), source=str(path),
                                  on_box_violation=checker.box_target, on_refusal=checker.refused)
@@ -473,7 +476,7 @@ def check_file(machine, path, robot: CableRobot | None = None, *, spacing_m: flo
     finite = math.isfinite
     return CheckReport(
         file=str(path), lines=interp.lines, moves=st.moves, layers=interp.state.layers,
-        print_time_s=st.print_time_s, filament_m=st.filament_m, samples=checker.samples,
+        print_time_s=st.print_time_s + shaper.tail_s, filament_m=st.filament_m, samples=checker.samples,
         checked_poses=checker.checked,
         tension_min_n=checker.tension_min_n if finite(checker.tension_min_n) else None,
         tension_max_n=checker.tension_max_n if finite(checker.tension_max_n) else None,
