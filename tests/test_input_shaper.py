@@ -78,6 +78,16 @@ def test_ei_keeps_vibration_within_five_percent_around_its_frequency(freq_hz, ze
         residual_ratio("ei", freq_hz * 0.9, zeta, design_freq_hz=freq_hz)
 
 
+@settings(max_examples=30, deadline=None)
+@given(st.sampled_from(["zv", "mzv", "ei"]), st.floats(5.0, 80.0), st.floats(0.0, 0.3), st.floats(0.6, 1.6))
+def test_the_frequency_domain_measure_agrees_with_the_time_domain_one(kind, freq_hz, zeta, off):
+    from cdpr_printer.motion.input_shaper import residual_vibration
+
+    amps, times = impulses(kind, freq_hz, zeta)
+    v = residual_vibration(amps, times, freq_hz * off, zeta)
+    assert abs(v - residual_ratio(kind, freq_hz * off, zeta, design_freq_hz=freq_hz)) < 1e-9
+
+
 @pytest.mark.parametrize("kind", ["zv", "mzv"])
 def test_an_lsim_oscillator_rests_after_the_shaped_step(kind):
     # scipy.signal's exact zero-order-hold simulation; impulse times on its 0.1 ms grid (T_d = 40 ms)

@@ -6,7 +6,8 @@
     FixedModes(freq_hz (6,), damping (6,))   a `ModeSource` (motion/protocols.py) with one mode per axis
     InputShaper(sink, period_s, kind="none", modes=None, min_freq_hz=MIN_FREQ_HZ)
         a planner sink: shapes each `SetpointBlock` and hands it on to `sink`
-        .configure(kind, modes)   at rest only (after a flush); .at_rest ; .reset() ; .tail_s ; .describe()
+        .configure(kind, modes)   at rest only (after a flush); .at_rest ; .reset() ; .tail_s
+    OverrideModes(source, freq_hz=None, damping=None)   a ModeSource with fixed frequencies or damping
 
 The families are Klipper's names for the classic shapers (Singer & Seering; Singhose): for a mode of natural
 frequency f and damping ζ, with the damped period T_d = 1 / (f √(1 − ζ²)), a shaper is a few positive impulses
@@ -15,6 +16,11 @@ A_i at t_i (Σ A_i = 1) whose response cancels the mode's residual vibration:
     ZV    V(f) = 0:                     A ∝ [1, K],          t = [0, T_d/2],            K = exp(−ζπ/√(1−ζ²))
     MZV   V(f) = 0 at 3/8-period steps: A ∝ [1, √2·K, K²],   t = [0, 3/8, 3/4]·T_d,     K = exp(−¾ζπ/√(1−ζ²))
     EI    V(f) = 5 % and dV/df(f) = 0, with V = 0 at a frequency on either side (solved below, tabled in ζ)
+
+V is the residual vibration relative to a single impulse at the last impulse's time (Singer & Seering's
+measure, which Klipper's shaper estimates use too). Undamped, EI is the closed form A = [(1+V)/4, (1−V)/2,
+(1+V)/4] at [0, ½, 1]·T_d; with damping the conditions are solved (scipy.optimize.root) on a grid of ζ and
+interpolated (V at f within 2e-5 of 5 % between grid rows). Klipper's EI uses polynomial fits in ζ instead.
 
 (MZV: the three impulse vectors 3π/4 apart cancel when A1 : A2 : A3 = r² : −2r·cos(3π/4) : 1 in the damped
 frame, r = 1/K.) The shaped trajectory of axis j is the causal convolution y(t) = Σ_i A_ij(t) x_j(t − t_ij(t))
@@ -255,17 +261,6 @@ class InputShaper:
         """Forget the history (a new planner after a stop: the stream restarts where the platform is)."""
         self._history = None
         self._moving = False
-
-    def describe(self) -> str:
-        """The setting in a line, Hz at the edge."""
-        if self.kind == "none":
-            return "input shaper: none"
-        fixed = isinstance(self.modes, FixedModes)
-        if fixed:
-            f = " ".join(f"{a}={x:g}" for a, x in zip(AXES, self.modes.freq_hz, strict=True))
-            z = " ".join(f"{a}={x:g}" for a, x in zip(AXES, self.modes.damping, strict=True))
-            return f"input shaper: {self.kind}, frequency (Hz) {f}, damping ratio {z}"
-        return f"input shaper: {self.kind}, modes following the pose ({type(self.modes).__name__})"
 
     # --- the sink ---------------------------------------------------------------------------------------
 
