@@ -450,3 +450,21 @@ def test_check_verifies_the_shaped_poses(tmp_path):
     assert tail_samples > 0 and abs(shaped.print_time_s - plain.print_time_s - tail_samples * PERIOD) < 1e-9
     assert shaped.violations == plain.violations == []
     assert shaped.margin_min_n != plain.margin_min_n  # other poses were evaluated
+
+
+def test_check_follows_set_input_shaper_in_the_file(tmp_path):
+    from test_print import MACHINE, square_layers
+
+    from cdpr_printer.host.preflight import check_file
+
+    plain = square_layers(tmp_path / "plain.gcode", layers=1)
+    text = plain.read_text()
+    shaped = tmp_path / "shaped.gcode"
+    shaped.write_text(text.replace("G21\n", "G21\nSET_INPUT_SHAPER SHAPER_TYPE=zv SHAPER_FREQ_X=25 SHAPER_FREQ_Y=25 "
+                                            "SHAPER_FREQ_Z=25\n", 1))
+    a, b = check_file(MACHINE, plain), check_file(MACHINE, shaped)
+    assert b.samples > a.samples and b.violations == []
+    bad = tmp_path / "bad.gcode"
+    bad.write_text(text.replace("G21\n", "G21\nSET_INPUT_SHAPER SHAPER_FREQ_X=-1\n", 1))
+    with pytest.raises(GCodeError, match=r"bad.gcode:4: .*SHAPER_FREQ_X=-1 must be a frequency"):
+        check_file(MACHINE, bad)

@@ -48,8 +48,7 @@ from cdpr_printer.host.homing import (
     pose_from_encoders,
     save_home,
 )
-from cdpr_printer.host.input_shaping import ShaperSettings
-from cdpr_printer.host.input_shaping import register as register_input_shaper
+from cdpr_printer.host.input_shaping import ShaperControl
 from cdpr_printer.host.job import JobState, Snapshot, load_job, restore_gcode_state, save_job
 from cdpr_printer.host.preloading import Preloading
 from cdpr_printer.host.pressure_advance import PressureAdvance
@@ -60,7 +59,6 @@ from cdpr_printer.host.world import BusLink, World, axis_speed_limits, open_driv
 from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.preload import check_preload, format_preload
 from cdpr_printer.model.robot import CableRobot, format_pose
-from cdpr_printer.motion.input_shaper import InputShaper
 from cdpr_printer.motion.planner import Planner
 from cdpr_printer.motion.trajectory import SetpointBlock, platform_to_tip
 from cdpr_printer.paths import input_file
@@ -106,10 +104,8 @@ class Host(Streaming, Heating, Preloading, HostHooks):
         self.pa = self._new_pressure_advance()
         self.planner_options: dict = {}  # Planner options of every planner made (serve bounds its look-ahead)
         # the planner's sink: the input shaper (host/input_shaping.py), then the stream
-        self.shaper_settings = ShaperSettings.of(machine.input_shaper)
-        self.mode_cache: dict = {}
-        self.shaper = InputShaper(self._on_block, self.period_s, self.shaper_settings.kind,
-                                  self.shaper_settings.modes(machine, self.mode_cache))
+        self.shaping = ShaperControl(machine, self._on_block, lambda: self.flush(), self.respond)
+        self.shaper = self.shaping.shaper
         self.planner = self._make_planner()
         self.gcode = GCodeInterpreter.of(machine, self.planner, self)
         self._register_host_commands()
@@ -496,7 +492,7 @@ class Host(Streaming, Heating, Preloading, HostHooks):
           "Set the reference cable tension LEVEL=<N> used by the tension distribution (changes free lengths)")
         r("TENSION", lambda line: self.respond(self.tension_report()),
           "Report cable tensions from motor torques and the force and moment sums (Table 6 form)")
-        register_input_shaper(self)
+        self.shaping.register(self.gcode)
         if self.world is not None and hasattr(self.world, "reset"):
             r("SIM_RESET", lambda line: self.sim_reset(),
               "Simulated bus only: put the platform back on its fixture at the home pose and calibrate there "

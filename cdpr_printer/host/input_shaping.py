@@ -2,9 +2,9 @@
 
     ShaperSettings.of(config: InputShaperConfig)   kind, freq_hz (6,), damping (6,), follow_freq, follow_damping
         .modes(machine, cache) -> ModeSource | None   FixedModes, or the pose-following ModeMap (model/modes.py)
-    shaper_for(machine, sink, cache=None) -> InputShaper   machine.cfg's shaper in front of a planner sink
-    register(host)   SET_INPUT_SHAPER on the host's G-code registry
-    HELP             its help text (docs/gcode.md)
+    ShaperControl(machine, sink, flush, respond)   machine.cfg's shaper (.shaper) in front of a planner sink
+        .register(gcode)   SET_INPUT_SHAPER on a G-code registry; .settings
+    HELP             its help text (docs/gcode.md, docs/console.md)
 
 SET_INPUT_SHAPER waits for the queued moves (the planner ends them at rest and the shaper plays its tail),
 so a change never moves the platform under samples already shaped; it applies to the moves queued after it.
@@ -67,16 +67,62 @@ class ShaperSettings:
         return f"input shaper: {self.kind}; frequency (Hz) {f}; damping ratio {z}"
 
 
-def shaper_for(machine, sink, cache: dict | None = None) -> InputShaper:
-    """An InputShaper set as machine.cfg `input_shaper:` says, handing its blocks to sink (a planner sink)."""
-    settings = ShaperSettings.of(machine.input_shaper)
-    return InputShaper(sink, machine.bus.period_s, settings.kind, settings.modes(machine, {} if cache is None
-                                                                                else cache))
+class ShaperControl:
+    """machine.cfg's input shaper in front of a planner sink, and SET_INPUT_SHAPER to change it.
 
+    flush(): makes the queued moves run (the planner's final release: the shaper then plays its tail);
+    respond(message): where the command's report goes. .shaper is the planner's sink; .settings what it is set to.
+    """
 
-def register(host) -> None:
-    """SET_INPUT_SHAPER on the host (host.shaper, host.shaper_settings, host.flush)."""
-    host.gcode.register("SET_INPUT_SHAPER", lambda line: set_input_shaper(host, line), HELP)
+    def __init__(self, machine, sink, flush, respond):
+        self.machine = machine
+        self.settings = ShaperSettings.of(machine.input_shaper)
+        self.cache: dict = {}  # the pose-following mode map, built once
+        self.shaper = InputShaper(sink, machine.bus.period_s, self.settings.kind,
+                                  self.settings.modes(machine, self.cache))
+        self.flush = flush
+        self.respond = respond
+
+    def register(self, gcode) -> None:
+        """SET_INPUT_SHAPER on a G-code registry (the host's, or `check`'s)."""
+        gcode.register("SET_INPUT_SHAPER", lambda line: self.set_input_shaper(gcode, line), HELP)
+
+    def set_input_shaper(self, gcode, line: GCodeLine) -> None:
+        names = {"SHAPER_TYPE", "FOLLOW"} | {f"{p}_{a.upper()}" for p in ("SHAPER_FREQ", "DAMPING_RATIO")
+                                             for a in AXES}
+        unknown = sorted(set(line.params) - names)
+        if unknown:
+            raise gcode.error(line, f"unknown parameter {unknown[0]}; takes SHAPER_TYPE, SHAPER_FREQ_X…_C, "
+                                    "DAMPING_RATIO_X…_C, FOLLOW (one shaper type for every axis)")
+        old = self.settings
+        if not line.params:
+            self.respond(old.describe())
+            return
+        kind = str(line.params.get("SHAPER_TYPE", old.kind)).lower()
+        if kind not in KINDS:
+            given = str(line.params["SHAPER_TYPE"])[:40]
+            raise gcode.error(line, f"SHAPER_TYPE={given!r} is not one of {', '.join(KINDS)}")
+        freq = _axis_values(gcode, line, "SHAPER_FREQ", old.freq_hz, *FREQ_RANGE_HZ, "a frequency in Hz")
+        damping = _axis_values(gcode, line, "DAMPING_RATIO", old.damping, 0.0, MAX_DAMPING, "a damping ratio")
+        follow = gcode.number(line, "FOLLOW")
+        if follow not in (None, 0.0, 1.0):
+            raise gcode.error(line, f"FOLLOW={follow:g} must be 0 or 1")
+        new = replace(old, kind=kind, freq_hz=freq, damping=damping)
+        if follow is not None:
+            new = replace(new, follow_freq=bool(follow), follow_damping=bool(follow))
+        else:  # a frequency or damping given explicitly is fixed from now on
+            if any(f"SHAPER_FREQ_{a.upper()}" in line.params for a in AXES):
+                new = replace(new, follow_freq=False)
+            if any(f"DAMPING_RATIO_{a.upper()}" in line.params for a in AXES):
+                new = replace(new, follow_damping=False)
+        try:
+            modes = new.modes(self.machine, self.cache)  # refused before anything waits or changes
+        except ConfigError as e:
+            raise gcode.error(line, str(e)) from None
+        self.flush()  # the queued moves end at rest and the shaper plays its tail
+        self.shaper.configure(new.kind, modes)
+        self.settings = new
+        self.respond(new.describe())
 
 
 def _axis_values(gcode, line: GCodeLine, prefix: str, old: tuple, lo: float, hi: float, what: str) -> tuple:
@@ -89,42 +135,3 @@ def _axis_values(gcode, line: GCodeLine, prefix: str, old: tuple, lo: float, hi:
             raise gcode.error(line, f"{prefix}_{a.upper()}={v:g} must be {what} within [{lo:g}, {hi:g}]")
         values[i] = v
     return tuple(values)
-
-
-def set_input_shaper(host, line: GCodeLine) -> None:
-    gcode = host.gcode
-    names = {"SHAPER_TYPE", "FOLLOW"} | {f"{p}_{a.upper()}" for p in ("SHAPER_FREQ", "DAMPING_RATIO") for a in AXES}
-    unknown = sorted(set(line.params) - names)
-    if unknown:
-        raise gcode.error(line, f"unknown parameter {unknown[0]}; takes SHAPER_TYPE, SHAPER_FREQ_X…_C, "
-                                "DAMPING_RATIO_X…_C, FOLLOW (one shaper type for every axis)")
-    old = host.shaper_settings
-    if not line.params:
-        host.respond(old.describe())
-        return
-    kind = line.params.get("SHAPER_TYPE", old.kind)
-    kind = str(kind).lower()
-    if kind not in KINDS:
-        given = str(line.params["SHAPER_TYPE"])[:40]
-        raise gcode.error(line, f"SHAPER_TYPE={given!r} is not one of {', '.join(KINDS)}")
-    freq = _axis_values(gcode, line, "SHAPER_FREQ", old.freq_hz, *FREQ_RANGE_HZ, "a frequency in Hz")
-    damping = _axis_values(gcode, line, "DAMPING_RATIO", old.damping, 0.0, MAX_DAMPING, "a damping ratio")
-    follow = gcode.number(line, "FOLLOW")
-    if follow not in (None, 0.0, 1.0):
-        raise gcode.error(line, f"FOLLOW={follow:g} must be 0 or 1")
-    new = replace(old, kind=kind, freq_hz=freq, damping=damping)
-    if follow is not None:
-        new = replace(new, follow_freq=bool(follow), follow_damping=bool(follow))
-    # a frequency or damping given explicitly is fixed from now on, whatever FOLLOW was
-    if any(f"SHAPER_FREQ_{a.upper()}" in line.params for a in AXES) and follow is None:
-        new = replace(new, follow_freq=False)
-    if any(f"DAMPING_RATIO_{a.upper()}" in line.params for a in AXES) and follow is None:
-        new = replace(new, follow_damping=False)
-    try:
-        modes = new.modes(host.machine, host.mode_cache)  # refused before anything waits or changes
-    except ConfigError as e:
-        raise gcode.error(line, str(e)) from None
-    host.flush()  # the queued moves end at rest and the shaper plays its tail
-    host.shaper.configure(new.kind, modes)
-    host.shaper_settings = new
-    host.respond(new.describe())

@@ -41,7 +41,7 @@ from cdpr_printer.gcode import extrusion
 from cdpr_printer.gcode.box import BOX_EPS_M, PrintingBox
 from cdpr_printer.gcode.interpreter import FollowedHeaters, GCodeInterpreter, Refusal
 from cdpr_printer.gcode.parser import read_file
-from cdpr_printer.host.input_shaping import shaper_for
+from cdpr_printer.host.input_shaping import ShaperControl
 from cdpr_printer.model.interference import HeightMap, clip_to_box, penetration
 from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.pulley import tangent_points
@@ -462,12 +462,14 @@ def check_file(machine, path, robot: CableRobot | None = None, *, spacing_m: flo
     checker = Checker(machine, robot, spacing_m=spacing_m, cell_m=cell_m, tolerance_m=tolerance_m,
                       layer_allowance_m=layer_allowance_m)
     # The checker verifies every limit on the sampled output, so the planner's model only slows the moves;
-    # it sees the poses the drives would get: shaped by machine.cfg's input shaper
-    shaper = shaper_for(machine, checker)
+    # it sees the poses the drives would get: shaped by machine.cfg's input shaper, and SET_INPUT_SHAPER
+    shaping = ShaperControl(machine, checker, lambda: planner.flush(), lambda message: None)
+    shaper = shaping.shaper
     planner = Planner.of(machine, CableRobotLimits.of(robot, reject_infeasible=False), sink=shaper,
                          source=str(path))
     interp = GCodeInterpreter.of(machine, planner, FollowedHeaters.of(machine), source=str(path),
                                  on_box_violation=checker.box_target, on_refusal=checker.refused)
+    shaping.register(interp)
     interp.run(read_file(path))
     st = planner.stats
     if st.moves == 0:
