@@ -390,7 +390,7 @@ def test_set_input_shaper_reports_changes_after_the_queued_moves_and_refuses_bad
         assert h.shaper.modes.damping[2] == 0.2
         assert said[-1].startswith("input shaper: mzv; frequency (Hz) x=35 y=33.5 z=30")
         for bad, msg in (("SHAPER_TYPE=foo", "not one of none, zv, mzv, ei"),
-                         ("SHAPER_FREQ_X=0", r"SHAPER_FREQ_X=0 must be a frequency in Hz within \[1, 500\]"),
+                         ("SHAPER_FREQ_X=0", r"SHAPER_FREQ_X=0 must be a frequency in Hz within \[5, 500\]"),
                          ("DAMPING_RATIO_B=0.7", "must be a damping ratio"), ("FOLLOW=2", "must be 0 or 1"),
                          ("SHAPER_TYPE_X=zv", "unknown parameter SHAPER_TYPE_X")):
             with pytest.raises(GCodeError, match=msg):

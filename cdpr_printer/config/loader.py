@@ -97,7 +97,7 @@ def _input_shaper(s: Section) -> InputShaperConfig:
     d = InputShaperConfig()
     cfg = InputShaperConfig(
         kind=s.get("type", choice("none", "zv", "mzv", "ei"), d.kind),
-        freq_hz=s.get("frequency", _per_axis("a frequency in Hz within [1, 500]", 1.0, 500.0), d.freq_hz),
+        freq_hz=s.get("frequency", _per_axis("a frequency in Hz within [5, 500]", 5.0, 500.0), d.freq_hz),
         damping=s.get("damping_ratio", _per_axis("a damping ratio within [0, 0.5]", 0.0, 0.5), d.damping),
     )
     s.done()

@@ -17,11 +17,19 @@ from dataclasses import dataclass, replace
 from cdpr_printer.config.machine import InputShaperConfig
 from cdpr_printer.errors import ConfigError
 from cdpr_printer.gcode.parser import GCodeLine
-from cdpr_printer.motion.input_shaper import AXES, KINDS, MAX_DAMPING, FixedModes, InputShaper, OverrideModes
+from cdpr_printer.motion.input_shaper import (
+    AXES,
+    KINDS,
+    MAX_DAMPING,
+    MIN_FREQ_HZ,
+    FixedModes,
+    InputShaper,
+    OverrideModes,
+)
 
 HELP = ("Set or report the input shaper: SHAPER_TYPE=none|zv|mzv|ei, SHAPER_FREQ_X= _Y= _Z= _A= _B= _C= (Hz), "
         "DAMPING_RATIO_X= … _C=, FOLLOW=1 (the platform's modes along the path) or 0; after the queued moves")
-FREQ_RANGE_HZ = (1.0, 500.0)  # as machine.cfg accepts (config/loader.py)
+FREQ_RANGE_HZ = (MIN_FREQ_HZ, 500.0)  # as machine.cfg accepts (config/loader.py)
 _DEFAULT = InputShaperConfig()
 
 
