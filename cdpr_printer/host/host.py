@@ -48,6 +48,7 @@ from cdpr_printer.host.homing import (
     pose_from_encoders,
     save_home,
 )
+from cdpr_printer.host.input_shaping import ShaperControl
 from cdpr_printer.host.job import JobState, Snapshot, load_job, restore_gcode_state, save_job
 from cdpr_printer.host.preloading import Preloading
 from cdpr_printer.host.pressure_advance import PressureAdvance
@@ -102,6 +103,9 @@ class Host(Streaming, Heating, Preloading, HostHooks):
         self.stats = RunStats()
         self.pa = self._new_pressure_advance()
         self.planner_options: dict = {}  # Planner options of every planner made (serve bounds its look-ahead)
+        # the planner's sink: the input shaper (host/input_shaping.py), then the stream
+        self.shaping = ShaperControl(machine, self._on_block, lambda: self.flush(), self.respond)
+        self.shaper = self.shaping.shaper
         self.planner = self._make_planner()
         self.gcode = GCodeInterpreter.of(machine, self.planner, self)
         self._register_host_commands()
@@ -124,7 +128,8 @@ class Host(Streaming, Heating, Preloading, HostHooks):
         self.homing_origin_mm = np.zeros(4)  # SET_GCODE_OFFSET (host/ui_commands.py), gcode_move.homing_origin
 
     def _make_planner(self, source: str | None = None) -> Planner:
-        return Planner.of(self.machine, CableRobotLimits.of(self.robot), sink=self._on_block, source=source,
+        self.shaper.reset()  # a new planner starts at rest where the platform is
+        return Planner.of(self.machine, CableRobotLimits.of(self.robot), sink=self.shaper, source=source,
                           **self.planner_options)
 
     def bound_lookahead(self, moves: int, commit_moves: int = 1) -> None:
@@ -487,6 +492,7 @@ class Host(Streaming, Heating, Preloading, HostHooks):
           "Set the reference cable tension LEVEL=<N> used by the tension distribution (changes free lengths)")
         r("TENSION", lambda line: self.respond(self.tension_report()),
           "Report cable tensions from motor torques and the force and moment sums (Table 6 form)")
+        self.shaping.register(self.gcode)
         if self.world is not None and hasattr(self.world, "reset"):
             r("SIM_RESET", lambda line: self.sim_reset(),
               "Simulated bus only: put the platform back on its fixture at the home pose and calibrate there "
