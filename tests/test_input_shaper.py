@@ -396,17 +396,12 @@ def test_set_input_shaper_reports_changes_after_the_queued_moves_and_refuses_bad
             with pytest.raises(GCodeError, match=msg):
                 h.run_line(f"SET_INPUT_SHAPER {bad}")
         assert h.shaper.kind == "mzv" and h.shaper.modes.freq_hz[0] == 35.0  # nothing changed
-        import importlib.util
-
-        if importlib.util.find_spec("cdpr_printer.model.modes") is None:  # the pose-following map not yet here
-            with pytest.raises(GCodeError, match=r"FOLLOW=1.*mode map|mode map"):
-                h.run_line("SET_INPUT_SHAPER FOLLOW=1")
-            assert h.shaper.kind == "mzv" and isinstance(h.shaper.modes, FixedModes)
-        else:
-            h.run_line("SET_INPUT_SHAPER FOLLOW=1 DAMPING_RATIO_X=0.1")
-            assert h.shaping.settings.follow_freq and not isinstance(h.shaper.modes, FixedModes)
-            h.run_line("SET_INPUT_SHAPER FOLLOW=0")
-            assert isinstance(h.shaper.modes, FixedModes) and h.shaper.modes.freq_hz[0] == 35.0
+        h.run_line("SET_INPUT_SHAPER FOLLOW=1 DAMPING_RATIO_X=0.1")
+        assert h.shaping.settings.follow_freq and not isinstance(h.shaper.modes, FixedModes)
+        f_follow, _ = h.shaper.modes.axis_modes(np.zeros((1, 6)))
+        assert 14.0 < f_follow[0, 0] < 16.0  # the x mode of both platforms (docs/twin.md, "Modes across the workspace")
+        h.run_line("SET_INPUT_SHAPER FOLLOW=0")
+        assert isinstance(h.shaper.modes, FixedModes) and h.shaper.modes.freq_hz[0] == 35.0
         h.run_line("G1 X-10 F6000")
         h.flush()
         assert np.allclose(h._tip_of(h.pose), h.planner.position, atol=1e-12)  # the shaped stream ended there

@@ -56,11 +56,8 @@ class ShaperSettings:
         if not (self.follow_freq or self.follow_damping):
             return FixedModes.of(self.freq_hz, self.damping)
         if "map" not in cache:
-            try:
-                from cdpr_printer.model.modes import ModeMap
-            except ImportError as e:  # the pose-following mode map is model/modes.py (issue 17 item 1)
-                raise ConfigError(f"{machine.source}: input_shaper: follow needs the platform's mode map "
-                                  f"(cdpr_printer/model/modes.py): {e}") from None
+            from cdpr_printer.model.modes import ModeMap  # built only when asked: about 0.2 s
+
             cache["map"] = ModeMap.build(machine)
         return OverrideModes(cache["map"], None if self.follow_freq else self.freq_hz,
                              None if self.follow_damping else self.damping)
