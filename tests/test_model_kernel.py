@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from machines import make_machine
 
 from cdpr_printer.model import kernel
+from cdpr_printer.model.compiled_chain import CompiledChain
 from cdpr_printer.model.robot import CableRobot
 
 pytestmark = pytest.mark.skipif(not kernel.load(), reason="numba is not installed")  # loaded: inverse uses it
@@ -115,7 +116,7 @@ def test_the_kernels_winch_and_motor_limits_follow_the_reference():
     robot.cut_length_m = robot.cut_length_m - 0.6
     robot.capacity_m = np.full(robot.n, 0.75)
     robot.torque_max_nm = 3.0
-    robot._kernel_consts = robot._pack_kernel_constants()
+    robot.compiled = CompiledChain(robot)
     p = poses_from(7, 20000, 0.48, 0.5)
     for margin_n in (0.0, 5.0):
         fast = robot._evaluate_kernel(p, None, margin_n)

@@ -29,6 +29,7 @@ _FEAS_TOL_N = 1e-9  # as tension._FEAS_TOL_N
 _THETA_TOL_RAD = 1e-12  # as robot._THETA_TOL_RAD
 _MAX_FIXED_POINT = 30
 _CHOL_MIN_PIVOT = 1e-10  # W Wᵀ pivots below this (relative to its largest diagonal) go to the QR path
+_VERTEX_TOL = 1e-9  # as tension._project_onto_polygon: a candidate this far past a line is still feasible
 
 # Loading the compiled chain costs a fixed time per process (numba's import and its cache: a few tenths of a
 # second, more on a busy machine) and about 100 MiB of memory (LLVM), which pays only where many poses follow.
@@ -64,7 +65,7 @@ def load() -> bool:
 
 
 def _bind() -> None:
-    global inverse_chain, _seg, _radius_at, _angle_for_wound, _winch_span
+    global inverse_chain, _seg, _radius_at, _angle_for_wound, _winch_span, _worst_slack, _project_onto_polygon
     import numba
 
     inline = numba.njit(inline="always", error_model="numpy")
@@ -72,6 +73,9 @@ def _bind() -> None:
     _radius_at = inline(_radius_at)
     _angle_for_wound = inline(_angle_for_wound)
     _winch_span = inline(_winch_span)
+    _worst_slack = inline(_worst_slack)
+    # the projection is not inlined: it runs for the few poses whose optimum leaves the bounds
+    _project_onto_polygon = numba.njit(error_model="numpy")(_project_onto_polygon)
     inverse_chain = numba.njit(cache=True, nogil=True, error_model="numpy")(_inverse_chain)
 
 
@@ -126,20 +130,25 @@ def _winch_span(r_e, r_p, d, psi, cfg):
     return math.sqrt(max(d * d - c * c, 0.0)) + r_p * beta
 
 
-def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
-                   anchors, pp, rot, rpl, const_len, cut_len,
-                   prof, prof_n, wrp, wd, wpsi, wcfg, span0, span_tab, layered, theta_end,
-                   es, weight_n, cog, lo, hi, tref, capacity, torque_max,
+def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic, lo, hi, torque_max, tref,
+                   cab, cabi, prof, span_tab, scal,
                    l_robot_o, l_winch_o, length_o, free_o, tension_o, theta_o, radius_o, layer_o,
-                   torque_o, wound_o, status_o, margin_o, u_o, r_o, limit_o, limit_cable_o, limit_excess_o):
-    """The whole inverse chain for N poses; see the module text. status_o: 0 done, 1 the distribution's
-    optimum is out of bounds or W Wᵀ is ill-conditioned (tensions left to the caller; winches not solved).
-    limit_o: the first winch or motor limit the pose breaks, as CableRobot._classify orders them (0 none,
-    2 unwound, 3 capacity, 4 torque), limit_cable_o the worst cable (the first of equals, as np.argmax) and
-    limit_excess_o its excess (m of cable past the clamp or the capacity, N·m over the motor; 0 for none)."""
+                   torque_o, wound_o, pose_f_o, pose_i_o, u_o, r_o):
+    """The whole inverse chain for N poses; see the module text. The machine's constants come packed by
+    `pack_constants` (cab, cabi, prof, span_tab, scal); lo, hi the tension bounds (N), torque_max N·m.
+
+    given: 0 the exact distribution, 1 the tensions tens_in (N, 8), classified against [lo, hi] as
+    CableRobot.inverse_numpy does, 2 tens_in without a tension classification (the caller has one).
+    pose_f_o (2, N): the tension margin (N) and the limit's amount; pose_i_o (3, N): status (0 done, 2 W Wᵀ is
+    not safely positive definite: nothing else is set and the caller solves the pose), the limit kind as
+    CableRobot._classify orders them (0 none, 1 tension, 2 unwound, 3 capacity, 4 torque) and its cable
+    (-1 none singled out). The amount: for a tension failure how far the tensions miss [lo, hi] (N), else
+    the worst cable's excess (mm of cable past the clamp or the capacity, N·m over the motor; 0 for none)."""
     n_pose = poses.shape[0]
-    m = anchors.shape[0]
+    m = cab.shape[1]
     want_geo = u_o.shape[0] > 0
+    es, weight_n, mm_unit = scal[0], scal[1], scal[5]
+    cog_x, cog_y, cog_z = scal[2], scal[3], scal[4]
     wmat = np.empty((6, m))
     lr = np.empty(m)
     cb_a = np.empty(m)  # cos β, sin β of each cable's frame pulley wrap
@@ -147,6 +156,9 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
     t = np.empty(m)
     mm = np.empty((6, 6))
     b = np.empty(6)
+    # the polygon projection's scratch
+    pj_z, pj_p, pj_h = np.empty((6, m)), np.empty((m, m)), np.empty((2, m))
+    pj_tp, pj_g, pj_c = np.empty(m), np.empty((2, 2 * m)), np.empty(2 * m)
     hint_w = np.zeros(m, dtype=np.int64)  # the pieces of r_e(θ) each cable was on at the last pose
     hint_t = np.zeros(m, dtype=np.int64)
     for n in range(n_pose):
@@ -158,22 +170,22 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
         r10, r11, r12 = sc * cb, sc * sb * sa + cc * ca, sc * sb * ca - cc * sa
         r20, r21, r22 = -sb, cb * sa, cb * ca
         for i in range(m):
-            ax, ay, az = anchors[i, 0], anchors[i, 1], anchors[i, 2]
+            ax, ay, az = cab[0, i], cab[1, i], cab[2, i]
             rx = r00 * ax + r01 * ay + r02 * az
             ry = r10 * ax + r11 * ay + r12 * az
             rz = r20 * ax + r21 * ay + r22 * az
-            dx = rx + poses[n, 0] - pp[i, 0]
-            dy = ry + poses[n, 1] - pp[i, 1]
-            dz = rz + poses[n, 2] - pp[i, 2]
-            x = rot[i, 0, 0] * dx + rot[i, 0, 1] * dy + rot[i, 0, 2] * dz
-            y = rot[i, 1, 0] * dx + rot[i, 1, 1] * dy + rot[i, 1, 2] * dz
-            z = rot[i, 2, 0] * dx + rot[i, 2, 1] * dy + rot[i, 2, 2] * dz
+            dx = rx + poses[n, 0] - cab[3, i]
+            dy = ry + poses[n, 1] - cab[4, i]
+            dz = rz + poses[n, 2] - cab[5, i]
+            x = cab[6, i] * dx + cab[7, i] * dy + cab[8, i] * dz
+            y = cab[9, i] * dx + cab[10, i] * dy + cab[11, i] * dz
+            z = cab[12, i] * dx + cab[13, i] * dy + cab[14, i] * dz
             rho = math.sqrt(x * x + y * y)
             if rho > 0.0:
                 calp, salp = x / rho, y / rho
             else:  # arctan2(0, 0) = 0
                 calp, salp = 1.0, 0.0
-            rp = rpl[i]
+            rp = cab[15, i]
             mx = rho - rp
             d = math.sqrt(mx * mx + z * z)
             q1 = min(max(z / d, -1.0), 1.0)
@@ -193,9 +205,9 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
             u2 = -sx2 * inv
             uzp = -sz * inv
             uxp, uyp = calp * u2, salp * u2
-            ux = rot[i, 0, 0] * uxp + rot[i, 1, 0] * uyp + rot[i, 2, 0] * uzp
-            uy = rot[i, 0, 1] * uxp + rot[i, 1, 1] * uyp + rot[i, 2, 1] * uzp
-            uz = rot[i, 0, 2] * uxp + rot[i, 1, 2] * uyp + rot[i, 2, 2] * uzp
+            ux = cab[6, i] * uxp + cab[9, i] * uyp + cab[12, i] * uzp
+            uy = cab[7, i] * uxp + cab[10, i] * uyp + cab[13, i] * uzp
+            uz = cab[8, i] * uxp + cab[11, i] * uyp + cab[14, i] * uzp
             wmat[0, i] = ux
             wmat[1, i] = uy
             wmat[2, i] = uz
@@ -211,20 +223,31 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
             beta = math.atan2(sb_a[i], cb_a[i])
             if beta < 0.0:
                 beta += 2.0 * math.pi
-            lr[i] = rpl[i] * beta + lr[i]
+            lr[i] = cab[15, i] * beta + lr[i]
             l_robot_o[n, i] = lr[i]
         status = 0
+        t_kind_cable = -2  # the tensions' own verdict: -2 within the bounds, else kind 1 with that cable
         if given:
             for i in range(m):
                 t[i] = tens_in[n, i]
+            if given == 1:  # as inverse_numpy: feasible within [lo, hi], limiting the cables at or past one
+                off = False
+                for i in range(m):
+                    off = off or t[i] < lo or t[i] > hi
+                if off:
+                    t_kind_cable = -1
+                    for i in range(m):
+                        if t[i] <= lo or t[i] >= hi:
+                            t_kind_cable = i
+                            break
         else:
             # b = W t_ref + w_ext; M = W Wᵀ
             if has_wext:
                 for k in range(6):
                     b[k] = w_ext_in[n, k]
             else:  # gravity about the platform origin: F = (0, 0, −m g), M = (R cog) × F
-                cgx = r00 * cog[0] + r01 * cog[1] + r02 * cog[2]
-                cgy = r10 * cog[0] + r11 * cog[1] + r12 * cog[2]
+                cgx = r00 * cog_x + r01 * cog_y + r02 * cog_z
+                cgy = r10 * cog_x + r11 * cog_y + r12 * cog_z
                 fz = -weight_n
                 b[0] = 0.0
                 b[1] = 0.0
@@ -253,7 +276,7 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
                 for j in range(k):
                     s -= mm[k, j] * mm[k, j]
                 if s <= _CHOL_MIN_PIVOT * scale_d:
-                    status = 1
+                    status = 2
                     break
                 piv = math.sqrt(s)
                 mm[k, k] = piv
@@ -273,33 +296,35 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
                     for j in range(k + 1, 6):
                         s -= mm[j, k] * b[j]
                     b[k] = s / mm[k, k]
+                outside = False
                 for i in range(m):
                     s = tref[i]
                     for k in range(6):
                         s -= wmat[k, i] * b[k]
                     t[i] = s
-                    if s < lo - _FEAS_TOL_N or s > hi + _FEAS_TOL_N:
-                        status = 1
-        status_o[n] = status
+                    outside = outside or s < lo - _FEAS_TOL_N or s > hi + _FEAS_TOL_N
+                if outside:  # tension.exact's projection onto the polygon, its verdict and limiting cable
+                    t_kind_cable = _project_onto_polygon(wmat, mm, t, tref, lo, hi, pj_z, pj_p, pj_h, pj_tp, pj_g, pj_c)
+        pose_i_o[0, n] = status
         if status:
             continue
         marg = np.inf
         for i in range(m):
             marg = min(marg, t[i] - lo, hi - t[i])
-        margin_o[n] = marg
+        pose_f_o[0, n] = marg
         for i in range(m):
             ti = t[i]
             tension_o[n, i] = ti
             sc_e = es / (ti + es) if elastic else 1.0
-            outer = const_len[i] + lr[i]
-            target = cut_len[i] - outer * sc_e
-            k_n = prof_n[i]
+            outer = cab[16, i] + lr[i]
+            target = cab[17, i] - outer * sc_e
+            k_n = cabi[0, i]
             # no array is bound to a new name inside the pose loop: each such binding costs numba an atomic
             # reference count pair (NRT_incref/decref), which took a third of this loop's time
-            rp, d, psi, cfg = wrp[i], wd[i], wpsi[i], wcfg[i]
+            rp, d, psi, cfg = cab[18, i], cab[19, i], cab[20, i], cabi[1, i]
             # the span is remembered with its radius: on a flat piece of r_e(θ) it is not computed again
             r_last = prof[1, i, 0]
-            lw = span0[i]
+            lw = cab[21, i]
             th, kw = _angle_for_wound(prof, i, k_n, target - sc_e * lw, hint_w[i])
             done = False
             kt = hint_t[i]
@@ -335,30 +360,177 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic,
             length_o[n, i] = length
             free_o[n, i] = length * sc_e
             torque_o[n, i] = ti * r
-            if layered[i]:
-                layer_o[n, i] = max(int(math.floor((th - theta_end[i]) / (2.0 * math.pi))) + 1, 0)
+            if cabi[2, i]:
+                layer_o[n, i] = max(int(math.floor((th - cab[22, i]) / (2.0 * math.pi))) + 1, 0)
             else:
                 layer_o[n, i] = 0
-        # the limits in _classify's order: −wound > 0, wound − capacity > 0, torque − torque_max > 0
+        # the limits in _classify's order: tension, −wound > 0, wound − capacity > 0, torque − torque_max > 0
         kind = 0
         worst = -1
         excess = 0.0
-        for code in range(2, 5):
-            for i in range(m):
-                if code == 2:
-                    e = -wound_o[n, i]
-                elif code == 3:
-                    e = wound_o[n, i] - capacity[i]
-                else:
-                    e = torque_o[n, i] - torque_max
-                if worst < 0 or e > excess:
-                    worst, excess = i, e
-            if excess > 0.0:
-                kind = code
+        if t_kind_cable > -2:
+            kind, worst, excess = 1, t_kind_cable, max(-marg, 0.0)
+        else:
+            for code in range(2, 5):
+                for i in range(m):
+                    if code == 2:
+                        e = -wound_o[n, i]
+                    elif code == 3:
+                        e = wound_o[n, i] - cab[23, i]
+                    else:
+                        e = torque_o[n, i] - torque_max
+                    if worst < 0 or e > excess:
+                        worst, excess = i, e
+                if excess > 0.0:
+                    kind = code
+                    excess = excess / mm_unit if code < 4 else excess
+                    break
+                worst = -1
+        pose_i_o[1, n] = kind
+        pose_i_o[2, n] = worst
+        pose_f_o[1, n] = excess if kind else 0.0
+
+
+def _worst_slack(g, c, k_n, x, y, stop):
+    """max_k g_k·(x, y) − c_k over the polygon's k_n lines, given up as soon as it passes `stop`."""
+    worst = -np.inf
+    for k in range(k_n):
+        s = g[0, k] * x + g[1, k] * y - c[k]
+        if s > worst:
+            worst = s
+            if worst > stop:
                 break
-            worst = -1
-        limit_o[n] = kind
-        limit_cable_o[n] = worst
-        limit_excess_o[n] = excess if kind else 0.0
+    return worst
 
 
+def _project_onto_polygon(wmat, chol, t, tref, lo, hi, z, pm, h, tp, g, c):
+    """tension.exact's projection for one pose whose optimum t (m,) leaves [lo, hi]: the same candidates (λ*
+    projected onto each of the 2m lines, then the lines' pairwise intersections, in the same order) and the
+    same choice (the nearest feasible one; else the least violating). t becomes those tensions. Returns -2
+    if they are within the bounds, else the first cable of the conflicting bounds (-1 if none).
+
+    The null-space basis H comes from P = I − Wᵀ(W Wᵀ)⁻¹W = I − ZᵀZ, Z = L⁻¹W with the chain's Cholesky
+    factor L, not from a QR: H differs from tension.exact's by a rotation of the λ plane, which moves
+    neither the polygon's lines nor the nearest point in tension space."""
+    m = t.shape[0]
+    for i in range(m):
+        for k in range(6):
+            s = wmat[k, i]
+            for j in range(k):
+                s -= chol[k, j] * z[j, i]
+            z[k, i] = s / chol[k, k]
+    for i in range(m):
+        for j in range(i, m):
+            s = 1.0 if i == j else 0.0
+            for k in range(6):
+                s -= z[k, i] * z[k, j]
+            pm[i, j] = s
+            pm[j, i] = s
+    for i in range(m):  # the minimum-norm particular solution t_p = t − P t_ref
+        s = t[i]
+        for j in range(m):
+            s -= pm[i, j] * tref[j]
+        tp[i] = s
+    # H: P's largest column, normalised, then the column that keeps most of its length once that one is
+    # taken out (|P e_j|² = P_jj), Gram–Schmidt done twice
+    j1 = 0
+    for j in range(1, m):
+        if pm[j, j] > pm[j1, j1]:
+            j1 = j
+    s = 0.0
+    for i in range(m):
+        s += pm[i, j1] * pm[i, j1]
+    s = math.sqrt(s)
+    for i in range(m):
+        h[0, i] = pm[i, j1] / s
+    j2 = -1
+    best = -1.0
+    for j in range(m):
+        if j != j1:
+            left = pm[j, j] - h[0, j] * h[0, j]
+            if left > best:
+                j2, best = j, left
+    for i in range(m):
+        h[1, i] = pm[i, j2]
+    for _ in range(2):
+        s = 0.0
+        for i in range(m):
+            s += h[0, i] * h[1, i]
+        for i in range(m):
+            h[1, i] -= s * h[0, i]
+    s = 0.0
+    for i in range(m):
+        s += h[1, i] * h[1, i]
+    s = math.sqrt(s)
+    for i in range(m):
+        h[1, i] /= s
+    l0 = 0.0
+    l1 = 0.0
+    for i in range(m):
+        l0 += h[0, i] * (tref[i] - tp[i])
+        l1 += h[1, i] * (tref[i] - tp[i])
+    # the 2m half-planes g·λ ≤ c of lo ≤ t_p + Hλ ≤ hi, |g| = 1 (tension._polygon_lines)
+    k_n = 2 * m
+    for k in range(m):
+        nrm = math.sqrt(h[0, k] * h[0, k] + h[1, k] * h[1, k])
+        if nrm < 1e-12:
+            nrm = 1e-12
+        g[0, k] = h[0, k] / nrm
+        g[1, k] = h[1, k] / nrm
+        c[k] = (hi - tp[k]) / nrm
+        g[0, k + m] = -h[0, k] / nrm
+        g[1, k + m] = -h[1, k] / nrm
+        c[k + m] = (tp[k] - lo) / nrm
+    # the nearest feasible candidate (the first of equals, as np.argmin)
+    best = np.inf
+    bx = by = 0.0
+    for q in range(k_n):
+        viol = g[0, q] * l0 + g[1, q] * l1 - c[q]
+        x = l0 - viol * g[0, q]
+        y = l1 - viol * g[1, q]
+        d = (x - l0) ** 2 + (y - l1) ** 2
+        if d < best and _worst_slack(g, c, k_n, x, y, _VERTEX_TOL) <= _VERTEX_TOL:
+            best, bx, by = d, x, y
+    for p in range(k_n):
+        for q in range(p + 1, k_n):
+            if q - p == m:  # a cable's two parallel bounds
+                continue
+            det = g[0, p] * g[1, q] - g[1, p] * g[0, q]
+            if abs(det) <= 1e-12:
+                continue
+            x = (c[p] * g[1, q] - c[q] * g[1, p]) / det
+            y = (g[0, p] * c[q] - g[0, q] * c[p]) / det
+            d = (x - l0) ** 2 + (y - l1) ** 2
+            if d < best and _worst_slack(g, c, k_n, x, y, _VERTEX_TOL) <= _VERTEX_TOL:
+                best, bx, by = d, x, y
+    found = best < np.inf
+    least = np.inf
+    if not found:  # no feasible point: the least violating candidate (the first of equals)
+        for q in range(k_n):
+            viol = g[0, q] * l0 + g[1, q] * l1 - c[q]
+            x = l0 - viol * g[0, q]
+            y = l1 - viol * g[1, q]
+            w = _worst_slack(g, c, k_n, x, y, np.inf)
+            if w < least:
+                least, bx, by = w, x, y
+        for p in range(k_n):
+            for q in range(p + 1, k_n):
+                if q - p == m:
+                    continue
+                det = g[0, p] * g[1, q] - g[1, p] * g[0, q]
+                if abs(det) <= 1e-12:
+                    continue
+                x = (c[p] * g[1, q] - c[q] * g[1, p]) / det
+                y = (g[0, p] * c[q] - g[0, q] * c[p]) / det
+                w = _worst_slack(g, c, k_n, x, y, np.inf)
+                if w < least:
+                    least, bx, by = w, x, y
+    for i in range(m):
+        t[i] = tp[i] + h[0, i] * bx + h[1, i] * by
+    if found:
+        return -2
+    for i in range(m):  # the cables whose bounds are tight at the least violating point
+        if (g[0, i] * bx + g[1, i] * by - c[i] >= least - _VERTEX_TOL
+                or g[0, i + m] * bx + g[1, i + m] * by - c[i + m] >= least - _VERTEX_TOL):
+            return i
+    return -1

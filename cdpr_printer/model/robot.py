@@ -33,6 +33,7 @@ from cdpr_printer.config.machine import GRAVITY_M_S2, Machine
 from cdpr_printer.errors import WorkspaceError
 from cdpr_printer.model import kernel
 from cdpr_printer.model import tension as tension_mod
+from cdpr_printer.model.compiled_chain import CompiledChain
 from cdpr_printer.model.pulley import pulley_geometry, tangent_points
 from cdpr_printer.model.winch import layer_index, max_winding_angle, radius_profile, winch_span
 from cdpr_printer.pose import angular_velocity, as_poses, rotation_components
@@ -152,40 +153,7 @@ class CableRobot:
         self.method = lim.method
         self.torque_max_nm = machine.motor.torque_max_nm
         self.use_kernel = kernel.available()  # the compiled chain (kernel.py); False: the numpy reference path
-        self._kernel_consts = self._pack_kernel_constants()
-
-    def _pack_kernel_constants(self):
-        """The per-cable constants of the compiled chain, as contiguous arrays (profiles padded to one length)."""
-        k_max = max(len(p.theta) for p in self.profiles)
-        prof = np.zeros((3, self.n, k_max))
-        for i, pr in enumerate(self.profiles):
-            for row, a in zip(prof, (pr.theta, pr.radius, pr.wound), strict=True):
-                row[i, :len(a)] = a
-                row[i, len(a):] = a[-1]
-        # each piece's slope dr_e/dθ, by the expression np.interp and RadiusProfile use (the same values)
-        slope = np.zeros((self.n, k_max))
-        for i, pr in enumerate(self.profiles):
-            slope[i, :len(pr.theta) - 1] = (pr.radius[1:] - pr.radius[:-1]) / (pr.theta[1:] - pr.theta[:-1])
-        mx = self.disk_centre[:, 0] - self.winch_r_p
-        cables = self.machine.cables
-        plat = self.machine.platform
-        c = np.ascontiguousarray
-        winches = list(zip(self.winch_r_p, self.disk_centre, self.configuration, strict=True))
-        # in the order of kernel.inverse_chain's arguments, from `anchors` to `cog`
-        return (
-            c(self.anchors, dtype=float), c(self.pulley_points_m), c(self.rot, dtype=float), c(self.r_p[:, 0]),
-            c(self.const_length_m, dtype=float), c(self.cut_length_m, dtype=float),
-            c(np.concatenate([prof, slope[None]])),  # (4, 8, K): θ, r_e, wound, slope
-            np.array([len(p.theta) for p in self.profiles], dtype=np.int64),
-            c(self.winch_r_p, dtype=float), np.hypot(mx, self.disk_centre[:, 1]),
-            np.arctan2(self.disk_centre[:, 1], mx), np.array(self.configuration, dtype=np.int64),
-            np.array([winch_span(p.radius[0], rp, e[0], e[1], cfg)[0]  # span at the clamp radius
-                      for p, (rp, e, cfg) in zip(self.profiles, winches, strict=True)]),
-            np.array([winch_span(row, rp, e[0], e[1], cfg)[0]  # span at each breakpoint radius
-                      for row, (rp, e, cfg) in zip(prof[1], winches, strict=True)]),
-            np.array([cb.winch.kind == "layered" for cb in cables]),
-            np.array([cb.winch.theta_end_rad for cb in cables], dtype=float),
-            float(self.es_n), float(plat.mass_kg * GRAVITY_M_S2), np.array(plat.cog_m, dtype=float))
+        self.compiled = CompiledChain(self)
 
     # --- winding radius and tension from torque ------------------------------------------------------
 
@@ -349,87 +317,22 @@ class CableRobot:
         _numpy_poses += n_poses
         return _numpy_poses > kernel.LOAD_AFTER_POSES and kernel.load()
 
-    def _run_kernel(self, p, tensions, w_ext, elastic, lo, hi, t_ref, want_geo=False):
-        """kernel.inverse_chain over (N, 6) poses p: a dict of its (N, 8) outputs, status and margin (N,), and
-        with want_geo u and r (N, 8, 3)."""
-        n = p.shape[0]
-        m = self.n
-        out = {k: np.empty((n, m)) for k in ("l_robot", "l_winch", "length", "free", "tension", "theta",
-                                             "radius", "torque", "wound")}
-        out["layer"] = np.empty((n, m), dtype=np.int64)
-        out["status"] = np.empty(n, dtype=np.int8)
-        out["margin"] = np.empty(n)
-        out["limit"] = np.empty(n, dtype=np.int8)
-        out["limit_cable"] = np.empty(n, dtype=np.int64)
-        out["limit_excess"] = np.empty(n)
-        gshape = (n, m, 3) if want_geo else (0, m, 3)
-        out["u"], out["r"] = np.empty(gshape), np.empty(gshape)
-        given = tensions is not None
-        tens = np.ascontiguousarray(tensions, dtype=float) if given else np.empty((0, m))
-        has_wext = w_ext is not None
-        wext = np.ascontiguousarray(w_ext, dtype=float) if has_wext else np.empty((0, 6))
-        tref = np.ascontiguousarray(np.broadcast_to(np.asarray(t_ref, dtype=float), (m,)))
-        c = self._kernel_consts
-        kernel.inverse_chain(
-            np.ascontiguousarray(p), tens, wext, given, has_wext, bool(elastic), *c, float(lo), float(hi), tref,
-            np.ascontiguousarray(self.capacity_m, dtype=float), float(self.torque_max_nm),
-            out["l_robot"], out["l_winch"], out["length"], out["free"], out["tension"], out["theta"],
-            out["radius"], out["layer"], out["torque"], out["wound"], out["status"], out["margin"],
-            out["u"], out["r"], out["limit"], out["limit_cable"], out["limit_excess"])
-        return out
-
-    def _kernel_tensions(self, p, accel, extra_wrench, elastic, margin_n, want_geo=False):
-        """The compiled chain with the exact distribution; the poses whose optimum leaves the bounds get
-        `tension.exact` (the projection onto the polygon) and a second kernel pass with those tensions.
-        Returns (out, feasible (N,), margin (N,), limiting (N, 8), set only where the optimum was projected: a
-        pose the kernel finished is feasible, and _kernel_classify reads limiting only where one is not)."""
-        lo, hi = self.t_min_n + margin_n, self.t_max_n - margin_n
-        t_ref = np.clip(self.t_ref_n, lo, hi)
-        w_ext = None
-        if accel is not None or extra_wrench is not None:
-            w_ext = self.external_wrench(p, accel, extra_wrench)
-        out = self._run_kernel(p, None, w_ext, elastic, lo, hi, t_ref, want_geo)
-        n = p.shape[0]
-        feasible = np.ones(n, dtype=bool)
-        margin = out["margin"]
-        t = out["tension"]
-        limiting = np.zeros(t.shape, dtype=bool)
-        bad = np.flatnonzero(out["status"])
-        if bad.size:
-            pb = p[bad]
-            g, (rx, ry, rz) = self.geometry(pb)
-            w = tension_mod.wrench_matrix(g.ux, g.uy, g.uz, rx, ry, rz)
-            wb = w_ext[bad] if w_ext is not None else self.external_wrench(pb)
-            tr = tension_mod.exact(w, wb, lo, hi, t_ref)
-            again = self._run_kernel(pb, tr.tension_n, None, elastic, lo, hi, t_ref, want_geo)
-            for k, v in again.items():
-                if k not in ("status", "margin") and v.shape[0]:
-                    out[k][bad] = v
-            feasible[bad] = tr.feasible
-            margin[bad] = tr.margin_n
-            limiting[bad] = tr.limiting
-        return out, feasible, margin, limiting
-
     def _inverse_kernel(self, poses, elastic, accel, extra_wrench, tensions_n) -> InverseResult:
         p = as_poses(poses)
         if tensions_n is None:
-            out, feasible, margin, limiting = self._kernel_tensions(p, accel, extra_wrench, elastic, 0.0)
+            w_ext = None
+            if accel is not None or extra_wrench is not None:
+                w_ext = self.external_wrench(p, accel, extra_wrench)
+            out = self.compiled.chain(p, w_ext, elastic, 0.0)
         else:
-            t = np.broadcast_to(np.asarray(tensions_n, dtype=float), (len(p), self.n))
-            out = self._run_kernel(p, t, None, elastic, self.t_min_n, self.t_max_n, self.t_ref_n)
-            feasible = np.all((t >= self.t_min_n) & (t <= self.t_max_n), axis=1)
-            margin = np.minimum(t - self.t_min_n, self.t_max_n - t).min(axis=1)
-            limiting = np.zeros(t.shape, dtype=bool)  # read by _kernel_classify only where not feasible
-            off = np.flatnonzero(~feasible)
-            limiting[off] = (t[off] <= self.t_min_n) | (t[off] >= self.t_max_n)
-        wound, torque = out["wound"], out["torque"]
-        kind, _cable, _amount = self._kernel_classify(out, feasible, limiting, None)
-        reason = self._reason_texts(kind)
+            out = self.compiled.given(p, tensions_n, elastic)
+        kind = out["kind"]
         return InverseResult(
             l_robot_m=out["l_robot"], l_winch_m=out["l_winch"], length_m=out["length"],
             free_length_m=out["free"] if elastic else out["length"], tension_n=out["tension"],
-            motor_angle_rad=out["theta"], radius_m=out["radius"], layer=out["layer"], torque_nm=torque,
-            wound_m=wound, feasible=kind == 0, margin_n=margin, reason=reason)  # reason '' exactly where kind 0
+            motor_angle_rad=out["theta"], radius_m=out["radius"], layer=out["layer"], torque_nm=out["torque"],
+            wound_m=out["wound"], feasible=kind == 0, margin_n=out["margin"],
+            reason=self._reason_texts(kind))  # reason '' exactly where kind 0
 
     def inverse_numpy(self, poses, elastic: bool = True, accel=None, extra_wrench=None,
                       tensions_n: np.ndarray | None = None) -> InverseResult:
@@ -458,16 +361,6 @@ class CableRobot:
             tension_n=t, motor_angle_rad=theta.T, radius_m=radius.T, layer=layer.T, torque_nm=torque.T,
             wound_m=wound.T, feasible=reason == "", margin_n=margin, reason=reason)
 
-    def _kernel_classify(self, out, tension_ok, limiting, margin_n):
-        """_classify for the compiled chain: the kernel has found each pose's first winch or motor limit
-        (out["limit"], its cable and excess); a tension failure comes before them. margin_n None: amounts of
-        tension failures are not wanted (inverse)."""
-        kind, cable, amount = out["limit"], out["limit_cable"], out["limit_excess"]
-        in_mm = np.flatnonzero((kind == 2) | (kind == 3))
-        amount[in_mm] /= MM
-        _mark_tension_failures(kind, cable, amount, tension_ok, limiting, margin_n)
-        return kind, cable, amount
-
     def _classify(self, tension_ok, limiting, margin_n, wound, torque):
         """The first limit each pose breaks, in the order tension, unwound, capacity, torque: kind code
         (N,) into LIMIT_KINDS, the limiting cable (N,) (-1 if none is singled out) and the amount (N,)."""
@@ -475,7 +368,7 @@ class CableRobot:
         kind = np.zeros(n, dtype=np.int8)
         cable = np.full(n, -1)
         amount = np.zeros(n)
-        _mark_tension_failures(kind, cable, amount, tension_ok, limiting, margin_n)
+        tension_mod.mark_tension_failures(kind, cable, amount, tension_ok, limiting, margin_n)
         capacity = self.capacity_m[:, None]
         for code, excess, unit in ((2, -wound, MM), (3, wound - capacity, MM),
                                    (4, torque - self.torque_max_nm, 1.0)):
@@ -504,16 +397,14 @@ class CableRobot:
         p = as_poses(poses)
         m = self.margin_n if margin_n is None else margin_n
         want = velocities is not None
-        out, feasible, margin, limiting = self._kernel_tensions(p, None, None, True, m, want_geo=want)
-        torque = out["torque"]
-        kind, cable, amount = self._kernel_classify(out, feasible, limiting, margin)
+        out = self.compiled.chain(p, None, True, m, want_geo=want)
         rates = None
         if want:
             q = as_poses(velocities)
             u, r = out["u"], out["r"]  # (N, 8, 3)
             v = q[:, None, :3] + np.cross(angular_velocity(p, q)[:, None, :], r)
             rates = np.einsum("nij,nij->ni", u, v) / out["radius"]  # winding in at −dl/dt / r_e
-        return kind, cable, amount, margin + m, out["tension"], torque, rates
+        return out["kind"], out["cable"], out["amount"], out["margin"] + m, out["tension"], out["torque"], rates
 
     def _evaluate_numpy(self, poses, velocities, margin_n):
         p = as_poses(poses)
@@ -610,15 +501,3 @@ def format_pose(pose) -> str:
     return (f"X{p[0] / MM:.3f} Y{p[1] / MM:.3f} Z{p[2] / MM:.3f} "
             f"A{p[3] / DEG:.3f} B{p[4] / DEG:.3f} C{p[5] / DEG:.3f}")
 
-
-def _mark_tension_failures(kind, cable, amount, tension_ok, limiting, margin_n) -> None:
-    """A tension failure is a pose's first limit (kind 1): its cable the first one flagged as limiting (-1 if
-    none is singled out), its amount how far the best tensions miss the bounds (0 when margin_n is None)."""
-    bad = ~tension_ok
-    if not bad.any():
-        return
-    idx = np.flatnonzero(bad)
-    flagged = limiting[idx]
-    kind[idx] = 1
-    cable[idx] = np.where(flagged.any(axis=1), np.argmax(flagged, axis=1), -1)
-    amount[idx] = 0.0 if margin_n is None else np.maximum(-margin_n[idx], 0.0)

@@ -154,3 +154,17 @@ def gravity_wrench(mass_kg: float, cog_world_m: np.ndarray, g: float = 9.81) -> 
     f = np.zeros_like(cog_world_m)
     f[:, 2] = -mass_kg * g
     return np.concatenate([f, np.cross(cog_world_m, f)], axis=1)
+
+
+def mark_tension_failures(kind, cable, amount, tension_ok, limiting, margin_n) -> None:
+    """Into a robot's limit arrays (N,) (kind codes as CableRobot.LIMIT_KINDS): a tension failure is a pose's
+    first limit (kind 1), its cable the first one flagged as limiting (-1 if none is singled out), its amount
+    how far the best tensions miss the bounds (0 when margin_n is None)."""
+    bad = ~tension_ok
+    if not bad.any():
+        return
+    idx = np.flatnonzero(bad)
+    flagged = limiting[idx]
+    kind[idx] = 1
+    cable[idx] = np.where(flagged.any(axis=1), np.argmax(flagged, axis=1), -1)
+    amount[idx] = 0.0 if margin_n is None else np.maximum(-margin_n[idx], 0.0)
