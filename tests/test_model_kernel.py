@@ -126,3 +126,55 @@ def test_the_kernels_winch_and_motor_limits_follow_the_reference():
         np.testing.assert_array_equal(fast[1], ref[1], err_msg="cable")
         np.testing.assert_allclose(fast[2], ref[2], rtol=1e-10, atol=1e-9, err_msg="amount")
     assert_same_inverse(robot.inverse(p), robot.inverse_numpy(p))
+
+
+def unconstrained_optimum(robot, p, lo, hi):
+    """The balancing tensions nearest to t_ref, t_ref − Wᵀ(W Wᵀ)⁻¹(W t_ref + w_ext), by numpy's lstsq."""
+    w = robot.wrench_matrix(p)
+    w_ext = robot.external_wrench(p)
+    t_ref = np.broadcast_to(np.clip(robot.t_ref_n, lo, hi), (robot.n,))
+    rhs = np.einsum("nij,j->ni", w, t_ref) + w_ext
+    y = np.stack([np.linalg.lstsq(wi @ wi.T, ri, rcond=None)[0] for wi, ri in zip(w, rhs, strict=True)])
+    return t_ref - np.einsum("nij,ni->nj", w, y)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), key=st.sampled_from(sorted(ROBOTS)), margin_n=st.floats(0.0, 47.0),
+       reach=st.sampled_from([0.05, 0.2, 0.4]), tilt=st.sampled_from([0.02, 0.1, 0.3]))
+def test_the_compiled_projection_onto_the_tension_polygon_equals_tension_exact(seed, key, margin_n, reach, tilt):
+    """Where the optimum leaves [t_min + margin, t_max − margin] (the bounds shrunk up to an empty polygon):
+    the kernel's projection gives tension.exact's tensions within 1e-9 N, its verdict and its limiting cable."""
+    robot = ROBOTS[key]
+    p = poses_from(seed, 200, reach, tilt)
+    out = robot.compiled.chain(p, None, True, margin_n)
+    ref = robot.tensions(p, margin_n=margin_n)
+    np.testing.assert_allclose(out["tension"], ref.tension_n, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(out["kind"] == 1, ~ref.feasible)
+    off = np.flatnonzero(~ref.feasible)
+    flagged = ref.limiting[off]
+    np.testing.assert_array_equal(out["cable"][off], np.where(flagged.any(axis=1), np.argmax(flagged, axis=1), -1))
+    np.testing.assert_allclose(out["margin"], ref.margin_n, rtol=0, atol=1e-9)
+
+
+def test_the_projection_tests_reach_projected_optima_and_empty_polygons():
+    """The poses and margins above include optima projected onto the polygon and polygons with no point at
+    all, and the projected tensions balance the wrench (W t = −w_ext, checked with numpy)."""
+    robot = ROBOTS[("init_x", "layered")]
+    p = poses_from(11, 4000, 0.4, 0.3)
+    seen = set()
+    for margin_n in (0.0, 20.0, 44.0):
+        lo, hi = robot.t_min_n + margin_n, robot.t_max_n - margin_n
+        opt = unconstrained_optimum(robot, p, lo, hi)
+        outside = np.any((opt < lo - 1e-9) | (opt > hi + 1e-9), axis=1)
+        out = robot.compiled.chain(p, None, True, margin_n)
+        found = outside & (out["kind"] != 1)
+        seen |= {"projected"} if found.any() else set()
+        seen |= {"empty"} if (out["kind"] == 1).any() else set()
+        t = out["tension"][found]
+        assert np.all((t >= lo - 1e-9) & (t <= hi + 1e-9))
+        residual = np.einsum("nij,nj->ni", robot.wrench_matrix(p[found]), t) + robot.external_wrench(p[found])
+        assert np.abs(residual).max(initial=0.0) < 1e-9
+        # no point of the polygon is nearer t_ref: the projection is at least as near as the optimum's clip
+        t_ref = np.clip(robot.t_ref_n, lo, hi)
+        assert np.all(np.linalg.norm(t - t_ref, axis=1) >= np.linalg.norm(opt[found] - t_ref, axis=1) - 1e-9)
+    assert seen == {"projected", "empty"}
