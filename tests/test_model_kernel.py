@@ -178,3 +178,27 @@ def test_the_projection_tests_reach_projected_optima_and_empty_polygons():
         t_ref = np.clip(robot.t_ref_n, lo, hi)
         assert np.all(np.linalg.norm(t - t_ref, axis=1) >= np.linalg.norm(opt[found] - t_ref, axis=1) - 1e-9)
     assert seen == {"projected", "empty"}
+
+
+def test_a_result_kept_is_never_overwritten_and_a_dropped_ones_memory_is_reused():
+    """The compiled chain reuses the output arrays of its last large call (compiled_chain._outputs) only where
+    nothing holds them: a kept result, or a view of one of its fields, keeps its values through later calls."""
+    robot = CableRobot(make_machine("init_x"))
+    p1, p2 = poses_from(12, 5000, 0.1, 0.05), poses_from(13, 5000, 0.1, 0.05)
+    first = robot.inverse(p1)
+    kept = first.motor_angle_rad.copy()
+    again = robot.inverse(p2)  # `first` is held: new arrays
+    np.testing.assert_array_equal(first.motor_angle_rad, kept)
+    assert not np.shares_memory(first.motor_angle_rad, again.motor_angle_rad)
+    column = again.tension_n[:, 3]  # a view of one field holds its base
+    tensions = column.copy()
+    del again
+    third = robot.inverse(p1)
+    np.testing.assert_array_equal(column, tensions)
+    assert not np.shares_memory(third.tension_n, column)
+    assert_same_inverse(third, robot.inverse_numpy(p1))
+    address = third.motor_angle_rad.ctypes.data
+    del column, third
+    fourth = robot.inverse(p2)  # nothing holds the last call's arrays: they are filled again
+    assert fourth.motor_angle_rad.ctypes.data == address
+    assert_same_inverse(fourth, robot.inverse_numpy(p2))

@@ -13,6 +13,8 @@ projection, then through the kernel again with those tensions.
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 from cdpr_printer.config.machine import GRAVITY_M_S2
@@ -21,6 +23,8 @@ from cdpr_printer.model import tension as tension_mod
 from cdpr_printer.model.winch import winch_span
 from cdpr_printer.units import MM
 
+# smaller calls' arrays come from malloc's free lists without page faults
+_RECYCLE_MIN_POSES = 2048
 _FIELDS = ("l_robot", "l_winch", "length", "free", "tension", "theta", "radius", "layer", "torque", "wound")
 
 
@@ -70,21 +74,18 @@ class CompiledChain:
         self._no_tensions = np.empty((0, robot.n))
         self._no_wrench = np.empty((0, 6))
         self._no_geo = np.empty((0, robot.n, 3))
+        self._spare = None  # ((n, want_geo), the output arrays of the last large call)
 
     def run(self, p, tensions, w_ext, elastic, lo, hi, t_ref, given=0, want_geo=False) -> dict:
         """kernel.inverse_chain over (N, 6) poses p (given: 0 the exact distribution, 1 tensions classified
         against [lo, hi], 2 tensions not classified); see the module text for what comes back."""
         n, m = p.shape[0], self.robot.n
-        out = {k: np.empty((n, m)) for k in _FIELDS if k != "layer"}
-        out["layer"] = np.empty((n, m), dtype=np.int64)
-        pose_f = np.empty((2, n))
-        pose_i = np.empty((3, n), dtype=np.int64)
+        arrays = self._outputs(n, want_geo)
+        out = dict(zip(_FIELDS, arrays, strict=False))
+        pose_f, pose_i = arrays[len(_FIELDS):len(_FIELDS) + 2]
         out["margin"], out["amount"] = pose_f
         out["status"], out["kind"], out["cable"] = pose_i
-        if want_geo:
-            out["u"], out["r"] = np.empty((n, m, 3)), np.empty((n, m, 3))
-        else:
-            out["u"] = out["r"] = self._no_geo
+        out["u"], out["r"] = arrays[-2:] if want_geo else (self._no_geo, self._no_geo)
         tens = self._no_tensions if tensions is None else np.ascontiguousarray(tensions, dtype=float)
         wext = self._no_wrench if w_ext is None else np.ascontiguousarray(w_ext, dtype=float)
         tref = np.ascontiguousarray(np.broadcast_to(np.asarray(t_ref, dtype=float), (m,)))
@@ -95,6 +96,25 @@ class CompiledChain:
             out["l_robot"], out["l_winch"], out["length"], out["free"], out["tension"], out["theta"],
             out["radius"], out["layer"], out["torque"], out["wound"], pose_f, pose_i, out["u"], out["r"])
         return out
+
+    def _outputs(self, n, want_geo) -> tuple:
+        """The kernel's output arrays for n poses: those of the last large call again where nobody holds any of
+        them (nor a view of one: a view holds its base), else new ones. New memory costs the kernel's page
+        faults, about 13 % of a 100 000-pose call (the freed arrays go back to the system between calls)."""
+        key = (n, want_geo)
+        spare = self._spare
+        self._spare = None
+        if spare is not None and spare[0] == key and max(_ref_counts(spare[1])) == _HELD_ONLY_HERE:
+            arrays = spare[1]
+        else:
+            m = self.robot.n
+            arrays = tuple(np.empty((n, m), dtype=np.int64 if k == "layer" else float) for k in _FIELDS) + (
+                np.empty((2, n)), np.empty((3, n), dtype=np.int64))
+            if want_geo:
+                arrays += (np.empty((n, m, 3)), np.empty((n, m, 3)))
+        if n >= _RECYCLE_MIN_POSES:
+            self._spare = (key, arrays)
+        return arrays
 
     def chain(self, p, w_ext, elastic, margin_n, want_geo=False) -> dict:
         """The exact tension distribution within [t_min + margin_n, t_max − margin_n] and the chain."""
@@ -130,3 +150,10 @@ class CompiledChain:
         tension_mod.mark_tension_failures(kind, cable, amount, tr.feasible, tr.limiting, tr.margin_n)
         out["kind"][bad], out["cable"][bad], out["amount"][bad] = kind, cable, amount
 
+
+def _ref_counts(arrays: tuple) -> list:
+    return [sys.getrefcount(a) for a in arrays]
+
+
+# what _ref_counts reports for an array that only its tuple holds (measured: interpreters count differently)
+_HELD_ONLY_HERE = max(_ref_counts((np.empty(1),)))

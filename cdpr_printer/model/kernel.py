@@ -76,7 +76,9 @@ def _bind() -> None:
     _worst_slack = inline(_worst_slack)
     # the projection is not inlined: it runs for the few poses whose optimum leaves the bounds
     _project_onto_polygon = numba.njit(error_model="numpy")(_project_onto_polygon)
-    inverse_chain = numba.njit(cache=True, nogil=True, error_model="numpy")(_inverse_chain)
+    # contract: a·b + c as one fused multiply-add (one rounding instead of two, within the tests' 1e-10 of the
+    # numpy path); 5 % of the chain's time. No other fast-math flag: they bought nothing measurable.
+    inverse_chain = numba.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})(_inverse_chain)
 
 
 def _seg(prof, row, i, k_n, x, hint):
