@@ -75,11 +75,12 @@ class CompiledChain:
         self._no_wrench = np.empty((0, 6))
         self._no_geo = np.empty((0, robot.n, 3))
         self._spare = None  # ((n, want_geo), the output arrays of the last large call)
+        self._tref = None  # (t_ref, as (8,)) of the last call with one t_ref for all cables
 
     def run(self, p, tensions, w_ext, elastic, lo, hi, t_ref, given=0, want_geo=False) -> dict:
         """kernel.inverse_chain over (N, 6) poses p (given: 0 the exact distribution, 1 tensions classified
         against [lo, hi], 2 tensions not classified); see the module text for what comes back."""
-        n, m = p.shape[0], self.robot.n
+        n = p.shape[0]
         arrays = self._outputs(n, want_geo)
         out = dict(zip(_FIELDS, arrays, strict=False))
         pose_f, pose_i = arrays[len(_FIELDS):len(_FIELDS) + 2]
@@ -88,14 +89,23 @@ class CompiledChain:
         out["u"], out["r"] = arrays[-2:] if want_geo else (self._no_geo, self._no_geo)
         tens = self._no_tensions if tensions is None else np.ascontiguousarray(tensions, dtype=float)
         wext = self._no_wrench if w_ext is None else np.ascontiguousarray(w_ext, dtype=float)
-        tref = np.ascontiguousarray(np.broadcast_to(np.asarray(t_ref, dtype=float), (m,)))
+        tref = self._per_cable(t_ref)
         cab, cabi, prof, span_tab, scal = self.consts
-        kernel.inverse_chain(
+        out["unsolved"] = kernel.inverse_chain(
             np.ascontiguousarray(p, dtype=float), tens, wext, given, w_ext is not None, bool(elastic),
             float(lo), float(hi), float(self.robot.torque_max_nm), tref, cab, cabi, prof, span_tab, scal,
             out["l_robot"], out["l_winch"], out["length"], out["free"], out["tension"], out["theta"],
             out["radius"], out["layer"], out["torque"], out["wound"], pose_f, pose_i, out["u"], out["r"])
         return out
+
+    def _per_cable(self, t_ref) -> np.ndarray:
+        """t_ref (N, one or (8,) per cable) as the kernel's (8,) array; a scalar's array made once per value."""
+        if np.ndim(t_ref) == 0:
+            last = self._tref
+            if last is None or last[0] != t_ref:
+                last = self._tref = (t_ref, np.full(self.robot.n, float(t_ref)))
+            return last[1]
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(t_ref, dtype=float), (self.robot.n,)))
 
     def _outputs(self, n, want_geo) -> tuple:
         """The kernel's output arrays for n poses: those of the last large call again where nobody holds any of
@@ -120,10 +130,11 @@ class CompiledChain:
         """The exact tension distribution within [t_min + margin_n, t_max − margin_n] and the chain."""
         r = self.robot
         lo, hi = r.t_min_n + margin_n, r.t_max_n - margin_n
-        t_ref = np.clip(r.t_ref_n, lo, hi)
+        t_ref = r.t_ref_n
+        t_ref = min(max(t_ref, lo), hi) if np.ndim(t_ref) == 0 else np.clip(t_ref, lo, hi)
         out = self.run(p, None, w_ext, elastic, lo, hi, t_ref, 0, want_geo)
-        bad = np.flatnonzero(out["status"])
-        if bad.size:
+        if out["unsolved"]:
+            bad = np.flatnonzero(out["status"])
             self._solve_by_qr(out, p[bad], bad, w_ext, elastic, lo, hi, t_ref, want_geo)
         return out
 

@@ -145,7 +145,8 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic, lo, hi, t
     not safely positive definite: nothing else is set and the caller solves the pose), the limit kind as
     CableRobot._classify orders them (0 none, 1 tension, 2 unwound, 3 capacity, 4 torque) and its cable
     (-1 none singled out). The amount: for a tension failure how far the tensions miss [lo, hi] (N), else
-    the worst cable's excess (mm of cable past the clamp or the capacity, N·m over the motor; 0 for none)."""
+    the worst cable's excess (mm of cable past the clamp or the capacity, N·m over the motor; 0 for none).
+    Returns the number of poses with status 2."""
     n_pose = poses.shape[0]
     m = cab.shape[1]
     want_geo = u_o.shape[0] > 0
@@ -163,6 +164,7 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic, lo, hi, t
     pj_tp, pj_g, pj_c = np.empty(m), np.empty((2, 2 * m)), np.empty(2 * m)
     hint_w = np.zeros(m, dtype=np.int64)  # the pieces of r_e(θ) each cable was on at the last pose
     hint_t = np.zeros(m, dtype=np.int64)
+    n_unsolved = 0
     for n in range(n_pose):
         a_ang, b_ang, c_ang = poses[n, 3], poses[n, 4], poses[n, 5]
         ca, sa = math.cos(a_ang), math.sin(a_ang)
@@ -309,6 +311,7 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic, lo, hi, t
                     t_kind_cable = _project_onto_polygon(wmat, mm, t, tref, lo, hi, pj_z, pj_p, pj_h, pj_tp, pj_g, pj_c)
         pose_i_o[0, n] = status
         if status:
+            n_unsolved += 1
             continue
         marg = np.inf
         for i in range(m):
@@ -391,6 +394,7 @@ def _inverse_chain(poses, tens_in, w_ext_in, given, has_wext, elastic, lo, hi, t
         pose_i_o[1, n] = kind
         pose_i_o[2, n] = worst
         pose_f_o[1, n] = excess if kind else 0.0
+    return n_unsolved
 
 
 def _worst_slack(g, c, k_n, x, y, stop):

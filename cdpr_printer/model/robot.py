@@ -154,6 +154,7 @@ class CableRobot:
         self.torque_max_nm = machine.motor.torque_max_nm
         self.use_kernel = kernel.available()  # the compiled chain (kernel.py); False: the numpy reference path
         self.compiled = CompiledChain(self)
+        self._texts = None  # (torque_max_nm, the reason texts by limit kind)
 
     # --- winding radius and tension from torque ------------------------------------------------------
 
@@ -380,10 +381,13 @@ class CableRobot:
         return kind, cable, amount
 
     def _reason_texts(self, kind: np.ndarray) -> np.ndarray:
-        texts = np.array(["", "no tension distribution within limits", "cable fully unwound (past its clamp)",
-                          "winch full (more than its capacity wound)",
-                          f"motor torque above {self.torque_max_nm} N·m"], dtype=object)
-        return texts[kind]
+        texts = self._texts
+        if texts is None or texts[0] != self.torque_max_nm:  # made once per torque limit
+            texts = self._texts = (self.torque_max_nm, np.array([
+                "", "no tension distribution within limits", "cable fully unwound (past its clamp)",
+                "winch full (more than its capacity wound)", f"motor torque above {self.torque_max_nm} N·m"],
+                dtype=object))
+        return texts[1][kind]
 
     def _evaluate(self, poses, velocities, margin_n):
         """One geometry, one tension distribution (bounds shrunk by the margin) and one winch solution per
