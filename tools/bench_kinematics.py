@@ -25,20 +25,23 @@ from cdpr_printer.model.robot import CableRobot  # noqa: E402
 from cdpr_printer.units import MS  # noqa: E402
 
 
-def best_of(fn, repeat: int) -> float:
-    times = []
+def best_of(fn, repeat: int) -> tuple[float, float]:
+    """The best wall time and the best CPU time of this thread (s): on a shared machine the CPU time shows
+    what the code costs when other processes take the core away part of the time."""
+    wall, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        cpu.append(time.thread_time() - c0)
+        wall.append(time.perf_counter() - t0)
+    return min(wall), min(cpu)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--poses", type=int, default=100_000)
     ap.add_argument("--config", default="machine.cfg")
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
     robot = CableRobot(load_machine(args.config))
     rng = np.random.default_rng(0)
@@ -60,10 +63,9 @@ def main() -> None:
     path = "compiled chain (model/kernel.py)" if robot.use_kernel else "numpy path (numba not available)"
     print(f"{n} poses, best of {args.repeat}, one thread, {path}")
     for name, fn, target in rows:
-        t = best_of(fn, args.repeat)
-        rate = n / t
+        t, cpu = best_of(fn, args.repeat)
         goal = f"(target ≥ {target:,})" if target else ""
-        print(f"  {name:42s} {rate:12,.0f} poses/s  {t / MS:8.1f} ms {goal}")
+        print(f"  {name:42s} {n / t:12,.0f} poses/s  {t / MS:8.1f} ms  (CPU {n / cpu:10,.0f} poses/s) {goal}")
 
 
 if __name__ == "__main__":
