@@ -202,3 +202,25 @@ def test_a_result_kept_is_never_overwritten_and_a_dropped_ones_memory_is_reused(
     fourth = robot.inverse(p2)  # nothing holds the last call's arrays: they are filled again
     assert fourth.motor_angle_rad.ctypes.data == address
     assert_same_inverse(fourth, robot.inverse_numpy(p2))
+
+
+@pytest.mark.parametrize("margin_n", [0.0, 30.0])
+def test_the_qr_fallback_for_poses_the_kernel_cannot_factor_gives_the_kernels_answer(margin_n):
+    """Poses whose W Wᵀ the kernel's Cholesky rejects go to tension.exact and the kernel at given tensions
+    (CompiledChain._solve_by_qr). Given poses the kernel did solve, that path must say the same."""
+    robot = ROBOTS[("optim", "layered")]
+    cc = robot.compiled
+    p = poses_from(14, 3000, 0.4, 0.3)
+    ref = {k: v.copy() for k, v in cc.chain(p, None, True, margin_n).items() if isinstance(v, np.ndarray)}
+    out = {k: v.copy() for k, v in ref.items()}
+    bad = np.arange(0, len(p), 3)
+    for k in out:
+        if out[k].shape[0] == len(p):
+            out[k][bad] = -7
+    lo, hi = robot.t_min_n + margin_n, robot.t_max_n - margin_n
+    cc._solve_by_qr(out, p[bad], bad, None, True, lo, hi, np.clip(robot.t_ref_n, lo, hi), False)
+    assert {1, 0} <= set(ref["kind"][bad].tolist())
+    for k in ("kind", "cable", "layer", "status"):
+        np.testing.assert_array_equal(out[k], ref[k], err_msg=k)
+    for k in ("tension", "theta", "radius", "wound", "torque", "free", "margin", "amount"):
+        np.testing.assert_allclose(out[k], ref[k], rtol=1e-10, atol=1e-9, err_msg=k)

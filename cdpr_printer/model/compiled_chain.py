@@ -146,7 +146,7 @@ class CompiledChain:
 
     def _solve_by_qr(self, out, pb, bad, w_ext, elastic, lo, hi, t_ref, want_geo) -> None:
         """The poses `bad` whose W Wᵀ the kernel could not factor: tension.exact, then the kernel at those
-        tensions; their tension verdict is exact's (_mark_tension_failures), their winch limits the kernel's."""
+        tensions; their tension verdict is exact's (tension.mark_tension_failures), their winch limits the kernel's."""
         r = self.robot
         g, (rx, ry, rz) = r.geometry(pb)
         w = tension_mod.wrench_matrix(g.ux, g.uy, g.uz, rx, ry, rz)
@@ -154,7 +154,7 @@ class CompiledChain:
         tr = tension_mod.exact(w, wb, lo, hi, t_ref)
         again = self.run(pb, tr.tension_n, None, elastic, lo, hi, t_ref, 2, want_geo)
         for k, v in again.items():
-            if v.shape[0] and k != "margin":
+            if isinstance(v, np.ndarray) and v.shape[0] and k != "margin":
                 out[k][bad] = v
         out["margin"][bad] = tr.margin_n
         kind, cable, amount = again["kind"], again["cable"], again["amount"]
