@@ -8,7 +8,10 @@ takes (numba checks and unboxes every argument on every call, about 0.1 µs an a
       margin_n) and the whole chain, every pose classified (kind, cable, amount), as CableRobot._classify does.
   given(poses, tensions (N, 8), elastic) -> dict: the chain at given tensions, classified against the bounds.
 The rare pose whose W Wᵀ is not safely positive definite (kernel status 2) goes to `tension.exact`'s QR and
-projection, then through the kernel again with those tensions.
+projection, then through the kernel again with those tensions. A large call's output arrays serve the next
+call of the same size once nothing holds them (`_outputs`). The constants are the robot's at construction:
+whoever changes its geometry, cut lengths or capacities builds a new CompiledChain (t_ref, the tension bounds
+and the torque limit are read on every call).
 """
 
 from __future__ import annotations

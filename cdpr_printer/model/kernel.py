@@ -2,15 +2,17 @@
 
 The same equations as the numpy path (`CableRobot.inverse_numpy`, kept as the reference the tests compare
 against), fused per pose so that nothing but the results touches memory: anchors B_i (eq. 1), the frame
-pulleys (eqs. 2–11), the wrench matrix (eq. 24), the exact tension distribution while its unconstrained
-optimum is feasible, the elastic factor (eq. 22) and the winding inverse (eqs. 12–19) by the same fixed point.
+pulleys (eqs. 2–11), the wrench matrix (eq. 24), the exact tension distribution (eqs. 26–27, `tension.exact`),
+the elastic factor (eq. 22), the winding inverse (eqs. 12–19) by the same fixed point, and each pose's first
+limit in `CableRobot._classify`'s order. `compiled_chain.py` binds it to one robot and calls it.
 
 The exact distribution's unconstrained optimum is the tension vector nearest to t_ref that balances the
 wrench, t = t_ref − Wᵀ(W Wᵀ)⁻¹(W t_ref + w_ext): the same vector as t_p + H Hᵀ(t_ref − t_p) of
 `tension.exact` (both are the orthogonal projection of t_ref onto the affine set W t = −w_ext), found by a
-6 × 6 Cholesky solve instead of a QR. A pose whose optimum leaves the bounds (or whose W Wᵀ is not safely
-positive definite) is marked, and `robot.py` gives it to the numpy projection onto the polygon, then calls
-this kernel again with those tensions given.
+6 × 6 Cholesky solve instead of a QR. Where it leaves the bounds (~0.5 % of poses in the workspace, ~10 %
+with the checker's 5 N margin), `_project_onto_polygon` does `tension._project_onto_polygon`'s search with a
+null-space basis from the same Cholesky factor. Only a pose whose W Wᵀ is not safely positive definite is
+left to the caller (status 2), which solves it with numpy's QR.
 
 numba is optional (`available()`): where it does not install (or CDPR_PRINTER_NO_JIT=1), `robot.py` runs the
 numpy path. The compiled chain is cached next to this file (`cache=True`), so only the first run compiles.
