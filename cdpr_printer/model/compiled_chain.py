@@ -17,6 +17,7 @@ and the torque limit are read on every call).
 from __future__ import annotations
 
 import sys
+import threading
 
 import numpy as np
 
@@ -78,6 +79,7 @@ class CompiledChain:
         self._no_wrench = np.empty((0, 6))
         self._no_geo = np.empty((0, robot.n, 3))
         self._spare = None  # ((n, want_geo), the output arrays of the last large call)
+        self._spare_lock = threading.Lock()
         self._tref = None  # (t_ref, as (8,)) of the last call with one t_ref for all cables
 
     def run(self, p, tensions, w_ext, elastic, lo, hi, t_ref, given=0, want_geo=False) -> dict:
@@ -115,8 +117,8 @@ class CompiledChain:
         them (nor a view of one: a view holds its base), else new ones. New memory costs the kernel's page
         faults, about 13 % of a 100 000-pose call (the freed arrays go back to the system between calls)."""
         key = (n, want_geo)
-        spare = self._spare
-        self._spare = None
+        with self._spare_lock:  # taken by one thread only: two calls never fill the same arrays
+            spare, self._spare = self._spare, None
         if spare is not None and spare[0] == key and max(_ref_counts(spare[1])) == _HELD_ONLY_HERE:
             arrays = spare[1]
         else:
@@ -126,7 +128,8 @@ class CompiledChain:
             if want_geo:
                 arrays += (np.empty((n, m, 3)), np.empty((n, m, 3)))
         if n >= _RECYCLE_MIN_POSES:
-            self._spare = (key, arrays)
+            with self._spare_lock:
+                self._spare = (key, arrays)
         return arrays
 
     def chain(self, p, w_ext, elastic, margin_n, want_geo=False) -> dict:
