@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from machines import make_machine
 
 from cdpr_printer.model import kernel
+from cdpr_printer.model.compiled_chain import CompiledChain
 from cdpr_printer.model.robot import CableRobot
 
 pytestmark = pytest.mark.skipif(not kernel.load(), reason="numba is not installed")  # loaded: inverse uses it
@@ -115,7 +116,7 @@ def test_the_kernels_winch_and_motor_limits_follow_the_reference():
     robot.cut_length_m = robot.cut_length_m - 0.6
     robot.capacity_m = np.full(robot.n, 0.75)
     robot.torque_max_nm = 3.0
-    robot._kernel_consts = robot._pack_kernel_constants()
+    robot.compiled = CompiledChain(robot)
     p = poses_from(7, 20000, 0.48, 0.5)
     for margin_n in (0.0, 5.0):
         fast = robot._evaluate_kernel(p, None, margin_n)
@@ -125,3 +126,101 @@ def test_the_kernels_winch_and_motor_limits_follow_the_reference():
         np.testing.assert_array_equal(fast[1], ref[1], err_msg="cable")
         np.testing.assert_allclose(fast[2], ref[2], rtol=1e-10, atol=1e-9, err_msg="amount")
     assert_same_inverse(robot.inverse(p), robot.inverse_numpy(p))
+
+
+def unconstrained_optimum(robot, p, lo, hi):
+    """The balancing tensions nearest to t_ref, t_ref − Wᵀ(W Wᵀ)⁻¹(W t_ref + w_ext), by numpy's lstsq."""
+    w = robot.wrench_matrix(p)
+    w_ext = robot.external_wrench(p)
+    t_ref = np.broadcast_to(np.clip(robot.t_ref_n, lo, hi), (robot.n,))
+    rhs = np.einsum("nij,j->ni", w, t_ref) + w_ext
+    y = np.stack([np.linalg.lstsq(wi @ wi.T, ri, rcond=None)[0] for wi, ri in zip(w, rhs, strict=True)])
+    return t_ref - np.einsum("nij,ni->nj", w, y)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), key=st.sampled_from(sorted(ROBOTS)), margin_n=st.floats(0.0, 47.0),
+       reach=st.sampled_from([0.05, 0.2, 0.4]), tilt=st.sampled_from([0.02, 0.1, 0.3]))
+def test_the_compiled_projection_onto_the_tension_polygon_equals_tension_exact(seed, key, margin_n, reach, tilt):
+    """Where the optimum leaves [t_min + margin, t_max − margin] (the bounds shrunk up to an empty polygon):
+    the kernel's projection gives tension.exact's tensions within 1e-9 N, its verdict and its limiting cable."""
+    robot = ROBOTS[key]
+    p = poses_from(seed, 200, reach, tilt)
+    out = robot.compiled.chain(p, None, True, margin_n)
+    ref = robot.tensions(p, margin_n=margin_n)
+    np.testing.assert_allclose(out["tension"], ref.tension_n, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(out["kind"] == 1, ~ref.feasible)
+    off = np.flatnonzero(~ref.feasible)
+    flagged = ref.limiting[off]
+    np.testing.assert_array_equal(out["cable"][off], np.where(flagged.any(axis=1), np.argmax(flagged, axis=1), -1))
+    np.testing.assert_allclose(out["margin"], ref.margin_n, rtol=0, atol=1e-9)
+
+
+def test_the_projection_tests_reach_projected_optima_and_empty_polygons():
+    """The poses and margins above include optima projected onto the polygon and polygons with no point at
+    all, and the projected tensions balance the wrench (W t = −w_ext, checked with numpy)."""
+    robot = ROBOTS[("init_x", "layered")]
+    p = poses_from(11, 4000, 0.4, 0.3)
+    seen = set()
+    for margin_n in (0.0, 20.0, 44.0):
+        lo, hi = robot.t_min_n + margin_n, robot.t_max_n - margin_n
+        opt = unconstrained_optimum(robot, p, lo, hi)
+        outside = np.any((opt < lo - 1e-9) | (opt > hi + 1e-9), axis=1)
+        out = robot.compiled.chain(p, None, True, margin_n)
+        found = outside & (out["kind"] != 1)
+        seen |= {"projected"} if found.any() else set()
+        seen |= {"empty"} if (out["kind"] == 1).any() else set()
+        t = out["tension"][found]
+        assert np.all((t >= lo - 1e-9) & (t <= hi + 1e-9))
+        residual = np.einsum("nij,nj->ni", robot.wrench_matrix(p[found]), t) + robot.external_wrench(p[found])
+        assert np.abs(residual).max(initial=0.0) < 1e-9
+        # no point of the polygon is nearer t_ref: the projection is at least as near as the optimum's clip
+        t_ref = np.clip(robot.t_ref_n, lo, hi)
+        assert np.all(np.linalg.norm(t - t_ref, axis=1) >= np.linalg.norm(opt[found] - t_ref, axis=1) - 1e-9)
+    assert seen == {"projected", "empty"}
+
+
+def test_a_result_kept_is_never_overwritten_and_a_dropped_ones_memory_is_reused():
+    """The compiled chain reuses the output arrays of its last large call (compiled_chain._outputs) only where
+    nothing holds them: a kept result, or a view of one of its fields, keeps its values through later calls."""
+    robot = CableRobot(make_machine("init_x"))
+    p1, p2 = poses_from(12, 5000, 0.1, 0.05), poses_from(13, 5000, 0.1, 0.05)
+    first = robot.inverse(p1)
+    kept = first.motor_angle_rad.copy()
+    again = robot.inverse(p2)  # `first` is held: new arrays
+    np.testing.assert_array_equal(first.motor_angle_rad, kept)
+    assert not np.shares_memory(first.motor_angle_rad, again.motor_angle_rad)
+    column = again.tension_n[:, 3]  # a view of one field holds its base
+    tensions = column.copy()
+    del again
+    third = robot.inverse(p1)
+    np.testing.assert_array_equal(column, tensions)
+    assert not np.shares_memory(third.tension_n, column)
+    assert_same_inverse(third, robot.inverse_numpy(p1))
+    address = third.motor_angle_rad.ctypes.data
+    del column, third
+    fourth = robot.inverse(p2)  # nothing holds the last call's arrays: they are filled again
+    assert fourth.motor_angle_rad.ctypes.data == address
+    assert_same_inverse(fourth, robot.inverse_numpy(p2))
+
+
+@pytest.mark.parametrize("margin_n", [0.0, 30.0])
+def test_the_qr_fallback_for_poses_the_kernel_cannot_factor_gives_the_kernels_answer(margin_n):
+    """Poses whose W Wᵀ the kernel's Cholesky rejects go to tension.exact and the kernel at given tensions
+    (CompiledChain._solve_by_qr). Given poses the kernel did solve, that path must say the same."""
+    robot = ROBOTS[("optim", "layered")]
+    cc = robot.compiled
+    p = poses_from(14, 3000, 0.4, 0.3)
+    ref = {k: v.copy() for k, v in cc.chain(p, None, True, margin_n).items() if isinstance(v, np.ndarray)}
+    out = {k: v.copy() for k, v in ref.items()}
+    bad = np.arange(0, len(p), 3)
+    for k in out:
+        if out[k].shape[0] == len(p):
+            out[k][bad] = -7
+    lo, hi = robot.t_min_n + margin_n, robot.t_max_n - margin_n
+    cc._solve_by_qr(out, p[bad], bad, None, True, lo, hi, np.clip(robot.t_ref_n, lo, hi), False)
+    assert {1, 0} <= set(ref["kind"][bad].tolist())
+    for k in ("kind", "cable", "layer", "status"):
+        np.testing.assert_array_equal(out[k], ref[k], err_msg=k)
+    for k in ("tension", "theta", "radius", "wound", "torque", "free", "margin", "amount"):
+        np.testing.assert_allclose(out[k], ref[k], rtol=1e-10, atol=1e-9, err_msg=k)
