@@ -53,6 +53,7 @@ from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.motion.trajectory import LINE, SetpointBlock
 from cdpr_printer.twin.body import Twin, TwinParams
 from cdpr_printer.twin.laser_tracker import LaserTracker
+from cdpr_printer.twin.metrics import vibration_stats
 from cdpr_printer.twin.mismatch import Mismatch, perturb
 from cdpr_printer.twin.simulate import instant_heaters
 from cdpr_printer.twin.survey import calibrated_controller
@@ -129,6 +130,7 @@ class CircleRun:
     calibration: dict | None = None  # the kinematic calibration's report (spec.calibrate)
     true_radial_m: np.ndarray | None = None  # (K,) the same errors of point 1's true position (no tracker noise)
     true_height_m: np.ndarray | None = None
+    true_measured_m: np.ndarray | None = None  # (K, 3) point 1's true position (no tracker noise)
 
     @property
     def on_circle(self) -> np.ndarray:
@@ -161,7 +163,24 @@ class CircleRun:
             "paper_table_7_um": (list(TABLE_7_PAPER_UM[(s.platform, s.preload)])
                                  if not s.elastic and not s.mismatch else None),
             "calibration": self.calibration,
+            "vibration_um": self.vibration(),
+            "vibration_true_um": self.vibration(true=True) if self.true_measured_m is not None else None,
         }
+
+    def vibration(self, true: bool = False) -> dict:
+        """The vibration error (µm, above 5 Hz; issue 17, `twin.metrics.vibration_stats`) over the circle of
+        point 1's radial, tangential (along the circle, the lag's direction) and height error, at the tracker's
+        samples (true: its true position, without the tracker's noise, which is white and mostly above 5 Hz)."""
+        measured = self.true_measured_m if true else self.measured_m
+        if not len(measured):
+            return vibration_stats(self.time_s, measured, "p", components=("radial", "tangential", "height"))
+        point_b = self.desired_m[0] - circle_path(self.time_s[:1], self.spec.duration_s)[0][0, :3]
+        d = self.desired_m[:, :2] - (np.asarray(CIRCLE_CENTRE_M) + point_b)[:2]
+        d /= np.maximum(np.linalg.norm(d, axis=1), 1e-12)[:, None]
+        e = measured - self.desired_m
+        err = np.stack([np.einsum("ij,ij->i", e[:, :2], d), d[:, 0] * e[:, 1] - d[:, 1] * e[:, 0], e[:, 2]], axis=1)
+        out = vibration_stats(self.time_s, err, "p", mask=self.on_circle, components=("radial", "tangential", "height"))
+        return {k.removeprefix("p_vibration_"): v for k, v in out.items()}
 
 
 # --- the path -------------------------------------------------------------------------------------------
@@ -326,7 +345,8 @@ def run_circle(machine: Machine, spec: CircleSpec = CircleSpec()) -> CircleRun:
         following_error_max_m=(fe * radius[1:]).max(axis=0),
         lag_s=_lag(time_s, measured, desired, spec.duration_s), modes_hz=modes, substeps=world.substeps,
         period_s=period, commanded_poses=np.concatenate(rec.poses), targets_rad=targets, position_rad=position,
-        calibration=calibration, true_radial_m=true_radial, true_height_m=true_m[:, 2] - desired[:, 2])
+        calibration=calibration, true_radial_m=true_radial, true_height_m=true_m[:, 2] - desired[:, 2],
+        true_measured_m=true_m)
 
 
 def _lag(time_s, measured, desired, duration_s) -> float:

@@ -8,6 +8,7 @@
     high_pass(time_s (K,), x (K, ...), cutoff_hz=VIBRATION_CUTOFF_HZ) -> (filtered (K, ...), valid (K,) bool)
     vibration_stats(time_s (K,), err_m (K, 3), name, mask=None) -> {name_vibration_{x,y,z,horizontal,3d}_rms_um,
                                                                      name_vibration_3d_max_um, ..._samples}
+    filtered_stats(hp_m (K, 3), valid (K,), name, mask=None) -> the same from `high_pass`'s output
 
 The vibration error (issue 17): the part of a path error time series above VIBRATION_CUTOFF_HZ (5 Hz), where
 the platform's modes lie (9–48 Hz on the twin) and the path's own slow deviations (the CSP delay times a speed
@@ -129,21 +130,29 @@ def high_pass(time_s: np.ndarray, x: np.ndarray, cutoff_hz: float = VIBRATION_CU
 
 
 def vibration_stats(time_s: np.ndarray, err_m: np.ndarray, name: str, mask: np.ndarray | None = None,
-                    cutoff_hz: float = VIBRATION_CUTOFF_HZ) -> dict:
+                    cutoff_hz: float = VIBRATION_CUTOFF_HZ, components=("x", "y", "z")) -> dict:
     """The vibration error of a path error (K, 3) m at time_s (K,): RMS (µm) above cutoff_hz of each
-    component, of the horizontal (xy) norm and of the 3-D norm (√ of the components' mean squares summed),
-    the 3-D max, over the valid samples (`high_pass`) where mask (K,) bool is set (all by default); NaN
-    without any. The filter runs over the whole series, so a mask (a layer) does not add ends of its own."""
+    component (named by `components`), of the first two together (`horizontal`) and of the 3-D norm (√ of the
+    components' mean squares summed), the 3-D max, over the valid samples (`high_pass`) where mask (K,) bool
+    is set (all by default); NaN without any. The filter runs over the whole series, so a mask (a layer) does
+    not add ends of its own."""
     hp, valid = high_pass(time_s, np.asarray(err_m, dtype=float).reshape(len(time_s), 3), cutoff_hz)
+    return filtered_stats(hp, valid, name, mask, components)
+
+
+def filtered_stats(hp_m: np.ndarray, valid: np.ndarray, name: str, mask: np.ndarray | None = None,
+                   components=("x", "y", "z")) -> dict:
+    """`vibration_stats` of an error already through `high_pass` (hp_m (K, 3) m, valid (K,)): one filter run
+    for many masks (the layers of a print)."""
     if mask is not None:
         valid = valid & np.asarray(mask, dtype=bool)
-    keys = ("x", "y", "z", "horizontal", "3d")
+    keys = (*components, "horizontal", "3d")
     if not valid.any():
         out = {f"{name}_vibration_{k}_rms_um": float("nan") for k in keys}
         out[f"{name}_vibration_3d_max_um"] = float("nan")
         out[f"{name}_vibration_samples"] = 0
         return out
-    e = hp[valid] * 1e6
+    e = hp_m[valid] * 1e6
     ms = np.mean(e * e, axis=0)
     out = {f"{name}_vibration_{k}_rms_um": float(np.sqrt(v))
            for k, v in zip(keys, (ms[0], ms[1], ms[2], ms[0] + ms[1], ms.sum()), strict=True)}

@@ -26,7 +26,8 @@ docs/simulate.md). Tracker samples while the drives hold (heating waits) are lef
 the commanded path (the contour error, which ignores that delay). Each error is split into its horizontal
 (xy) and vertical (z) parts; statistics per layer (`;LAYER` markers, or new Z of the extruding moves when a
 file has none), and over the run: tension extremes and slack events of the twin's cables, the master's
-following error, print and wall time.
+following error, print and wall time. The vibration error of both (issue 17: RMS above 5 Hz,
+`twin.metrics.vibration_stats`) per layer and over the run.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import math
 import tempfile
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -50,7 +52,15 @@ from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.motion.trajectory import platform_to_tip
 from cdpr_printer.twin.body import Twin, TwinParams
 from cdpr_printer.twin.laser_tracker import LaserTracker
-from cdpr_printer.twin.metrics import contour_errors, error_stats, extruding_of, lag_s, layer_z_mm
+from cdpr_printer.twin.metrics import (
+    contour_errors,
+    error_stats,
+    extruding_of,
+    filtered_stats,
+    high_pass,
+    lag_s,
+    layer_z_mm,
+)
 from cdpr_printer.twin.mismatch import Mismatch, perturb
 from cdpr_printer.twin.stability import closed_loop_modes
 from cdpr_printer.twin.world import TwinWorld
@@ -164,6 +174,19 @@ class SimulateRun:
         """Delay (s) of the tip along the path behind the commanded one, where the tip moves fast."""
         return lag_s(self.time_s, self.commanded_m, self.error_m)
 
+    @cached_property
+    def _high_passed(self) -> dict:
+        """The contour and the same-time error through the vibration high-pass (twin/metrics.py), once."""
+        return {"contour": high_pass(self.time_s, self.contour_m), "error": high_pass(self.time_s, self.error_m)}
+
+    def vibration(self, mask: np.ndarray | None = None) -> dict:
+        """The vibration error (µm, above 5 Hz; issue 17) of the contour and same-time errors where mask is set
+        (all samples by default): {contour,error}_vibration_{x,y,z,horizontal,3d}_rms_um, _3d_max_um."""
+        out = {}
+        for name, (hp, valid) in self._high_passed.items():
+            out.update(filtered_stats(hp, valid, name, mask))
+        return out
+
     def layers(self) -> list[dict]:
         """Per layer with samples: label, first line, samples, z (G-code mm), error statistics (µm)."""
         out = []
@@ -183,6 +206,7 @@ class SimulateRun:
             row["closed_loop_stable"] = None if not chk else chk["closed_loop_growth_per_s"] < 0
             row.update(error_stats(self.error_m[sel], "error"))
             row.update(error_stats(self.contour_m[sel], "contour"))
+            row.update(self.vibration(sel))
             out.append(row)
         return out
 
@@ -191,10 +215,12 @@ class SimulateRun:
         all_rows = {}
         all_rows.update(error_stats(self.error_m, "error"))
         all_rows.update(error_stats(self.contour_m, "contour"))
+        all_rows.update(self.vibration())
         ext = {}
         if self.extruding.any():
             ext.update(error_stats(self.error_m[self.extruding], "error"))
             ext.update(error_stats(self.contour_m[self.extruding], "contour"))
+            ext.update(self.vibration(self.extruding))
         lo, hi = self.tension_limits_n
         return {
             "file": self.file, "platform": self.platform, "drives": "bus", "elastic": s.elastic,
@@ -484,7 +510,11 @@ def format_report(run: SimulateRun) -> str:
                      f"{worst['closed_loop_hz']:.1f} Hz mode grows ×{math.exp(g):.2f} per second (layer "
                      f"{worst['layer']}); the servo gains or the cable layout, not the path (docs/twin.md)")
     lo, hi = s["tension_limits_n"]
+    v = s["overall"]
     lines += [
+        f"  vibration (above 5 Hz) of the distance to the path: 3-D RMS {v['contour_vibration_3d_rms_um']:.2f} µm, "
+        f"max {v['contour_vibration_3d_max_um']:.1f} µm; of the same-time error RMS "
+        f"{v['error_vibration_3d_rms_um']:.2f} µm",
         f"  lag along the path {s['lag_ms']:.2f} ms (the CSP interpolation delay is in the same-time error)",
         f"  cable tension {s['tension_min_n']:.2f} .. {s['tension_max_n']:.2f} N (limits {lo:g} .. {hi:g} N), "
         f"{s['slack_events']} slack event(s)",
