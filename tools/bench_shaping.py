@@ -26,7 +26,7 @@ Targets:
           at G-code Z100 (robot z −0.2 m), at 0.1 m/s (F6000), one G2 from X100 Y0 after a 1 s hold, and a 1 s
           hold after it; path error over the circle (its `;LAYER:circle` row), vibration over the circle and
           the hold after it (the stop's ringing), print time = the circle's.
-  disc    gcode/disc_short.gcode up to the end of layer --layers (default 3; the whole file is 25 layers,
+  disc    gcode/disc_short.gcode up to the end of layer --layers (default 3, 0 the whole file: 25 layers,
           278 s of print and ≈ 5–12 min of wall time per run on the shared machine); measured over the
           extruding samples; print time = what was streamed up to the cut. The planner's time for the whole
           file (`host.plan.plan_file`, no twin) is listed beside it.
@@ -160,7 +160,7 @@ def one(text, src, platform, target, case, args, fixed_hz, files) -> dict:
     row["note"] = note or None
     if case == "c":
         row["fixed_hz"] = round(fixed_hz, 3)
-    spec = SimulateSpec(dynamic=True, layers=None if target == "circle" else args.layers)
+    spec = SimulateSpec(dynamic=True, layers=None if target == "circle" or args.layers == 0 else args.layers)
     wall0 = time.perf_counter()
     try:
         run = simulate_file(machine, files[target], spec)
@@ -215,7 +215,8 @@ def main(argv=None) -> int:
     ap.add_argument("--platform", nargs="+", default=["init_x", "optim"])
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     ap.add_argument("--targets", nargs="+", default=["circle", "disc"], choices=["circle", "disc"])
-    ap.add_argument("--layers", type=int, default=3, help="disc: stop at the end of this layer (default 3)")
+    ap.add_argument("--layers", type=int, default=3,
+                    help="disc: stop at the end of this layer (default 3; 0: the whole file)")
     ap.add_argument("--shaper", default="mzv", help="shaper family of cases c and d (zv, mzv, ei)")
     ap.add_argument("--fixed-hz", type=float, default=None,
                     help="case c's frequency (default: the lowest mode at the box centre, per platform)")
