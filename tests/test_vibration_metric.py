@@ -21,7 +21,10 @@ import math
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from machines import make_machine
 
+from cdpr_printer.twin.circle import CircleSpec, run_circle
+from cdpr_printer.twin.laser_tracker import TRACKER_ACCURACY_M, TRACKER_RATE_HZ
 from cdpr_printer.twin.metrics import VIBRATION_CUTOFF_HZ, VIBRATION_EDGE_S, VIBRATION_ORDER, high_pass, vibration_stats
 
 FS_HZ = 250.0  # the control rate (4 ms)
@@ -134,3 +137,26 @@ def test_a_mask_selects_samples_and_an_empty_or_short_series_gives_nan():
     assert vibration_stats(t, err, "c", mask=late & (t > 3.5))["c_vibration_z_rms_um"] > 0.7 * 20 / math.sqrt(2)
     assert math.isnan(vibration_stats(t[:10], err[:10], "c")["c_vibration_3d_rms_um"])
     assert vibration_stats(t[:0], err[:0], "c")["c_vibration_samples"] == 0
+
+
+def test_the_circle_tests_tracker_noise_shows_in_its_vibration_as_white_noise_above_5_hz():
+    """On real output: the circle test through the host, point 1 read by the tracker with its 21 µm Gaussian noise
+    per coordinate (independent, seeded) and without. White noise of variance σ² over 0..100 Hz (200 Hz
+    samples) passes the zero-phase filter with power gain |H(f)|⁴, so its share above 5 Hz is
+    F = ∫ |H|⁴ df / 100 Hz (≈ 0.95, by quadrature here); the noise is independent of the motion, so the mean
+    squares add: vib_tracker² ≈ vib_true² + 3 σ² F over the three components. The estimate from N samples of
+    (nearly white) noise has a relative standard deviation √(2 / 3N) in the 3-D mean square (2.4 % at N ≈
+    1100); the bound is 4 of those."""
+    run = run_circle(make_machine(), CircleSpec(platform="optim", preload=2, elastic=True,
+                                                            dynamic=True, tracker_noise_m=TRACKER_ACCURACY_M))
+    table = run.table()
+    noisy, true = table["vibration_um"], table["vibration_true_um"]
+    nyquist = TRACKER_RATE_HZ / 2
+    f = np.linspace(0.0, nyquist, 200001)
+    share = float(np.trapezoid(gain(f) ** 2, f) / nyquist)
+    sigma_um = TRACKER_ACCURACY_M * 1e6
+    n = noisy["samples"]
+    assert n == true["samples"] > 1000
+    excess = noisy["3d_rms_um"] ** 2 - true["3d_rms_um"] ** 2
+    assert abs(excess - 3 * sigma_um**2 * share) <= 4 * math.sqrt(2 / (3 * n)) * 3 * sigma_um**2 * share
+    assert true["3d_rms_um"] < 0.3 * sigma_um  # the motion's own vibration is small beside the noise
