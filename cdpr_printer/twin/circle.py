@@ -170,7 +170,9 @@ class CircleRun:
     def vibration(self, true: bool = False) -> dict:
         """The vibration error (µm, above 5 Hz; issue 17, `twin.metrics.vibration_stats`) over the circle of
         point 1's radial, tangential (along the circle, the lag's direction) and height error, at the tracker's
-        samples (true: its true position, without the tracker's noise, which is white and mostly above 5 Hz)."""
+        samples (true: its true position, without the tracker's noise, which is white and mostly above 5 Hz).
+        The record starts with the circle and ends spec.hold_s after it, so the filter's ends (0.4 s) take the
+        circle's first 0.4 s and, with the default 0.2 s hold, its last 0.2 s, where the quintic is slowest."""
         measured = self.true_measured_m if true else self.measured_m
         if not len(measured):
             return vibration_stats(self.time_s, measured, "p", components=("radial", "tangential", "height"))
