@@ -38,6 +38,8 @@ def test_a_missing_case_makes_its_checks_not_applicable_not_failed():
     got = bench.check_targets(rows(100.0, 101.0, 5.0, 6.0, 4.0, missing=("c",)))
     assert results(got) == ["PASS", "PASS", "n/a (case c not available)"]
     assert all(c["result"].startswith("n/a") for c in bench.check_targets(rows(1, 1, 1, 1, 1, missing=("d",))))
+    only_a = [r for r in rows(1, 1, 1, 1, 1) if r["case"] == "a"]  # --cases a: the others were not asked for
+    assert results(bench.check_targets(only_a))[0] == "n/a (case b not run, d not run)"
 
 
 def test_the_cases_are_machine_cfg_edits_the_loader_checks():

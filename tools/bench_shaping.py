@@ -183,13 +183,14 @@ def check_targets(rows: list[dict]) -> list[dict]:
     """Item 4's targets per platform and target: [{platform, target, check, result: PASS/FAIL/n/a, detail}]."""
     out = []
     for platform, target in dict.fromkeys((r["platform"], r["target"]) for r in rows):
-        got = {r["case"]: r for r in rows if r["platform"] == platform and r["target"] == target
-               and r["status"] == "ok"}
+        here = {r["case"]: r for r in rows if r["platform"] == platform and r["target"] == target}
+        got = {c: r for c, r in here.items() if r["status"] == "ok"}
         for name, other, key, passes in CHECKS:
             row = {"platform": platform, "target": target, "check": name, "detail": None}
-            missing = [c for c in ("d", other) if c not in got]
+            missing = sorted(c for c in ("d", other) if c not in got)
             if missing:
-                out.append({**row, "result": f"n/a (case {', '.join(sorted(missing))} not available)"})
+                why = [f"{c} {'not available' if c in here else 'not run'}" for c in missing]
+                out.append({**row, "result": f"n/a (case {', '.join(why)})"})
                 continue
             d, o = got["d"][key], got[other][key]
             unit = "s" if key == "print_time_s" else "µm RMS"
