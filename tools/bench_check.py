@@ -1,15 +1,21 @@
 """Benchmark of the pre-flight check (`cdpr-printer check`) on a real slicer file, one core.
 
     python tools/bench_check.py [--file gcode/cube20.gcode] [--config machine.cfg] [--repeat 3] [--copies 4]
+    python tools/bench_check.py --compare REV [--config machine.cfg]
 
 Prints the check's wall time against the file's print time (target ≥ 500× real time) and the peak
 memory of a check of the file and of the file printed --copies times over in one file (target: flat in
 file length), each in a fresh process.
+
+--compare REV: the check of every bundled file (gcode/*.gcode) here and at commit REV (checked out in a
+git worktree under /tmp), each in a fresh process with the same machine.cfg; the JSON reports (`--json`,
+without the wall time) are diffed field by field and the differences printed. Exit status 1 on any.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -35,6 +41,92 @@ print(r.lines, r.print_time_s, len(r.violations), resource.getrusage(resource.RU
 """
 
 
+_REPORT_SCRIPT = """
+import json, sys
+sys.path.insert(0, {root!r})
+from cdpr_printer.config.loader import load_machine
+from cdpr_printer.host.preflight import check_file
+machine = load_machine(sys.argv[1])
+out = {{}}
+for path in sys.argv[2:]:
+    d = check_file(machine, path).to_dict()
+    d.pop("wall_s")
+    d["file"] = path.rsplit("/", 1)[-1]
+    out[d["file"]] = d
+print(json.dumps(out))
+"""
+
+
+def reports(root: Path, config: str, files: list[Path]) -> dict:
+    """{file name: check report as JSON types, without wall_s} of the tree at root, in a fresh process."""
+    out = subprocess.run([sys.executable, "-c", _REPORT_SCRIPT.format(root=str(root)), config,
+                          *(str(f) for f in files)], capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": str(root)})
+    return json.loads(out.stdout)
+
+
+def planted(into: Path) -> Path:
+    """A file whose check finds violations with the bundled machine.cfg, so that --compare also covers the
+    paths that report them: a 10 mm tower 120 mm high that a lower cable (cable1) cuts once the nozzle is
+    back on the first layer at X-100 Y-100 (interference), tilts past the tension limits, a target past the box."""
+    lines = ["G28", "G90", "M82", "M109 S200", "G92 E0", "G1 Z0.2 F6000", "G1 X47.7 Y-23.6 F9000"]
+    e = 0.0
+    for k in range(120):
+        lines += [";LAYER_CHANGE", f"G1 Z{0.2 + k:.3f} F6000"]
+        for x, y in ((57.7, -23.6), (57.7, -13.6), (47.7, -13.6), (47.7, -23.6)):
+            e += 0.4
+            lines.append(f"G1 X{x:.3f} Y{y:.3f} E{e:.4f} F2400")
+    lines += ["G1 Z290 F6000", "G1 X-100 Y-100 F9000", "G1 Z0.2 F6000", "G1 X-100 Y-95 F6000", "G1 Z60 F6000",
+              "G1 X0 Y0 A30 F3000", "G1 A50 B20 F3000", "G1 A0 B0 F3000", "G1 X300 F6000", "G1 X0 F6000",
+              "G1 X90 Y90 Z5 F12000", "G1 X-90 Y-90 Z5 F12000"]
+    out = into / "planted.gcode"
+    out.write_text("\n".join(lines) + "\n")
+    return out
+
+
+def differences(a, b, where: str = "") -> list[str]:
+    """Every place where two JSON values differ, as 'path: a != b' (floats compared exactly)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += differences(a.get(k, "<absent>"), b.get(k, "<absent>"), f"{where}.{k}" if where else k)
+        return out
+    if isinstance(a, list) and isinstance(b, list):
+        out = [] if len(a) == len(b) else [f"{where}: {len(a)} entries != {len(b)}"]
+        for i, (x, y) in enumerate(zip(a, b, strict=False)):
+            out += differences(x, y, f"{where}[{i}]")
+        return out
+    return [] if a == b else [f"{where}: {a!r} != {b!r}"]
+
+
+def compare(rev: str, config: str) -> int:
+    """Check every bundled file (and `planted`) here and at rev; print the differences (none: the same
+    verdicts and figures)."""
+    with tempfile.TemporaryDirectory(prefix="cdpr-compare-") as tmp:
+        files = [*sorted((ROOT / "gcode").glob("*.gcode")), planted(Path(tmp))]
+        other = Path(tmp) / "tree"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(other), rev], check=True,
+                       capture_output=True)
+        try:
+            theirs = reports(other, config, files)
+        finally:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(other)], check=False,
+                           capture_output=True)
+        ours = reports(ROOT, config, files)
+    diffs = differences(theirs, ours)
+    for name in sorted(ours):
+        r = ours[name]
+        print(f"{name}: {r['lines']} lines, {r['samples']} samples, {r['checked_poses']} checked, "
+              f"{len(r['violations'])} violations, ok={r['ok']}")
+    if diffs:
+        print(f"{len(diffs)} differences against {rev} ({rev} != this tree):")
+        for d in diffs:
+            print("  " + d)
+        return 1
+    print(f"the same verdicts and figures as {rev} on {len(files)} files (every JSON field equal, floats exactly)")
+    return 0
+
+
 def peak_memory(config: str, path: Path):
     """(lines, print time s, violations, peak RSS KiB) of a check in a fresh process."""
     out = subprocess.run([sys.executable, "-c", _PEAK_SCRIPT.format(root=str(ROOT)), config, str(path)],
@@ -57,7 +149,10 @@ def main() -> int:
     ap.add_argument("--config", default=str(ROOT / "machine.cfg"))
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--copies", type=int, default=4)
+    ap.add_argument("--compare", metavar="REV", help="diff every bundled file's check report against commit REV")
     args = ap.parse_args()
+    if args.compare:
+        return compare(args.compare, args.config)
     from cdpr_printer.config.loader import load_machine
     from cdpr_printer.host.preflight import check_file
     from cdpr_printer.model.robot import CableRobot
