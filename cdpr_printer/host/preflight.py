@@ -41,7 +41,7 @@ from cdpr_printer.gcode import extrusion
 from cdpr_printer.gcode.box import BOX_EPS_M, PrintingBox
 from cdpr_printer.gcode.interpreter import FollowedHeaters, GCodeInterpreter, Refusal
 from cdpr_printer.gcode.parser import read_file
-from cdpr_printer.model.interference import HeightMap, clip_to_box, penetration
+from cdpr_printer.model.interference import HeightMap, StagedDeposit, clip_to_box, penetration
 from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.pulley import tangent_points
 from cdpr_printer.model.robot import LIMIT_UNITS, CableRobot, PoseEvaluation
@@ -348,49 +348,52 @@ class Checker:
             self._runs("winch_speed", lines[pick[rows]], cols, excess, describe_fast)
 
     def _grow_and_test(self, block, tips, lines, pick) -> None:
-        """Test the picked samples' lower cables against the part, then add the filament laid, in steps."""
-        if pick.size:
-            self._test_bed(block.poses[pick], tips[pick], lines[pick])
+        """Test the picked samples' lower cables against the part, then add the filament laid, in steps of
+        `chunk` samples: a step's cables meet the part as it was before the step. The whole block at once
+        (`interference.StagedDeposit`), with the same result as going step by step."""
         e = np.asarray(block.e_m)
-        e_rate = np.asarray(block.e_velocity_m_s)
         prev_tip = tips[0] if self._last_tip is None else self._last_tip
         prev_e = e[0] if self._last_e is None else self._last_e
+        before_tip = np.vstack([prev_tip[None, :], tips[:-1]])
+        before_e = np.concatenate([[prev_e], e[:-1]])
+        pts, step = self._laid(before_tip, tips, before_e, e, np.asarray(block.e_velocity_m_s))
         n = tips.shape[0]
-        for s0 in range(0, n, self.chunk):
-            s1 = min(n, s0 + self.chunk)
-            if not self.hmap.empty:
-                sel = pick[(pick >= s0) & (pick < s1)]
-                if sel.size:
-                    self._test_cables(block.poses[sel], tips[sel], lines[sel])
-            before_tip = np.vstack([prev_tip[None, :] if s0 == 0 else tips[s0 - 1:s0], tips[s0:s1 - 1]])
-            before_e = np.concatenate([[prev_e if s0 == 0 else e[s0 - 1]], e[s0:s1 - 1]])
-            self._deposit(before_tip, tips[s0:s1], before_e, e[s0:s1], e_rate[s0:s1])
+        staged = StagedDeposit(self.hmap, pts[:, 0], pts[:, 1], pts[:, 2] + self.layer_allowance_m,
+                               step // self.chunk, -(-n // self.chunk))
+        if pick.size:
+            poses = block.poses[pick]
+            anchors = self.robot.anchors_world(poses)[3:]  # B_i (8, M) each
+            ends = _TangentPoints(self.robot, anchors)
+            self._test_bed(anchors, ends, tips[pick], lines[pick])
+            if not staged.empty(np.array([-(-n // self.chunk) - 1]))[0]:
+                self._test_cables(poses, anchors, ends, tips[pick], lines[pick], staged, pick // self.chunk)
+        staged.commit()
 
-    def _deposit(self, tip0, tip1, e0, e1, e_rate1) -> None:
-        """Raise the height map under the steps tip0 → tip1 ((K, 6)) that lay filament: E rises, XY moves and
-        the step ends while extruding (not in the travel after the last extrusion of a layer)."""
+    def _laid(self, tip0, tip1, e0, e1, e_rate1):
+        """Points (P, 3) every half a cell or less along the steps tip0 → tip1 ((K, 6)) that lay filament (E
+        rises, XY moves and the step ends while extruding: not the travel after the last extrusion of a
+        layer), and the step (P,) each belongs to."""
         dxy = tip1[:, :2] - tip0[:, :2]
         step = np.hypot(dxy[:, 0], dxy[:, 1])
         laying = np.flatnonzero((e1 - e0 > 1e-12) & (e_rate1 > 0.0) & (step > 1e-9))
         if laying.size == 0:
-            return
+            return np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
         half = 0.5 * self.hmap.cell_m
         counts = np.ceil(step[laying] / half).astype(np.int64)  # points along each step, ≤ half a cell apart
         owner = np.repeat(laying, counts)
         first = np.cumsum(counts) - counts
         frac = (np.arange(owner.size) - np.repeat(first, counts) + 1) / np.repeat(counts, counts)
         pts = tip0[owner, :3] + (tip1[owner, :3] - tip0[owner, :3]) * frac[:, None]
-        self.hmap.deposit(pts[:, 0], pts[:, 1], pts[:, 2] + self.layer_allowance_m)
+        return pts, owner
 
-    def _test_bed(self, poses, tips, lines) -> None:
+    def _test_bed(self, anchors, ends, tips, lines) -> None:
         """A lower cable must not pass through the bed: the plane of the box bottom over the box footprint."""
-        robot = self.robot
-        _rx, _ry, _rz, bx, by, bz = robot.anchors_world(poses)  # (8, M)
+        bx, by, bz = anchors  # (8, M)
         z_bed = self.box_min_m[2]
         lower = (self.pulley_z_m[:, None] < z_bed) & (bz > z_bed)
         if not lower.any():
             return
-        (ax, ay, az), _m = tangent_points(bx, by, bz, robot.px, robot.py, robot.pz, robot.rot, robot.r_p)
+        ax, ay, az = ends.all()
         with np.errstate(divide="ignore", invalid="ignore"):
             f = np.where(lower, (bz - z_bed) / (bz - az), np.nan)
         cx, cy = bx + f * (ax - bx), by + f * (ay - by)
@@ -410,11 +413,11 @@ class Checker:
 
         self._runs("bed", lines[hit_s], hit_c, inside[hit_c, hit_s] / MM, describe)
 
-    def _test_cables(self, poses, tips, lines) -> None:
+    def _test_cables(self, poses, anchors, ends, tips, lines, staged, stage) -> None:
+        """The lower cables of M picked samples against the part as it was before each one's stage (M,)."""
         robot = self.robot
-        box = self.hmap.bounds()
-        _rx, _ry, _rz, bx, by, bz = robot.anchors_world(poses)  # (8, M)
-        lower = self.pulley_z_m[:, None] < poses[None, :, 2]
+        bx, by, bz = anchors  # (8, M)
+        lower = (self.pulley_z_m[:, None] < poses[None, :, 2]) & ~staged.empty(stage)[None, :]
         # a coarse pass with the pulley point P_i, within 2 r_p of A_i, against the part's box grown by that
         cab, smp = np.nonzero(lower)
         if cab.size == 0:
@@ -422,16 +425,14 @@ class Checker:
         b = np.stack([bx[cab, smp], by[cab, smp], bz[cab, smp]], axis=1)
         p = np.stack([robot.px[cab, 0], robot.py[cab, 0], robot.pz[cab, 0]], axis=1)
         reach = self.pulley_reach_m
-        _t0, _t1, near = clip_to_box(p, b - p, box[0] - reach, box[1] + reach)
+        lo, hi = staged.bounds(stage[smp])
+        _t0, _t1, near = clip_to_box(p, b - p, lo - reach, hi + reach)
         if not near.any():
             return
         cab, smp, b = cab[near], smp[near], b[near]
-        cols = np.unique(smp)
-        (ax, ay, az), _m = tangent_points(bx[:, cols], by[:, cols], bz[:, cols], robot.px, robot.py, robot.pz,
-                                          robot.rot, robot.r_p)
-        at = np.searchsorted(cols, smp)
-        a = np.stack([ax[cab, at], ay[cab, at], az[cab, at]], axis=1)
-        pen = penetration(self.hmap, a, b, self.tolerance_m)
+        ax, ay, az = ends.at(np.unique(smp))
+        a = np.stack([ax[cab, smp], ay[cab, smp], az[cab, smp]], axis=1)
+        pen = penetration(self.hmap, a, b, self.tolerance_m, staged=staged, stage=stage[smp])
         hit = np.flatnonzero(pen.depth_m > 0)
         if hit.size == 0:
             return
@@ -450,6 +451,31 @@ class Checker:
     def sorted_violations(self) -> list[Violation]:
         rank = {k: i for i, k in enumerate(KINDS)}
         return sorted(self.violations.values(), key=lambda v: (v.line_no, rank[v.kind], v.cable or ""))
+
+
+class _TangentPoints:
+    """The frame pulleys' tangent points A_i ((8, M) each) of M poses with anchors B_i, computed on first use:
+    for every pose (all) or for some columns (at: the rest stay uncomputed), each value once."""
+
+    def __init__(self, robot: CableRobot, anchors):
+        self.robot = robot
+        self.anchors = anchors
+        self.done = np.zeros(anchors[0].shape[1], dtype=bool)
+        self.values = tuple(np.empty_like(anchors[0]) for _ in range(3))
+
+    def at(self, cols: np.ndarray):
+        todo = cols[~self.done[cols]]
+        if todo.size:
+            r = self.robot
+            bx, by, bz = (v[:, todo] for v in self.anchors)
+            a, _m = tangent_points(bx, by, bz, r.px, r.py, r.pz, r.rot, r.r_p)
+            for dst, src in zip(self.values, a, strict=True):
+                dst[:, todo] = src
+            self.done[todo] = True
+        return self.values
+
+    def all(self):
+        return self.at(np.arange(self.done.size))
 
 
 def check_file(machine, path, robot: CableRobot | None = None, *, spacing_m: float = 1e-3, cell_m: float = 1e-3,

@@ -6,6 +6,11 @@ from its frame pulley's tangent point A_i to its platform anchor B_i (`pulley.ta
 it lies inside the part when it is above the bed and more than `tolerance_m` below the height of its cell.
 The height map over-estimates the part (a cell is as high as the highest bead that touches it), which is
 what the tolerance absorbs.
+
+`StagedDeposit` holds points to deposit in stages (the pre-flight check grows the part in steps of a few
+hundred samples and tests the cables of each step against the part as it was before it): it answers what
+each stage sees, bounds and heights, for a whole block of stages at once, then deposits them all. The
+answers are exactly those of depositing stage by stage (a maximum does not depend on the order).
 """
 
 from __future__ import annotations
@@ -94,6 +99,95 @@ class HeightMap:
         return lo, hi
 
 
+class StagedDeposit:
+    """Points (x, y, z) (K,) in m to raise hmap by, each in a stage (K,) in 0..stages-1, ascending or not.
+
+    bounds(stage) and height_at(x, y, stage) give what `HeightMap.bounds` and `HeightMap.height_at` would
+    give with every point of the stages before `stage` deposited (none of its own); commit() deposits all."""
+
+    def __init__(self, hmap: HeightMap, x, y, z, stage, stages: int):
+        self.hmap = hmap
+        self.stages = max(int(stages), 1)
+        ix, iy, inside = hmap.cells(x, y)
+        z = np.broadcast_to(np.asarray(z, dtype=float), inside.shape)
+        self.ix, self.iy, self.z = ix[inside], iy[inside], z[inside]
+        st = np.asarray(stage, dtype=np.int64)[inside]
+        self.stage = st
+        # the printed cells' index range and the top before each stage: a running extreme over the stages
+        n = self.stages
+        lo_x, lo_y = np.full(n + 1, hmap.nx), np.full(n + 1, hmap.ny)
+        hi_x, hi_y = np.full(n + 1, -1), np.full(n + 1, -1)
+        top = np.full(n + 1, -np.inf)
+        lo_x[0], lo_y[0] = hmap._lo
+        hi_x[0], hi_y[0] = hmap._hi
+        top[0] = hmap.top_m
+        np.minimum.at(lo_x, st + 1, self.ix)
+        np.minimum.at(lo_y, st + 1, self.iy)
+        np.maximum.at(hi_x, st + 1, self.ix)
+        np.maximum.at(hi_y, st + 1, self.iy)
+        np.maximum.at(top, st + 1, self.z)
+        self._lo = np.stack([np.minimum.accumulate(lo_x), np.minimum.accumulate(lo_y)], axis=1)[:n]
+        self._hi = np.stack([np.maximum.accumulate(hi_x), np.maximum.accumulate(hi_y)], axis=1)[:n]
+        self._top = np.maximum.accumulate(top)[:n]
+        # the highest point per (cell, stage), then a running maximum over the stages of each cell
+        key = (self.ix * hmap.ny + self.iy) * n + st
+        order = np.argsort(key, kind="stable")
+        key = key[order]
+        starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]]) if key.size else np.zeros(0, dtype=np.int64)
+        peak = np.maximum.reduceat(self.z[order], starts) if key.size else np.zeros(0)
+        self._key = key[starts]
+        cell = self._key // n
+        step = 1
+        while step < peak.size:  # an inclusive scan (Hillis–Steele) within runs of one cell
+            same = cell[step:] == cell[:-step]
+            peak[step:] = np.where(same, np.maximum(peak[step:], peak[:-step]), peak[step:])
+            step *= 2
+        self._peak = peak
+
+    def empty(self, stage) -> np.ndarray:
+        """Whether nothing is printed yet before each of the stages (array)."""
+        s = np.asarray(stage)
+        return self._lo[s, 0] > self._hi[s, 0]
+
+    def bounds(self, stage):
+        """(lo (N, 3), hi (N, 3)) as `HeightMap.bounds` before each stage (N,); rows where `empty` hold nothing
+        useful."""
+        s = np.asarray(stage)
+        h, c = self.hmap, self.hmap.cell_m
+        lo = np.stack([h.x0_m + self._lo[s, 0] * c, h.y0_m + self._lo[s, 1] * c, np.full(s.shape, h.bed_z_m)],
+                      axis=-1)
+        hi = np.stack([h.x0_m + (self._hi[s, 0] + 1) * c, h.y0_m + (self._hi[s, 1] + 1) * c, self._top[s]],
+                      axis=-1)
+        return lo, hi
+
+    def height_at(self, x, y, stage) -> np.ndarray:
+        """Part height (m) under points (arrays in m) before their stages (same shape); −inf off the map or
+        where nothing is printed then."""
+        h = self.hmap
+        out = h.height_at(x, y)
+        ix, iy, inside = h.cells(x, y)
+        if self._key.size == 0 or not inside.any():
+            return out
+        sel = np.flatnonzero(inside)
+        cell = ix[sel] * h.ny + iy[sel]
+        k = np.searchsorted(self._key, cell * self.stages + np.asarray(stage)[sel], side="left") - 1
+        ok = k >= 0
+        ok[ok] = self._key[k[ok]] // self.stages == cell[ok]
+        rows = sel[ok]
+        out[rows] = np.maximum(out[rows], self._peak[k[ok]])
+        return out
+
+    def commit(self) -> None:
+        """Deposit every point: the map as after depositing the stages one by one."""
+        h = self.hmap
+        if self.z.size == 0:
+            return
+        np.maximum.at(h.heights_m, (self.ix, self.iy), self.z)
+        h._lo = np.minimum(h._lo, [self.ix.min(), self.iy.min()])
+        h._hi = np.maximum(h._hi, [self.ix.max(), self.iy.max()])
+        h.top_m = max(h.top_m, float(self.z.max()))
+
+
 def clip_to_box(a: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray):
     """Slab method: parameters t0 ≤ t1 in [0, 1] where a + t·d (N, 3) lies in the box, and whether it does."""
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -111,12 +205,14 @@ def clip_to_box(a: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray):
 
 
 def penetration(hmap: HeightMap, a_m: np.ndarray, b_m: np.ndarray, tolerance_m: float = 0.2e-3,
-                spacing_m: float | None = None) -> Penetration:
+                spacing_m: float | None = None, *, staged: StagedDeposit | None = None,
+                stage: np.ndarray | None = None) -> Penetration:
     """How deep N straight segments a_m → b_m ((N, 3) robot frame, m) run into the printed part.
 
     Points are taken along each segment where it crosses the box around the part, at most spacing_m apart in
     xy (default half a cell) and always at both ends of that stretch. A point counts when it is above the
     bed and more than tolerance_m below its cell's height; its depth is the cell height minus its z.
+    staged, stage (N,): segment k against the part as `staged` has it before stage[k] (hmap is staged.hmap).
     """
     a = np.asarray(a_m, dtype=float).reshape(-1, 3)
     b = np.asarray(b_m, dtype=float).reshape(-1, 3)
@@ -124,18 +220,28 @@ def penetration(hmap: HeightMap, a_m: np.ndarray, b_m: np.ndarray, tolerance_m: 
     depth = np.zeros(n)
     nan = np.full(n, np.nan)
     out = Penetration(depth, nan.copy(), nan.copy(), nan.copy())
-    box = hmap.bounds()
-    if box is None or n == 0:
+    if n == 0:
         return out
-    lo, hi = box
+    if staged is None:
+        box = hmap.bounds()
+        if box is None:
+            return out
+        lo, hi = box
+        valid = True
+    else:
+        stage = np.asarray(stage)
+        lo, hi = staged.bounds(stage)
+        valid = ~staged.empty(stage)
     # a nanometre inside the printed cells' edges, so that a stretch's end rounds into its cell
     lo = lo + [_EDGE_M, _EDGE_M, 0.0]
     hi = hi - [_EDGE_M, _EDGE_M, tolerance_m]  # above top − tolerance nothing can count
-    if hi[2] <= lo[2]:
+    valid = valid & (hi[..., 2] > lo[..., 2])
+    if not np.any(valid):
         return out
     d = b - a
-    t0, t1, hit = clip_to_box(a, d, lo, hi)
-    rows = np.flatnonzero(hit)
+    with np.errstate(invalid="ignore"):  # rows of stages with nothing printed: inf bounds, not valid
+        t0, t1, hit = clip_to_box(a, d, lo, hi)
+    rows = np.flatnonzero(hit & valid)
     if rows.size == 0:
         return out
     spacing = 0.5 * hmap.cell_m if spacing_m is None else spacing_m
@@ -148,7 +254,9 @@ def penetration(hmap: HeightMap, a_m: np.ndarray, b_m: np.ndarray, tolerance_m: 
     seg = rows[owner]
     t = t0[seg] + (t1[seg] - t0[seg]) * frac
     p = a[seg] + d[seg] * t[:, None]
-    deep = hmap.height_at(p[:, 0], p[:, 1]) - p[:, 2]
+    heights = hmap.height_at(p[:, 0], p[:, 1]) if staged is None else \
+        staged.height_at(p[:, 0], p[:, 1], stage[seg])
+    deep = heights - p[:, 2]
     inside = (deep > tolerance_m) & (p[:, 2] >= hmap.bed_z_m)
     if not inside.any():
         return out
