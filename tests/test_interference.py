@@ -2,8 +2,10 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from cdpr_printer.model.interference import HeightMap, penetration
+from cdpr_printer.model.interference import HeightMap, StagedDeposit, penetration
 
 MM = 1e-3
 
@@ -68,3 +70,55 @@ def test_an_empty_map_finds_nothing():
     assert hmap.empty and hmap.nx == 150 and hmap.bed_z_m == -0.25
     pen = penetration(hmap, np.zeros((3, 3)), np.ones((3, 3)))
     assert np.all(pen.depth_m == 0)
+
+
+# --- staged deposits: a whole block of steps at once equals depositing step by step -----------------------
+
+def _coords(n_max):
+    mm = st.floats(-5.0, 35.0, allow_nan=False)  # a 30 mm map at 1 mm cells, with points off it
+    return st.lists(st.tuples(mm, mm, st.floats(0.0, 20.0, allow_nan=False), st.integers(0, 5)),
+                    min_size=0, max_size=n_max)
+
+
+@settings(max_examples=60, deadline=None)
+@given(before=_coords(10), points=_coords(60), queries=_coords(40),
+       segs=st.lists(st.tuples(*[st.floats(-5.0, 35.0, allow_nan=False)] * 6, st.integers(0, 5)), max_size=12))
+def test_staged_deposit_sees_what_depositing_stage_by_stage_shows(before, points, queries, segs):
+    def fresh():
+        h = HeightMap(0.0, 0.0, 1 * MM, 30, 30, bed_z_m=0.0)
+        if before:
+            b = np.array(before)
+            h.deposit(b[:, 0] * MM, b[:, 1] * MM, b[:, 2] * MM)
+        return h
+
+    hmap = fresh()
+    p = np.array(points).reshape(-1, 4)
+    staged = StagedDeposit(hmap, p[:, 0] * MM, p[:, 1] * MM, p[:, 2] * MM, p[:, 3].astype(int), 6)
+    q = np.array(queries).reshape(-1, 4)
+    stage_q = q[:, 3].astype(int)
+    got_h = staged.height_at(q[:, 0] * MM, q[:, 1] * MM, stage_q)
+    sg = np.array(segs).reshape(-1, 7)
+    a, b, stage_s = sg[:, :3] * MM, sg[:, 3:6] * MM, sg[:, 6].astype(int)
+    got_pen = penetration(hmap, a, b, 0.2 * MM, staged=staged, stage=stage_s)
+    # the reference: a map that really had the stages before s deposited one by one
+    ref = fresh()
+    for s in range(6):
+        if s:
+            prev = p[p[:, 3] == s - 1]
+            ref.deposit(prev[:, 0] * MM, prev[:, 1] * MM, prev[:, 2] * MM)
+        assert bool(staged.empty(np.array([s]))[0]) == ref.empty
+        if not ref.empty:
+            lo, hi = staged.bounds(np.array([s]))
+            ref_lo, ref_hi = ref.bounds()
+            assert np.array_equal(lo[0], ref_lo) and np.array_equal(hi[0], ref_hi)
+        here = stage_q == s
+        assert np.array_equal(got_h[here], ref.height_at(q[here, 0] * MM, q[here, 1] * MM))
+        at = stage_s == s
+        want = penetration(ref, a[at], b[at], 0.2 * MM)
+        for field in ("depth_m", "x_m", "y_m", "z_m"):
+            assert np.array_equal(getattr(got_pen, field)[at], getattr(want, field), equal_nan=True)
+    staged.commit()
+    last = p[p[:, 3] == 5]
+    ref.deposit(last[:, 0] * MM, last[:, 1] * MM, last[:, 2] * MM)
+    assert np.array_equal(hmap.heights_m, ref.heights_m) and hmap.empty == ref.empty
+    assert hmap.top_m == ref.top_m and (hmap.empty or np.array_equal(hmap.bounds()[0], ref.bounds()[0]))

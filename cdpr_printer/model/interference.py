@@ -190,7 +190,7 @@ class StagedDeposit:
 
 def clip_to_box(a: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray):
     """Slab method: parameters t0 ≤ t1 in [0, 1] where a + t·d (N, 3) lies in the box, and whether it does."""
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # a subnormal d: inv is inf
         inv = 1.0 / d
         ta = (lo - a) * inv
         tb = (hi - a) * inv
