@@ -205,6 +205,7 @@ class Checker:
         self.names = [c.name for c in machine.cables]
         self.hmap = HeightMap.over_box(self.box_min_m, self.box_max_m, cell_m)
         self.pulley_z_m = robot.pz[:, 0]
+        self.lower_pulleys = np.flatnonzero(self.pulley_z_m < self.box_min_m[2])  # the cables the bed test takes
         self.pulley_reach_m = 2.0 * float(robot.r_p.max())  # |A_i − P_i| ≤ 2 r_p
         self.violations: dict = {}  # (kind, cable, line) -> Violation, in order of first occurrence
         self.samples = 0
@@ -393,7 +394,7 @@ class Checker:
         lower = (self.pulley_z_m[:, None] < z_bed) & (bz > z_bed)
         if not lower.any():
             return
-        ax, ay, az = ends.all()
+        ax, ay, az = ends.at(self.lower_pulleys, np.flatnonzero(lower.any(axis=0)))
         with np.errstate(divide="ignore", invalid="ignore"):
             f = np.where(lower, (bz - z_bed) / (bz - az), np.nan)
         cx, cy = bx + f * (ax - bx), by + f * (ay - by)
@@ -430,7 +431,7 @@ class Checker:
         if not near.any():
             return
         cab, smp, b = cab[near], smp[near], b[near]
-        ax, ay, az = ends.at(np.unique(smp))
+        ax, ay, az = ends.at(np.unique(cab), np.unique(smp))
         a = np.stack([ax[cab, smp], ay[cab, smp], az[cab, smp]], axis=1)
         pen = penetration(self.hmap, a, b, self.tolerance_m, staged=staged, stage=stage[smp])
         hit = np.flatnonzero(pen.depth_m > 0)
@@ -454,28 +455,27 @@ class Checker:
 
 
 class _TangentPoints:
-    """The frame pulleys' tangent points A_i ((8, M) each) of M poses with anchors B_i, computed on first use:
-    for every pose (all) or for some columns (at: the rest stay uncomputed), each value once."""
+    """The frame pulleys' tangent points A_i ((8, M) each) of M poses with anchors B_i, computed on first use
+    for the cables (rows) and poses (columns) asked, each value once."""
 
     def __init__(self, robot: CableRobot, anchors):
         self.robot = robot
         self.anchors = anchors
-        self.done = np.zeros(anchors[0].shape[1], dtype=bool)
-        self.values = tuple(np.empty_like(anchors[0]) for _ in range(3))
+        self.done = np.zeros(anchors[0].shape, dtype=bool)
+        self.values = tuple(np.zeros_like(anchors[0]) for _ in range(3))
 
-    def at(self, cols: np.ndarray):
-        todo = cols[~self.done[cols]]
+    def at(self, rows: np.ndarray, cols: np.ndarray):
+        """(ax, ay, az), each (8, M), valid at least on rows × cols."""
+        todo = cols[~self.done[np.ix_(rows, cols)].all(axis=0)]
         if todo.size:
             r = self.robot
-            bx, by, bz = (v[:, todo] for v in self.anchors)
-            a, _m = tangent_points(bx, by, bz, r.px, r.py, r.pz, r.rot, r.r_p)
+            grid = np.ix_(rows, todo)
+            bx, by, bz = (v[grid] for v in self.anchors)
+            a, _m = tangent_points(bx, by, bz, r.px[rows], r.py[rows], r.pz[rows], r.rot[rows], r.r_p[rows])
             for dst, src in zip(self.values, a, strict=True):
-                dst[:, todo] = src
-            self.done[todo] = True
+                dst[grid] = src
+            self.done[grid] = True
         return self.values
-
-    def all(self):
-        return self.at(np.arange(self.done.size))
 
 
 def check_file(machine, path, robot: CableRobot | None = None, *, spacing_m: float = 1e-3, cell_m: float = 1e-3,

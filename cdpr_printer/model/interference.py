@@ -143,6 +143,7 @@ class StagedDeposit:
             peak[step:] = np.where(same, np.maximum(peak[step:], peak[:-step]), peak[step:])
             step *= 2
         self._peak = peak
+        self._box = None
 
     def empty(self, stage) -> np.ndarray:
         """Whether nothing is printed yet before each of the stages (array)."""
@@ -152,13 +153,14 @@ class StagedDeposit:
     def bounds(self, stage):
         """(lo (N, 3), hi (N, 3)) as `HeightMap.bounds` before each stage (N,); rows where `empty` hold nothing
         useful."""
+        if self._box is None:  # one row per stage, computed on first use
+            h, c, n = self.hmap, self.hmap.cell_m, self.stages
+            self._box = (np.stack([h.x0_m + self._lo[:, 0] * c, h.y0_m + self._lo[:, 1] * c,
+                                   np.full(n, h.bed_z_m)], axis=-1),
+                         np.stack([h.x0_m + (self._hi[:, 0] + 1) * c, h.y0_m + (self._hi[:, 1] + 1) * c,
+                                   self._top], axis=-1))
         s = np.asarray(stage)
-        h, c = self.hmap, self.hmap.cell_m
-        lo = np.stack([h.x0_m + self._lo[s, 0] * c, h.y0_m + self._lo[s, 1] * c, np.full(s.shape, h.bed_z_m)],
-                      axis=-1)
-        hi = np.stack([h.x0_m + (self._hi[s, 0] + 1) * c, h.y0_m + (self._hi[s, 1] + 1) * c, self._top[s]],
-                      axis=-1)
-        return lo, hi
+        return self._box[0][s], self._box[1][s]
 
     def height_at(self, x, y, stage) -> np.ndarray:
         """Part height (m) under points (arrays in m) before their stages (same shape); −inf off the map or
