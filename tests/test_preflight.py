@@ -252,3 +252,22 @@ def test_a_lower_cable_through_the_bed_is_a_violation(tmp_path, machine):
     assert {v.line_no for v in bed} <= {1, line_of(lines, "G1 X0 Y0 Z0.3 F3000"), line_of(lines, "G1 X20 Y0 E1 F1200")}
     # the 200 mm stalk keeps them clear on the same lines
     assert not [v for v in check_file(machine, write(tmp_path, lines)).violations if v.kind == "bed"]
+
+
+def test_the_checkers_tips_are_platform_to_tip_to_the_bit_with_and_without_turns(machine, robot):
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from cdpr_printer.motion.trajectory import platform_to_tip
+
+    checker = Checker(machine, robot)
+    angle = st.one_of(st.just(0.0), st.floats(-0.5, 0.5, allow_nan=False))
+    pose = st.tuples(*[st.floats(-0.5, 1.5, allow_nan=False)] * 3, angle, angle, angle)
+
+    @settings(max_examples=50, deadline=None)
+    @given(st.lists(pose, min_size=1, max_size=30))
+    def same(rows):
+        poses = np.array(rows)
+        assert np.array_equal(checker._tips(poses), platform_to_tip(poses, checker.tool_offset_m))
+
+    same()

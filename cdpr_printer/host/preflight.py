@@ -266,7 +266,7 @@ class Checker:
         if n == 0:
             return
         self.samples += n
-        tips = platform_to_tip(block.poses, self.tool_offset_m)
+        tips = self._tips(block.poses)
         lines = np.asarray(block.line_no)
         self._check_box(tips, lines)
         pick = self._pick(tips, lines)
@@ -276,6 +276,18 @@ class Checker:
         self._last_tip = tips[-1].copy()
         self._last_line = int(lines[-1])
         self._last_e = float(block.e_m[-1])
+
+    def _tips(self, poses) -> np.ndarray:
+        """`platform_to_tip`, with the poses that do not turn (most of a print) shifted by the offset alone: the
+        rotation there is the identity, so the values are the same to the bit."""
+        turned = np.flatnonzero(poses[:, 3:].any(axis=1))
+        if turned.size == poses.shape[0]:
+            return platform_to_tip(poses, self.tool_offset_m)
+        tips = poses.copy()
+        tips[:, :3] += self.tool_offset_m
+        if turned.size:
+            tips[turned] = platform_to_tip(poses[turned], self.tool_offset_m)
+        return tips
 
     def _check_box(self, tips, lines) -> None:
         excess = self.box.excess_m(tips[:, :3])

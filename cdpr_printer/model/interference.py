@@ -129,21 +129,27 @@ class StagedDeposit:
         self._lo = np.stack([np.minimum.accumulate(lo_x), np.minimum.accumulate(lo_y)], axis=1)[:n]
         self._hi = np.stack([np.maximum.accumulate(hi_x), np.maximum.accumulate(hi_y)], axis=1)[:n]
         self._top = np.maximum.accumulate(top)[:n]
-        # the highest point per (cell, stage), then a running maximum over the stages of each cell
-        key = (self.ix * hmap.ny + self.iy) * n + st
-        order = np.argsort(key, kind="stable")
-        key = key[order]
-        starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]]) if key.size else np.zeros(0, dtype=np.int64)
-        peak = np.maximum.reduceat(self.z[order], starts) if key.size else np.zeros(0)
-        self._key = key[starts]
-        cell = self._key // n
-        step = 1
-        while step < peak.size:  # an inclusive scan (Hillis–Steele) within runs of one cell
-            same = cell[step:] == cell[:-step]
-            peak[step:] = np.where(same, np.maximum(peak[step:], peak[:-step]), peak[step:])
-            step *= 2
-        self._peak = peak
-        self._box = None
+        self._key = self._peak = self._box = None
+
+    def _index(self):
+        """The highest point per (cell, stage) as sorted keys cell·stages + stage, with a running maximum
+        over the stages of each cell: built on the first `height_at` (most blocks need none)."""
+        if self._key is None:
+            n = self.stages
+            key = (self.ix * self.hmap.ny + self.iy) * n + self.stage
+            order = np.argsort(key, kind="stable")
+            key = key[order]
+            starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]]) if key.size else np.zeros(0, dtype=np.int64)
+            peak = np.maximum.reduceat(self.z[order], starts) if key.size else np.zeros(0)
+            key = key[starts]
+            cell = key // n
+            step = 1
+            while step < peak.size:  # an inclusive scan (Hillis–Steele) within runs of one cell
+                same = cell[step:] == cell[:-step]
+                peak[step:] = np.where(same, np.maximum(peak[step:], peak[:-step]), peak[step:])
+                step *= 2
+            self._key, self._peak = key, peak
+        return self._key, self._peak
 
     def empty(self, stage) -> np.ndarray:
         """Whether nothing is printed yet before each of the stages (array)."""
@@ -167,16 +173,17 @@ class StagedDeposit:
         where nothing is printed then."""
         h = self.hmap
         out = h.height_at(x, y)
+        keys, peak = self._index()
         ix, iy, inside = h.cells(x, y)
-        if self._key.size == 0 or not inside.any():
+        if keys.size == 0 or not inside.any():
             return out
         sel = np.flatnonzero(inside)
         cell = ix[sel] * h.ny + iy[sel]
-        k = np.searchsorted(self._key, cell * self.stages + np.asarray(stage)[sel], side="left") - 1
+        k = np.searchsorted(keys, cell * self.stages + np.asarray(stage)[sel], side="left") - 1
         ok = k >= 0
-        ok[ok] = self._key[k[ok]] // self.stages == cell[ok]
+        ok[ok] = keys[k[ok]] // self.stages == cell[ok]
         rows = sel[ok]
-        out[rows] = np.maximum(out[rows], self._peak[k[ok]])
+        out[rows] = np.maximum(out[rows], peak[k[ok]])
         return out
 
     def commit(self) -> None:
