@@ -10,14 +10,28 @@ from cdpr_printer.config.discovery import ENV_VAR, find_config
 from cdpr_printer.errors import CdprError
 from cdpr_printer.host.runlog import LOG, run_log_active, stop_run_log
 
+# the module that adds each subcommand (tests/test_cli_commands.py holds this to what the modules add): a
+# command line naming one imports that module alone, so `check` does not pay for the twin, the bus or the
+# front ends at start-up
+COMMANDS = {
+    "config": "cli.model", "ik": "cli.model", "fk": "cli.model", "workspace": "cli.model", "init": "cli.init",
+    "plan": "cli.plan", "bus-info": "cli.bus", "calibrate": "cli.calibrate", "circle-test": "cli.circle",
+    "simulate": "cli.simulate", "sim-reset": "cli.simulate", "print": "cli.print", "check": "cli.check",
+    "console": "frontends.console", "serve": "frontends.serial",
+}
 
-def _subcommand_modules():
-    """Modules that add subcommands, imported lazily so that one broken extra cannot stop the rest."""
-    from cdpr_printer.cli import model
 
-    mods = [model]
-    for name in ("cli.init", "cli.plan", "cli.bus", "cli.calibrate", "cli.circle", "cli.simulate",
-                 "cli.print", "cli.check", "frontends.console", "frontends.serial"):
+def _subcommand_modules(command: str | None = None):
+    """Modules that add subcommands (only the one adding command, when it is given and known), imported lazily
+    so that one broken extra cannot stop the rest."""
+    names = [COMMANDS[command]] if command in COMMANDS else list(dict.fromkeys(COMMANDS.values()))
+    mods = []
+    for name in names:
+        if name == "cli.model":  # the core commands: an import error there is not an absent extra
+            from cdpr_printer.cli import model
+
+            mods.append(model)
+            continue
         try:
             mods.append(__import__(f"cdpr_printer.{name}", fromlist=["add_parser"]))
         except ModuleNotFoundError as e:
@@ -30,14 +44,15 @@ CONFIG_HELP = (f"machine configuration (default: ${ENV_VAR}, ./machine.cfg, "
                "~/.config/cdpr-printer/machine.cfg, else the one shipped with cdpr-printer)")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line, or with command (a known subcommand) only that subcommand's module's."""
     parser = argparse.ArgumentParser(
         prog="cdpr-printer",
         description="Host for an 8-cable, 6-DoF cable-driven parallel robot 3D printer. "
                     "Run a subcommand with --help for its options; docs/commands.md lists them all.")
     parser.add_argument("--version", action="version", version=f"cdpr-printer {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for mod in _subcommand_modules():
+    for mod in _subcommand_modules(command):
         if hasattr(mod, "add_parsers"):
             mod.add_parsers(sub)
         else:
@@ -59,8 +74,15 @@ def _located(e: OSError) -> str:
     return f"{names}: {what}" if names else str(e) or what
 
 
+def _command_of(argv: list[str]) -> str | None:
+    """The subcommand an argument list names: its first word that is not an option (the top level has only
+    --version and --help, which take no value)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_command_of(argv))
     args = parser.parse_args(argv)
     try:
         if getattr(args, "needs_config", True):
