@@ -54,6 +54,7 @@ KINDS = ("no_motion", *extrusion.KINDS, "box", "tension", "unwound", "capacity",
          "interference", "bed")
 UNITS = {"no_motion": "", "cold_extrusion": "°C", "cross_section": "mm²", "extrude_only": "mm", "box": "mm",
          **LIMIT_UNITS, "winch_speed": "rpm", "interference": "mm", "bed": "mm"}
+MODEL_BATCH = 4096  # poses per evaluation of the model (see Checker._check_model)
 TEXT_LIMIT = 50  # violations listed in the text output; to_dict (--json) has all
 
 
@@ -219,6 +220,8 @@ class Checker:
         self._last_tip = None  # (6,) tip of the previous sample
         self._last_line = None
         self._last_e = None
+        self._pending: list = []  # picked (poses, velocities, tips, lines) the model has not seen yet
+        self._pending_n = 0
 
     # --- recording -------------------------------------------------------------------------------------
 
@@ -318,8 +321,25 @@ class Checker:
         return pick
 
     def _check_model(self, block, tips, lines, pick) -> None:
-        ev = evaluate_poses(self.robot, block.poses[pick], block.velocities[pick], self.margin_n)
-        self.checked += pick.size
+        """Queue the picked samples for the model; it runs once MODEL_BATCH poses are queued (or at finish):
+        its time per pose falls by a sixth from a block's thousand poses to four thousand."""
+        self._pending.append((block.poses[pick], block.velocities[pick], tips[pick], lines[pick]))
+        self._pending_n += pick.size
+        if self._pending_n >= MODEL_BATCH:
+            self._run_model()
+
+    def finish(self) -> None:
+        """Check what is still queued; the running figures and the violations are complete after it."""
+        if self._pending:
+            self._run_model()
+
+    def _run_model(self) -> None:
+        """The model at the queued samples (in time order): the limits, the extremes, the winch speeds."""
+        poses, velocities, tips, lines = (np.concatenate(x) for x in zip(*self._pending, strict=True))
+        self._pending, self._pending_n = [], 0
+        n = poses.shape[0]
+        ev = evaluate_poses(self.robot, poses, velocities, self.margin_n)
+        self.checked += n
         self.tension_min_n = min(self.tension_min_n, float(ev.tension_n.min()))
         self.tension_max_n = max(self.tension_max_n, float(ev.tension_n.max()))
         self.margin_min_n = min(self.margin_min_n, float(ev.margin_n.min()))
@@ -332,7 +352,7 @@ class Checker:
                 continue
 
             def describe(k, bad=bad, kind=kind):
-                i = pick[bad[k]]
+                i = bad[k]
                 where = f"at {self._gcode(tips[i])} A{math.degrees(tips[i, 3]):.1f} " \
                         f"B{math.degrees(tips[i, 4]):.1f} C{math.degrees(tips[i, 5]):.1f}"
                 if kind == "tension":
@@ -346,7 +366,7 @@ class Checker:
                 return f"over the motor torque: {ev.amount[bad[k]] + self.robot.torque_max_nm:.2f} N·m " \
                        f"(limit {self.robot.torque_max_nm:g}) {where}"
 
-            self._runs(kind, lines[pick[bad]], ev.cable[bad], ev.amount[bad], describe)
+            self._runs(kind, lines[bad], ev.cable[bad], ev.amount[bad], describe)
         fast = speed > self.speed_max_rad_s * (1.0 + 1e-6)
         if fast.any():
             rows, cols = np.nonzero(fast)
@@ -355,10 +375,10 @@ class Checker:
             def describe_fast(k):
                 rpm = speed[rows[k], cols[k]] / RPM
                 return (f"over the motor speed: winch at {rpm:.1f} rpm (limit "
-                        f"{self.speed_max_rad_s / RPM:.1f}) at {self._gcode(tips[pick[rows[k]]])}; "
+                        f"{self.speed_max_rad_s / RPM:.1f}) at {self._gcode(tips[rows[k]])}; "
                         "the planner should have slowed this move")
 
-            self._runs("winch_speed", lines[pick[rows]], cols, excess, describe_fast)
+            self._runs("winch_speed", lines[rows], cols, excess, describe_fast)
 
     def _grow_and_test(self, block, tips, lines, pick) -> None:
         """Test the picked samples' lower cables against the part, then add the filament laid, in steps of
@@ -462,6 +482,7 @@ class Checker:
     # --- the result ----------------------------------------------------------------------------------
 
     def sorted_violations(self) -> list[Violation]:
+        self.finish()
         rank = {k: i for i, k in enumerate(KINDS)}
         return sorted(self.violations.values(), key=lambda v: (v.line_no, rank[v.kind], v.cable or ""))
 
@@ -504,6 +525,7 @@ def check_file(machine, path, robot: CableRobot | None = None, *, spacing_m: flo
     interp = GCodeInterpreter.of(machine, planner, FollowedHeaters.of(machine), source=str(path),
                                  on_box_violation=checker.box_target, on_refusal=checker.refused)
     interp.run(read_file(path))
+    checker.finish()
     st = planner.stats
     if st.moves == 0:
         checker._record("no_motion", 0, None, 0.0, "the file moves nothing (no G0-G3, G10/G11 or G28 that travels "
