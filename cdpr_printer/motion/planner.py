@@ -442,11 +442,11 @@ class Planner:
                                               np.abs(q.e_ratio[p] - q.e_ratio[c]), self.square_corner_velocity_m_s,
                                               ang_corner, e_corner)
             junction[plain] = v_plain
-        v0, v1 = self._passes(seg_len, seg_v, seg_a, seg_j, junction)
         # Commit the segments of the first n_commit moves.
         commit = int(np.searchsorted(owner, n_commit, side="left"))
         if commit == 0:
             return
+        v0, v1 = self._passes(seg_len, seg_v, seg_a, seg_j, junction, commit)
         plan = SegmentPlan(kind=kind[:commit], owner=owner[:commit], length=seg_len[:commit], v_max=seg_v[:commit],
                            accel=seg_a[:commit], jerk=seg_j[:commit], v0=v0[:commit], v1=v1[:commit],
                            blend_rows=blend_rows[blend_rows < commit], blend_ctrl=ctrl, blend_table=table)
@@ -459,9 +459,10 @@ class Planner:
         self._decided -= n_commit
         self._release(seg, final=final)
 
-    def _passes(self, seg_len, seg_v, seg_a, seg_j, junction) -> tuple[list, list]:
+    def _passes(self, seg_len, seg_v, seg_a, seg_j, junction, commit: int | None = None) -> tuple[list, list]:
         """Start and end speeds (S,) of the segments: a backward pass from rest at the end of the queue and a
-        forward pass from the fixed start speed, each change reachable with the segment's accel and jerk."""
+        forward pass from the fixed start speed, each change reachable with the segment's accel and jerk. The
+        forward pass stops after the first `commit` segments (the ones released; the rest stay 0)."""
         ns = seg_len.size
         reach = max_reachable_speed
         seg_len_l = seg_len.tolist()
@@ -481,7 +482,7 @@ class Planner:
         v0 = [0.0] * ns
         v1 = [0.0] * ns
         v = min(self._v_start, vs_l[0]) if ns else 0.0
-        for k in range(ns):
+        for k in range(ns if commit is None else commit):
             v = min(v, vs_l[k])
             v0[k] = v
             end_cap = vs_l[k + 1] if k + 1 < ns else 0.0
