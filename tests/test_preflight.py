@@ -271,3 +271,45 @@ def test_the_checkers_tips_are_platform_to_tip_to_the_bit_with_and_without_turns
         assert np.array_equal(checker._tips(poses), platform_to_tip(poses, checker.tool_offset_m))
 
     same()
+
+
+def test_the_bed_prefilter_with_the_pulley_point_never_drops_a_cable_that_crosses_the_bed(machine, robot):
+    # the nozzle 80 mm below the platform (lower cables through the bed) and the default 200 mm stalk; poses
+    # around the box with tilts: wherever the exact crossing (tangent point A_i) is inside the footprint, the
+    # pulley-point prefilter keeps the cable
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+    from machines import machine_text, modified
+
+    from cdpr_printer.config.loader import parse_machine
+
+    def short_stalk(d):
+        d["platforms"]["init_x"]["tool_offset"] = [0, 0, -80]
+
+    short = parse_machine(machine_text(modified(short_stalk)), "short.cfg")
+    checkers = [Checker(machine, robot), Checker(short, CableRobot(short))]
+    coord = st.floats(-0.25, 0.25, allow_nan=False)
+    tilt = st.floats(-0.4, 0.4, allow_nan=False)
+    crossed = []
+
+    @settings(max_examples=80, deadline=None)
+    @given(st.lists(st.tuples(coord, coord, st.floats(-0.3, 0.3, allow_nan=False), tilt, tilt, tilt),
+                    min_size=1, max_size=20), st.integers(0, 1))
+    def kept(rows, which):
+        c = checkers[which]
+        r = c.robot
+        poses = np.array(rows)
+        _rx, _ry, _rz, bx, by, bz = r.anchors_world(poses)
+        (ax, ay, az), _m = tangent_points(bx, by, bz, r.px, r.py, r.pz, r.rot, r.r_p)
+        z_bed = c.box_min_m[2]
+        lower = (c.pulley_z_m[:, None] < z_bed) & (bz > z_bed)
+        f = (bz - z_bed) / (bz - az)
+        cx, cy = bx + f * (ax - bx), by + f * (ay - by)
+        inside = np.minimum.reduce([cx - c.box_min_m[0], c.box_max_m[0] - cx, cy - c.box_min_m[1],
+                                    c.box_max_m[1] - cy])
+        hit = lower & (inside > 0)
+        crossed.append(int(hit.sum()))
+        assert c._may_cross_bed(bx, by, bz)[hit].all()
+
+    kept()
+    assert sum(crossed) > 0  # the short stalk does put cables through the bed

@@ -424,6 +424,7 @@ class Checker:
         bx, by, bz = anchors  # (8, M)
         z_bed = self.box_min_m[2]
         lower = (self.pulley_z_m[:, None] < z_bed) & (bz > z_bed)
+        lower &= self._may_cross_bed(bx, by, bz)
         if not lower.any():
             return
         ax, ay, az = ends.at(self.lower_pulleys, np.flatnonzero(lower.any(axis=0)))
@@ -445,6 +446,27 @@ class Checker:
                     f"with the tip at {self._gcode(tips[m])}")
 
         self._runs("bed", lines[hit_s], hit_c, inside[hit_c, hit_s] / MM, describe)
+
+    def _may_cross_bed(self, bx, by, bz) -> np.ndarray:
+        """(8, M) False where a cable cannot cross the bed plane inside the box footprint, found with the pulley
+        point P_i instead of the tangent point A_i (|A_i − P_i| ≤ ρ = 2 r_p): the central projection from B_i
+        onto the plane moves by at most ρ·(1 + |P_i − B_i|_xy / (b_z − p_z)) between the two when A_i and P_i lie
+        below the plane (h/(b_z − a_z) ≤ 1), and the distance inside the footprint by no more, so a P-crossing
+        farther than that (and a micrometre) outside it is no hit. Cables whose pulley is within ρ of the plane
+        are always kept."""
+        r = self.robot
+        rho = self.pulley_reach_m
+        z_bed = self.box_min_m[2]
+        px, py, pz = r.px, r.py, r.pz  # (8, 1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            drop = bz - pz
+            f = (bz - z_bed) / drop
+            cx, cy = bx + f * (px - bx), by + f * (py - by)
+            bound = rho * (1.0 + np.hypot(px - bx, py - by) / drop)
+        inside = np.minimum.reduce([cx - self.box_min_m[0], self.box_max_m[0] - cx,
+                                    cy - self.box_min_m[1], self.box_max_m[1] - cy])
+        clear = (pz + rho < z_bed) & (drop > 0) & (inside < -bound - 1e-6)
+        return ~clear
 
     def _test_cables(self, poses, anchors, ends, tips, lines, staged, stage) -> None:
         """The lower cables of M picked samples against the part as it was before each one's stage (M,)."""
