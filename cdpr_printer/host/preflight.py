@@ -283,7 +283,7 @@ class Checker:
     def _tips(self, poses) -> np.ndarray:
         """`platform_to_tip`, with the poses that do not turn (most of a print) shifted by the offset alone: the
         rotation there is the identity, so the values are the same to the bit."""
-        turned = np.flatnonzero(poses[:, 3:].any(axis=1))
+        turned = np.flatnonzero((poses[:, 3] != 0.0) | (poses[:, 4] != 0.0) | (poses[:, 5] != 0.0))
         if turned.size == poses.shape[0]:
             return platform_to_tip(poses, self.tool_offset_m)
         tips = poses.copy()
@@ -294,7 +294,7 @@ class Checker:
 
     def _check_box(self, tips, lines) -> None:
         excess = self.box.excess_m(tips[:, :3])
-        worst = excess.max(axis=1)
+        worst = np.maximum(np.maximum(excess[:, 0], excess[:, 1]), excess[:, 2])  # a reduction over 3 is slow
         bad = np.flatnonzero(worst > BOX_EPS_M)
         if bad.size == 0:
             return
@@ -311,7 +311,8 @@ class Checker:
         """Indices of the samples to check: every spacing_m of travel and the first of each line."""
         prev_tip = tips[0] if self._last_tip is None else self._last_tip
         steps = np.diff(np.vstack([prev_tip[None, :], tips]), axis=0)
-        travel = np.sqrt((steps[:, :3] ** 2).sum(axis=1)) + ANGLE_LENGTH_M * np.sqrt((steps[:, 3:] ** 2).sum(axis=1))
+        sq = steps * steps  # the sums over 3 written out: the same additions in the same order, faster
+        travel = np.sqrt(sq[:, 0] + sq[:, 1] + sq[:, 2]) + ANGLE_LENGTH_M * np.sqrt(sq[:, 3] + sq[:, 4] + sq[:, 5])
         cum = self._travel + np.cumsum(travel)
         units = np.floor(cum / self.spacing_m)
         prev_units = np.concatenate([[math.floor(self._travel / self.spacing_m)], units[:-1]])
@@ -463,8 +464,8 @@ class Checker:
             f = (bz - z_bed) / drop
             cx, cy = bx + f * (px - bx), by + f * (py - by)
             bound = rho * (1.0 + np.hypot(px - bx, py - by) / drop)
-        inside = np.minimum.reduce([cx - self.box_min_m[0], self.box_max_m[0] - cx,
-                                    cy - self.box_min_m[1], self.box_max_m[1] - cy])
+        inside = np.minimum(np.minimum(cx - self.box_min_m[0], self.box_max_m[0] - cx),
+                            np.minimum(cy - self.box_min_m[1], self.box_max_m[1] - cy))
         clear = (pz + rho < z_bed) & (drop > 0) & (inside < -bound - 1e-6)
         return ~clear
 
