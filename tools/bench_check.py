@@ -3,9 +3,11 @@
     python tools/bench_check.py [--file gcode/cube20.gcode] [--config machine.cfg] [--repeat 3] [--copies 4]
     python tools/bench_check.py --compare REV [--config machine.cfg]
 
-Prints the check's wall time against the file's print time (target ≥ 500× real time) and the peak
-memory of a check of the file and of the file printed --copies times over in one file (target: flat in
-file length), each in a fresh process.
+Prints the check's wall and CPU time against the file's print time (target ≥ 2 500× real time; on a shared
+machine the CPU time is the steadier figure), the start-up of `cdpr-printer check` (a fresh process checking
+a file that moves nothing, best of --repeat; target ≤ 0.4 s) and the peak memory of a check of the file and
+of the file printed --copies times over in one file (target ≤ 130 MiB at 161k lines: --copies 26 of
+cube20), each in a fresh process.
 
 --compare REV: the check of every bundled file (gcode/*.gcode) here and at commit REV (checked out in a
 git worktree under /tmp), each in a fresh process with the same machine.cfg; the JSON reports (`--json`,
@@ -16,7 +18,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -29,7 +33,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-SPEED_TARGET = 500.0
+SPEED_TARGET = 2500.0
+STARTUP_TARGET_S = 0.4
 
 _PEAK_SCRIPT = """
 import resource, sys
@@ -143,6 +148,23 @@ def repeated(path: Path, copies: int, into: Path) -> Path:
     return out
 
 
+def startup(config: str, repeat: int, into: Path) -> tuple[float, float]:
+    """Best wall and CPU time (s) of `python -m cdpr_printer.cli.main check` on a file that moves nothing, each
+    run a fresh process: imports, the configuration, the (empty) check and the report."""
+    empty = into / "nothing.gcode"
+    empty.write_text("G28\n")
+    best = best_cpu = math.inf
+    for _ in range(max(repeat, 1)):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        start = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "cdpr_printer.cli.main", "check", str(empty), "--config", config],
+                       capture_output=True, text=True, check=False, env={**os.environ, "PYTHONPATH": str(ROOT)})
+        best = min(best, time.perf_counter() - start)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        best_cpu = min(best_cpu, after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
+    return best, best_cpu
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--file", default=str(ROOT / "gcode" / "cube20.gcode"))
@@ -160,17 +182,20 @@ def main() -> int:
     path = Path(args.file)
     machine = load_machine(args.config)
     robot = CableRobot(machine)
-    best = None
+    best = best_cpu = math.inf
     for _ in range(args.repeat):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         report = check_file(machine, path, robot)
-        elapsed = time.perf_counter() - start
-        best = elapsed if best is None else min(best, elapsed)
-    ratio = report.print_time_s / best
+        best = min(best, time.perf_counter() - start)
+        best_cpu = min(best_cpu, time.process_time() - start_cpu)
     print(f"file: {path.name}: {report.lines} lines, {report.moves} moves, {report.print_time_s:.0f} s of print, "
           f"{report.samples:,} samples ({report.checked_poses:,} checked), {len(report.violations)} violations")
-    print(f"check:   {best:.2f} s, {ratio:,.0f}× real time   (target ≥ {SPEED_TARGET:.0f}×)")
+    print(f"check:   {best:.3f} s wall, {report.print_time_s / best:,.0f}× real time; {best_cpu:.3f} s CPU, "
+          f"{report.print_time_s / best_cpu:,.0f}×   (target ≥ {SPEED_TARGET:,.0f}×)")
     with tempfile.TemporaryDirectory() as tmp:
+        wall, cpu = startup(args.config, args.repeat, Path(tmp))
+        print(f"start-up: {wall:.2f} s wall, {cpu:.2f} s CPU   (cdpr-printer check of a file that moves nothing, "
+              f"fresh process; target ≤ {STARTUP_TARGET_S} s)")
         big = repeated(path, args.copies, Path(tmp))
         for label, p in (("1×", path), (f"{args.copies}×", big)):
             lines, print_time, violations, rss = peak_memory(args.config, p)
