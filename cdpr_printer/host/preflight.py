@@ -42,7 +42,7 @@ from cdpr_printer.gcode.box import BOX_EPS_M, PrintingBox
 from cdpr_printer.gcode.interpreter import FollowedHeaters, GCodeInterpreter, Refusal
 from cdpr_printer.gcode.parser import read_file
 from cdpr_printer.host.input_shaping import ShaperControl
-from cdpr_printer.model.interference import HeightMap, clip_to_box, penetration
+from cdpr_printer.model.interference import HeightMap, StagedDeposit, clip_to_box, penetration
 from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.pulley import tangent_points
 from cdpr_printer.model.robot import LIMIT_UNITS, CableRobot, PoseEvaluation
@@ -55,6 +55,7 @@ KINDS = ("no_motion", *extrusion.KINDS, "box", "tension", "unwound", "capacity",
          "interference", "bed")
 UNITS = {"no_motion": "", "cold_extrusion": "°C", "cross_section": "mm²", "extrude_only": "mm", "box": "mm",
          **LIMIT_UNITS, "winch_speed": "rpm", "interference": "mm", "bed": "mm"}
+MODEL_BATCH = 4096  # poses per evaluation of the model (see Checker._check_model)
 TEXT_LIMIT = 50  # violations listed in the text output; to_dict (--json) has all
 
 
@@ -206,6 +207,7 @@ class Checker:
         self.names = [c.name for c in machine.cables]
         self.hmap = HeightMap.over_box(self.box_min_m, self.box_max_m, cell_m)
         self.pulley_z_m = robot.pz[:, 0]
+        self.lower_pulleys = np.flatnonzero(self.pulley_z_m < self.box_min_m[2])  # the cables the bed test takes
         self.pulley_reach_m = 2.0 * float(robot.r_p.max())  # |A_i − P_i| ≤ 2 r_p
         self.violations: dict = {}  # (kind, cable, line) -> Violation, in order of first occurrence
         self.samples = 0
@@ -219,6 +221,8 @@ class Checker:
         self._last_tip = None  # (6,) tip of the previous sample
         self._last_line = None
         self._last_e = None
+        self._pending: list = []  # picked (poses, velocities, tips, lines) the model has not seen yet
+        self._pending_n = 0
 
     # --- recording -------------------------------------------------------------------------------------
 
@@ -266,7 +270,7 @@ class Checker:
         if n == 0:
             return
         self.samples += n
-        tips = platform_to_tip(block.poses, self.tool_offset_m)
+        tips = self._tips(block.poses)
         lines = np.asarray(block.line_no)
         self._check_box(tips, lines)
         pick = self._pick(tips, lines)
@@ -277,9 +281,21 @@ class Checker:
         self._last_line = int(lines[-1])
         self._last_e = float(block.e_m[-1])
 
+    def _tips(self, poses) -> np.ndarray:
+        """`platform_to_tip`, with the poses that do not turn (most of a print) shifted by the offset alone: the
+        rotation there is the identity, so the values are the same to the bit."""
+        turned = np.flatnonzero((poses[:, 3] != 0.0) | (poses[:, 4] != 0.0) | (poses[:, 5] != 0.0))
+        if turned.size == poses.shape[0]:
+            return platform_to_tip(poses, self.tool_offset_m)
+        tips = poses.copy()
+        tips[:, :3] += self.tool_offset_m
+        if turned.size:
+            tips[turned] = platform_to_tip(poses[turned], self.tool_offset_m)
+        return tips
+
     def _check_box(self, tips, lines) -> None:
         excess = self.box.excess_m(tips[:, :3])
-        worst = excess.max(axis=1)
+        worst = np.maximum(np.maximum(excess[:, 0], excess[:, 1]), excess[:, 2])  # a reduction over 3 is slow
         bad = np.flatnonzero(worst > BOX_EPS_M)
         if bad.size == 0:
             return
@@ -296,7 +312,8 @@ class Checker:
         """Indices of the samples to check: every spacing_m of travel and the first of each line."""
         prev_tip = tips[0] if self._last_tip is None else self._last_tip
         steps = np.diff(np.vstack([prev_tip[None, :], tips]), axis=0)
-        travel = np.sqrt((steps[:, :3] ** 2).sum(axis=1)) + ANGLE_LENGTH_M * np.sqrt((steps[:, 3:] ** 2).sum(axis=1))
+        sq = steps * steps  # the sums over 3 written out: the same additions in the same order, faster
+        travel = np.sqrt(sq[:, 0] + sq[:, 1] + sq[:, 2]) + ANGLE_LENGTH_M * np.sqrt(sq[:, 3] + sq[:, 4] + sq[:, 5])
         cum = self._travel + np.cumsum(travel)
         units = np.floor(cum / self.spacing_m)
         prev_units = np.concatenate([[math.floor(self._travel / self.spacing_m)], units[:-1]])
@@ -306,8 +323,25 @@ class Checker:
         return pick
 
     def _check_model(self, block, tips, lines, pick) -> None:
-        ev = evaluate_poses(self.robot, block.poses[pick], block.velocities[pick], self.margin_n)
-        self.checked += pick.size
+        """Queue the picked samples for the model; it runs once MODEL_BATCH poses are queued (or at finish):
+        its time per pose falls by a sixth from a block's thousand poses to four thousand."""
+        self._pending.append((block.poses[pick], block.velocities[pick], tips[pick], lines[pick]))
+        self._pending_n += pick.size
+        if self._pending_n >= MODEL_BATCH:
+            self._run_model()
+
+    def finish(self) -> None:
+        """Check what is still queued; the running figures and the violations are complete after it."""
+        if self._pending:
+            self._run_model()
+
+    def _run_model(self) -> None:
+        """The model at the queued samples (in time order): the limits, the extremes, the winch speeds."""
+        poses, velocities, tips, lines = (np.concatenate(x) for x in zip(*self._pending, strict=True))
+        self._pending, self._pending_n = [], 0
+        n = poses.shape[0]
+        ev = evaluate_poses(self.robot, poses, velocities, self.margin_n)
+        self.checked += n
         self.tension_min_n = min(self.tension_min_n, float(ev.tension_n.min()))
         self.tension_max_n = max(self.tension_max_n, float(ev.tension_n.max()))
         self.margin_min_n = min(self.margin_min_n, float(ev.margin_n.min()))
@@ -320,7 +354,7 @@ class Checker:
                 continue
 
             def describe(k, bad=bad, kind=kind):
-                i = pick[bad[k]]
+                i = bad[k]
                 where = f"at {self._gcode(tips[i])} A{math.degrees(tips[i, 3]):.1f} " \
                         f"B{math.degrees(tips[i, 4]):.1f} C{math.degrees(tips[i, 5]):.1f}"
                 if kind == "tension":
@@ -334,7 +368,7 @@ class Checker:
                 return f"over the motor torque: {ev.amount[bad[k]] + self.robot.torque_max_nm:.2f} N·m " \
                        f"(limit {self.robot.torque_max_nm:g}) {where}"
 
-            self._runs(kind, lines[pick[bad]], ev.cable[bad], ev.amount[bad], describe)
+            self._runs(kind, lines[bad], ev.cable[bad], ev.amount[bad], describe)
         fast = speed > self.speed_max_rad_s * (1.0 + 1e-6)
         if fast.any():
             rows, cols = np.nonzero(fast)
@@ -343,55 +377,59 @@ class Checker:
             def describe_fast(k):
                 rpm = speed[rows[k], cols[k]] / RPM
                 return (f"over the motor speed: winch at {rpm:.1f} rpm (limit "
-                        f"{self.speed_max_rad_s / RPM:.1f}) at {self._gcode(tips[pick[rows[k]]])}; "
+                        f"{self.speed_max_rad_s / RPM:.1f}) at {self._gcode(tips[rows[k]])}; "
                         "the planner should have slowed this move")
 
-            self._runs("winch_speed", lines[pick[rows]], cols, excess, describe_fast)
+            self._runs("winch_speed", lines[rows], cols, excess, describe_fast)
 
     def _grow_and_test(self, block, tips, lines, pick) -> None:
-        """Test the picked samples' lower cables against the part, then add the filament laid, in steps."""
-        if pick.size:
-            self._test_bed(block.poses[pick], tips[pick], lines[pick])
+        """Test the picked samples' lower cables against the part, then add the filament laid, in steps of
+        `chunk` samples: a step's cables meet the part as it was before the step. The whole block at once
+        (`interference.StagedDeposit`), with the same result as going step by step."""
         e = np.asarray(block.e_m)
-        e_rate = np.asarray(block.e_velocity_m_s)
         prev_tip = tips[0] if self._last_tip is None else self._last_tip
         prev_e = e[0] if self._last_e is None else self._last_e
+        before_tip = np.vstack([prev_tip[None, :], tips[:-1]])
+        before_e = np.concatenate([[prev_e], e[:-1]])
+        pts, step = self._laid(before_tip, tips, before_e, e, np.asarray(block.e_velocity_m_s))
         n = tips.shape[0]
-        for s0 in range(0, n, self.chunk):
-            s1 = min(n, s0 + self.chunk)
-            if not self.hmap.empty:
-                sel = pick[(pick >= s0) & (pick < s1)]
-                if sel.size:
-                    self._test_cables(block.poses[sel], tips[sel], lines[sel])
-            before_tip = np.vstack([prev_tip[None, :] if s0 == 0 else tips[s0 - 1:s0], tips[s0:s1 - 1]])
-            before_e = np.concatenate([[prev_e if s0 == 0 else e[s0 - 1]], e[s0:s1 - 1]])
-            self._deposit(before_tip, tips[s0:s1], before_e, e[s0:s1], e_rate[s0:s1])
+        staged = StagedDeposit(self.hmap, pts[:, 0], pts[:, 1], pts[:, 2] + self.layer_allowance_m,
+                               step // self.chunk, -(-n // self.chunk))
+        if pick.size:
+            poses = block.poses[pick]
+            anchors = self.robot.anchors_world(poses)[3:]  # B_i (8, M) each
+            ends = _TangentPoints(self.robot, anchors)
+            self._test_bed(anchors, ends, tips[pick], lines[pick])
+            if not staged.empty(np.array([-(-n // self.chunk) - 1]))[0]:
+                self._test_cables(poses, anchors, ends, tips[pick], lines[pick], staged, pick // self.chunk)
+        staged.commit()
 
-    def _deposit(self, tip0, tip1, e0, e1, e_rate1) -> None:
-        """Raise the height map under the steps tip0 → tip1 ((K, 6)) that lay filament: E rises, XY moves and
-        the step ends while extruding (not in the travel after the last extrusion of a layer)."""
+    def _laid(self, tip0, tip1, e0, e1, e_rate1):
+        """Points (P, 3) every half a cell or less along the steps tip0 → tip1 ((K, 6)) that lay filament (E
+        rises, XY moves and the step ends while extruding: not the travel after the last extrusion of a
+        layer), and the step (P,) each belongs to."""
         dxy = tip1[:, :2] - tip0[:, :2]
         step = np.hypot(dxy[:, 0], dxy[:, 1])
         laying = np.flatnonzero((e1 - e0 > 1e-12) & (e_rate1 > 0.0) & (step > 1e-9))
         if laying.size == 0:
-            return
+            return np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
         half = 0.5 * self.hmap.cell_m
         counts = np.ceil(step[laying] / half).astype(np.int64)  # points along each step, ≤ half a cell apart
         owner = np.repeat(laying, counts)
         first = np.cumsum(counts) - counts
         frac = (np.arange(owner.size) - np.repeat(first, counts) + 1) / np.repeat(counts, counts)
         pts = tip0[owner, :3] + (tip1[owner, :3] - tip0[owner, :3]) * frac[:, None]
-        self.hmap.deposit(pts[:, 0], pts[:, 1], pts[:, 2] + self.layer_allowance_m)
+        return pts, owner
 
-    def _test_bed(self, poses, tips, lines) -> None:
+    def _test_bed(self, anchors, ends, tips, lines) -> None:
         """A lower cable must not pass through the bed: the plane of the box bottom over the box footprint."""
-        robot = self.robot
-        _rx, _ry, _rz, bx, by, bz = robot.anchors_world(poses)  # (8, M)
+        bx, by, bz = anchors  # (8, M)
         z_bed = self.box_min_m[2]
         lower = (self.pulley_z_m[:, None] < z_bed) & (bz > z_bed)
+        lower &= self._may_cross_bed(bx, by, bz)
         if not lower.any():
             return
-        (ax, ay, az), _m = tangent_points(bx, by, bz, robot.px, robot.py, robot.pz, robot.rot, robot.r_p)
+        ax, ay, az = ends.at(self.lower_pulleys, np.flatnonzero(lower.any(axis=0)))
         with np.errstate(divide="ignore", invalid="ignore"):
             f = np.where(lower, (bz - z_bed) / (bz - az), np.nan)
         cx, cy = bx + f * (ax - bx), by + f * (ay - by)
@@ -411,11 +449,32 @@ class Checker:
 
         self._runs("bed", lines[hit_s], hit_c, inside[hit_c, hit_s] / MM, describe)
 
-    def _test_cables(self, poses, tips, lines) -> None:
+    def _may_cross_bed(self, bx, by, bz) -> np.ndarray:
+        """(8, M) False where a cable cannot cross the bed plane inside the box footprint, found with the pulley
+        point P_i instead of the tangent point A_i (|A_i − P_i| ≤ ρ = 2 r_p): the central projection from B_i
+        onto the plane moves by at most ρ·(1 + |P_i − B_i|_xy / (b_z − p_z)) between the two when A_i and P_i lie
+        below the plane (h/(b_z − a_z) ≤ 1), and the distance inside the footprint by no more, so a P-crossing
+        farther than that (and a micrometre) outside it is no hit. Cables whose pulley is within ρ of the plane
+        are always kept."""
+        r = self.robot
+        rho = self.pulley_reach_m
+        z_bed = self.box_min_m[2]
+        px, py, pz = r.px, r.py, r.pz  # (8, 1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            drop = bz - pz
+            f = (bz - z_bed) / drop
+            cx, cy = bx + f * (px - bx), by + f * (py - by)
+            bound = rho * (1.0 + np.hypot(px - bx, py - by) / drop)
+        inside = np.minimum(np.minimum(cx - self.box_min_m[0], self.box_max_m[0] - cx),
+                            np.minimum(cy - self.box_min_m[1], self.box_max_m[1] - cy))
+        clear = (pz + rho < z_bed) & (drop > 0) & (inside < -bound - 1e-6)
+        return ~clear
+
+    def _test_cables(self, poses, anchors, ends, tips, lines, staged, stage) -> None:
+        """The lower cables of M picked samples against the part as it was before each one's stage (M,)."""
         robot = self.robot
-        box = self.hmap.bounds()
-        _rx, _ry, _rz, bx, by, bz = robot.anchors_world(poses)  # (8, M)
-        lower = self.pulley_z_m[:, None] < poses[None, :, 2]
+        bx, by, bz = anchors  # (8, M)
+        lower = (self.pulley_z_m[:, None] < poses[None, :, 2]) & ~staged.empty(stage)[None, :]
         # a coarse pass with the pulley point P_i, within 2 r_p of A_i, against the part's box grown by that
         cab, smp = np.nonzero(lower)
         if cab.size == 0:
@@ -423,16 +482,14 @@ class Checker:
         b = np.stack([bx[cab, smp], by[cab, smp], bz[cab, smp]], axis=1)
         p = np.stack([robot.px[cab, 0], robot.py[cab, 0], robot.pz[cab, 0]], axis=1)
         reach = self.pulley_reach_m
-        _t0, _t1, near = clip_to_box(p, b - p, box[0] - reach, box[1] + reach)
+        lo, hi = staged.bounds(stage[smp])
+        _t0, _t1, near = clip_to_box(p, b - p, lo - reach, hi + reach)
         if not near.any():
             return
         cab, smp, b = cab[near], smp[near], b[near]
-        cols = np.unique(smp)
-        (ax, ay, az), _m = tangent_points(bx[:, cols], by[:, cols], bz[:, cols], robot.px, robot.py, robot.pz,
-                                          robot.rot, robot.r_p)
-        at = np.searchsorted(cols, smp)
-        a = np.stack([ax[cab, at], ay[cab, at], az[cab, at]], axis=1)
-        pen = penetration(self.hmap, a, b, self.tolerance_m)
+        ax, ay, az = ends.at(np.unique(cab), np.unique(smp))
+        a = np.stack([ax[cab, smp], ay[cab, smp], az[cab, smp]], axis=1)
+        pen = penetration(self.hmap, a, b, self.tolerance_m, staged=staged, stage=stage[smp])
         hit = np.flatnonzero(pen.depth_m > 0)
         if hit.size == 0:
             return
@@ -449,8 +506,33 @@ class Checker:
     # --- the result ----------------------------------------------------------------------------------
 
     def sorted_violations(self) -> list[Violation]:
+        self.finish()
         rank = {k: i for i, k in enumerate(KINDS)}
         return sorted(self.violations.values(), key=lambda v: (v.line_no, rank[v.kind], v.cable or ""))
+
+
+class _TangentPoints:
+    """The frame pulleys' tangent points A_i ((8, M) each) of M poses with anchors B_i, computed on first use
+    for the cables (rows) and poses (columns) asked, each value once."""
+
+    def __init__(self, robot: CableRobot, anchors):
+        self.robot = robot
+        self.anchors = anchors
+        self.done = np.zeros(anchors[0].shape, dtype=bool)
+        self.values = tuple(np.zeros_like(anchors[0]) for _ in range(3))
+
+    def at(self, rows: np.ndarray, cols: np.ndarray):
+        """(ax, ay, az), each (8, M), valid at least on rows × cols."""
+        todo = cols[~self.done[np.ix_(rows, cols)].all(axis=0)]
+        if todo.size:
+            r = self.robot
+            grid = np.ix_(rows, todo)
+            bx, by, bz = (v[grid] for v in self.anchors)
+            a, _m = tangent_points(bx, by, bz, r.px[rows], r.py[rows], r.pz[rows], r.rot[rows], r.r_p[rows])
+            for dst, src in zip(self.values, a, strict=True):
+                dst[grid] = src
+            self.done[grid] = True
+        return self.values
 
 
 def check_file(machine, path, robot: CableRobot | None = None, *, spacing_m: float = 1e-3, cell_m: float = 1e-3,
@@ -471,6 +553,7 @@ def check_file(machine, path, robot: CableRobot | None = None, *, spacing_m: flo
                                  on_box_violation=checker.box_target, on_refusal=checker.refused)
     shaping.register(interp)
     interp.run(read_file(path))
+    checker.finish()
     st = planner.stats
     if st.moves == 0:
         checker._record("no_motion", 0, None, 0.0, "the file moves nothing (no G0-G3, G10/G11 or G28 that travels "
