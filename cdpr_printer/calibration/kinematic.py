@@ -158,15 +158,16 @@ def _sparsity(k: int, n: int):
     return s
 
 
-def _prior_sigma(n: int) -> np.ndarray:
-    ps = PRIOR_SIGMA
+def _prior_sigma(n: int, prior: dict | None = None) -> np.ndarray:
+    ps = {**PRIOR_SIGMA, **(prior or {})}
     return np.concatenate([np.full(3 * n, ps["anchor"]), np.full(3 * n, ps["pulley"]), np.full(n, ps["length"]),
                            np.full(n, ps["radius"]), [ps["es"]]])
 
 
-def fit_kinematics(machine: Machine, data: KinematicData) -> KinematicFit:
+def fit_kinematics(machine: Machine, data: KinematicData, prior_sigma: dict | None = None) -> KinematicFit:
     """Least-squares kinematic calibration of `machine` (machine.cfg's values: the start and the prior)
-    from `data`; see the module docstring. Needs at least 12 poses."""
+    from `data`; see the module docstring. Needs at least 12 poses. prior_sigma: PRIOR_SIGMA's entries to
+    replace, for a start measured better than machine.cfg (twin/procedure.py: the §3.3 steps')."""
     n = machine.n_cables
     k = len(data.poses)
     if k < 12:
@@ -174,7 +175,7 @@ def fit_kinematics(machine: Machine, data: KinematicData) -> KinematicFit:
     poses = np.asarray(data.poses, dtype=float)
     theta = np.asarray(data.theta_rad, dtype=float)[:, :n]
     torque = np.asarray(data.torque_nm, dtype=float)[:, :n]
-    sigma = _prior_sigma(n)
+    sigma = _prior_sigma(n, prior_sigma)
     prior_weight = 1e-3 * MM  # residual of a prior: (x / σ) · 1 µm
     r_nominal = CableRobot(machine).inverse(poses, elastic=False).radius_m
     taut = torque / r_nominal >= TAUT_MIN_N  # a slack or nearly slack cable's angle is no measurement

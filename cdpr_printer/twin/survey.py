@@ -6,7 +6,8 @@
     calibrate_on_twin(nominal, twin_machine, ...) -> (KinematicFit, Survey)
     parameter_errors(fit, truth) -> dict   each fitted parameter against the twin's truth (µm, %, …)
     calibrated_controller(nominal, true_machine, spec) -> (Machine, report)   what circle-test and simulate
-        --calibrate print with: the survey and the fit, and the report's `calibration` block
+        --calibrate print with: the §3.3 steps (twin/procedure.py; skipped when spec.kinematic_only), the
+        survey and the fit from their machine, and the report's `calibration` block
 
 The procedure (docs/calibration.md, "Kinematic calibration"): the controller drives the platform, with its
 nominal model (machine.cfg), to each pose of a fixed set spread over the workspace: positions on a
@@ -154,12 +155,20 @@ def calibrated_controller(nominal: Machine, true_machine: Machine, spec) -> tupl
     parameter with the twin's truth (which only the report reads)."""
     seed = spec.mismatch.seed if spec.mismatch else 0
     noise = getattr(spec, "tracker_noise_m", TRACKER_ACCURACY_M)  # simulate: the tracker as it is
-    fit, _survey = calibrate_on_twin(nominal, true_machine, spec.params, tracker_noise_m=noise,
-                                     seed=seed + 1000)
-    report = {"poses": fit.n_poses, "slack_readings_left_out": fit.n_slack,
+    steps = None
+    if getattr(spec, "kinematic_only", False):
+        fit, _survey = calibrate_on_twin(nominal, true_machine, spec.params, tracker_noise_m=noise,
+                                         seed=seed + 1000)
+    else:  # the §3.3 steps first (twin/procedure.py), then the kinematic fit from their machine
+        from cdpr_printer.twin.procedure import calibrate_chained
+        fit, steps = calibrate_chained(nominal, true_machine, spec.params, tracker_noise_m=noise, seed=seed)
+    report = {"procedure": "kinematic only" if steps is None else "§3.3 steps, then kinematic",
+              "poses": fit.n_poses, "slack_readings_left_out": fit.n_slack,
               "residual_rms_um": round(fit.rms_m * 1e6, 3),
               "residual_max_um": round(float(np.abs(fit.residual_m).max()) * 1e6, 3),
               "residual_before_rms_um": round(fit.rms_before_m * 1e6, 3),
               "tracker_noise_um": noise * 1e6,
               "errors_vs_twin": parameter_errors(fit, true_machine)}
+    if steps is not None:
+        report["steps"] = steps
     return fit.machine, report
