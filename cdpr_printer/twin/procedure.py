@@ -58,8 +58,12 @@ from cdpr_printer.calibration.frame import FrameRegistration, register_frame
 from cdpr_printer.calibration.kinematic import KinematicData, KinematicFit, fit_kinematics
 from cdpr_printer.calibration.platform_pose import PlatformPose, fit_platform_pose
 from cdpr_printer.calibration.preload import measure_preload
-from cdpr_printer.calibration.pulley import (PulleyCalibration, WinchAxisCalibration, calibrate_pulley,
-                                             calibrate_winch_axis)
+from cdpr_printer.calibration.pulley import (
+    PulleyCalibration,
+    WinchAxisCalibration,
+    calibrate_pulley,
+    calibrate_winch_axis,
+)
 from cdpr_printer.calibration.winding import DRAW_WIRE_RESOLUTION_M, WindingFit, fit_winding
 from cdpr_printer.config.machine import GRAVITY_M_S2, Machine
 from cdpr_printer.model.preload import PreloadEquilibrium
@@ -69,6 +73,7 @@ from cdpr_printer.twin.body import Twin, TwinParams
 from cdpr_printer.twin.survey import SAMPLES_PER_POINT, TRACKER_POINTS, run_survey, settle
 from cdpr_printer.units import DEG, MM
 
+_NOMINAL = TwinParams()
 ADAPTER_OFFSET_M = 0.04  # the pulley adapter's ball: along the wheel's axle from the wheel's plane
 PULLEY_STOPS = 12  # ball positions per pulley, over PULLEY_ARC_DEG of swivel
 PULLEY_ARC_DEG = 330.0
@@ -121,7 +126,7 @@ class VirtualMachine:
     """The mismatched twin as a real machine offers it to the calibration: only measurements (see the
     module docstring). The truth, the tracker's station and the noise stay inside."""
 
-    def __init__(self, truth: Machine, frame_points_m, params: TwinParams = TwinParams(), *,
+    def __init__(self, truth: Machine, frame_points_m, params: TwinParams = _NOMINAL, *,
                  tracker_noise_m: float = 0.0, seed: int = 0):
         self._truth = truth
         self._frame_points = np.array(frame_points_m, dtype=float)
@@ -338,7 +343,7 @@ def step_prior_sigma(proc: Procedure) -> dict:
     return {"pulley": max(3.0 * centre, 1e-6) / MM, "radius": max(3.0 * radius, 1e-6) / MM}
 
 
-def calibrate_chained(nominal: Machine, truth: Machine, params: TwinParams = TwinParams(), *,
+def calibrate_chained(nominal: Machine, truth: Machine, params: TwinParams = _NOMINAL, *,
                       tracker_noise_m: float = 0.0, seed: int = 0) -> tuple[KinematicFit, dict]:
     """§3.3 on the twin, then the kinematic calibration from the chained machine: (the fit, the steps'
     report with, for the pulley points and disk radii, the error after the step and after the fit)."""
@@ -350,7 +355,7 @@ def calibrate_chained(nominal: Machine, truth: Machine, params: TwinParams = Twi
     fp = np.array([c.pulley.position_m for c in fit.machine.cables])
     tr = np.array([c.winch.disk_radius_m for c in truth.cables])
     fr = np.array([c.winch.disk_radius_m for c in fit.machine.cables])
-    steps["pulleys"]["position_um"]["after_kinematic_max"] = round(float(np.linalg.norm(fp - tp, axis=1).max()) * 1e6, 3)
-    steps["winch_axes"]["disk_radius_um"]["after_kinematic_max"] = round(float(np.abs(fr - tr).max()) * 1e6, 3)
+    steps["pulleys"]["position_um"]["after_kinematic_max"] = _um(np.linalg.norm(fp - tp, axis=1).max())
+    steps["winch_axes"]["disk_radius_um"]["after_kinematic_max"] = _um(np.abs(fr - tr).max())
     steps["preload"]["mass_percent"]["after_kinematic"] = round(100 * (fit.mass_kg / truth.platform.mass_kg - 1), 3)
     return fit, steps
