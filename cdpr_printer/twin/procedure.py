@@ -32,12 +32,19 @@ The steps, in the paper's order (§3.3, §3.3.1–3):
 4. Winding pattern: the draw-wire sensor (0.2 mm resolution) against the motor angle, 0°–1500° every 5° in
    three phases of 500° (the sensor re-hooked: an unknown offset each); `fit_winding` gives θ_start and
    θ_end of Table 4 on the disk radius of step 3. The sensor's 0.2 mm steps leave θ_start uncertain by
-   ≈ 0.7° (the fit's σ; a layer's 0.54 mm step over ≈ 300 samples), so machine.cfg's (the CAD model's, as
-   the paper's Table 4) is kept unless the fit differs by more than LAYER_SIGNIFICANCE σ.
+   ≈ 0.7° (the fit's σ, and by hand: a layer's 0.54 mm step over ≈ 300 samples), and the fit scatters
+   about twice that (up to ≈ 3°: its search stalls on a cost with a kink wherever a sample enters or
+   leaves a transition); so machine.cfg's (the CAD model's, as the paper's Table 4) is kept unless the
+   fit differs by more than LAYER_SIGNIFICANCE σ. A θ_start moves the winding's clamp with it (one turn
+   before): r_e · δ of cable, which the kinematic fit's length offsets take up.
 5. Platform pose: at rest at the home pose, the tracker measures the reference holes CB_1..CB_4
    (`fit_platform_pose`).
 6. Preload: the drives hold the angles the model so far gives at the home pose for three preload levels
-   (PRELOAD_LEVELS_N, about Table 5's means); the torques and encoder angles with the pose of step 5 give
+   (PRELOAD_LEVELS_N, about Table 5's means), corrected from the torques until each cable is within
+   PRELOAD_TOLERANCE_N of its tension (as the paper set them: "using motor torque feedback"; the model's
+   cable lengths are still off by up to a millimetre, which in these stiff cables is a slack one or
+   tens of N: so the platform is first pulled up at PRELOAD_START_N, then let down to each level); the
+   torques and encoder angles with the pose of step 5 give
    the tensions and Table 6's equilibrium (`measure_preload`); the cables' Σ F_z over g is the mass.
 Then the kinematic calibration (`calibration/kinematic.py`, `twin/survey.py`) starts from this machine,
 with the steps' pulley points and disk radii held by a prior as tight as they were measured
@@ -81,8 +88,11 @@ BALL_RADIUS_M = 0.5 * 12.7e-3  # a 0.5-inch spherically mounted reflector
 WINCH_ANGLES_DEG = (0.0, 90.0, 180.0, 270.0)  # Figure 18: four points, the first at the encoder's 0°
 WINDING_PHASES_DEG = ((0.0, 500.0), (500.0, 1000.0), (1000.0, 1500.0))  # §3.3.2: the sensor's 750 mm stroke
 WINDING_STEP_DEG = 5.0
-LAYER_SIGNIFICANCE = 3.0  # a fitted θ_start replaces machine.cfg's only if it differs by more σ than this
+LAYER_SIGNIFICANCE = 6.0  # a fitted θ_start replaces machine.cfg's only if it differs by more σ than this
 PRELOAD_LEVELS_N = (12.0, 15.0, 18.0)  # reference tensions of the three preload levels (Table 5's means)
+PRELOAD_START_N = 40.0  # the platform is first pulled up at this reference: every cable taut despite the model
+PRELOAD_ITERATIONS = 8  # torque-feedback corrections of the angles per preload level, at most
+PRELOAD_TOLERANCE_N = 0.5  # … until every cable is this near its level's tension
 MEASUREMENTS = ("frame_points", "pulley_points", "winch_points", "draw_wire", "hold", "platform_points",
                 "survey")
 
@@ -258,9 +268,21 @@ def run_procedure(nominal: Machine, vm) -> Procedure:
     holes = nominal.platform.anchors_m[list(TRACKER_POINTS)]
     names = [f"CB{k + 1}" for k in TRACKER_POINTS]
     eqs, pose = [], None
-    for level in PRELOAD_LEVELS_N:
+    offset = np.zeros(n)  # what the torque feedback found the model's angles to be off by
+    for level in (PRELOAD_START_N, *sorted(PRELOAD_LEVELS_N, reverse=True)):
         robot.t_ref_n = level
-        theta, torque = vm.hold(robot.inverse(home[None, :]).motor_angle_rad[0], home)
+        inv = robot.inverse(home[None, :])
+        target, cmd = inv.tension_n[0], inv.motor_angle_rad[0] + offset
+        k_n_m = machine.material.axial_stiffness_n / inv.free_length_m[0]  # each cable's stiffness
+        for _ in range(PRELOAD_ITERATIONS):  # §3.3.3: the angles set by the torques' feedback
+            theta, torque = vm.hold(cmd, home)
+            tension = torque / inv.radius_m[0]
+            if np.abs(tension - target).max() < PRELOAD_TOLERANCE_N:
+                break
+            cmd = cmd + (target - tension) / (k_n_m * inv.radius_m[0])  # winding on (θ up) tightens
+        offset = cmd - inv.motor_angle_rad[0]
+        if level == PRELOAD_START_N:
+            continue
         pose = fit_platform_pose(names, holes, to_robot(vm.platform_points(holes)))
         eqs.append(measure_preload(machine, theta, torque, pose.pose))
     mass = float(np.mean([e.wrench_n[2] for e in eqs]) / GRAVITY_M_S2)
