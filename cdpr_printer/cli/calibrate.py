@@ -122,8 +122,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     s.add_argument("--platform", default=argparse.SUPPRESS, help="platform mounted (default: machine.cfg's)")
     _common(s, write=True, transform=True)
 
-    s = sub.add_parser("twin", help="kinematic calibration on the digital twin: survey, fit, write machine.cfg",
-                       description="Survey the (mismatched) twin as a real machine would be surveyed (tracker "
+    s = sub.add_parser("twin", help="the §3.3 steps and the kinematic calibration on the digital twin, write "
+                                    "machine.cfg",
+                       description="Run the §3.3 steps on the (mismatched) twin, each from its own virtual "
+                                   "measurement (frame registration, pulley circles, winch axes, winding pattern, "
+                                   "platform pose, preload; docs/calibration.md, 'The §3.3 procedure on the "
+                                   "twin'), then survey it as a real machine would be surveyed (tracker "
                                    "poses, encoder angles, motor torques), fit anchors, pulley points, cable "
                                    "length offsets, disk radii and E·S by least squares, and write the fitted "
                                    "machine.cfg to FILE (docs/calibration.md, 'Kinematic calibration').")
@@ -132,6 +136,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
     add_mismatch_args(s)
     s.add_argument("--tracker-noise", action="store_true", help="the tracker's 21 µm noise on every coordinate")
+    s.add_argument("--kinematic-only", action="store_true",
+                   help="skip the §3.3 steps (frame, pulleys, winch axes, winding, pose, preload): the kinematic "
+                        "fit starts from machine.cfg")
     s.add_argument("--force", action="store_true",
                    help="write even if a pulley point moves more than the plausibility limit (20 mm)")
     s.add_argument("--json", nargs="?", const="-", metavar="FILE", help="print the report as JSON (or to FILE)")
@@ -329,10 +336,18 @@ def _twin(args) -> int:
     mismatch = mismatch_from_args(args) if args.mismatch is not None else None
     truth = perturb(m, mismatch)
     noise = TRACKER_ACCURACY_M if args.tracker_noise else 0.0
-    fit, _survey = calibrate_on_twin(m, truth, tracker_noise_m=noise, seed=(args.mismatch or 0) + 1000)
-    moves = fit.pulley_moves_m()
+    steps = None
+    if args.kinematic_only:
+        fit, _survey = calibrate_on_twin(m, truth, tracker_noise_m=noise, seed=(args.mismatch or 0) + 1000)
+        updates = fit.config_updates()
+    else:
+        from cdpr_printer.twin.procedure import calibrate_chained, config_updates
+
+        fit, steps, proc = calibrate_chained(m, truth, tracker_noise_m=noise, seed=args.mismatch or 0)
+        updates = config_updates(proc, fit)
+    moves = np.linalg.norm([c.pulley.position_m - c0.pulley.position_m
+                            for c, c0 in zip(fit.machine.cables, m.cables, strict=True)], axis=1)
     _check_plausible(args, {c.name: float(d) for c, d in zip(m.cables, moves, strict=True)})
-    updates = fit.config_updates()
     old = path.read_text(encoding="utf-8")
     new = update_text(old, updates, str(path))
     check_update(old, new, updates, str(path))
@@ -347,7 +362,10 @@ def _twin(args) -> int:
     d = {"kind": "kinematic", "platform": m.platform.name, "poses": fit.n_poses,
          "mismatch": mismatch.describe() if mismatch else None, "tracker_noise_um": noise * 1e6,
          "residual_before_rms_um": round(fit.rms_before_m * 1e6, 3), "residual_rms_um": round(fit.rms_m * 1e6, 3),
-         "pulley_moves_mm": [round(float(v) / MM, 4) for v in moves], "errors_vs_twin": errors, "out": str(out)}
+         "pulley_moves_mm": [round(float(v) / MM, 4) for v in moves], "errors_vs_twin": errors, "out": str(out),
+         "procedure": "kinematic only" if steps is None else "§3.3 steps, then kinematic"}
+    if steps is not None:
+        d["steps"] = steps
     lines = [f"kinematic calibration of {m.platform.name} on the twin ({d['mismatch'] or 'no mismatch'}): "
              f"{fit.n_poses} poses, residual {d['residual_before_rms_um']:.1f} → {d['residual_rms_um']:.2f} µm RMS",
              f"  E·S {errors['es_percent']['before']:+.2f} → {errors['es_percent']['after']:+.3f} % of the twin's, "
@@ -355,6 +373,13 @@ def _twin(args) -> int:
              f"disk radii {errors['disk_radius_um']['before_max']:.1f} → "
              f"{errors['disk_radius_um']['after_max']:.2f} µm",
              f"  pulleys moved up to {max(d['pulley_moves_mm']):.3f} mm; wrote {out}"]
+    if steps is not None:
+        pu, wa = steps["pulleys"]["position_um"], steps["winch_axes"]["disk_radius_um"]
+        lines.insert(1, f"  §3.3 steps: frame {steps['frame']['rms_um']:.1f} µm RMS, pulley points "
+                        f"{pu['before_max']:.0f} → {pu['after_max']:.1f} µm (→ {pu['after_kinematic_max']:.1f} after "
+                        f"the fit), disk radii {wa['before_max']:.1f} → {wa['after_max']:.2f} µm, mass "
+                        f"{steps['preload']['mass_percent']['before']:+.2f} → "
+                        f"{steps['preload']['mass_percent']['after']:+.2f} %")
     _emit(args, d, lines)
     return 0
 

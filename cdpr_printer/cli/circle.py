@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from dataclasses import replace
 
@@ -29,12 +30,18 @@ def add_mismatch_args(p) -> None:
                    help="with --mismatch: ± this on every winch's disk radius")
     p.add_argument("--e-error", type=float, default=0.0, metavar="PCT", help="with --mismatch: ± on E")
     p.add_argument("--mass-error", type=float, default=0.0, metavar="PCT", help="with --mismatch: ± on the mass")
+    p.add_argument("--tilt-error", type=float, default=0.0, metavar="DEG",
+                   help="with --mismatch: every frame pulley's swivel axis tilts this far")
+    p.add_argument("--layer-error", type=float, default=0.0, metavar="DEG",
+                   help="with --mismatch: ± this on every winch's layer angles (Table 4's θ_start, θ_end)")
 
 
 def mismatch_from_args(args) -> Mismatch:
     """The twin's seeded perturbation from the command line (mm and percent at this edge)."""
     return Mismatch(seed=args.mismatch, anchor_m=args.anchor_error * 1e-3, pulley_m=args.pulley_error * 1e-3,
-                    radius_m=args.radius_error * 1e-3, youngs_rel=args.e_error / 100, mass_rel=args.mass_error / 100)
+                    radius_m=args.radius_error * 1e-3, youngs_rel=args.e_error / 100, mass_rel=args.mass_error / 100,
+                    pulley_tilt_rad=math.radians(getattr(args, "tilt_error", 0.0)),
+                    layer_angle_rad=math.radians(getattr(args, "layer_error", 0.0)))
 
 
 def add_parser(subparsers):

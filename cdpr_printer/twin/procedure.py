@@ -13,9 +13,11 @@
     run_procedure(nominal, vm) -> Procedure   the chain: each fit (calibration/*) on its measurement, the
         machine assembled from them (.machine), each fit's result kept for the report
     procedure_errors(proc, vm) -> dict    each step's fitted values against the twin's truth (the report only)
-    calibrate_chained(nominal, truth, params, *, tracker_noise_m, seed) -> (KinematicFit, steps report)
+    calibrate_chained(nominal, truth, params, *, tracker_noise_m, seed) -> (KinematicFit, steps report, Procedure)
         the chain, then the kinematic calibration starting from its machine; the report adds what the
         kinematic fit did to the steps' pulley points and disk radii
+    config_updates(proc, fit) -> {key path: value}   machine.cfg's updates: the steps' pulley axes and
+        adopted layer angles, then the kinematic fit's values
 
 The steps, in the paper's order (§3.3, §3.3.1–3):
 1. Frame registration: the tracker stands somewhere (a seeded station, ±30° about z, 1–2 m away); it
@@ -366,7 +368,7 @@ def step_prior_sigma(proc: Procedure) -> dict:
 
 
 def calibrate_chained(nominal: Machine, truth: Machine, params: TwinParams = _NOMINAL, *,
-                      tracker_noise_m: float = 0.0, seed: int = 0) -> tuple[KinematicFit, dict]:
+                      tracker_noise_m: float = 0.0, seed: int = 0) -> tuple[KinematicFit, dict, Procedure]:
     """§3.3 on the twin, then the kinematic calibration from the chained machine: (the fit, the steps'
     report with, for the pulley points and disk radii, the error after the step and after the fit)."""
     vm = VirtualMachine(truth, frame_points_nominal(nominal), params, tracker_noise_m=tracker_noise_m, seed=seed)
@@ -380,4 +382,17 @@ def calibrate_chained(nominal: Machine, truth: Machine, params: TwinParams = _NO
     steps["pulleys"]["position_um"]["after_kinematic_max"] = _um(np.linalg.norm(fp - tp, axis=1).max())
     steps["winch_axes"]["disk_radius_um"]["after_kinematic_max"] = _um(np.abs(fr - tr).max())
     steps["preload"]["mass_percent"]["after_kinematic"] = round(100 * (fit.mass_kg / truth.platform.mass_kg - 1), 3)
-    return fit, steps
+    return fit, steps, proc
+
+
+def config_updates(proc: Procedure, fit: KinematicFit) -> dict:
+    """machine.cfg key paths → values (its units) for `config.writer`: each pulley's axis (step 2), each
+    adopted θ_start/θ_end (step 4), then the kinematic fit's (pulley points, anchors, lengths, radii, E, mass)."""
+    up = {}
+    for p in proc.pulleys:
+        up.update({k: v for k, v in p.config_updates().items() if k.endswith(".axis")})
+    for f, c, c0 in zip(proc.winding, proc.machine.cables, proc.nominal.cables, strict=True):
+        if c.winch.theta_start_rad != c0.winch.theta_start_rad:
+            up.update({k: v for k, v in f.config_updates().items() if "theta_" in k})
+    up.update(fit.config_updates())
+    return up

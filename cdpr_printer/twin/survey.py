@@ -161,7 +161,7 @@ def calibrated_controller(nominal: Machine, true_machine: Machine, spec) -> tupl
                                          seed=seed + 1000)
     else:  # the §3.3 steps first (twin/procedure.py), then the kinematic fit from their machine
         from cdpr_printer.twin.procedure import calibrate_chained
-        fit, steps = calibrate_chained(nominal, true_machine, spec.params, tracker_noise_m=noise, seed=seed)
+        fit, steps, _proc = calibrate_chained(nominal, true_machine, spec.params, tracker_noise_m=noise, seed=seed)
     report = {"procedure": "kinematic only" if steps is None else "§3.3 steps, then kinematic",
               "poses": fit.n_poses, "slack_readings_left_out": fit.n_slack,
               "residual_rms_um": round(fit.rms_m * 1e6, 3),
