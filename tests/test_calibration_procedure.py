@@ -153,7 +153,7 @@ def test_a_layer_angle_within_the_draw_wires_noise_keeps_machine_cfgs(nominal):
 
 def test_the_kinematic_fit_from_the_chain_keeps_the_steps_pulleys_and_reports_each_step(nominal):
     truth = perturb(nominal, Mismatch(seed=5, **EVERY_ERROR))
-    fit, steps = calibrate_chained(nominal, truth, tracker_noise_m=NOISE_M, seed=5)
+    fit, steps, _proc = calibrate_chained(nominal, truth, tracker_noise_m=NOISE_M, seed=5)
     assert set(steps) == {"frame", "pulleys", "winch_axes", "winding", "platform_pose", "preload"}
     p = steps["pulleys"]["position_um"]
     assert p["before_max"] > 900 and p["after_max"] < 10 and p["after_kinematic_max"] < 15
@@ -176,3 +176,36 @@ def test_the_new_error_options_leave_the_other_errors_as_they_were(nominal):
         assert abs(b.winch.theta_start_rad - c.winch.theta_start_rad) == pytest.approx(0.01)
         assert b.winch.theta_end_rad - b.winch.theta_start_rad == pytest.approx(
             c.winch.theta_end_rad - c.winch.theta_start_rad)
+
+
+def test_calibrate_twin_writes_the_steps_axes_and_layer_angles(tmp_path, capsys):
+    """`calibrate twin` with the steps: the written machine.cfg reloads with the pulley axes the circles
+    measured (the truth's within the circle bound) and the layer angles the winding step adopted; the JSON
+    reports each step. (Without the steps this twin cannot be surveyed: 8° of layer angle is ≈ 8 mm of
+    cable, which leaves cables slack at the survey's poses.)"""
+    import json
+    import shutil
+
+    from cdpr_printer.cli.main import main
+
+    cfg = tmp_path / "machine.cfg"
+    shutil.copy(ROOT / "machine.cfg", cfg)
+    out, rep = tmp_path / "calibrated.cfg", tmp_path / "report.json"
+    assert main(["calibrate", "--config", str(cfg), "--platform", "optim", "twin", "--out", str(out), "--mismatch",
+                 "6", "--pulley-error", "1", "--tilt-error", "0.2", "--layer-error", "8", "--tracker-noise",
+                 "--json", str(rep)]) == 0
+    nominal = load_machine(cfg, "optim")
+    truth = perturb(nominal, Mismatch(seed=6, anchor_m=0.5e-3, pulley_m=1e-3, pulley_tilt_rad=np.radians(0.2),
+                                      layer_angle_rad=np.radians(8.0)))
+    fitted = load_machine(out, "optim")
+    rho = np.hypot(nominal.cables[0].pulley.radius_m, 0.04)
+    for f, t, n in zip(fitted.cables, truth.cables, nominal.cables, strict=True):
+        # machine.cfg keeps 6 decimals of the axis: 1 µrad
+        assert np.arccos(min(1.0, f.pulley.rotation[2] @ t.pulley.rotation[2])) < 4 * SIGMA_P / (
+            rho * np.sqrt(PULLEY_STOPS / 2)) + 2e-6
+        if f.winch.theta_start_rad != n.winch.theta_start_rad:  # adopted: nearer the truth than machine.cfg's
+            assert abs(f.winch.theta_start_rad - t.winch.theta_start_rad) < np.radians(4.5)
+    steps = json.loads(rep.read_text())["steps"]
+    assert steps["pulleys"]["axis_urad"]["before_max"] == pytest.approx(np.radians(0.2) * 1e6, rel=1e-3)
+    # 8° is ≈ 11 σ of the fit's own σ: kept only where the fit's scatter (2 σ RMS) took it under 6 σ
+    assert sum(steps["winding"]["adopted"]) >= 6

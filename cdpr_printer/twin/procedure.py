@@ -42,12 +42,16 @@ The steps, in the paper's order (§3.3, §3.3.1–3):
 5. Platform pose: at rest at the home pose, the tracker measures the reference holes CB_1..CB_4
    (`fit_platform_pose`).
 6. Preload: the drives hold the angles the model so far gives at the home pose for three preload levels
-   (PRELOAD_LEVELS_N, about Table 5's means), corrected from the torques until each cable is within
-   PRELOAD_TOLERANCE_N of its tension (as the paper set them: "using motor torque feedback"; the model's
-   cable lengths are still off by up to a millimetre, which in these stiff cables is a slack one or
-   tens of N: so the platform is first pulled up at PRELOAD_START_N, then let down to each level); the
-   torques and encoder angles with the pose of step 5 give
-   the tensions and Table 6's equilibrium (`measure_preload`); the cables' Σ F_z over g is the mass.
+   (PRELOAD_LEVELS_N, about Table 5's means), corrected as the paper set them ("using motor torque
+   feedback", and the tracker re-measuring the pose): each time the encoder angles less the model's angles
+   at the measured pose (step 5) and the measured tensions t = τ / r_e is what the model's cable lengths are
+   off by, and the next command adds it, until every cable is within PRELOAD_TOLERANCE_N of its tension
+   and the platform within PRELOAD_POSE_TOLERANCE_M of the home pose. The platform is first pulled up at
+   PRELOAD_START_N (a model still off by millimetres leaves cables slack at a low level), then let down to
+   each level. The torques and encoder angles with the pose give the tensions and Table 6's equilibrium
+   (`measure_preload`); the cables' Σ F_z over g is the mass, and the last correction times r_e goes to
+   each cable's cut length (the encoders' zero against the winding: a θ_start off by δ puts the clamp
+   r_e · δ off).
 Then the kinematic calibration (`calibration/kinematic.py`, `twin/survey.py`) starts from this machine,
 with the steps' pulley points and disk radii held by a prior as tight as they were measured
 (`step_prior_sigma`); it then identifies anchors, length offsets, E·S and the mass.
@@ -64,7 +68,7 @@ import numpy as np
 
 from cdpr_printer.calibration.fitting import RigidTransform
 from cdpr_printer.calibration.frame import FrameRegistration, register_frame
-from cdpr_printer.calibration.kinematic import KinematicData, KinematicFit, fit_kinematics
+from cdpr_printer.calibration.kinematic import KinematicData, KinematicFit, fit_kinematics, model_angles
 from cdpr_printer.calibration.platform_pose import PlatformPose, fit_platform_pose
 from cdpr_printer.calibration.preload import measure_preload
 from cdpr_printer.calibration.pulley import (
@@ -95,6 +99,7 @@ PRELOAD_LEVELS_N = (12.0, 15.0, 18.0)  # reference tensions of the three preload
 PRELOAD_START_N = 40.0  # the platform is first pulled up at this reference: every cable taut despite the model
 PRELOAD_ITERATIONS = 8  # torque-feedback corrections of the angles per preload level, at most
 PRELOAD_TOLERANCE_N = 0.5  # … until every cable is this near its level's tension
+PRELOAD_POSE_TOLERANCE_M = 0.1e-3  # … and the platform this near the home pose
 MEASUREMENTS = ("frame_points", "pulley_points", "winch_points", "draw_wire", "hold", "platform_points",
                 "survey")
 
@@ -220,6 +225,7 @@ class Procedure:
     pose: PlatformPose
     preload: list[PreloadEquilibrium]
     mass_kg: float
+    cut_offset_m: np.ndarray  # (8,) what step 6 added to the cut lengths
 
 
 def _with_platform(machine: Machine, **changes) -> Machine:
@@ -270,26 +276,29 @@ def run_procedure(nominal: Machine, vm) -> Procedure:
     holes = nominal.platform.anchors_m[list(TRACKER_POINTS)]
     names = [f"CB{k + 1}" for k in TRACKER_POINTS]
     eqs, pose = [], None
-    offset = np.zeros(n)  # what the torque feedback found the model's angles to be off by
+    offset = np.zeros(n)  # encoder − model at the measured pose and tensions: the model's length error
     for level in (PRELOAD_START_N, *sorted(PRELOAD_LEVELS_N, reverse=True)):
         robot.t_ref_n = level
         inv = robot.inverse(home[None, :])
-        target, cmd = inv.tension_n[0], inv.motor_angle_rad[0] + offset
-        k_n_m = machine.material.axial_stiffness_n / inv.free_length_m[0]  # each cable's stiffness
-        for _ in range(PRELOAD_ITERATIONS):  # §3.3.3: the angles set by the torques' feedback
-            theta, torque = vm.hold(cmd, home)
-            tension = torque / inv.radius_m[0]
-            if np.abs(tension - target).max() < PRELOAD_TOLERANCE_N:
+        target = inv.tension_n[0]
+        for _ in range(PRELOAD_ITERATIONS):  # §3.3.3: the angles set from the torques and the tracker
+            theta, torque = vm.hold(inv.motor_angle_rad[0] + offset, home)
+            pose = fit_platform_pose(names, holes, to_robot(vm.platform_points(holes)))
+            model, _r = model_angles(machine, pose.pose[None, :], torque[None, :], theta[None, :])
+            offset = theta - model[0]
+            if (np.abs(torque / inv.radius_m[0] - target).max() < PRELOAD_TOLERANCE_N
+                    and np.linalg.norm(pose.pose[:3] - home[:3]) < PRELOAD_POSE_TOLERANCE_M):
                 break
-            cmd = cmd + (target - tension) / (k_n_m * inv.radius_m[0])  # winding on (θ up) tightens
-        offset = cmd - inv.motor_angle_rad[0]
-        if level == PRELOAD_START_N:
-            continue
-        pose = fit_platform_pose(names, holes, to_robot(vm.platform_points(holes)))
-        eqs.append(measure_preload(machine, theta, torque, pose.pose))
+        if level != PRELOAD_START_N:
+            eqs.append(measure_preload(machine, theta, torque, pose.pose))
     mass = float(np.mean([e.wrench_n[2] for e in eqs]) / GRAVITY_M_S2)
+    # the encoders' angles beyond the model's are cable the model winds too little of: W(θ + Δθ) ≈ W(θ) +
+    # r_e Δθ, so each cut length grows by r_e Δθ (the encoders' zero against the winding)
+    cut = offset * inv.radius_m[0]
+    machine = replace(machine, cables=tuple(replace(c, cut_length_m=c.cut_length_m + d)
+                                            for c, d in zip(machine.cables, cut, strict=True)))
     machine = _with_platform(machine, mass_kg=mass)
-    return Procedure(nominal, machine, frame, pulleys, winches, winding, pose, eqs, mass)
+    return Procedure(nominal, machine, frame, pulleys, winches, winding, pose, eqs, mass, cut)
 
 
 def _um(a) -> float:
