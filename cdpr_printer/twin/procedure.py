@@ -360,6 +360,7 @@ def procedure_errors(proc: Procedure, vm: VirtualMachine) -> dict:
                                 proc.pose.pose[3:] - true_pose[3:])) * 1e6, 3)}
     out["preload"] = {"levels_n": list(PRELOAD_LEVELS_N),
                       "mean_tension_n": [round(float(np.mean(e.tension_n)), 3) for e in proc.preload],
+                      "cut_length_correction_um": [_um(v) for v in proc.cut_offset_m],
                       "force_discrepancy_n": [round(float(np.linalg.norm(e.discrepancy_n[:3])), 4)
                                               for e in proc.preload],
                       "mass_percent": {"before": round(100 * (nom.platform.mass_kg / truth.platform.mass_kg - 1), 3),
