@@ -55,7 +55,8 @@ The steps, in the paper's order (§3.3, §3.3.1–3):
 Then the kinematic calibration (`calibration/kinematic.py`, `twin/survey.py`) starts from this machine,
 with the steps' pulley points and disk radii held by a prior as tight as they were measured
 (`step_prior_sigma`); it then identifies anchors, length offsets, E·S and the mass.
-Each tracker point is the mean of SAMPLES_PER_POINT samples with the tracker's noise, as in the survey.
+Each tracker point is the mean of SAMPLES_PER_POINT samples with the tracker's noise, as in the survey
+(whose poses, unlike the steps' points, are still taken in the robot frame: a perfect registration).
 The chain reads only what the methods in MEASUREMENTS return and the nominal machine.cfg; the twin's
 truth stays in the VirtualMachine, where only `procedure_errors` (the report) reads it.
 """
