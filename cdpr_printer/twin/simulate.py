@@ -23,7 +23,8 @@ Measured: the twin's nozzle tip (platform pose → tip through the tool offset) 
 against the commanded tip at the same time stamp (print time = the planner's; a sample's target reaches the
 twin at the SYNC of its cycle, so the CSP interpolation's one-period delay is part of the error, see
 docs/simulate.md). Tracker samples while the drives hold (heating waits) are left out. Also the distance to
-the commanded path (the contour error, which ignores that delay). Each error is split into its horizontal
+the planned path (the contour error, which ignores that delay): the planner's own samples, before the input
+shaper, so that a shaper's smoothing of the corners counts as path error. Each error is split into its horizontal
 (xy) and vertical (z) parts; statistics per layer (`;LAYER` markers, or new Z of the extruding moves when a
 file has none), and over the run: tension extremes and slack events of the twin's cables, the master's
 following error, print and wall time. The vibration error of both (issue 17: RMS above 5 Hz,
@@ -298,6 +299,13 @@ class _Recorder:
         self._last_target: np.ndarray | None = None
         self.stopped_by: str | None = None
         self.samples = 0
+        self.planned_t: list[np.ndarray] = []  # the planner's samples before the input shaper
+        self.planned_tips: list[np.ndarray] = []
+
+    def planned(self, block) -> None:
+        """Record a planner block as the G-code path (tap in front of the input shaper)."""
+        self.planned_t.append(block.t_s.copy())
+        self.planned_tips.append(platform_to_tip(block.poses, self.tool_offset_m)[:, :3])
 
     def __call__(self, chunk: StreamChunk, res) -> None:
         block, sl = chunk.block, slice(chunk.start, chunk.stop)
@@ -397,6 +405,8 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec(), p
             host.start()
             host.begin_job(path)
             host.chunk_observer = rec
+            shaped = host.planner.sink
+            host.planner.sink = lambda block: (rec.planned(block), shaped(block))
             host.progress_fn = progress
             tracker.restart(twin.time_s)
             twin.reset_stats()
@@ -430,9 +440,12 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec(), p
               for i in range(len(layers.labels))]
     s_cmd = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(tips, axis=0), axis=1))]) if len(tips) \
         else np.zeros(0)
+    t_plan, plan_tips = rec.arrays("planned_t"), rec.arrays("planned_tips", (3,))
+    idx_plan = np.clip(np.searchsorted(t_plan, time_s - 0.5 * period), 0, max(len(t_plan) - 1, 0))
     return SimulateRun(
         file=str(path), spec=spec, platform=machine.platform.name, time_s=time_s, measured_m=measured,
-        commanded_m=commanded, contour_m=contour_errors(measured, idx, tips) if len(tips) else measured * 0,
+        commanded_m=commanded,
+        contour_m=contour_errors(measured, idx_plan, plan_tips) if len(plan_tips) else measured * 0,
         path_s_m=s_cmd[idx] if len(tips) else np.zeros(0),
         extruding=extruding_cmd[idx] if len(tips) else np.zeros(0, dtype=bool),
         layer=layer_cmd[idx] if len(tips) else np.zeros(0, dtype=int),
