@@ -6,8 +6,10 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from cdpr_printer.bus.supervision import Limits, ProblemKind, Snapshot, host_stop, supervise, underrun
+from cdpr_printer.bus.supervision import Limits, ProblemKind, Screen, Snapshot, host_stop, supervise, underrun
 from cdpr_printer.config.machine import Bus, BusChannel, DriveAxis
 
 N = 3
@@ -141,3 +143,60 @@ def test_limits_from_the_bus_configuration():
     np.testing.assert_allclose(lim.max_step_rad, [0.042, 0.084])
     np.testing.assert_allclose(lim.underrun_speed_rad_s, [0.2, 0.4])
     assert lim.lateness_limit_s == 0.004  # max_lateness unset: one period
+
+
+# -- the cycle path's plain-Python screen: it never passes what supervise would stop on ------------------------
+
+CPR = np.array([2**20 / (2 * np.pi), -2**20 / (2 * np.pi), 4096 / (2 * np.pi)])  # counts per rad, signed
+
+
+def raw_case(target_prev_rad, error_counts, sw, missed, heard_s, late_s, emcy, step_rad):
+    """The cycle path's raw feedback and the Snapshot that CycleCore.snapshot builds from the same values."""
+    target_prev = np.asarray(target_prev_rad, dtype=float)
+    counts = np.rint(target_prev * CPR).astype(np.int64) + np.asarray(error_counts, dtype=np.int64)
+    target_last = target_prev + 0.001
+    target = target_last + np.asarray(step_rad, dtype=float)
+    snap = Snapshot(cycle=100, now_s=1.0, late_s=late_s, node_ids=NODES, statusword=np.asarray(sw, dtype=np.int64),
+                    position_rad=counts / CPR, target_prev_rad=target_prev, missed=np.asarray(missed, dtype=np.int64),
+                    new_sync=True, sync_cycle=99, last_heartbeat_s=np.asarray(heard_s, dtype=float), emcy=emcy,
+                    target_last_rad=target_last, target_rad=target)
+    raw = dict(late_s=late_s, emcy=emcy, answered=not np.any(snap.missed), statusword=[int(v) for v in sw],
+               position_counts=counts.tolist(), target_prev_counts=(target_prev * CPR).tolist(), now_s=1.0,
+               last_heartbeat_s=[float(h) for h in heard_s])
+    return snap, raw
+
+
+def screen_passes(screen, snap, raw) -> bool:
+    return screen.clear(**raw) and screen.steps_ok(snap.target_rad, snap.target_last_rad)
+
+
+def test_the_screen_passes_a_healthy_cycle_and_stops_at_the_window():
+    screen = Screen(LIMITS, CPR)
+    window_counts = 0.05 * np.abs(CPR)  # 8344.4, 8344.4, 32.6 counts
+    for inside in (0, 1):  # just inside and just beyond the following-error window, on the coarse encoder
+        error = [0, 0, int(np.floor(window_counts[2])) + (1 - inside) * 2]
+        snap, raw = raw_case([1.0, 2.0, 3.0], error, [OK_SW] * 3, [0, 0, 0], [0.95] * 3, 0.0001, [], [0.0] * 3)
+        assert screen_passes(screen, snap, raw) is bool(inside)
+        assert (supervise(snap, LIMITS) is None) is bool(inside)
+    snap, raw = raw_case([1.0, 2.0, 3.0], [0, 0, 0], [OK_SW, 0x0233, OK_SW], [0] * 3, [0.95] * 3, 0.0001, [], [0.0] * 3)
+    assert not screen_passes(screen, snap, raw)  # SWITCHED ON, not OPERATION ENABLED
+
+
+def mostly(healthy, *others, weight=60):
+    """A value drawn mostly healthy: the healthy one `weight` times as often as each of the others."""
+    return st.sampled_from([healthy] * weight + list(others))
+
+
+@given(target=st.lists(st.floats(-20.0, 20.0), min_size=N, max_size=N),
+       error=st.lists(mostly(0, 1, -1, 32, 33, -33, 8344, 8345, -8345, 20000, weight=30), min_size=N, max_size=N),
+       sw=st.lists(mostly(OK_SW, 0x0637, 0x0233, 0x0218, 0x1237, 0x0227), min_size=N, max_size=N),
+       missed=st.lists(mostly(0, 1, 2), min_size=N, max_size=N),
+       heard=st.lists(mostly(0.95, 0.75, 0.7499999, 0.74, 0.0), min_size=N, max_size=N),
+       late=mostly(0.0001, 0.0, 0.004, 0.0040001, 0.01, weight=30),
+       emcy=mostly([], [(1, 0x2310, "continuous over-current", 0.99)]),
+       step=st.lists(mostly(0.0, 0.005, -0.0099, 0.01, 0.0100001, -0.02, np.nan, weight=30), min_size=N, max_size=N))
+@settings(max_examples=400, deadline=None)
+def test_the_screen_passes_nothing_supervise_would_stop_on(target, error, sw, missed, heard, late, emcy, step):
+    snap, raw = raw_case(target, error, sw, missed, heard, late, emcy, step)
+    if screen_passes(Screen(LIMITS, CPR), snap, raw):
+        assert supervise(snap, LIMITS) is None

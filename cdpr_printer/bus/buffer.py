@@ -3,8 +3,10 @@
     Feedback(cycle, time_s, position_rad (n,), torque_nm (n,), statusword (n,) int)   one SYNC's answer
     StreamResult(cycle (K,), time_s (K,), target_rad (K, n), position_rad (K, n), torque_nm (K, n),
                  statusword (K, n), answered (K, n) bool | None) ; .fresh() -> (K, n) bool
-    SetpointBuffer(n_axes): .push(block_rad (K, n), tag); .pop() -> (n,) | None;
-                            .pop_tagged() -> (row (n,), tag, row index, block length) | None; .clear(); len()
+    SetpointBuffer(n_axes, prepare=None): .push(block_rad (K, n), tag); .pop() -> (n,) | None;
+                            .pop_tagged() -> (row (n,), tag, row index, block length, prepared) | None;
+                            .clear(); len()   prepare(block) -> what the cycle path wants of a block, made
+                            once at push (bus/cycle.py: counts, ...); None without prepare
     BlockRecorder(tag, size, n): .add(cycle, time_s, target, pos, torque, sw, answered); .k; .size
                             .result(counts_per_rad (n,), torque_scale (n,)) -> StreamResult
     concat_results([StreamResult], n) -> StreamResult
@@ -49,11 +51,13 @@ class StreamResult:
 
 
 class SetpointBuffer:
-    """Look-ahead buffer of setpoint blocks (K, n) rad, consumed one row per cycle; each block has a tag."""
+    """Look-ahead buffer of setpoint blocks (K, n) rad, consumed one row per cycle; each block has a tag and
+    what `prepare` made of it."""
 
-    def __init__(self, n_axes: int):
+    def __init__(self, n_axes: int, prepare=None):
         self.n_axes = n_axes
-        self._blocks: deque[tuple[np.ndarray, object]] = deque()
+        self.prepare = prepare
+        self._blocks: deque[tuple[np.ndarray, object, object]] = deque()
         self._row = 0
         self._pending = 0
 
@@ -64,18 +68,18 @@ class SetpointBuffer:
         if not np.all(np.isfinite(block)):
             raise ValueError("setpoint block holds NaN or infinite targets")
         if block.shape[0]:
-            self._blocks.append((block, tag))
+            self._blocks.append((block, tag, None if self.prepare is None else self.prepare(block)))
             self._pending += block.shape[0]
 
     def pop(self) -> np.ndarray | None:
         item = self.pop_tagged()
         return None if item is None else item[0]
 
-    def pop_tagged(self) -> tuple[np.ndarray, object, int, int] | None:
-        """(row, tag of its block, row index in the block, block length), or None when empty."""
+    def pop_tagged(self) -> tuple[np.ndarray, object, int, int, object] | None:
+        """(row, tag of its block, row index in the block, block length, the block's prepared), or None."""
         if not self._blocks:
             return None
-        block, tag = self._blocks[0]
+        block, tag, prepared = self._blocks[0]
         index = self._row
         row = block[index]
         self._row += 1
@@ -83,7 +87,7 @@ class SetpointBuffer:
         if self._row == block.shape[0]:
             self._blocks.popleft()
             self._row = 0
-        return row, tag, index, block.shape[0]
+        return row, tag, index, block.shape[0], prepared
 
     def clear(self) -> None:
         self._blocks.clear()

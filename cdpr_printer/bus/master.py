@@ -241,11 +241,11 @@ class DriveBus:
             self._build_frames(ch)
         start_counts = [self.nodes[i].sdo[0x6064].raw for i in range(self.n)]
         core.pos[:] = start_counts
-        core.rx_count[:] = 0  # no TPDO flows before NMT start, so from here answers and SYNCs pair up
+        core.rx_count[:] = [0] * self.n  # no TPDO flows before NMT start: from here answers and SYNCs pair up
         core.syncs_sent = 0
         for node in self.nodes:
             node.nmt.send_command(NMT_START)  # operational: PDOs flow from the next SYNC
-        core.last_heartbeat[:] = self.clock.now()
+        core.last_heartbeat[:] = [self.clock.now()] * self.n
         self._enable(fault_reset)
         self._streamer.begin()
 
@@ -312,8 +312,9 @@ class DriveBus:
         hold = core.pos.copy()
         core.idle = True
         while True:
-            fresh = core.rx_count > core.rx_seen
-            core.rx_seen[:] = core.rx_count
+            fresh = [c > s for c, s in zip(core.rx_count, core.rx_seen, strict=True)]
+            core.rx_seen = core.rx_count[:]
+            core.syncs_seen = core.syncs_sent
             core.sync_pending = False
             states = [cia402.state_from_statusword(int(sw)) for sw in core.sw]
             for i in range(self.n):
@@ -342,12 +343,10 @@ class DriveBus:
                                  f"{'; '.join(late)}", node=self.node_ids[int(np.flatnonzero(~enabled)[0])],
                                  cycle=core.cycle, time_s=core.run_time())
             core.next_slot()
-            core.counts_out = hold.tolist()
+            core.counts_out = hold[:]
             core.send_cyclic()
-        targets = hold / self.counts_per_rad
-        core.targets_last = targets.copy()
-        core.targets_prev = targets.copy()
-        core.counts_out = hold.tolist()
+        core.hold_targets(np.array(hold, dtype=np.int64) / self.counts_per_rad)
+        core.counts_out = hold[:]
         core.cw = [int(Controlword.ENABLE_OPERATION)] * self.n
         core.emcy.clear()
         core.streaming = True

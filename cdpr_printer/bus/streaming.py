@@ -102,30 +102,28 @@ class InlineStreamer:
         buffer = core.buffer
         k_total = len(buffer) if max_cycles is None else min(max_cycles, len(buffer))
         n = core.n
-        cycles = np.zeros(k_total, dtype=np.int64)
-        times = np.zeros(k_total)
-        tgt = np.zeros((k_total, n))
-        pos = np.zeros((k_total, n), dtype=np.int64)
-        tq = np.zeros((k_total, n), dtype=np.int64)
-        sw = np.zeros((k_total, n), dtype=np.int64)
-        done = 0
-        cycle_once = core.cycle_once
+        # the feedback of each row as lists, made into arrays once at the end
+        cycles, times, rows, pos, tq, sw = [], [], [], [], [], []
+        cycle_once, pop = core.cycle_once, buffer.pop_tagged
         try:
-            while done < k_total:
-                row = buffer.pop()
-                cycle_once(row)
-                cycles[done] = core.sync_cycle
-                times[done] = core.sync_time
-                tgt[done] = row
-                pos[done] = core.pos
-                tq[done] = core.torque
-                sw[done] = core.sw
-                done += 1
+            for _ in range(k_total):
+                row, _tag, index, _size, prepared = pop()
+                cycle_once(row, prepared, index)
+                cycles.append(core.sync_cycle)
+                times.append(core.sync_time)
+                rows.append(row)
+                pos.append(core.pos[:])
+                tq.append(core.torque[:])
+                sw.append(core.sw[:])
         finally:
             if not len(buffer):
                 core.idle = True
-        return StreamResult(cycles[:done], times[:done], tgt[:done], pos[:done] / core.counts_per_rad,
-                            tq[:done] * core.torque_scale, sw[:done])
+        k = len(cycles)
+        return StreamResult(np.array(cycles, dtype=np.int64), np.array(times, dtype=float),
+                            np.array(rows, dtype=float).reshape(k, n),
+                            np.array(pos, dtype=np.int64).reshape(k, n) / core.counts_per_rad,
+                            np.array(tq, dtype=np.int64).reshape(k, n) * core.torque_scale,
+                            np.array(sw, dtype=np.int64).reshape(k, n))
 
     def stream(self, block_rad: np.ndarray) -> StreamResult:
         self.feed(block_rad)
@@ -339,16 +337,16 @@ class ThreadedStreamer:
                     if problem is not None:
                         self._stop_now(sent, problem)
                         return
-                    row = core.targets_last
+                    row, prepared, index = core.targets_last, None, 0
                 else:
-                    row, tag, index, size = item
+                    row, tag, index, size, prepared = item
                     if index == 0:
                         rec = BlockRecorder(tag, size, core.n)
                         with cond:
                             self._open.append(rec)
                     else:
                         rec = self._open[-1]
-                core.cycle_once(row)
+                core.cycle_once(row, prepared, index)
                 if sent is not None:
                     self._record(*sent)
                 sent = None if item is None else (rec, row, core.sync_cycle, core.sync_time)

@@ -7,6 +7,10 @@
     supervise(snapshot, limits) -> Problem | None     the first problem, in the order below
     underrun(target_last_rad (n,), target_prev_rad (n,), limits, cycle, node_ids) -> Problem | None
     host_stop(text, cycle) -> Problem                 a stop the host asked for (operator, cycle-loop error)
+    Screen(limits, counts_per_rad (n,))               supervise's plain-Python pre-check for the cycle path:
+        .clear(late_s, emcy, answered, statusword [n], position_counts [n], target_prev_counts [n], now_s,
+               last_heartbeat_s [n]) -> bool          True only where supervise would find no problem
+        .steps_ok(target_rad (n,), target_last_rad (n,)) -> bool   no target jump (NaN is one)
     Problem(kind: ProblemKind, axis: int | None, node: int | None, value, limit, cycle, code, text)
 Angles in rad, times in s. `axis` indexes Bus.axes; axis and node are None when the host is the problem.
 
@@ -16,6 +20,12 @@ stale), the statusword, the following error (only judged on nodes whose answer i
 heartbeat, and last the targets about to be sent (a jump above what the motor can do in one period, or
 NaN). An underrun, the look-ahead buffer run dry while an axis still moves, is judged by the cycle thread
 when it finds the buffer empty.
+
+`Screen` is what the cycle path runs first, every cycle: a dozen numpy calls on 9 values cost more than the
+same tests in plain Python on the raw feedback (counts, lists), so the cycle path asks the screen, and only
+when it does not pass builds the `Snapshot` and lets `supervise` decide and word the problem. The screen
+never passes what supervise would stop on: it compares the following error in counts with a margin of
+1e-9 of the window (a case that close goes to supervise), and it wants every node to have answered.
 """
 
 from __future__ import annotations
@@ -173,6 +183,44 @@ def underrun(target_last_rad: np.ndarray, target_prev_rad: np.ndarray, limits: L
     return Problem(ProblemKind.UNDERRUN, i, node_ids[i], float(speed[i]), float(limits.underrun_speed_rad_s[i]),
                    cycle, f"setpoint underrun: the look-ahead buffer ran dry while moving at {speed[i]:.3f} rad/s "
                           f"(the host did not keep up)")
+
+
+class Screen:
+    """supervise's plain-Python pre-check on the raw feedback; see the module docstring."""
+
+    def __init__(self, limits: Limits, counts_per_rad: np.ndarray):
+        cpr = np.abs(np.asarray(counts_per_rad, dtype=float))
+        self.limits = limits
+        self.n = len(cpr)
+        # |target − counts / cpr| > window  <=>  |target · cpr − counts| > window · |cpr|, less a margin for
+        # the rounding of either side: what is within 1e-9 of the window goes to supervise
+        self.window_counts = (limits.following_error_window_rad * cpr * (1.0 - 1e-9)).tolist()
+        self.heartbeat_timeout_s = limits.heartbeat_timeout_s if limits.heartbeat_period_s > 0 else None
+
+    def clear(self, late_s: float, emcy: Sequence, answered: bool, statusword: list[int],
+              position_counts: list[int], target_prev_counts: list[float], now_s: float,
+              last_heartbeat_s: list[float]) -> bool:
+        """True when supervise would find nothing in this cycle's feedback (targets apart: `steps_ok`).
+
+        answered: every node's TPDO answered the last SYNC; target_prev_counts: target_prev_rad · counts_per_rad."""
+        if late_s > self.limits.lateness_limit_s or emcy or not answered:
+            return False
+        sw0 = statusword[0]
+        if (sw0 & _SW_STATE_MASK) != _SW_OPERATION_ENABLED:
+            return False
+        if statusword.count(sw0) != self.n:  # (mostly every drive reports the same statusword)
+            for sw in statusword:
+                if (sw & _SW_STATE_MASK) != _SW_OPERATION_ENABLED:
+                    return False
+        for t, p, w in zip(target_prev_counts, position_counts, self.window_counts, strict=True):
+            if not abs(t - p) <= w:
+                return False
+        timeout = self.heartbeat_timeout_s
+        return timeout is None or now_s - min(last_heartbeat_s) <= timeout
+
+    def steps_ok(self, target_rad: np.ndarray, target_last_rad: np.ndarray) -> bool:
+        """No target jump: every axis's step within limits.max_step_rad (NaN is a jump)."""
+        return bool(np.all(np.abs(target_rad - target_last_rad) <= self.limits.max_step_rad))
 
 
 def host_stop(text: str, cycle: int) -> Problem:

@@ -59,7 +59,7 @@ class Channel:
         self.bus = bus
         self.network = _Network(bus)
         self.axis_index = axis_index
-        self.tpdo_slots: dict[int, tuple] = {}  # COB-ID -> (axis index, struct, target arrays, counts array)
+        self.tpdo_slots: dict[int, tuple] = {}  # COB-ID -> (axis index, struct, target lists, counts list)
         self.rpdos: list[tuple] = []  # (axis index, message, struct, keys)
         self.sync = Frame(arbitration_id=SYNC_COB_ID, data=b"", is_extended_id=False)
 
@@ -68,8 +68,12 @@ class Channel:
         slot = self.tpdo_slots.get(msg.arbitration_id)
         if slot is not None:
             i, st, arrays, count = slot
-            for arr, v in zip(arrays, st.unpack_from(msg.data), strict=True):
-                arr[i] = v
+            if len(arrays) == 3:  # TPDO1: statusword, position, torque
+                a, b, c = arrays
+                a[i], b[i], c[i] = st.unpack_from(msg.data)
+            else:
+                for arr, v in zip(arrays, st.unpack_from(msg.data), strict=True):
+                    arr[i] = v
             count[i] += 1
         elif not (msg.is_error_frame or msg.is_remote_frame):
             self.network.notify(msg.arbitration_id, msg.data, msg.timestamp)
