@@ -171,6 +171,44 @@ def test_injected_fault_stops_every_axis_in_the_same_cycle_and_nothing_follows()
         r.close()
 
 
+def after_each_sync(frames: list[can.Message]) -> list[list[can.Message]]:
+    """The sniffed frames cut at every SYNC: item k holds what followed the k-th SYNC up to the next one
+    (the drives' answers to it, then the master's RPDOs of the next cycle)."""
+    cuts = [k for k, m in enumerate(frames) if m.arbitration_id == 0x80]
+    return [frames[a + 1:b] for a, b in zip(cuts, cuts[1:] + [len(frames)], strict=True)]
+
+
+def rpdo_controlwords(frames: list[can.Message]) -> set[int]:
+    return {struct.unpack_from("<H", m.data)[0] for m in frames if 0x200 < m.arbitration_id < 0x280}
+
+
+@pytest.mark.parametrize("fault, heard", [
+    ("fault:3@0.2", lambda m: m.arbitration_id == 0x83),  # its EMCY
+    ("late-tpdo:7@0.1", None),  # the first SYNC node 7 leaves unanswered
+])
+def test_the_stop_goes_out_in_the_cycle_right_after_the_fault_is_seen(fault, heard):
+    """Read off the wire, not the master: the first SYNC whose answers show the fault is followed by
+    quick-stop RPDOs to all 9 axes and one last SYNC; every cycle before went on enabled (0x0F)."""
+    r = Rig(faults=[fault])
+    try:
+        r.frames()
+        with pytest.raises(DriveFault):
+            r.hold(1.0)
+        cycles = after_each_sync(r.frames())
+        if heard is None:
+            seen = next(k for k, f in enumerate(cycles) if not any(m.arbitration_id == 0x187 for m in f))
+        else:
+            seen = next(k for k, f in enumerate(cycles) if any(heard(m) for m in f))
+        assert seen >= 20  # the fault falls due in the middle of the hold
+        assert all(rpdo_controlwords(f) == {0x0F} for f in cycles[:seen])
+        stop = [m for m in cycles[seen] if 0x200 < m.arbitration_id < 0x280]
+        assert sorted(m.arbitration_id for m in stop) == [0x200 + n for n in range(1, 10)]
+        assert rpdo_controlwords(stop) == {0x02}  # quick stop, every axis, in that very cycle
+        assert len(cycles) == seen + 2 and rpdo_controlwords(cycles[-1]) == set()  # its SYNC, then nothing
+    finally:
+        r.close()
+
+
 def test_heartbeat_loss_is_detected_within_the_consumer_time():
     r = Rig(faults=["heartbeat:5@0.3"])
     try:
