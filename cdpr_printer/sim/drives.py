@@ -10,7 +10,8 @@
                                  transport after each send), or
                                  the given [(channel name, can.Message)] (drives in their own process)
         .set_cable_load(torque_nm (m,) or (K, m), delay_s=None)   the load torque of the first m axes, one
-                                 row per period from delay_s on (the host's queue ahead of the drives)
+                                 row per period from delay_s on (the host's queue ahead of the drives:
+                                 sim/load_plan.py)
         .buses() -> [(channel name, can.BusABC)]   the drives' side
         .model                   the axes' CascadeModel (sim/cascade.py); .model.state (n, 6) by CascadeState
         .position_rad, .velocity_rad_s, .torque_nm   (n,) the true motor state (axis coordinates)
@@ -44,7 +45,6 @@ from __future__ import annotations
 import itertools
 import math
 import struct
-from collections import deque
 
 import can
 import canopen
@@ -79,6 +79,7 @@ from cdpr_printer.bus.od import (
 from cdpr_printer.config.machine import Bus, Motor, Servo
 from cdpr_printer.sim.cascade import N_INPUTS, CascadeInput, CascadeModel, CascadeState, MotorElectrical
 from cdpr_printer.sim.faults import FAULT_EMCY_CODE, SDO_ABORT_CODE, FaultInjector
+from cdpr_printer.sim.load_plan import LoadPlan
 from cdpr_printer.units import TWO_PI
 
 # the cascade's columns, bound once: the per-SYNC code below uses a dozen a cycle, and looking up an IntEnum
@@ -113,7 +114,7 @@ class SimulatedDrives:
         self.model = CascadeModel(n, motor, servo, bus_cfg.period_s, electrical or MotorElectrical())
         self.period_s = bus_cfg.period_s
         self.load_torque_nm = np.zeros(n)
-        self._load_plans: deque[list] = deque()  # [start time (clock s), rows (K, m), row index] from set_cable_load
+        self._load_plan = LoadPlan(bus_cfg.period_s)  # rows from set_cable_load (sim/load_plan.py)
         self.on_step = None
         self.feedforward = bus_cfg.velocity_feedforward
         # drive-side data, per axis
@@ -263,27 +264,12 @@ class SimulatedDrives:
         drives its setpoints are queued, so each row meets the setpoint it belongs to. The last row stays."""
         rows = np.atleast_2d(np.asarray(torque_nm, dtype=float))
         if delay_s is None:
-            self._load_plans.clear()
+            self._load_plan.clear()
             self.load_torque_nm[: rows.shape[1]] = rows[0]
             if rows.shape[0] == 1:
                 return
             delay_s = 0.0
-        self._load_plans.append([self.clock.now() + delay_s, rows, -1])
-
-    def _advance_load(self) -> None:
-        """Per step: the row of the load plan due now (plans in the order given; a later one, once due,
-        replaces an earlier one)."""
-        plans = self._load_plans
-        due = self.clock.now() + 0.5 * self.period_s
-        while len(plans) > 1 and plans[1][0] <= due:
-            plans.popleft()
-        if plans and plans[0][0] <= due:
-            plan = plans[0]
-            rows = plan[1]
-            plan[2] = k = min(plan[2] + 1, rows.shape[0] - 1)
-            self.load_torque_nm[: rows.shape[1]] = rows[k]
-            if k == rows.shape[0] - 1 and len(plans) == 1:
-                plans.clear()
+        self._load_plan.add(self.clock.now() + delay_s, rows)
 
     def close(self) -> None:
         if self._closed:
@@ -415,8 +401,8 @@ class SimulatedDrives:
         if self.on_step is not None:
             load = np.asarray(self.on_step(self.position_rad, self.velocity_rad_s, t), dtype=float)
         else:
-            if self._load_plans:
-                self._advance_load()
+            if self._load_plan:
+                self._load_plan.advance(self.clock.now(), self.load_torque_nm)
             load = self.load_torque_nm
         u[:, _LOAD_TORQUE] = self.direction * load
         synced = self._synced
