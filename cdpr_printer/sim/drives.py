@@ -120,26 +120,30 @@ class SimulatedDrives:
         # drive-side data, per axis
         self.cia_state = [State.NOT_READY_TO_SWITCH_ON] * n
         self.nmt_state = [NMT_INITIALISING] * n
-        self.controlword = np.zeros(n, dtype=np.int64)
+        # what the RPDOs write (lists of n ints: a list item write costs a third of a numpy one)
+        self.controlword = [0] * n
         self._cw_applied = [0] * n
-        self.target_counts = np.zeros(n, dtype=np.int64)
-        self.velocity_offset = np.zeros(n, dtype=np.int64)
-        self.torque_offset = np.zeros(n, dtype=np.int64)
+        self.target_counts = [0] * n
+        self.velocity_offset = [0] * n
+        self.torque_offset = [0] * n
         self.mode = [0] * n
-        self.following_window_counts = np.full(n, np.inf)
-        self.following_error_flag = np.zeros(n, dtype=bool)
+        self.following_window_counts = [math.inf] * n
+        self.following_error_flag = [False] * n
         # 0x6076 as the master writes it at start-up (read again on NMT start); until then the motor's own
         self.rated_torque_nm = np.full(n, motor.torque_max_nm)
+        self._rated_torque_list = self.rated_torque_nm.tolist()
+        self._statusword_of: tuple[list, list, list, list[int]] | None = None  # (states, modes, flags, words)
         self.quick_stop_decel = np.full(n, np.inf)  # rad/s², motor side
         self.heartbeat_s = [0.0] * n
         self._next_heartbeat = [math.inf] * n
         self.consumer = [(0, 0.0)] * n  # 0x1016:1 per axis: (producer node id, consumer time s)
         self._fault_at = [0.0] * n
         self._heard: dict[int, float] = {}  # producer node id -> time of its last heartbeat
+        self._watch_until = -math.inf  # before this no consumer can time out (-inf: check them all)
         self._held_tpdos: list[list[can.Message]] = [[] for _ in range(n)]
         self._rpdo_slots: dict[int, tuple] = {}
         self._tpdos: list[list[tuple]] = [[] for _ in range(n)]
-        self._synced = np.zeros(n, dtype=bool)
+        self._synced = [False] * n  # the axes whose SYNC came since the last step
         self.sync_count = 0
         self.emcy_sent: list[tuple[int, int, float]] = []  # (node, code, time)
         # canopen side: one Bus and Network per channel
@@ -169,9 +173,10 @@ class SimulatedDrives:
             network.subscribe(NMT_COB_ID, self._make_nmt_handler(idx))
             self._channels.append((bus, network, idx))
         self._network_of = {ch.name: nw for ch, (_, nw, _) in zip(bus_cfg.channels, self._channels, strict=True)}
-        self._axes_of_network = {id(nw): (ix, np.array(ix, dtype=np.intp)) for _, nw, ix in self._channels}
+        self._axes_of_network = {id(nw): ix for _, nw, ix in self._channels}
         self._bus_index = [self._bus_of(i) for i in range(n)]
         self._tpdo_keys: set[int] = set()
+        self._tpdo_layouts: set[tuple] = set()
         self._counts_per_rad_list = self.counts_per_rad.tolist()
         self._state_key = None  # the cia_state tuple _step last derived its masks from, and the masks
         self._state_masks = None
@@ -220,7 +225,8 @@ class SimulatedDrives:
         """Handle every waiting frame in order (or the given [(channel name, msg)]); after a SYNC, step the
         motors one period; then produce and check heartbeats."""
         now = self.clock.now()
-        self._synced[:] = False
+        synced = self._synced
+        synced[:] = [False] * self.n
         if frames is None:
             for bus, network, _ in self._channels:
                 recv = bus.recv
@@ -237,8 +243,8 @@ class SimulatedDrives:
                 self._handle(networks[name], msg, now)
                 if msg.arbitration_id == SYNC_COB_ID:
                     self._step()
-                    self._synced[:] = False
-        if self._synced.any():
+                    synced[:] = [False] * self.n
+        if True in synced:
             self._step()
         self._heartbeats(now)
 
@@ -248,12 +254,17 @@ class SimulatedDrives:
         if slot is not None:
             i, st, arrays = slot
             if self.nmt_state[i] == NMT_OPERATIONAL:
-                for arr, v in zip(arrays, st.unpack_from(msg.data), strict=True):
-                    arr[i] = v
+                if len(arrays) == 2:  # RPDO1: controlword, target position
+                    a, b = arrays
+                    a[i], b[i] = st.unpack_from(msg.data)
+                else:
+                    for arr, v in zip(arrays, st.unpack_from(msg.data), strict=True):
+                        arr[i] = v
         elif cid == SYNC_COB_ID:
             self._on_sync(network, now)
         elif HEARTBEAT_COB_BASE + 1 <= cid <= HEARTBEAT_COB_BASE + 0x7F and not msg.is_remote_frame:
             self._heard[cid - HEARTBEAT_COB_BASE] = now
+            self._watch_until = -math.inf
         elif not (msg.is_error_frame or msg.is_remote_frame):
             network.notify(cid, msg.data, now)
 
@@ -281,82 +292,90 @@ class SimulatedDrives:
     # -- SYNC ---------------------------------------------------------------------------------------------
     def _on_sync(self, network, now: float) -> None:
         self.sync_count += 1
-        idx, idx_array = self._axes_of_network[id(network)]
+        idx = self._axes_of_network[id(network)]
         x = self.model.state
-        if self.faults:
+        if self.faults.faults:
             for f in self.faults.take_due("fault", now):
                 i = self._index_of[f.node]
                 if i in idx:
                     self._enter_fault(i, FAULT_EMCY_CODE, now)
-        controlword = self.controlword.tolist()
-        nmt, applied = self.nmt_state, self._cw_applied
+        controlword, nmt, applied, states = self.controlword, self.nmt_state, self._cw_applied, self.cia_state
+        # the usual SYNC: every drive operational, no controlword changed, no state passing by itself
+        if (controlword != applied or nmt.count(NMT_OPERATIONAL) != self.n
+                or State.FAULT_REACTION_ACTIVE in states or State.NOT_READY_TO_SWITCH_ON in states):
+            for i in idx:
+                if nmt[i] != NMT_OPERATIONAL:
+                    continue
+                cw = controlword[i]
+                state = states[i]
+                transient = state is State.FAULT_REACTION_ACTIVE or state is State.NOT_READY_TO_SWITCH_ON
+                if cw != applied[i] or transient:
+                    command = cia402.command_from_controlword(cw, applied[i])
+                    applied[i] = cw
+                    new = cia402.next_state(state, command)
+                    if new is not state:
+                        if new is State.OPERATION_ENABLED and state is not State.QUICK_STOP_ACTIVE:
+                            th = x[i, _POSITION]
+                            x[i, _SETPOINT] = th  # demand starts at the actual position
+                            self.target_counts[i] = int(round(th * self.counts_per_rad[i]))
+                        if new is State.SWITCH_ON_DISABLED and state is State.FAULT:
+                            self.following_error_flag[i] = False
+                        states[i] = new
+        # drive-side following error, on the state at this SYNC; the state's columns as lists, once
+        columns = x.T.tolist()
+        setpoint, position = columns[_SETPOINT], columns[_POSITION]
+        window, cpr = self.following_window_counts, self._counts_per_rad_list
         for i in idx:
-            if nmt[i] != NMT_OPERATIONAL:
-                continue
-            cw = controlword[i]
-            state = self.cia_state[i]
-            transient = state is State.FAULT_REACTION_ACTIVE or state is State.NOT_READY_TO_SWITCH_ON
-            if cw != applied[i] or transient:
-                command = cia402.command_from_controlword(cw, self._cw_applied[i])
-                self._cw_applied[i] = cw
-                new = cia402.next_state(state, command)
-                if new is not state:
-                    if new is State.OPERATION_ENABLED and state is not State.QUICK_STOP_ACTIVE:
-                        th = x[i, _POSITION]
-                        x[i, _SETPOINT] = th  # demand starts at the actual position
-                        self.target_counts[i] = int(round(th * self.counts_per_rad[i]))
-                    if new is State.SWITCH_ON_DISABLED and state is State.FAULT:
-                        self.following_error_flag[i] = False
-                    self.cia_state[i] = new
-        # drive-side following error, on the state at this SYNC
-        setpoint, position = x[:, _SETPOINT].tolist(), x[:, _POSITION].tolist()
-        window, cpr = self.following_window_counts.tolist(), self._counts_per_rad_list
-        for i in idx:
-            if abs((setpoint[i] - position[i]) * cpr[i]) > window[i] and self.cia_state[i] is State.OPERATION_ENABLED:
+            if abs((setpoint[i] - position[i]) * cpr[i]) > window[i] and states[i] is State.OPERATION_ENABLED:
                 self.following_error_flag[i] = True
                 self._enter_fault(i, FOLLOWING_ERROR_EMCY, now)
-        self._send_tpdos(idx, now)
-        self._synced[idx_array] = True
+        self._send_tpdos(idx, now, columns)
+        synced = self._synced
+        for i in idx:
+            synced[i] = True
 
-    def _send_tpdos(self, idx, now: float) -> None:
+    def _send_tpdos(self, idx, now: float, columns: list[list[float]]) -> None:
         """Each operational drive's TPDOs, packed into its own frames (the bus hands them on without copying
-        them: the master reads them before the next SYNC packs them again); a held (late) TPDO is a copy."""
+        them: the master reads them before the next SYNC packs them again); a held (late) TPDO is a copy.
+        columns: the cascade state by column (CascadeState), lists of n."""
         # per axis in plain Python: for 9 values that is cheaper than a dozen numpy calls, and the same
         # arithmetic (floor(p·c + 0.5); round half to even as np.rint; the clip of the 16-bit torque)
-        x = self.model.state
         cpr = self._counts_per_rad_list
         keys = self._tpdo_keys
         values = {}
         if 0x6041 in keys:
-            values[0x6041] = [self._statusword(i) for i in range(self.n)]
+            values[0x6041] = self._statuswords()
         if 0x6064 in keys or 0x60F4 in keys:
-            position = x[:, _POSITION].tolist()
+            position = columns[_POSITION]
             values[0x6064] = [math.floor(p * c + 0.5) for p, c in zip(position, cpr, strict=True)]
             if 0x60F4 in keys:
-                values[0x60F4] = [round((s - p) * c) for s, p, c in zip(x[:, _SETPOINT].tolist(), position, cpr,
+                values[0x60F4] = [round((s - p) * c) for s, p, c in zip(columns[_SETPOINT], position, cpr,
                                                                         strict=True)]
         if 0x606C in keys:
-            values[0x606C] = [round(v * c) for v, c in zip(x[:, _VELOCITY].tolist(), cpr, strict=True)]
+            values[0x606C] = [round(v * c) for v, c in zip(columns[_VELOCITY], cpr, strict=True)]
         if 0x6077 in keys:
             k = 1000.0 * self.model.kt
             values[0x6077] = [min(max(round(k * a / r), -32768), 32767)
-                              for a, r in zip(x[:, _CURRENT].tolist(), self.rated_torque_nm.tolist(), strict=True)]
+                              for a, r in zip(columns[_CURRENT], self._rated_torque_list, strict=True)]
         values[0x6061] = self.mode
-        faults = self.faults
+        # each layout's values per axis, as one tuple per axis
+        rows = {layout: list(zip(*[values[key] for key in layout], strict=True)) for layout in self._tpdo_layouts}
+        faults = self.faults if self.faults.faults else None
+        nmt = self.nmt_state
         for i in idx:
-            if self.nmt_state[i] != NMT_OPERATIONAL:
+            if nmt[i] != NMT_OPERATIONAL:
                 continue
-            late = bool(faults) and faults.active("late-tpdo", self.node_ids[i], now)
+            late = faults is not None and faults.active("late-tpdo", self.node_ids[i], now)
             held = self._held_tpdos[i]
             send = self._bus_index[i].send
             if not late and not held:
-                for frame, st, k in self._tpdos[i]:
-                    st.pack_into(frame.data, 0, *[values[key][i] for key in k])
+                for frame, st, layout in self._tpdos[i]:
+                    st.pack_into(frame.data, 0, *rows[layout][i])
                     send(frame)
                 continue
             out = []
-            for frame, st, k in self._tpdos[i]:
-                data = st.pack(*[values[key][i] for key in k])
+            for frame, st, layout in self._tpdos[i]:
+                data = st.pack(*rows[layout][i])
                 out.append(Frame(arbitration_id=frame.arbitration_id, data=data, is_extended_id=False))
             if late:
                 out_now, self._held_tpdos[i] = held, out
@@ -368,36 +387,42 @@ class SimulatedDrives:
     def _step(self) -> None:
         n = self.n
         x = self.model.state
-        key = tuple(self.cia_state)
+        key = self.cia_state
         if key != self._state_key:  # the states change rarely: their masks are kept until they do
-            self._state_key = key
+            self._state_key = key[:]
             self._state_masks = (np.array([s in _POWERED for s in key]),
                                  np.array([s is State.OPERATION_ENABLED for s in key]))
             self._state_all_enabled = bool(self._state_masks[1].all())
         powered_state, enabled = self._state_masks
-        powered = powered_state & self._synced
-        quick = powered & ~enabled
+        all_synced = False not in self._synced  # the usual case: one SYNC for every axis
+        synced = None if all_synced else np.array(self._synced)
+        powered = powered_state if all_synced else powered_state & synced
         t = self.period_s
         u = np.zeros((n, N_INPUTS))
-        target = self.target_counts / self.counts_per_rad
+        target = np.array(self.target_counts, dtype=float) / self.counts_per_rad
         all_enabled = self._state_all_enabled  # the usual case while printing: no masks to apply
         slope = (target - x[:, _SETPOINT]) / t
         if not all_enabled:
+            quick = powered & ~enabled
             slope = np.where(enabled, slope, 0.0)
-        if not all_enabled and quick.any():
-            # quick stop: the setpoint decelerates at 0x6085, then holds
-            v0 = x[:, _VELOCITY]
-            dv = self.quick_stop_decel * t
-            slowed = np.where(np.isfinite(dv), np.sign(v0) * np.maximum(np.abs(v0) - dv, 0.0), 0.0)
-            slope = np.where(quick, slowed, slope)
+            if quick.any():
+                # quick stop: the setpoint decelerates at 0x6085, then holds
+                v0 = x[:, _VELOCITY]
+                dv = self.quick_stop_decel * t
+                slowed = np.where(np.isfinite(dv), np.sign(v0) * np.maximum(np.abs(v0) - dv, 0.0), 0.0)
+                slope = np.where(quick, slowed, slope)
+        else:
+            quick = None
         u[:, _SETPOINT_SLOPE] = slope
         if self.feedforward == "interpolator":
             u[:, _VELOCITY_FEEDFORWARD] = slope
         elif self.feedforward == "pdo":
-            offset = self.velocity_offset / self.counts_per_rad
-            u[:, _VELOCITY_FEEDFORWARD] = np.where(enabled, offset, np.where(quick, slope, 0.0))
-        torque_offset_a = self.torque_offset * self.rated_torque_nm / 1000.0 / self.model.kt
-        u[:, _CURRENT_FEEDFORWARD] = torque_offset_a if all_enabled else np.where(enabled, torque_offset_a, 0.0)
+            offset = np.array(self.velocity_offset, dtype=float) / self.counts_per_rad
+            u[:, _VELOCITY_FEEDFORWARD] = offset if quick is None else np.where(enabled, offset,
+                                                                                np.where(quick, slope, 0.0))
+        if any(self.torque_offset):  # (0x60B2 is mapped by no RPDO the master writes: mostly all zero)
+            torque_offset_a = np.array(self.torque_offset, dtype=float) * self.rated_torque_nm / 1000.0 / self.model.kt
+            u[:, _CURRENT_FEEDFORWARD] = torque_offset_a if all_enabled else np.where(enabled, torque_offset_a, 0.0)
         if self.on_step is not None:
             load = np.asarray(self.on_step(self.position_rad, self.velocity_rad_s, t), dtype=float)
         else:
@@ -405,8 +430,7 @@ class SimulatedDrives:
                 self._load_plan.advance(self.clock.now(), self.load_torque_nm)
             load = self.load_torque_nm
         u[:, _LOAD_TORQUE] = self.direction * load
-        synced = self._synced
-        if synced.all():
+        if all_synced:
             self.model.step(u, powered)
             if all_enabled:  # the ramp ends exactly on the target (no drift from the matrix product)
                 self.model.state[:, _SETPOINT] = target
@@ -417,9 +441,19 @@ class SimulatedDrives:
             self.model.state[~synced] = old[~synced]
         if enabled.any():
             # the ramp ends exactly on the target (no drift from the matrix product)
-            self.model.state[enabled & synced, _SETPOINT] = target[enabled & synced]
+            ramp = enabled if all_synced else enabled & synced
+            self.model.state[ramp, _SETPOINT] = target[ramp]
 
     # -- CiA-402 and NMT ---------------------------------------------------------------------------------
+    def _statuswords(self) -> list[int]:
+        """Every drive's statusword, made again only when a state, mode or following-error flag changed."""
+        known = self._statusword_of
+        if (known is None or known[0] != self.cia_state or known[1] != self.mode
+                or known[2] != self.following_error_flag):
+            words = [self._statusword(i) for i in range(self.n)]
+            known = self._statusword_of = (self.cia_state[:], self.mode[:], self.following_error_flag[:], words)
+        return known[3]
+
     def _statusword(self, i: int) -> int:
         state = self.cia_state[i]
         key = (state, state is State.OPERATION_ENABLED and self.mode[i] == CSP_MODE, bool(self.following_error_flag[i]))
@@ -511,10 +545,12 @@ class SimulatedDrives:
                 frame = Frame(arbitration_id=pdo_map.cob_id, data=bytearray(st.size), is_extended_id=False)
                 self._tpdos[i].append((frame, st, keys))
         self._tpdo_keys = {k for tp in self._tpdos for _f, _st, ks in tp for k in ks}
+        self._tpdo_layouts = {ks for tp in self._tpdos for _f, _st, ks in tp}
         self.mode[i] = sdo[0x6060].raw
         window = sdo[0x6065].raw
         self.following_window_counts[i] = math.inf if window == 0xFFFFFFFF else float(window)
         self.rated_torque_nm[i] = sdo[0x6076].raw / 1000.0
+        self._rated_torque_list = self.rated_torque_nm.tolist()
         decel = sdo[0x6085].raw
         self.quick_stop_decel[i] = math.inf if decel >= 0x7FFFFFFF else decel / self.counts_per_rad[i]
         value, index = sdo[0x60C2][1].raw, sdo[0x60C2][2].raw
@@ -533,12 +569,22 @@ class SimulatedDrives:
                 # the fault reaction ends on the drive's own time, SYNC or not (a master that fell silent)
                 if state is State.FAULT_REACTION_ACTIVE and now - self._fault_at[i] >= self.period_s:
                     self.cia_state[i] = State.FAULT
-        for i, (producer, timeout_s) in enumerate(self.consumer):
-            if producer and self.nmt_state[i] == NMT_OPERATIONAL:
-                heard = self._heard.get(producer)
-                if heard is not None and now - heard > timeout_s:
-                    self._enter_fault(i, HEARTBEAT_EMCY, now)
-                    self.consumer[i] = (0, 0.0)  # reported once; configured again at the next start
+        if now >= self._watch_until:
+            # the consumers: each heard producer checked, and the earliest time one can next time out kept
+            # (less 1 ns for rounding), so that the SYNCs before it skip this loop; a heartbeat received or
+            # a consumer configured starts it again
+            watch = math.inf
+            for i, (producer, timeout_s) in enumerate(self.consumer):
+                if producer:
+                    heard = self._heard.get(producer)
+                    if heard is None:
+                        continue
+                    if self.nmt_state[i] == NMT_OPERATIONAL and now - heard > timeout_s:
+                        self._enter_fault(i, HEARTBEAT_EMCY, now)
+                        self.consumer[i] = (0, 0.0)  # reported once; configured again at the next start
+                        continue
+                    watch = min(watch, heard + timeout_s - 1e-9)
+            self._watch_until = watch
         if now < min(self._next_heartbeat):
             return
         for i in range(self.n):
@@ -577,6 +623,7 @@ class SimulatedDrives:
                 producer, ms = (value >> 16) & 0x7F, value & 0xFFFF
                 self.consumer[i] = (producer, ms / 1000.0) if producer and ms else (0, 0.0)
                 self._heard.pop(producer, None)  # monitoring starts with the next heartbeat
+                self._watch_until = -math.inf
         return on_write
 
     def _make_read_callback(self, i: int):
