@@ -11,17 +11,18 @@
                                                                            (for the inertial wrench)
 
 Per chunk: robot.inverse(poses) (elastic, the exact tension distribution; with `inertial` also the
-platform's inertial wrench) − home offsets for the cables, e_motor_offset + (E + pressure advance) / rotation
-distance for the extruder, the model's load torque to the simulated world, `DriveBus.submit`, then the
-heater loop's sync (host/heating.py: on the virtual clock the heaters catch up with it). On the real
-clock the chunks run behind the planner (up to `bus.buffer_time`) and are accounted in `_collect` when
-their feedback is back.
+platform's inertial wrench; evaluated for up to MODEL_CHUNKS chunks of a block at once, since the model
+costs 34 µs a pose in batches of 50 and 8 µs in batches of 500) − home offsets for the cables,
+e_motor_offset + (E + pressure advance) / rotation distance for the extruder, the model's load torque to
+the simulated world, `DriveBus.submit`, then the heater loop's sync (host/heating.py: on the virtual
+clock the heaters catch up with it). On the real clock the chunks run behind the planner (up to
+`bus.buffer_time`) and are accounted in `_collect` when their feedback is back.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -29,6 +30,13 @@ from cdpr_printer.errors import CdprError, DriveFault
 from cdpr_printer.model.robot import InverseResult
 from cdpr_printer.motion.trajectory import SetpointBlock
 from cdpr_printer.pose import angular_velocity
+
+MODEL_CHUNKS = 20  # chunks of a block whose poses go through the model in one call (4 s at 0.2 s a chunk)
+
+
+def rows_of(inv: InverseResult, start: int, stop: int) -> InverseResult:
+    """Rows start..stop of every array of an InverseResult (views, no copy)."""
+    return InverseResult(*(getattr(inv, f.name)[start:stop] for f in fields(inv)))
 
 
 class StopRequested(CdprError):
@@ -84,23 +92,33 @@ class Streaming:
     def _on_block(self, block: SetpointBlock) -> None:
         """Stream one planner block through the model and the drives."""
         self._require_bus()
-        n = len(block)
-        for start in range(0, n, self.chunk):
-            stop = min(n, start + self.chunk)
+        n, chunk = len(block), self.chunk
+        for first in range(0, n, chunk * MODEL_CHUNKS):
+            last = min(n, first + chunk * MODEL_CHUNKS)
             if self._abort.is_set():
                 raise StopRequested(self._abort_reason)
-            self._stream(block, start, stop)
+            inv = self._inverse(block, first, last)
+            for start in range(first, last, chunk):
+                stop = min(last, start + chunk)
+                if self._abort.is_set():
+                    raise StopRequested(self._abort_reason)
+                self._stream(block, start, stop, rows_of(inv, start - first, stop - first))
+
+    def _inverse(self, block: SetpointBlock, start: int, stop: int) -> InverseResult:
+        """The model's answer for rows start..stop of a block (with the inertial wrench if `inertial`)."""
+        accel = self._accelerations.of(block, start, stop) if self.inertial else None
+        return self.robot.inverse(block.poses[start:stop], accel=accel)
 
     def _last_e(self) -> float:
         """The filament position of the last streamed sample (the interpreter's `e_m` reads ahead of it)."""
         return self._last_sample["e_m"] if self._last_sample else self._e_at_rest
 
-    def _stream(self, block: SetpointBlock, start: int, stop: int) -> None:
+    def _stream(self, block: SetpointBlock, start: int, stop: int, inv: InverseResult | None = None) -> None:
+        """Rows start..stop of a block to the drives (inv: the model's answer for them, if made already)."""
         if stop <= start:
             return
-        poses = block.poses[start:stop]
-        accel = self._accelerations.of(block, start, stop) if self.inertial else None
-        inv = self.robot.inverse(poses, accel=accel)
+        if inv is None:
+            inv = self._inverse(block, start, stop)
         targets = np.empty((stop - start, len(self.machine.bus.axes)))
         targets[:, : self.n_cables] = inv.motor_angle_rad - self.offsets
         printing = np.abs(block.velocities[start:stop, :3]).sum(axis=1) > 1e-9
