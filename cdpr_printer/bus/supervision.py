@@ -31,6 +31,7 @@ never passes what supervise would stop on: it compares the following error in co
 from __future__ import annotations
 
 import enum
+import operator
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -195,6 +196,7 @@ class Screen:
         # |target − counts / cpr| > window  <=>  |target · cpr − counts| > window · |cpr|, less a margin for
         # the rounding of either side: what is within 1e-9 of the window goes to supervise
         self.window_counts = (limits.following_error_window_rad * cpr * (1.0 - 1e-9)).tolist()
+        self.window_min = min(self.window_counts)
         self.heartbeat_timeout_s = limits.heartbeat_timeout_s if limits.heartbeat_period_s > 0 else None
 
     def clear(self, late_s: float, emcy: Sequence, answered: bool, statusword: list[int],
@@ -212,9 +214,11 @@ class Screen:
             for sw in statusword:
                 if (sw & _SW_STATE_MASK) != _SW_OPERATION_ENABLED:
                     return False
-        for t, p, w in zip(target_prev_counts, position_counts, self.window_counts, strict=True):
-            if not abs(t - p) <= w:
-                return False
+        # the largest error within the smallest window: every axis is within its own
+        if not max(map(abs, map(operator.sub, target_prev_counts, position_counts))) <= self.window_min:
+            for t, p, w in zip(target_prev_counts, position_counts, self.window_counts, strict=True):
+                if not abs(t - p) <= w:
+                    return False
         timeout = self.heartbeat_timeout_s
         return timeout is None or now_s - min(last_heartbeat_s) <= timeout
 

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import operator
 import struct
 
 import can
@@ -177,7 +178,9 @@ class SimulatedDrives:
         self._bus_index = [self._bus_of(i) for i in range(n)]
         self._tpdo_keys: set[int] = set()
         self._tpdo_layouts: set[tuple] = set()
+        self._tpdo_plans: dict[int, tuple | None] = {}  # id(axes of a channel) -> _tpdo_plan(axes)
         self._counts_per_rad_list = self.counts_per_rad.tolist()
+        self._counts_per_rad_max = max(self._counts_per_rad_list)
         self._state_key = None  # the cia_state tuple _step last derived its masks from, and the masks
         self._state_masks = None
         for i in range(n):
@@ -325,10 +328,13 @@ class SimulatedDrives:
         columns = x.T.tolist()
         setpoint, position = columns[_SETPOINT], columns[_POSITION]
         window, cpr = self.following_window_counts, self._counts_per_rad_list
-        for i in idx:
-            if abs((setpoint[i] - position[i]) * cpr[i]) > window[i] and states[i] is State.OPERATION_ENABLED:
-                self.following_error_flag[i] = True
-                self._enter_fault(i, FOLLOWING_ERROR_EMCY, now)
+        # the largest error times the largest counts/rad within the smallest window: every axis is within its
+        # own (rounding is monotonic), and the loop is not needed
+        if max(map(abs, map(operator.sub, setpoint, position))) * self._counts_per_rad_max > min(window):
+            for i in idx:
+                if abs((setpoint[i] - position[i]) * cpr[i]) > window[i] and states[i] is State.OPERATION_ENABLED:
+                    self.following_error_flag[i] = True
+                    self._enter_fault(i, FOLLOWING_ERROR_EMCY, now)
         self._send_tpdos(idx, now, columns)
         synced = self._synced
         for i in idx:
@@ -358,10 +364,21 @@ class SimulatedDrives:
             values[0x6077] = [min(max(round(k * a / r), -32768), 32767)
                               for a, r in zip(columns[_CURRENT], self._rated_torque_list, strict=True)]
         values[0x6061] = self.mode
+        nmt = self.nmt_state
+        faults = self.faults if self.faults.faults else None
+        if faults is None and nmt.count(NMT_OPERATIONAL) == self.n:
+            plan = self._tpdo_plans.get(id(idx), False)
+            if plan is False:
+                plan = self._tpdo_plans[id(idx)] = self._tpdo_plan(idx)
+            if plan is not None:  # the usual SYNC: one TPDO per drive, all of one layout, none held back
+                layout, entries = plan
+                rows = list(zip(*[values[key] for key in layout], strict=True))
+                for data, pack_into, send, frame, i in entries:
+                    pack_into(data, 0, *rows[i])
+                    send(frame)
+                return
         # each layout's values per axis, as one tuple per axis
         rows = {layout: list(zip(*[values[key] for key in layout], strict=True)) for layout in self._tpdo_layouts}
-        faults = self.faults if self.faults.faults else None
-        nmt = self.nmt_state
         for i in idx:
             if nmt[i] != NMT_OPERATIONAL:
                 continue
@@ -383,6 +400,16 @@ class SimulatedDrives:
                 out_now, self._held_tpdos[i] = held + out, []
             for m in out_now:
                 send(m)
+
+    def _tpdo_plan(self, idx) -> tuple | None:
+        """(layout, [(frame data, pack_into, send, frame, axis)]) for the axes idx of one channel when each
+        has one TPDO and all share a layout, else None (then _send_tpdos takes them one by one)."""
+        tpdos = [self._tpdos[i] for i in idx]
+        if not all(len(tp) == 1 for tp in tpdos) or len({tp[0][2] for tp in tpdos}) != 1:
+            return None
+        entries = [(frame.data, st.pack_into, self._bus_index[i].send, frame, i)
+                   for i, ((frame, st, _keys),) in zip(idx, tpdos, strict=True)]
+        return tpdos[0][0][2], entries
 
     def _step(self) -> None:
         n = self.n
@@ -494,6 +521,7 @@ class SimulatedDrives:
     def _drop_pdos(self, i: int) -> None:
         self._rpdo_slots = {c: s for c, s in self._rpdo_slots.items() if s[0] != i}
         self._tpdos[i] = []
+        self._tpdo_plans = {}
 
     def _make_nmt_handler(self, idx):
         def on_nmt(can_id, data, timestamp):
@@ -546,6 +574,7 @@ class SimulatedDrives:
                 self._tpdos[i].append((frame, st, keys))
         self._tpdo_keys = {k for tp in self._tpdos for _f, _st, ks in tp for k in ks}
         self._tpdo_layouts = {ks for tp in self._tpdos for _f, _st, ks in tp}
+        self._tpdo_plans = {}
         self.mode[i] = sdo[0x6060].raw
         window = sdo[0x6065].raw
         self.following_window_counts[i] = math.inf if window == 0xFFFFFFFF else float(window)
