@@ -26,7 +26,8 @@ so a run on a `VirtualClock` is deterministic. Object dictionary, PDO layouts an
 Per SYNC every drive samples its state into its TPDO, latches the RPDO values it received before the SYNC,
 and all axes are stepped together by one vectorised `CascadeModel` over the interpolation period.
 
-Gaps of canopen 2.4.1's `LocalNode` filled here (issues #145, #558): received RPDOs are decoded with
+Gaps of canopen 2.4.1's `LocalNode` filled here and in sim/drive_config.py (NMT commands, the object
+dictionary's hooks; issues #145, #558): received RPDOs are decoded with
 struct into arrays (and served back to SDO reads), TPDOs are sent on SYNC, PDO maps written by the master
 are re-read from the dictionary on NMT start, NMT reset sends the boot-up and enters PRE-OPERATIONAL, and
 the heartbeat is produced on the simulated clock instead of by canopen's periodic-send thread. Each drive
@@ -45,12 +46,10 @@ from __future__ import annotations
 import itertools
 import math
 import operator
-import struct
 
 import can
 import canopen
 import numpy as np
-from canopen.sdo import SdoAbortedError
 
 from cdpr_printer.bus import cia402
 from cdpr_printer.bus.cia402 import State
@@ -63,23 +62,16 @@ from cdpr_printer.bus.od import (
     HEARTBEAT_COB_BASE,
     HEARTBEAT_EMCY,
     NMT_COB_ID,
-    NMT_ENTER_PRE_OPERATIONAL,
     NMT_INITIALISING,
     NMT_OPERATIONAL,
     NMT_PRE_OPERATIONAL,
-    NMT_RESET_COMMUNICATION,
-    NMT_RESET_NODE,
-    NMT_START,
-    NMT_STOP,
-    NMT_STOPPED,
-    PARAMETER_ERROR_EMCY,
     SYNC_COB_ID,
     object_dictionary,
-    pdo_struct,
 )
 from cdpr_printer.config.machine import Bus, Motor, Servo
 from cdpr_printer.sim.cascade import N_INPUTS, CascadeInput, CascadeModel, CascadeState, MotorElectrical
-from cdpr_printer.sim.faults import FAULT_EMCY_CODE, SDO_ABORT_CODE, FaultInjector
+from cdpr_printer.sim.drive_config import DriveConfiguration
+from cdpr_printer.sim.faults import FAULT_EMCY_CODE, FaultInjector
 from cdpr_printer.sim.load_plan import LoadPlan
 from cdpr_printer.units import TWO_PI
 
@@ -94,7 +86,7 @@ _POWERED = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
 _STATUSWORDS: dict[tuple, int] = {}  # (state, CSP following, following error) -> statusword, filled as met
 
 
-class SimulatedDrives:
+class SimulatedDrives(DriveConfiguration):
     """All simulated drives of a machine's bus; see the module docstring."""
 
     _serial = itertools.count(1)
@@ -523,71 +515,6 @@ class SimulatedDrives:
         self._tpdos[i] = []
         self._tpdo_plans = {}
 
-    def _make_nmt_handler(self, idx):
-        def on_nmt(can_id, data, timestamp):
-            cmd, target = data[0], data[1]
-            for i in idx:
-                if target not in (0, self.node_ids[i]):
-                    continue
-                self._nmt_command(i, cmd)
-        return on_nmt
-
-    def _nmt_command(self, i: int, cmd: int) -> None:
-        node = self.nodes[i]
-        if cmd in (NMT_RESET_NODE, NMT_RESET_COMMUNICATION):
-            if cmd == NMT_RESET_NODE:
-                self._reset_application(i)
-            else:
-                for key in [k for k in node.data_store if 0x1000 <= k < 0x2000]:
-                    del node.data_store[key]
-                self._drop_pdos(i)
-            self.nmt_state[i] = NMT_INITIALISING
-            self._bus_of(i).send(can.Message(arbitration_id=HEARTBEAT_COB_BASE + self.node_ids[i],
-                                             data=bytes([NMT_INITIALISING]), is_extended_id=False))  # boot-up
-            self.nmt_state[i] = NMT_PRE_OPERATIONAL  # canopen's slave would stay INITIALISING
-            self._schedule_heartbeat(i)
-        elif cmd == NMT_START:
-            self._load_parameters(i)
-            self.nmt_state[i] = NMT_OPERATIONAL
-        elif cmd == NMT_STOP:
-            self.nmt_state[i] = NMT_STOPPED
-        elif cmd == NMT_ENTER_PRE_OPERATIONAL:
-            self.nmt_state[i] = NMT_PRE_OPERATIONAL
-
-    def _load_parameters(self, i: int) -> None:
-        """Re-read what the master configured: PDO maps and the CiA-402 parameters (on NMT start)."""
-        node = self.nodes[i]
-        sdo = node.sdo
-        self._drop_pdos(i)
-        node.rpdo.read()
-        node.tpdo.read()
-        arrays = {0x6040: self.controlword, 0x607A: self.target_counts, 0x60B1: self.velocity_offset,
-                  0x60B2: self.torque_offset}
-        for pdo_map in node.rpdo.map.values():
-            if pdo_map.enabled and pdo_map.map:
-                st, keys = pdo_struct(pdo_map)
-                self._rpdo_slots[pdo_map.cob_id] = (i, st, tuple(arrays[k] for k in keys))
-        for pdo_map in node.tpdo.map.values():
-            if pdo_map.enabled and pdo_map.map:
-                st, keys = pdo_struct(pdo_map)
-                frame = Frame(arbitration_id=pdo_map.cob_id, data=bytearray(st.size), is_extended_id=False)
-                self._tpdos[i].append((frame, st, keys))
-        self._tpdo_keys = {k for tp in self._tpdos for _f, _st, ks in tp for k in ks}
-        self._tpdo_layouts = {ks for tp in self._tpdos for _f, _st, ks in tp}
-        self._tpdo_plans = {}
-        self.mode[i] = sdo[0x6060].raw
-        window = sdo[0x6065].raw
-        self.following_window_counts[i] = math.inf if window == 0xFFFFFFFF else float(window)
-        self.rated_torque_nm[i] = sdo[0x6076].raw / 1000.0
-        self._rated_torque_list = self.rated_torque_nm.tolist()
-        decel = sdo[0x6085].raw
-        self.quick_stop_decel[i] = math.inf if decel >= 0x7FFFFFFF else decel / self.counts_per_rad[i]
-        value, index = sdo[0x60C2][1].raw, sdo[0x60C2][2].raw
-        period = value * 10.0 ** index
-        if abs(period - self.period_s) > 1e-9:
-            # the vectorised model has one period for all drives: a different one is a parameter error
-            self._enter_fault(i, PARAMETER_ERROR_EMCY, self.clock.now())
-
     def _schedule_heartbeat(self, i: int) -> None:
         period = self.heartbeat_s[i]
         self._next_heartbeat[i] = self.clock.now() + period if period > 0 else math.inf
@@ -631,46 +558,3 @@ class SimulatedDrives:
             if i in idx:
                 return bus
         raise KeyError(i)
-
-    # -- object dictionary hooks -------------------------------------------------------------------------
-    def _make_write_callback(self, i: int):
-        node_id = self.node_ids[i]
-
-        def on_write(index, subindex, od, data):
-            if self.faults.active("sdo-abort", node_id, self.clock.now()):
-                raise SdoAbortedError(SDO_ABORT_CODE)
-            if index == 0x6060:
-                mode = struct.unpack("<b", data)[0]
-                if mode not in (0, CSP_MODE):
-                    raise SdoAbortedError(0x06090030)  # value range exceeded: CSP only
-                self.mode[i] = mode
-            elif index == 0x1017:
-                self.heartbeat_s[i] = struct.unpack("<H", data)[0] / 1000.0
-                self._schedule_heartbeat(i)
-            elif index == 0x1016 and subindex == 1:
-                value = struct.unpack("<I", data)[0]
-                producer, ms = (value >> 16) & 0x7F, value & 0xFFFF
-                self.consumer[i] = (producer, ms / 1000.0) if producer and ms else (0, 0.0)
-                self._heard.pop(producer, None)  # monitoring starts with the next heartbeat
-                self._watch_until = -math.inf
-        return on_write
-
-    def _make_read_callback(self, i: int):
-        def on_read(index, subindex, od):
-            x = self.model.state
-            if index == 0x6041:
-                return self._statusword(i)
-            if index == 0x6061:
-                return self.mode[i]
-            if index == 0x6064:
-                return int(math.floor(x[i, _POSITION] * self.counts_per_rad[i] + 0.5))
-            if index == 0x606C:
-                return int(round(x[i, _VELOCITY] * self.counts_per_rad[i]))
-            if index == 0x6077:
-                return int(round(1000.0 * self.model.kt * x[i, _CURRENT] / self.rated_torque_nm[i]))
-            if index == 0x6040:
-                return int(self.controlword[i])
-            if index == 0x607A:
-                return int(self.target_counts[i])
-            return None
-        return on_read
