@@ -4,13 +4,14 @@
 
 Every setpoint of the print goes through the real CAN stack (canopen + a python-can bus, `bus/local.py`) to the
 simulated drives. Reports print time / wall time (target ≥ 30× real time), the host CPU per control cycle
-(target ≤ 120 µs), the part of it spent heating, peak memory (tracemalloc) and the pre-flight check as a
-multiple of real time (target ≥ 500×).
+(target ≤ 120 µs), the part of it spent heating, peak memory (tracemalloc, and the process's peak RSS) and
+the pre-flight check as a multiple of real time (target ≥ 500×).
 """
 
 from __future__ import annotations
 
 import argparse
+import resource
 import tempfile
 import time
 import tracemalloc
@@ -69,6 +70,8 @@ def main() -> None:
           f"{wall - heat['t']:.1f} s = {stats.motion_time_s / max(wall - heat['t'], 1e-9):.1f}× real time")
     if peak is not None:
         print(f"  peak traced memory {peak / 2**20:.1f} MiB (tracemalloc slows the run; --no-memory for speed)")
+    # ru_maxrss is in KiB on Linux: the whole process, numba's LLVM included once the compiled model loads
+    print(f"  peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB")
 
 
 if __name__ == "__main__":
