@@ -480,3 +480,32 @@ def test_the_json_summary_names_the_line_it_resumed_at(tmp_path, capsys):
     whole = json.loads(capsys.readouterr().out)
     assert whole["resumed"] is False and whole["resumed_at_line"] is None
     assert resumed["filament_mm"] < whole["filament_mm"]  # the resumed run printed only the rest
+
+
+def test_the_model_in_batches_of_chunks_streams_what_chunk_by_chunk_evaluation_does(tmp_path, monkeypatch):
+    """host/stream.py evaluates the model for up to MODEL_CHUNKS chunks of a block at once: the targets,
+    the loads and the drives' feedback are those of one model call per chunk, bit for bit."""
+    from cdpr_printer.host import stream
+
+    g = square_layers(tmp_path / "part.gcode", layers=2)
+    runs, calls = {}, {}
+    for batch in (1, stream.MODEL_CHUNKS):
+        monkeypatch.setattr(stream, "MODEL_CHUNKS", batch)
+        h = new_host(tmp_path / f"state{batch}")
+        seen = []
+        h.chunk_observer = lambda chunk, res, _seen=seen: _seen.append(
+            (chunk.targets.copy(), chunk.inverse.torque_nm.copy(), res.position_rad.copy()))
+        inverse, calls[batch] = h.robot.inverse, 0
+
+        def counted(*args, _inverse=inverse, _batch=batch, **kw):
+            calls[_batch] += 1
+            return _inverse(*args, **kw)
+        h.robot.inverse = counted
+        h.run_file(g)
+        h.close()
+        runs[batch] = [np.concatenate([s[k] for s in seen]) for k in range(3)]
+    one, many = runs[1], runs[stream.MODEL_CHUNKS]
+    assert calls[stream.MODEL_CHUNKS] < calls[1] / 2  # the batches did span several chunks
+    assert len(one[0]) > 2 * stream.MODEL_CHUNKS * 50  # more than two batches of rows
+    for a, b in zip(one, many, strict=True):
+        assert np.array_equal(a, b)
