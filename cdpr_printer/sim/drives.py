@@ -10,7 +10,8 @@
                                  transport after each send), or
                                  the given [(channel name, can.Message)] (drives in their own process)
         .set_cable_load(torque_nm (m,) or (K, m), delay_s=None)   the load torque of the first m axes, one
-                                 row per period from delay_s on (the host's queue ahead of the drives)
+                                 row per period from delay_s on (the host's queue ahead of the drives:
+                                 sim/load_plan.py)
         .buses() -> [(channel name, can.BusABC)]   the drives' side
         .model                   the axes' CascadeModel (sim/cascade.py); .model.state (n, 6) by CascadeState
         .position_rad, .velocity_rad_s, .torque_nm   (n,) the true motor state (axis coordinates)
@@ -25,7 +26,8 @@ so a run on a `VirtualClock` is deterministic. Object dictionary, PDO layouts an
 Per SYNC every drive samples its state into its TPDO, latches the RPDO values it received before the SYNC,
 and all axes are stepped together by one vectorised `CascadeModel` over the interpolation period.
 
-Gaps of canopen 2.4.1's `LocalNode` filled here (issues #145, #558): received RPDOs are decoded with
+Gaps of canopen 2.4.1's `LocalNode` filled here and in sim/drive_config.py (NMT commands, the object
+dictionary's hooks; issues #145, #558): received RPDOs are decoded with
 struct into arrays (and served back to SDO reads), TPDOs are sent on SYNC, PDO maps written by the master
 are re-read from the dictionary on NMT start, NMT reset sends the boot-up and enters PRE-OPERATIONAL, and
 the heartbeat is produced on the simulated clock instead of by canopen's periodic-send thread. Each drive
@@ -43,13 +45,11 @@ from __future__ import annotations
 
 import itertools
 import math
-import struct
-from collections import deque
+import operator
 
 import can
 import canopen
 import numpy as np
-from canopen.sdo import SdoAbortedError
 
 from cdpr_printer.bus import cia402
 from cdpr_printer.bus.cia402 import State
@@ -62,23 +62,17 @@ from cdpr_printer.bus.od import (
     HEARTBEAT_COB_BASE,
     HEARTBEAT_EMCY,
     NMT_COB_ID,
-    NMT_ENTER_PRE_OPERATIONAL,
     NMT_INITIALISING,
     NMT_OPERATIONAL,
     NMT_PRE_OPERATIONAL,
-    NMT_RESET_COMMUNICATION,
-    NMT_RESET_NODE,
-    NMT_START,
-    NMT_STOP,
-    NMT_STOPPED,
-    PARAMETER_ERROR_EMCY,
     SYNC_COB_ID,
     object_dictionary,
-    pdo_struct,
 )
 from cdpr_printer.config.machine import Bus, Motor, Servo
 from cdpr_printer.sim.cascade import N_INPUTS, CascadeInput, CascadeModel, CascadeState, MotorElectrical
-from cdpr_printer.sim.faults import FAULT_EMCY_CODE, SDO_ABORT_CODE, FaultInjector
+from cdpr_printer.sim.drive_config import DriveConfiguration
+from cdpr_printer.sim.faults import FAULT_EMCY_CODE, FaultInjector
+from cdpr_printer.sim.load_plan import LoadPlan
 from cdpr_printer.units import TWO_PI
 
 # the cascade's columns, bound once: the per-SYNC code below uses a dozen a cycle, and looking up an IntEnum
@@ -92,7 +86,7 @@ _POWERED = (State.OPERATION_ENABLED, State.QUICK_STOP_ACTIVE)
 _STATUSWORDS: dict[tuple, int] = {}  # (state, CSP following, following error) -> statusword, filled as met
 
 
-class SimulatedDrives:
+class SimulatedDrives(DriveConfiguration):
     """All simulated drives of a machine's bus; see the module docstring."""
 
     _serial = itertools.count(1)
@@ -113,32 +107,36 @@ class SimulatedDrives:
         self.model = CascadeModel(n, motor, servo, bus_cfg.period_s, electrical or MotorElectrical())
         self.period_s = bus_cfg.period_s
         self.load_torque_nm = np.zeros(n)
-        self._load_plans: deque[list] = deque()  # [start time (clock s), rows (K, m), row index] from set_cable_load
+        self._load_plan = LoadPlan(bus_cfg.period_s)  # rows from set_cable_load (sim/load_plan.py)
         self.on_step = None
         self.feedforward = bus_cfg.velocity_feedforward
         # drive-side data, per axis
         self.cia_state = [State.NOT_READY_TO_SWITCH_ON] * n
         self.nmt_state = [NMT_INITIALISING] * n
-        self.controlword = np.zeros(n, dtype=np.int64)
+        # what the RPDOs write (lists of n ints: a list item write costs a third of a numpy one)
+        self.controlword = [0] * n
         self._cw_applied = [0] * n
-        self.target_counts = np.zeros(n, dtype=np.int64)
-        self.velocity_offset = np.zeros(n, dtype=np.int64)
-        self.torque_offset = np.zeros(n, dtype=np.int64)
+        self.target_counts = [0] * n
+        self.velocity_offset = [0] * n
+        self.torque_offset = [0] * n
         self.mode = [0] * n
-        self.following_window_counts = np.full(n, np.inf)
-        self.following_error_flag = np.zeros(n, dtype=bool)
+        self.following_window_counts = [math.inf] * n
+        self.following_error_flag = [False] * n
         # 0x6076 as the master writes it at start-up (read again on NMT start); until then the motor's own
         self.rated_torque_nm = np.full(n, motor.torque_max_nm)
+        self._rated_torque_list = self.rated_torque_nm.tolist()
+        self._statusword_of: tuple[list, list, list, list[int]] | None = None  # (states, modes, flags, words)
         self.quick_stop_decel = np.full(n, np.inf)  # rad/s², motor side
         self.heartbeat_s = [0.0] * n
         self._next_heartbeat = [math.inf] * n
         self.consumer = [(0, 0.0)] * n  # 0x1016:1 per axis: (producer node id, consumer time s)
         self._fault_at = [0.0] * n
         self._heard: dict[int, float] = {}  # producer node id -> time of its last heartbeat
+        self._watch_until = -math.inf  # before this no consumer can time out (-inf: check them all)
         self._held_tpdos: list[list[can.Message]] = [[] for _ in range(n)]
         self._rpdo_slots: dict[int, tuple] = {}
         self._tpdos: list[list[tuple]] = [[] for _ in range(n)]
-        self._synced = np.zeros(n, dtype=bool)
+        self._synced = [False] * n  # the axes whose SYNC came since the last step
         self.sync_count = 0
         self.emcy_sent: list[tuple[int, int, float]] = []  # (node, code, time)
         # canopen side: one Bus and Network per channel
@@ -168,10 +166,13 @@ class SimulatedDrives:
             network.subscribe(NMT_COB_ID, self._make_nmt_handler(idx))
             self._channels.append((bus, network, idx))
         self._network_of = {ch.name: nw for ch, (_, nw, _) in zip(bus_cfg.channels, self._channels, strict=True)}
-        self._axes_of_network = {id(nw): (ix, np.array(ix, dtype=np.intp)) for _, nw, ix in self._channels}
+        self._axes_of_network = {id(nw): ix for _, nw, ix in self._channels}
         self._bus_index = [self._bus_of(i) for i in range(n)]
         self._tpdo_keys: set[int] = set()
+        self._tpdo_layouts: set[tuple] = set()
+        self._tpdo_plans: dict[int, tuple | None] = {}  # id(axes of a channel) -> _tpdo_plan(axes)
         self._counts_per_rad_list = self.counts_per_rad.tolist()
+        self._counts_per_rad_max = max(self._counts_per_rad_list)
         self._state_key = None  # the cia_state tuple _step last derived its masks from, and the masks
         self._state_masks = None
         for i in range(n):
@@ -219,7 +220,8 @@ class SimulatedDrives:
         """Handle every waiting frame in order (or the given [(channel name, msg)]); after a SYNC, step the
         motors one period; then produce and check heartbeats."""
         now = self.clock.now()
-        self._synced[:] = False
+        synced = self._synced
+        synced[:] = [False] * self.n
         if frames is None:
             for bus, network, _ in self._channels:
                 recv = bus.recv
@@ -236,8 +238,8 @@ class SimulatedDrives:
                 self._handle(networks[name], msg, now)
                 if msg.arbitration_id == SYNC_COB_ID:
                     self._step()
-                    self._synced[:] = False
-        if self._synced.any():
+                    synced[:] = [False] * self.n
+        if True in synced:
             self._step()
         self._heartbeats(now)
 
@@ -247,12 +249,17 @@ class SimulatedDrives:
         if slot is not None:
             i, st, arrays = slot
             if self.nmt_state[i] == NMT_OPERATIONAL:
-                for arr, v in zip(arrays, st.unpack_from(msg.data), strict=True):
-                    arr[i] = v
+                if len(arrays) == 2:  # RPDO1: controlword, target position
+                    a, b = arrays
+                    a[i], b[i] = st.unpack_from(msg.data)
+                else:
+                    for arr, v in zip(arrays, st.unpack_from(msg.data), strict=True):
+                        arr[i] = v
         elif cid == SYNC_COB_ID:
             self._on_sync(network, now)
         elif HEARTBEAT_COB_BASE + 1 <= cid <= HEARTBEAT_COB_BASE + 0x7F and not msg.is_remote_frame:
             self._heard[cid - HEARTBEAT_COB_BASE] = now
+            self._watch_until = -math.inf
         elif not (msg.is_error_frame or msg.is_remote_frame):
             network.notify(cid, msg.data, now)
 
@@ -263,27 +270,12 @@ class SimulatedDrives:
         drives its setpoints are queued, so each row meets the setpoint it belongs to. The last row stays."""
         rows = np.atleast_2d(np.asarray(torque_nm, dtype=float))
         if delay_s is None:
-            self._load_plans.clear()
+            self._load_plan.clear()
             self.load_torque_nm[: rows.shape[1]] = rows[0]
             if rows.shape[0] == 1:
                 return
             delay_s = 0.0
-        self._load_plans.append([self.clock.now() + delay_s, rows, -1])
-
-    def _advance_load(self) -> None:
-        """Per step: the row of the load plan due now (plans in the order given; a later one, once due,
-        replaces an earlier one)."""
-        plans = self._load_plans
-        due = self.clock.now() + 0.5 * self.period_s
-        while len(plans) > 1 and plans[1][0] <= due:
-            plans.popleft()
-        if plans and plans[0][0] <= due:
-            plan = plans[0]
-            rows = plan[1]
-            plan[2] = k = min(plan[2] + 1, rows.shape[0] - 1)
-            self.load_torque_nm[: rows.shape[1]] = rows[k]
-            if k == rows.shape[0] - 1 and len(plans) == 1:
-                plans.clear()
+        self._load_plan.add(self.clock.now() + delay_s, rows)
 
     def close(self) -> None:
         if self._closed:
@@ -295,82 +287,104 @@ class SimulatedDrives:
     # -- SYNC ---------------------------------------------------------------------------------------------
     def _on_sync(self, network, now: float) -> None:
         self.sync_count += 1
-        idx, idx_array = self._axes_of_network[id(network)]
+        idx = self._axes_of_network[id(network)]
         x = self.model.state
-        if self.faults:
+        if self.faults.faults:
             for f in self.faults.take_due("fault", now):
                 i = self._index_of[f.node]
                 if i in idx:
                     self._enter_fault(i, FAULT_EMCY_CODE, now)
-        controlword = self.controlword.tolist()
-        nmt, applied = self.nmt_state, self._cw_applied
+        controlword, nmt, applied, states = self.controlword, self.nmt_state, self._cw_applied, self.cia_state
+        # the usual SYNC: every drive operational, no controlword changed, no state passing by itself
+        if (controlword != applied or nmt.count(NMT_OPERATIONAL) != self.n
+                or State.FAULT_REACTION_ACTIVE in states or State.NOT_READY_TO_SWITCH_ON in states):
+            for i in idx:
+                if nmt[i] != NMT_OPERATIONAL:
+                    continue
+                cw = controlword[i]
+                state = states[i]
+                transient = state is State.FAULT_REACTION_ACTIVE or state is State.NOT_READY_TO_SWITCH_ON
+                if cw != applied[i] or transient:
+                    command = cia402.command_from_controlword(cw, applied[i])
+                    applied[i] = cw
+                    new = cia402.next_state(state, command)
+                    if new is not state:
+                        if new is State.OPERATION_ENABLED and state is not State.QUICK_STOP_ACTIVE:
+                            th = x[i, _POSITION]
+                            x[i, _SETPOINT] = th  # demand starts at the actual position
+                            self.target_counts[i] = int(round(th * self.counts_per_rad[i]))
+                        if new is State.SWITCH_ON_DISABLED and state is State.FAULT:
+                            self.following_error_flag[i] = False
+                        states[i] = new
+        # drive-side following error, on the state at this SYNC; the state's columns as lists, once
+        columns = x.T.tolist()
+        setpoint, position = columns[_SETPOINT], columns[_POSITION]
+        window, cpr = self.following_window_counts, self._counts_per_rad_list
+        # the largest error times the largest counts/rad within the smallest window: every axis is within its
+        # own (rounding is monotonic), and the loop is not needed
+        if max(map(abs, map(operator.sub, setpoint, position))) * self._counts_per_rad_max > min(window):
+            for i in idx:
+                if abs((setpoint[i] - position[i]) * cpr[i]) > window[i] and states[i] is State.OPERATION_ENABLED:
+                    self.following_error_flag[i] = True
+                    self._enter_fault(i, FOLLOWING_ERROR_EMCY, now)
+        self._send_tpdos(idx, now, columns)
+        synced = self._synced
         for i in idx:
-            if nmt[i] != NMT_OPERATIONAL:
-                continue
-            cw = controlword[i]
-            state = self.cia_state[i]
-            transient = state is State.FAULT_REACTION_ACTIVE or state is State.NOT_READY_TO_SWITCH_ON
-            if cw != applied[i] or transient:
-                command = cia402.command_from_controlword(cw, self._cw_applied[i])
-                self._cw_applied[i] = cw
-                new = cia402.next_state(state, command)
-                if new is not state:
-                    if new is State.OPERATION_ENABLED and state is not State.QUICK_STOP_ACTIVE:
-                        th = x[i, _POSITION]
-                        x[i, _SETPOINT] = th  # demand starts at the actual position
-                        self.target_counts[i] = int(round(th * self.counts_per_rad[i]))
-                    if new is State.SWITCH_ON_DISABLED and state is State.FAULT:
-                        self.following_error_flag[i] = False
-                    self.cia_state[i] = new
-        # drive-side following error, on the state at this SYNC
-        setpoint, position = x[:, _SETPOINT].tolist(), x[:, _POSITION].tolist()
-        window, cpr = self.following_window_counts.tolist(), self._counts_per_rad_list
-        for i in idx:
-            if abs((setpoint[i] - position[i]) * cpr[i]) > window[i] and self.cia_state[i] is State.OPERATION_ENABLED:
-                self.following_error_flag[i] = True
-                self._enter_fault(i, FOLLOWING_ERROR_EMCY, now)
-        self._send_tpdos(idx, now)
-        self._synced[idx_array] = True
+            synced[i] = True
 
-    def _send_tpdos(self, idx, now: float) -> None:
+    def _send_tpdos(self, idx, now: float, columns: list[list[float]]) -> None:
         """Each operational drive's TPDOs, packed into its own frames (the bus hands them on without copying
-        them: the master reads them before the next SYNC packs them again); a held (late) TPDO is a copy."""
+        them: the master reads them before the next SYNC packs them again); a held (late) TPDO is a copy.
+        columns: the cascade state by column (CascadeState), lists of n."""
         # per axis in plain Python: for 9 values that is cheaper than a dozen numpy calls, and the same
         # arithmetic (floor(p·c + 0.5); round half to even as np.rint; the clip of the 16-bit torque)
-        x = self.model.state
         cpr = self._counts_per_rad_list
         keys = self._tpdo_keys
         values = {}
         if 0x6041 in keys:
-            values[0x6041] = [self._statusword(i) for i in range(self.n)]
+            values[0x6041] = self._statuswords()
         if 0x6064 in keys or 0x60F4 in keys:
-            position = x[:, _POSITION].tolist()
+            position = columns[_POSITION]
             values[0x6064] = [math.floor(p * c + 0.5) for p, c in zip(position, cpr, strict=True)]
             if 0x60F4 in keys:
-                values[0x60F4] = [round((s - p) * c) for s, p, c in zip(x[:, _SETPOINT].tolist(), position, cpr,
+                values[0x60F4] = [round((s - p) * c) for s, p, c in zip(columns[_SETPOINT], position, cpr,
                                                                         strict=True)]
         if 0x606C in keys:
-            values[0x606C] = [round(v * c) for v, c in zip(x[:, _VELOCITY].tolist(), cpr, strict=True)]
+            values[0x606C] = [round(v * c) for v, c in zip(columns[_VELOCITY], cpr, strict=True)]
         if 0x6077 in keys:
             k = 1000.0 * self.model.kt
             values[0x6077] = [min(max(round(k * a / r), -32768), 32767)
-                              for a, r in zip(x[:, _CURRENT].tolist(), self.rated_torque_nm.tolist(), strict=True)]
+                              for a, r in zip(columns[_CURRENT], self._rated_torque_list, strict=True)]
         values[0x6061] = self.mode
-        faults = self.faults
+        nmt = self.nmt_state
+        faults = self.faults if self.faults.faults else None
+        if faults is None and nmt.count(NMT_OPERATIONAL) == self.n:
+            plan = self._tpdo_plans.get(id(idx), False)
+            if plan is False:
+                plan = self._tpdo_plans[id(idx)] = self._tpdo_plan(idx)
+            if plan is not None:  # the usual SYNC: one TPDO per drive, all of one layout, none held back
+                layout, entries = plan
+                rows = list(zip(*[values[key] for key in layout], strict=True))
+                for data, pack_into, send, frame, i in entries:
+                    pack_into(data, 0, *rows[i])
+                    send(frame)
+                return
+        # each layout's values per axis, as one tuple per axis
+        rows = {layout: list(zip(*[values[key] for key in layout], strict=True)) for layout in self._tpdo_layouts}
         for i in idx:
-            if self.nmt_state[i] != NMT_OPERATIONAL:
+            if nmt[i] != NMT_OPERATIONAL:
                 continue
-            late = bool(faults) and faults.active("late-tpdo", self.node_ids[i], now)
+            late = faults is not None and faults.active("late-tpdo", self.node_ids[i], now)
             held = self._held_tpdos[i]
             send = self._bus_index[i].send
             if not late and not held:
-                for frame, st, k in self._tpdos[i]:
-                    st.pack_into(frame.data, 0, *[values[key][i] for key in k])
+                for frame, st, layout in self._tpdos[i]:
+                    st.pack_into(frame.data, 0, *rows[layout][i])
                     send(frame)
                 continue
             out = []
-            for frame, st, k in self._tpdos[i]:
-                data = st.pack(*[values[key][i] for key in k])
+            for frame, st, layout in self._tpdos[i]:
+                data = st.pack(*rows[layout][i])
                 out.append(Frame(arbitration_id=frame.arbitration_id, data=data, is_extended_id=False))
             if late:
                 out_now, self._held_tpdos[i] = held, out
@@ -379,48 +393,63 @@ class SimulatedDrives:
             for m in out_now:
                 send(m)
 
+    def _tpdo_plan(self, idx) -> tuple | None:
+        """(layout, [(frame data, pack_into, send, frame, axis)]) for the axes idx of one channel when each
+        has one TPDO and all share a layout, else None (then _send_tpdos takes them one by one)."""
+        tpdos = [self._tpdos[i] for i in idx]
+        if not all(len(tp) == 1 for tp in tpdos) or len({tp[0][2] for tp in tpdos}) != 1:
+            return None
+        entries = [(frame.data, st.pack_into, self._bus_index[i].send, frame, i)
+                   for i, ((frame, st, _keys),) in zip(idx, tpdos, strict=True)]
+        return tpdos[0][0][2], entries
+
     def _step(self) -> None:
         n = self.n
         x = self.model.state
-        key = tuple(self.cia_state)
+        key = self.cia_state
         if key != self._state_key:  # the states change rarely: their masks are kept until they do
-            self._state_key = key
+            self._state_key = key[:]
             self._state_masks = (np.array([s in _POWERED for s in key]),
                                  np.array([s is State.OPERATION_ENABLED for s in key]))
             self._state_all_enabled = bool(self._state_masks[1].all())
         powered_state, enabled = self._state_masks
-        powered = powered_state & self._synced
-        quick = powered & ~enabled
+        all_synced = False not in self._synced  # the usual case: one SYNC for every axis
+        synced = None if all_synced else np.array(self._synced)
+        powered = powered_state if all_synced else powered_state & synced
         t = self.period_s
         u = np.zeros((n, N_INPUTS))
-        target = self.target_counts / self.counts_per_rad
+        target = np.array(self.target_counts, dtype=float) / self.counts_per_rad
         all_enabled = self._state_all_enabled  # the usual case while printing: no masks to apply
         slope = (target - x[:, _SETPOINT]) / t
         if not all_enabled:
+            quick = powered & ~enabled
             slope = np.where(enabled, slope, 0.0)
-        if not all_enabled and quick.any():
-            # quick stop: the setpoint decelerates at 0x6085, then holds
-            v0 = x[:, _VELOCITY]
-            dv = self.quick_stop_decel * t
-            slowed = np.where(np.isfinite(dv), np.sign(v0) * np.maximum(np.abs(v0) - dv, 0.0), 0.0)
-            slope = np.where(quick, slowed, slope)
+            if quick.any():
+                # quick stop: the setpoint decelerates at 0x6085, then holds
+                v0 = x[:, _VELOCITY]
+                dv = self.quick_stop_decel * t
+                slowed = np.where(np.isfinite(dv), np.sign(v0) * np.maximum(np.abs(v0) - dv, 0.0), 0.0)
+                slope = np.where(quick, slowed, slope)
+        else:
+            quick = None
         u[:, _SETPOINT_SLOPE] = slope
         if self.feedforward == "interpolator":
             u[:, _VELOCITY_FEEDFORWARD] = slope
         elif self.feedforward == "pdo":
-            offset = self.velocity_offset / self.counts_per_rad
-            u[:, _VELOCITY_FEEDFORWARD] = np.where(enabled, offset, np.where(quick, slope, 0.0))
-        torque_offset_a = self.torque_offset * self.rated_torque_nm / 1000.0 / self.model.kt
-        u[:, _CURRENT_FEEDFORWARD] = torque_offset_a if all_enabled else np.where(enabled, torque_offset_a, 0.0)
+            offset = np.array(self.velocity_offset, dtype=float) / self.counts_per_rad
+            u[:, _VELOCITY_FEEDFORWARD] = offset if quick is None else np.where(enabled, offset,
+                                                                                np.where(quick, slope, 0.0))
+        if any(self.torque_offset):  # (0x60B2 is mapped by no RPDO the master writes: mostly all zero)
+            torque_offset_a = np.array(self.torque_offset, dtype=float) * self.rated_torque_nm / 1000.0 / self.model.kt
+            u[:, _CURRENT_FEEDFORWARD] = torque_offset_a if all_enabled else np.where(enabled, torque_offset_a, 0.0)
         if self.on_step is not None:
             load = np.asarray(self.on_step(self.position_rad, self.velocity_rad_s, t), dtype=float)
         else:
-            if self._load_plans:
-                self._advance_load()
+            if self._load_plan:
+                self._load_plan.advance(self.clock.now(), self.load_torque_nm)
             load = self.load_torque_nm
         u[:, _LOAD_TORQUE] = self.direction * load
-        synced = self._synced
-        if synced.all():
+        if all_synced:
             self.model.step(u, powered)
             if all_enabled:  # the ramp ends exactly on the target (no drift from the matrix product)
                 self.model.state[:, _SETPOINT] = target
@@ -431,9 +460,19 @@ class SimulatedDrives:
             self.model.state[~synced] = old[~synced]
         if enabled.any():
             # the ramp ends exactly on the target (no drift from the matrix product)
-            self.model.state[enabled & synced, _SETPOINT] = target[enabled & synced]
+            ramp = enabled if all_synced else enabled & synced
+            self.model.state[ramp, _SETPOINT] = target[ramp]
 
     # -- CiA-402 and NMT ---------------------------------------------------------------------------------
+    def _statuswords(self) -> list[int]:
+        """Every drive's statusword, made again only when a state, mode or following-error flag changed."""
+        known = self._statusword_of
+        if (known is None or known[0] != self.cia_state or known[1] != self.mode
+                or known[2] != self.following_error_flag):
+            words = [self._statusword(i) for i in range(self.n)]
+            known = self._statusword_of = (self.cia_state[:], self.mode[:], self.following_error_flag[:], words)
+        return known[3]
+
     def _statusword(self, i: int) -> int:
         state = self.cia_state[i]
         key = (state, state is State.OPERATION_ENABLED and self.mode[i] == CSP_MODE, bool(self.following_error_flag[i]))
@@ -474,68 +513,7 @@ class SimulatedDrives:
     def _drop_pdos(self, i: int) -> None:
         self._rpdo_slots = {c: s for c, s in self._rpdo_slots.items() if s[0] != i}
         self._tpdos[i] = []
-
-    def _make_nmt_handler(self, idx):
-        def on_nmt(can_id, data, timestamp):
-            cmd, target = data[0], data[1]
-            for i in idx:
-                if target not in (0, self.node_ids[i]):
-                    continue
-                self._nmt_command(i, cmd)
-        return on_nmt
-
-    def _nmt_command(self, i: int, cmd: int) -> None:
-        node = self.nodes[i]
-        if cmd in (NMT_RESET_NODE, NMT_RESET_COMMUNICATION):
-            if cmd == NMT_RESET_NODE:
-                self._reset_application(i)
-            else:
-                for key in [k for k in node.data_store if 0x1000 <= k < 0x2000]:
-                    del node.data_store[key]
-                self._drop_pdos(i)
-            self.nmt_state[i] = NMT_INITIALISING
-            self._bus_of(i).send(can.Message(arbitration_id=HEARTBEAT_COB_BASE + self.node_ids[i],
-                                             data=bytes([NMT_INITIALISING]), is_extended_id=False))  # boot-up
-            self.nmt_state[i] = NMT_PRE_OPERATIONAL  # canopen's slave would stay INITIALISING
-            self._schedule_heartbeat(i)
-        elif cmd == NMT_START:
-            self._load_parameters(i)
-            self.nmt_state[i] = NMT_OPERATIONAL
-        elif cmd == NMT_STOP:
-            self.nmt_state[i] = NMT_STOPPED
-        elif cmd == NMT_ENTER_PRE_OPERATIONAL:
-            self.nmt_state[i] = NMT_PRE_OPERATIONAL
-
-    def _load_parameters(self, i: int) -> None:
-        """Re-read what the master configured: PDO maps and the CiA-402 parameters (on NMT start)."""
-        node = self.nodes[i]
-        sdo = node.sdo
-        self._drop_pdos(i)
-        node.rpdo.read()
-        node.tpdo.read()
-        arrays = {0x6040: self.controlword, 0x607A: self.target_counts, 0x60B1: self.velocity_offset,
-                  0x60B2: self.torque_offset}
-        for pdo_map in node.rpdo.map.values():
-            if pdo_map.enabled and pdo_map.map:
-                st, keys = pdo_struct(pdo_map)
-                self._rpdo_slots[pdo_map.cob_id] = (i, st, tuple(arrays[k] for k in keys))
-        for pdo_map in node.tpdo.map.values():
-            if pdo_map.enabled and pdo_map.map:
-                st, keys = pdo_struct(pdo_map)
-                frame = Frame(arbitration_id=pdo_map.cob_id, data=bytearray(st.size), is_extended_id=False)
-                self._tpdos[i].append((frame, st, keys))
-        self._tpdo_keys = {k for tp in self._tpdos for _f, _st, ks in tp for k in ks}
-        self.mode[i] = sdo[0x6060].raw
-        window = sdo[0x6065].raw
-        self.following_window_counts[i] = math.inf if window == 0xFFFFFFFF else float(window)
-        self.rated_torque_nm[i] = sdo[0x6076].raw / 1000.0
-        decel = sdo[0x6085].raw
-        self.quick_stop_decel[i] = math.inf if decel >= 0x7FFFFFFF else decel / self.counts_per_rad[i]
-        value, index = sdo[0x60C2][1].raw, sdo[0x60C2][2].raw
-        period = value * 10.0 ** index
-        if abs(period - self.period_s) > 1e-9:
-            # the vectorised model has one period for all drives: a different one is a parameter error
-            self._enter_fault(i, PARAMETER_ERROR_EMCY, self.clock.now())
+        self._tpdo_plans = {}
 
     def _schedule_heartbeat(self, i: int) -> None:
         period = self.heartbeat_s[i]
@@ -547,12 +525,22 @@ class SimulatedDrives:
                 # the fault reaction ends on the drive's own time, SYNC or not (a master that fell silent)
                 if state is State.FAULT_REACTION_ACTIVE and now - self._fault_at[i] >= self.period_s:
                     self.cia_state[i] = State.FAULT
-        for i, (producer, timeout_s) in enumerate(self.consumer):
-            if producer and self.nmt_state[i] == NMT_OPERATIONAL:
-                heard = self._heard.get(producer)
-                if heard is not None and now - heard > timeout_s:
-                    self._enter_fault(i, HEARTBEAT_EMCY, now)
-                    self.consumer[i] = (0, 0.0)  # reported once; configured again at the next start
+        if now >= self._watch_until:
+            # the consumers: each heard producer checked, and the earliest time one can next time out kept
+            # (less 1 ns for rounding), so that the SYNCs before it skip this loop; a heartbeat received or
+            # a consumer configured starts it again
+            watch = math.inf
+            for i, (producer, timeout_s) in enumerate(self.consumer):
+                if producer:
+                    heard = self._heard.get(producer)
+                    if heard is None:
+                        continue
+                    if self.nmt_state[i] == NMT_OPERATIONAL and now - heard > timeout_s:
+                        self._enter_fault(i, HEARTBEAT_EMCY, now)
+                        self.consumer[i] = (0, 0.0)  # reported once; configured again at the next start
+                        continue
+                    watch = min(watch, heard + timeout_s - 1e-9)
+            self._watch_until = watch
         if now < min(self._next_heartbeat):
             return
         for i in range(self.n):
@@ -570,45 +558,3 @@ class SimulatedDrives:
             if i in idx:
                 return bus
         raise KeyError(i)
-
-    # -- object dictionary hooks -------------------------------------------------------------------------
-    def _make_write_callback(self, i: int):
-        node_id = self.node_ids[i]
-
-        def on_write(index, subindex, od, data):
-            if self.faults.active("sdo-abort", node_id, self.clock.now()):
-                raise SdoAbortedError(SDO_ABORT_CODE)
-            if index == 0x6060:
-                mode = struct.unpack("<b", data)[0]
-                if mode not in (0, CSP_MODE):
-                    raise SdoAbortedError(0x06090030)  # value range exceeded: CSP only
-                self.mode[i] = mode
-            elif index == 0x1017:
-                self.heartbeat_s[i] = struct.unpack("<H", data)[0] / 1000.0
-                self._schedule_heartbeat(i)
-            elif index == 0x1016 and subindex == 1:
-                value = struct.unpack("<I", data)[0]
-                producer, ms = (value >> 16) & 0x7F, value & 0xFFFF
-                self.consumer[i] = (producer, ms / 1000.0) if producer and ms else (0, 0.0)
-                self._heard.pop(producer, None)  # monitoring starts with the next heartbeat
-        return on_write
-
-    def _make_read_callback(self, i: int):
-        def on_read(index, subindex, od):
-            x = self.model.state
-            if index == 0x6041:
-                return self._statusword(i)
-            if index == 0x6061:
-                return self.mode[i]
-            if index == 0x6064:
-                return int(math.floor(x[i, _POSITION] * self.counts_per_rad[i] + 0.5))
-            if index == 0x606C:
-                return int(round(x[i, _VELOCITY] * self.counts_per_rad[i]))
-            if index == 0x6077:
-                return int(round(1000.0 * self.model.kt * x[i, _CURRENT] / self.rated_torque_nm[i]))
-            if index == 0x6040:
-                return int(self.controlword[i])
-            if index == 0x607A:
-                return int(self.target_counts[i])
-            return None
-        return on_read
