@@ -148,8 +148,12 @@ def test_a_ramp_streamed_in_any_blocks_is_the_closed_form_convolution(kind, cuts
     out, sh = shape(split(block, cuts), kind, modes)
     t_in = block.t_s
     t_out = np.arange(len(out)) * PERIOD
+    # every axis delayed alike: each shaper's impulses moved so that its centroid is the largest of the six
+    shapers = [impulses(kind, f, 0.1) for f in FREQS]
+    delay = max(float(np.dot(a, t)) for a, t in shapers)
     for j in range(6):
-        amps, times = impulses(kind, FREQS[j], 0.1)
+        amps, times = shapers[j]
+        times = times + delay - float(np.dot(amps, times))
         expect = sum(a * np.interp(t_out - ti, t_in, block.poses[:, j]) for a, ti in zip(amps, times, strict=True))
         assert np.abs(out.poses[:, j] - expect).max() < 1e-12
         vexp = sum(a * np.interp(t_out - ti, t_in, block.velocities[:, j]) for a, ti in zip(amps, times, strict=True))
@@ -157,7 +161,7 @@ def test_a_ramp_streamed_in_any_blocks_is_the_closed_form_convolution(kind, cuts
     # the tail: every impulse reaches the rest pose; the last sample is it exactly, at zero velocity
     assert np.array_equal(out.poses[-1], block.poses[-1]) and not out.velocities[-1].any()
     assert out.e_m[-1] == block.e_m[-1]
-    longest = max(duration_s(kind, f, 0.1) for f in FREQS)
+    longest = max(delay - float(np.dot(a, t)) + t[-1] for a, t in shapers)
     assert len(out) - len(block) == math.ceil(longest / PERIOD) + 1
     assert sh.at_rest and abs(sh.tail_s - (len(out) - len(block)) * PERIOD) < 1e-12
     assert np.all(np.diff(out.t_s) > 0)
@@ -195,14 +199,20 @@ def test_modes_that_follow_the_pose_shape_each_sample_with_its_own_shaper():
     out, sh = shape(split(block, [50, 51, 130]), "mzv", PoseModes())
     f, z = PoseModes().axis_modes(np.concatenate([block.poses, np.repeat(block.poses[-1:], len(out) - len(block), 0)]))
     t_out = np.arange(len(out)) * PERIOD
+    # modes that follow the pose: every axis delayed by the largest centroid an MZV shaper can have, the undamped
+    # one at the 5 Hz floor, whose impulses [1, √2, 1] at [0, 3/8, 3/4]·T are symmetric about 3/8·T
+    delay = 0.375 / 5.0
+    assert sh.delay_s == pytest.approx(delay, abs=1e-12)
     for j in range(6):
         amps, times = impulses("mzv", f[:, j], z[:, j])
+        times = times + (delay - (amps * times).sum(axis=1))[:, None]
         expect = sum(amps[:, i] * np.interp(t_out - times[:, i], block.t_s, block.poses[:, j]) for i in range(3))
         assert np.abs(out.poses[:, j] - expect).max() < 1e-12
     assert np.array_equal(out.poses[-1], block.poses[-1]) and sh.at_rest
     # the frequencies differ along the path: a fixed shaper at the start's modes gives another path
     fixed, _ = shape([block], "mzv", FixedModes.of(f[0], z[0]))
-    assert np.abs(fixed.poses[:len(out)] - out.poses).max() > 1e-6
+    n = min(len(fixed), len(out))
+    assert np.abs(fixed.poses[:n] - out.poses[:n]).max() > 1e-6
 
 
 def test_none_hands_blocks_on_unchanged():

@@ -6,7 +6,7 @@
     FixedModes(freq_hz (6,), damping (6,))   a `ModeSource` (motion/protocols.py) with one mode per axis
     InputShaper(sink, period_s, kind="none", modes=None, min_freq_hz=MIN_FREQ_HZ)
         a planner sink: shapes each `SetpointBlock` and hands it on to `sink`
-        .configure(kind, modes)   at rest only (after a flush); .at_rest ; .reset() ; .tail_s
+        .configure(kind, modes)   at rest only (after a flush); .at_rest ; .reset() ; .tail_s ; .delay_s
     OverrideModes(source, freq_hz=None, damping=None)   a ModeSource with fixed frequencies or damping
 
 The families are Klipper's names for the classic shapers (Singer & Seering; Singhose): for a mode of natural
@@ -26,11 +26,15 @@ interpolated (V at f within 2e-5 of 5 % between grid rows). Klipper's EI uses po
 frame, r = 1/K.) The shaped trajectory of axis j is the causal convolution y(t) = Σ_i A_ij(t) x_j(t − t_ij(t))
 on the control period, the impulse times fractional (linear interpolation between samples); each sample's
 shaper comes from the modes at its own pose (`ModeSource.axis_modes`), so frequencies may follow the pose.
-Velocities are shaped with the same impulses. The shaper is causal: it delays the path by its centroid and
-needs no look-ahead, only a history of the longest shaper's length. When a block ends at rest (the planner's
-final release: the last sample's velocities and path rate zero) the shaper appends the tail that lets every
-impulse reach the rest pose, so the last sample is the commanded pose exactly with zero velocity; the
-stream then runs `tail_s` longer than the planner's clock.
+Velocities are shaped with the same impulses. The shaper is causal and needs no look-ahead, only a history of
+the longest shaper's length. Every axis is delayed by the same time `delay_s` (each shaper's impulses moved
+so that their centroid Σ A_i t_i lies there, as Klipper centres its shapers): with per-axis or pose-following
+frequencies each shaper alone would delay its axis by its own centroid, and on a curve at speed v axes delayed
+by δ apart leave the path by v·δ (8 ms at 0.1 m/s is 0.8 mm). delay_s is the largest centroid a shaper of
+this kind can have: of the fixed modes, or at `min_freq_hz` for modes that follow the pose.
+When a block ends at rest (the planner's final release: the last sample's velocities and path rate zero)
+the shaper appends the tail that lets every impulse reach the rest pose, so the last sample is the commanded
+pose exactly with zero velocity; the stream then runs `tail_s` longer than the planner's clock.
 
 Extruder: E is shaped with a mix of the X, Y, Z shapers, weights the squared direction cosines of the tip's
 motion (v_j²/|v|²) averaged over the shaper's window (weighted by speed). With equal X, Y, Z modes the shaped
@@ -154,6 +158,11 @@ def impulses(kind: str, freq_hz, damping) -> tuple[np.ndarray, np.ndarray]:
     return amps / amps.sum(axis=-1, keepdims=True), unit_times * td[..., None]
 
 
+def centroid_s(amplitudes: np.ndarray, times_s: np.ndarray) -> np.ndarray:
+    """Σ A_i t_i (...,): the delay a shaper alone gives the motion it shapes."""
+    return (amplitudes * times_s).sum(axis=-1)
+
+
 def duration_s(kind: str, freq_hz, damping) -> np.ndarray:
     """The time from the first impulse to the last."""
     return impulses(kind, freq_hz, damping)[1][..., -1]
@@ -230,6 +239,7 @@ class InputShaper:
         self.kind = "none"
         self.modes = None
         self.tail_s = 0.0  # time the tails added to the stream beyond the planner's clock
+        self.delay_s = 0.0  # every axis's delay: each shaper's centroid is moved there
         self._history: SetpointBlock | None = None  # the last samples seen, at least one once anything came
         self._moving = False  # the history holds motion: the shaped output is not yet at rest
         self._fixed = None  # (amplitudes, times) (1, 6, n) of fixed modes
@@ -254,7 +264,10 @@ class InputShaper:
         self.kind, self.modes = kind, modes
         self._history = None if self._history is None else _rows(self._history, slice(-1, None))
         # fixed modes: one shaper per axis, computed once
-        self._fixed = impulses(kind, *self._modes(np.zeros((1, 6)))) if isinstance(modes, FixedModes) else None
+        self._fixed = None
+        self.delay_s = self._largest_centroid() if kind != "none" else 0.0
+        if isinstance(modes, FixedModes):
+            self._fixed = self._centred(*impulses(kind, *self._modes(np.zeros((1, 6)))))
         self._keep = self._history_rows() if kind != "none" else 1
 
     def reset(self) -> None:
@@ -307,12 +320,27 @@ class InputShaper:
         return np.maximum(np.asarray(f, dtype=float), self.min_freq_hz), \
             np.clip(np.asarray(z, dtype=float), 0.0, MAX_DAMPING)
 
+    def _largest_centroid(self) -> float:
+        """The largest centroid of this kind's shapers: of the fixed modes' six, or over damping 0..MAX_DAMPING at
+        min_freq_hz (a shaper's centroid scales with its period) for modes that follow the pose."""
+        if isinstance(self.modes, FixedModes):
+            return float(centroid_s(*impulses(self.kind, *self._modes(np.zeros((1, 6))))).max())
+        zeta = np.linspace(0.0, MAX_DAMPING, 26)
+        return float(centroid_s(*impulses(self.kind, np.full_like(zeta, self.min_freq_hz), zeta)).max())
+
+    def _centred(self, amps: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The impulses moved so that each shaper's centroid is at delay_s (every axis delayed alike)."""
+        return amps, np.maximum(times + (self.delay_s - centroid_s(amps, times))[..., None], 0.0)
+
     def _history_rows(self) -> int:
-        """Samples of history the longest shaper can reach back (at the lowest frequency, highest damping)."""
+        """Samples of history the longest shaper can reach back: delay_s plus the most any shaper reaches
+        past its centroid (at the lowest frequency), and two rows for the interpolation."""
         if self._fixed is not None:
             longest = float(self._fixed[1].max())
         else:
-            longest = float(impulses(self.kind, self.min_freq_hz, MAX_DAMPING)[1].max())
+            zeta = np.linspace(0.0, MAX_DAMPING, 26)
+            a, t = impulses(self.kind, np.full_like(zeta, self.min_freq_hz), zeta)
+            longest = self.delay_s + float((t[..., -1] - centroid_s(a, t)).max())
         return int(math.ceil(longest / self.period_s)) + 2
 
     def _impulses(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -320,7 +348,7 @@ class InputShaper:
         if self._fixed is not None:
             shape = (poses.shape[0],) + self._fixed[0].shape[1:]
             return np.broadcast_to(self._fixed[0], shape), np.broadcast_to(self._fixed[1], shape)
-        return impulses(self.kind, *self._modes(poses))
+        return self._centred(*impulses(self.kind, *self._modes(poses)))
 
     def _shape(self, buf: SetpointBlock, h: int) -> SetpointBlock:
         """Rows h.. of buf shaped, reaching back into rows 0..h−1 (the history)."""

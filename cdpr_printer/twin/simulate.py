@@ -302,9 +302,10 @@ class _Recorder:
         self.planned_t: list[np.ndarray] = []  # the planner's samples before the input shaper
         self.planned_tips: list[np.ndarray] = []
 
-    def planned(self, block) -> None:
-        """Record a planner block as the G-code path (tap in front of the input shaper)."""
-        self.planned_t.append(block.t_s.copy())
+    def planned(self, block, tail_s: float) -> None:
+        """Record a planner block as the G-code path (tap in front of the input shaper), on the stream's clock:
+        the planner's time plus the tails the shaper has added to the stream before this block."""
+        self.planned_t.append(block.t_s + tail_s)
         self.planned_tips.append(platform_to_tip(block.poses, self.tool_offset_m)[:, :3])
 
     def __call__(self, chunk: StreamChunk, res) -> None:
@@ -406,7 +407,7 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec(), p
             host.begin_job(path)
             host.chunk_observer = rec
             shaped = host.planner.sink
-            host.planner.sink = lambda block: (rec.planned(block), shaped(block))
+            host.planner.sink = lambda block: (rec.planned(block, host.shaper.tail_s), shaped(block))
             host.progress_fn = progress
             tracker.restart(twin.time_s)
             twin.reset_stats()
