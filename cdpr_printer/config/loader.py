@@ -447,7 +447,16 @@ def parse_machine(content: str, src: str = "machine.cfg", platform: str | None =
                                                              lo=0.0, hi=50.0), 0.04),
         drive_dead_time_s=tw.get("drive_dead_time", scaled(MS, "a time in ms within [0, 2]", lo=0.0, hi=2.0),
                                  0.0),
+        velocity_loop_period_s=tw.get("velocity_loop_period", scaled(MS, "a time in ms within [0, 4]", lo=0.0,
+                                                                     hi=4.0), 125e-6),
+        current_loop_bandwidth_hz=tw.get("current_loop_bandwidth", scaled(1.0, "a bandwidth in Hz within "
+                                                                          "[0, 20000]", lo=0.0, hi=20000.0), 0.0),
     )
+    if twin.velocity_loop_period_s > 0.0:
+        per_period = bus.period_s / twin.velocity_loop_period_s
+        if abs(per_period - round(per_period)) > 1e-6:
+            raise ConfigError(f"{tw.where('velocity_loop_period')}: expected a period that divides the bus period "
+                              f"{bus.period_s * 1e3:g} ms, got {twin.velocity_loop_period_s * 1e3:g} ms")
     tw.done()
     top.done()
     return Machine(

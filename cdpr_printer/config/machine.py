@@ -163,11 +163,16 @@ class TwinOptions:
 
     cable_damping: "loss_factor" (rate-independent, ζ = η / 2 at every frequency), "stiffness" (viscous,
     ζ ∝ frequency, 2 % at 16 Hz) or "none". cable_loss_factor: η. drive_dead_time_s: the drives'
-    velocity-loop dead time (0: the ideal continuous cascade)."""
+    velocity-loop dead time (0: the ideal continuous cascade). velocity_loop_period_s: the rate the drives
+    run their position and velocity loops at, with zero-order hold on the current demand (0: continuous).
+    current_loop_bandwidth_hz: the current loop as a first-order lag of this bandwidth (0: Table 3's
+    current PI on the RL winding)."""
 
     cable_damping: str = "loss_factor"
     cable_loss_factor: float = 0.04
     drive_dead_time_s: float = 0.0
+    velocity_loop_period_s: float = 125e-6  # the AX5000's velocity loop (8 kHz)
+    current_loop_bandwidth_hz: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,10 @@
         .a_cont (6, 6), .b_cont (6, 4)   the continuous-time model dx/dt = A x + B u
         ._discretise(dt_s) -> (Ad (6, 6), Bd (6, 4))   zero-order hold over dt_s (the twin's sub-steps use it)
     MotorElectrical(resistance_ohm, inductance_h, viscous_friction_nm_per_rad_s, extra_inertia_kg_m2)
+    sampled_loop(a_cont, b_cont, c_icmd, d_icmd, flow_s, *, sample_s, kt, servo, electrical,
+                 current_bandwidth_rad_s=0.0) -> (A, B, S, S_u)   the velocity loop run at a drive's rate:
+                                 the sample S and the zero-order-hold flow A over flow_s, on the state with one
+                                 column more (the held current demand, last); the twin uses it
 
 Figure 15: position P (kp), velocity PI (kv, tv), current PI (ki, ti), an RL winding with back-EMF and the
 rotor inertia, load torque as input. Resistance and inductance are not in Table 2: MotorElectrical picks
@@ -155,3 +159,54 @@ class CascadeModel:
             new[held, _POSITION] = th
             new[held, _SETPOINT] = th
         self.state = new
+
+
+def sampled_loop(a_cont: np.ndarray, b_cont: np.ndarray, c_icmd: np.ndarray, d_icmd: np.ndarray, flow_s: float,
+                 *, sample_s: float, kt: float, servo: Servo, electrical: MotorElectrical,
+                 current_bandwidth_rad_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A cascade whose position and velocity loops run at a drive's rate (every sample_s): the sample
+    x ← S x + S_u u and the flow between samples x ← A x + B u over flow_s; returns (A, B, S, S_u).
+
+    a_cont (ns, ns), b_cont (ns, 4), c_icmd (ns,), d_icmd (4,): a continuous cascade (`CascadeModel`'s, or
+    one with extra states after CascadeState's six, such as dead-time lags; c_icmd and a_cont's velocity-
+    integral row are what the controller reads). The maps act on the state with one column more, the held
+    current demand i_h (A), last. At the sample instant (forward-Euler PI):
+        e    = the velocity error the continuous rows read (kp (s − θ_m) + v_ff − ω_m)
+        i_h  ← c_icmd · x + d_icmd · u       = kv e + zv + i_ff   (zv before the update)
+        zv   ← zv + sample_s · (kv / tv) e
+    then, with i_h held (zero-order hold), the current loop follows i_h: Table 3's current PI on the RL
+    winding with back-EMF (current_bandwidth_rad_s 0), or a first-order lag di/dt = ω_c (i_h − i) (the
+    current-PI integral is then unused and set to 0 at each sample); the rotor, the setpoint ramp and any
+    extra states flow as in the continuous model. One whole sample is (A S, A S_u + B) with flow_s = sample_s."""
+    ns = a_cont.shape[0]
+    n = ns + 1
+    held = ns
+    st = CascadeState
+    w, zv, i, zi = st.VELOCITY, st.VELOCITY_INTEGRAL, st.CURRENT, st.CURRENT_INTEGRAL
+    unit = np.eye(n)
+    a = np.zeros((n, n))
+    b = np.zeros((n, N_INPUTS))
+    a[:ns, :ns], b[:ns] = a_cont, b_cont
+    a[zv], b[zv] = 0.0, 0.0  # the integral moves only at the samples
+    a[held], b[held] = 0.0, 0.0  # zero-order hold
+    if current_bandwidth_rad_s > 0.0:
+        a[i], b[i] = current_bandwidth_rad_s * (unit[held] - unit[i]), 0.0
+        a[zi], b[zi] = 0.0, 0.0
+    else:
+        ki, ti = servo.ki_v_per_a, servo.ti_s
+        r, ind = electrical.resistance_ohm, electrical.inductance_h
+        e_i = unit[held] - unit[i]
+        a[zi], b[zi] = ki / ti * e_i, 0.0
+        a[i], b[i] = (ki * e_i + unit[zi] - r * unit[i] - kt * unit[w]) / ind, 0.0
+    # the rows the continuous model had for s, θ, ω and any extra states are kept as they are
+    m = np.zeros((n + N_INPUTS, n + N_INPUTS))
+    m[:n, :n], m[:n, n:] = a * flow_s, b * flow_s
+    e = expm(m)
+    smp = np.eye(n)
+    smp_u = np.zeros((n, N_INPUTS))
+    smp[held, :ns], smp[held, held], smp_u[held] = c_icmd, 0.0, d_icmd
+    smp[zv, :ns] += sample_s * a_cont[zv]
+    smp_u[zv] = sample_s * b_cont[zv]
+    if current_bandwidth_rad_s > 0.0:
+        smp[zi] = 0.0
+    return e[:n, :n], e[:n, n:], smp, smp_u

@@ -9,6 +9,7 @@
         .state_vector(r_ref) -> (20,); .set_state(x (20,), r_ref, θ, θ̇)   the state a sub-step reads
         .modal_frequencies() -> (6,) Hz           small-oscillation modes at the current pose, motors locked
     choose_substeps(twin, period_s, rotor_inertia) -> sub-steps per bus period
+    samples_per_period(params, period_s) -> the drives' velocity-loop samples per bus period (0: continuous)
 Elsewhere in twin/: mismatch.py (Mismatch, perturb), coupling.py (TwinCascade, TwinDrives, DirectDrives: the
 motors), stability.py (closed_loop_modes), world.py (the twin behind the host's bus).
 
@@ -75,14 +76,18 @@ class TwinParams:
     the usual model of a stranded rope's inter-wire friction; realised as Maxwell branches, see
     `loss_branches`), "stiffness" (the old viscous law β = 2ζ / (2π f_ref), ζ ∝ f) or "none".
     loss_factor: η. damping_ratio at damping_ref_hz: the "stiffness" law. drive_dead_time_s: velocity-loop
-    dead time of the drives (first-order Padé on the measured angle and speed; 0: none). substeps per bus
-    period (None: from the stiffness)."""
+    dead time of the drives (first-order Padé on the measured angle and speed; 0: none).
+    velocity_loop_period_s: the drives' sampled position/velocity loop (zero-order hold; 0: continuous).
+    current_loop_bandwidth_hz: the current loop as a first-order lag (0: Table 3's current PI). substeps per
+    bus period (None: from the stiffness and the velocity loop's rate)."""
 
     damping_model: str | None = None
     loss_factor: float | None = None
     damping_ratio: float = 0.02
     damping_ref_hz: float = 16.0
     drive_dead_time_s: float | None = None
+    velocity_loop_period_s: float | None = None
+    current_loop_bandwidth_hz: float | None = None
     substeps: int | None = None
     gravity_m_s2: float = GRAVITY_M_S2
 
@@ -95,7 +100,12 @@ class TwinParams:
         return replace(self, damping_model=model,
                        loss_factor=opt.cable_loss_factor if self.loss_factor is None else self.loss_factor,
                        drive_dead_time_s=(opt.drive_dead_time_s if self.drive_dead_time_s is None
-                                          else self.drive_dead_time_s))
+                                          else self.drive_dead_time_s),
+                       velocity_loop_period_s=(opt.velocity_loop_period_s if self.velocity_loop_period_s is None
+                                               else self.velocity_loop_period_s),
+                       current_loop_bandwidth_hz=(opt.current_loop_bandwidth_hz
+                                                  if self.current_loop_bandwidth_hz is None
+                                                  else self.current_loop_bandwidth_hz))
 
     @property
     def beta_s(self) -> float:
@@ -496,14 +506,32 @@ class Twin:
 
 
 def choose_substeps(twin: Twin, period_s: float, rotor_inertia_kg_m2: float | None = None) -> int:
-    """Sub-steps per bus period so that ω_max · h ≤ OMEGA_H_TARGET (or params.substeps if set)."""
+    """Sub-steps per bus period so that ω_max · h ≤ OMEGA_H_TARGET (or params.substeps if set); with a
+    sampled velocity loop, also a divisor or a multiple of its samples per period (`samples_per_period`)."""
     if twin.params.substeps:
         return int(twin.params.substeps)
     need = period_s * twin.highest_rate_rad_s(rotor_inertia_kg_m2) / OMEGA_H_TARGET
+    samples = samples_per_period(twin.params, period_s)
     for n in _SUBSTEP_CHOICES:
-        if n >= need:
+        if n >= need and (not samples or samples % n == 0 or n % samples == 0):
             return n
-    return int(math.ceil(need))
+    n = int(math.ceil(need))
+    if not samples:
+        return n
+    if n >= samples:
+        return int(math.ceil(n / samples)) * samples
+    return min(d for d in range(n, samples + 1) if samples % d == 0)
+
+
+def samples_per_period(params: TwinParams, period_s: float) -> int:
+    """How many samples of the drives' velocity loop fall in one bus period (0: the loop is continuous)."""
+    tv = params.velocity_loop_period_s or 0.0
+    if tv <= 0.0:
+        return 0
+    n = round(period_s / tv)
+    if n < 1 or abs(n * tv - period_s) > 1e-6 * period_s:
+        raise ValueError(f"velocity loop period {tv * 1e3:g} ms does not divide the bus period {period_s * 1e3:g} ms")
+    return int(n)
 
 
 def rotation_vector(rm: np.ndarray) -> np.ndarray:

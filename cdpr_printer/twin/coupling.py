@@ -20,9 +20,17 @@ import numpy as np
 from scipy.linalg import expm
 
 from cdpr_printer.config.machine import Machine
-from cdpr_printer.sim.cascade import N_INPUTS, N_STATES, CascadeInput, CascadeModel, CascadeState, MotorElectrical
+from cdpr_printer.sim.cascade import (
+    N_INPUTS,
+    N_STATES,
+    CascadeInput,
+    CascadeModel,
+    CascadeState,
+    MotorElectrical,
+    sampled_loop,
+)
 from cdpr_printer.sim.drives import SimulatedDrives
-from cdpr_printer.twin.body import Twin, choose_substeps
+from cdpr_printer.twin.body import Twin, choose_substeps, samples_per_period
 
 
 class TwinCascade(CascadeModel):
@@ -46,9 +54,15 @@ class TwinCascade(CascadeModel):
         self._ki, self._ti = servo.ki_v_per_a, servo.ti_s
         if self.dead_time_s > 0.0:
             self._add_dead_time(electrical)
-        ad, bd = self._discretise(self.h)
-        self._adh_t, self._bdh_t = ad.T.copy(), bd.T.copy()
         self.resistance_ohm = electrical.resistance_ohm
+        self.samples = samples_per_period(twin.params, period_s)
+        self.held_column = None  # the sampled loop's held current demand, if any
+        if self.samples:
+            self._sampled_maps(servo, electrical)
+        else:
+            ad, bd = self._discretise(self.h)
+            self._adh_t, self._bdh_t = ad.T.copy(), bd.T.copy()
+            self._sub_maps = None
 
     def _discretise(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         ns = self.a_cont.shape[0]
@@ -91,6 +105,34 @@ class TwinCascade(CascadeModel):
         self.c_icmd = c_icmd
         self.state = np.zeros((self.n, ns))
 
+    def _sampled_maps(self, servo, electrical: MotorElectrical) -> None:
+        """The velocity loop sampled `self.samples` times per bus period (`sampled_loop`): one affine map per
+        sub-step, a whole number of samples each, or, when sub-steps are shorter than a sample, the sample
+        and its flow on the first sub-step of each sample and the flow alone on the others."""
+        tv = self.period_s / self.samples
+        bw = 2.0 * math.pi * float(self.twin.params.current_loop_bandwidth_hz or 0.0)
+        kw = dict(sample_s=tv, kt=self.kt, servo=servo, electrical=electrical, current_bandwidth_rad_s=bw)
+        args = (self.a_cont, self.b_cont, self.c_icmd, self.d_icmd)
+        n_sub = self.substeps
+        if self.samples % n_sub == 0:
+            ad, bd, smp, smp_u = sampled_loop(*args, tv, **kw)
+            one, one_u = ad @ smp, ad @ smp_u + bd
+            a, b = np.eye(len(one)), np.zeros_like(one_u)
+            for _ in range(self.samples // n_sub):
+                a, b = one @ a, one @ b + one_u
+            maps = [(a, b)] * n_sub
+        elif n_sub % self.samples == 0:
+            ad, bd, smp, smp_u = sampled_loop(*args, self.h, **kw)
+            k = n_sub // self.samples
+            maps = [(ad @ smp, ad @ smp_u + bd) if j % k == 0 else (ad, bd) for j in range(n_sub)]
+        else:
+            raise ValueError(f"{n_sub} sub-steps per bus period do not fit the drives' {self.samples} velocity-loop "
+                             "samples (choose a divisor or a multiple)")
+        self._sub_maps = [(a.T.copy(), b.T.copy()) for a, b in maps]
+        self._adh_t, self._bdh_t = self._sub_maps[0]
+        self.held_column = self.a_cont.shape[0]
+        self.state = np.zeros((self.n, self.held_column + 1))
+
     def _hold_currents(self, x, held):
         i_hold = np.zeros(self.n)
         i_hold[self.cable_axes] = self.direction * self.twin.load_torque_nm / self.kt
@@ -100,6 +142,8 @@ class TwinCascade(CascadeModel):
         x[held, CascadeState.VELOCITY] = 0.0
         x[held, CascadeState.SETPOINT] = x[held, CascadeState.POSITION]
         x[held, N_STATES:] = 0.0  # the dead-time lags, if any
+        if self.held_column is not None:
+            x[held, self.held_column] = i_hold[held]
 
     def step(self, u: np.ndarray, powered: np.ndarray) -> None:
         position, velocity = CascadeState.POSITION, CascadeState.VELOCITY
@@ -112,13 +156,20 @@ class TwinCascade(CascadeModel):
         ca, d, lim = self.cable_axes, self.direction, self.i_peak
         twin, h = self.twin, self.h
         saturated = False
-        for _ in range(self.substeps):
+        maps = self._sub_maps
+        for j in range(self.substeps):
             u[ca, load] = d * twin.load_torque_nm
-            x = x @ self._adh_t + u @ self._bdh_t
+            if maps is None:
+                x = x @ self._adh_t + u @ self._bdh_t
+            else:
+                adt, bdt = maps[j]
+                x = x @ adt + u @ bdt
             if np.abs(x[:, current]).max() > lim:
                 saturated = True
                 np.clip(x[:, current], -lim, lim, out=x[:, current])
                 np.clip(x[:, zv], -lim, lim, out=x[:, zv])
+                if self.held_column is not None:
+                    np.clip(x[:, self.held_column], -lim, lim, out=x[:, self.held_column])
             if held.any():
                 x[held, position] = th_held
                 self._hold_currents(x, held)

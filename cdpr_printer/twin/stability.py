@@ -100,7 +100,13 @@ def closed_loop_modes(machine: Machine, pose, tensions_n=None, params: TwinParam
 
     x0 = get()
     # perturbations: 0.1 µm, 1 µrad, 1 µm/s, 10 µrad/s, 0.1 mN; per axis in CascadeState order [s, θ, ω, zv, i, zi]
-    axis_eps = np.array([1e-7, 1e-7, 1e-5, 1e-5, 1e-5, 1e-4, 1e-7, 1e-5])[:shape[1]]  # + dead-time lags
+    axis_eps = [1e-7, 1e-7, 1e-5, 1e-5, 1e-5, 1e-4]
+    if model.dead_time_s > 0.0:
+        axis_eps += [1e-7, 1e-5]  # the dead-time lags (rad, rad/s)
+    if model.held_column is not None:
+        axis_eps += [1e-5]  # the sampled velocity loop's held current demand (A)
+    axis_eps = np.array(axis_eps)
+    assert len(axis_eps) == shape[1]
     eps = np.concatenate([np.full(3, 1e-7), np.full(3, 1e-6), np.full(3, 1e-6), np.full(3, 1e-5), np.full(8, 1e-4),
                           np.full(twin.branch_force.size, 1e-4), np.tile(axis_eps, shape[0])])
     jac = np.empty((len(x0), len(x0)))
