@@ -262,7 +262,7 @@ def test_drive_dead_time_is_a_config_option_that_erodes_the_margin(machine):
     base = closed_loop_modes(machine, PRINTING_POSE).growth_per_s
     slow = closed_loop_modes(dead, PRINTING_POSE).growth_per_s
     assert base < slow < 0.0  # less margin, still stable
-    half_ms = TwinParams(drive_dead_time_s=5e-4, substeps=80)
+    half_ms = TwinParams(drive_dead_time_s=5e-4, substeps=64)  # a multiple of the 32 velocity-loop samples
     assert closed_loop_modes(machine, PRINTING_POSE, params=half_ms).stable
     assert not closed_loop_modes(machine_with(stiffer_velocity_loop, "optim"), PRINTING_POSE, params=half_ms).stable
 
