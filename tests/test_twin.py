@@ -287,3 +287,33 @@ def test_a_small_kick_dies_away_at_a_printing_pose(platform):
           f"roll envelope {np.round(env * 1e6, 2)} µrad")
     assert modes.stable
     assert env[-1] < 0.75 * env[1] and twin.slack_events.sum() == 0  # optim: −0.14 /s over 3.5 s is 0.61
+
+
+def test_simulate_reports_the_loss_factor_each_layer_needs_and_warns_below_it(machine, tmp_path):
+    """`simulate` gives per layer the cables' loss factor the servo needs at the layer's pose (one secant
+    through η = 0 and the configured η, shared by the layers in one 5 mm cell) and warns when the configured
+    one is below it. optim (the test machine's roll at ≈ 9.7 Hz needs ≈ 3.5 %) with a 2 % rope: warned; the
+    per-layer figure agrees with the refined `needed_loss_factor` at the same pose."""
+    from cdpr_printer.twin.simulate import SimulateSpec, format_report, simulate_file
+
+    lines = ["M109 S210", "G28", "G90", "M83", "G1 Z5 F3000"]
+    for z in (0.2, 0.4):
+        lines += [";LAYER_CHANGE", f"G1 Z{z} F3000", "G1 X-5 Y-5 F6000"]
+        lines += [f"G1 X{x} Y{y} E0.33 F1800" for x, y in ((5, -5), (5, 5), (-5, 5), (-5, -5))]
+    path = tmp_path / "square.gcode"
+    path.write_text("\n".join(lines) + "\n")
+    weak = TwinParams(damping_model="loss_factor", loss_factor=0.02)
+    run = simulate_file(machine, path, SimulateSpec(params=weak))
+    rows = {r["layer"]: r for r in run.summary()["layers"]}
+    one, two = rows["1"], rows["2"]
+    assert one["loss_factor"] == 0.02 and 0.025 < one["needed_loss_factor"] < 0.045
+    assert two["needed_loss_factor"] == one["needed_loss_factor"]  # 0.2 mm apart: the same cell, computed once
+    report = format_report(run)
+    assert "is below the" in report and "the servo needs" in report
+    chk = run.pose_checks[run.layer_labels.index("1")]
+    assert chk["closed_loop_growth_per_s"] > 0.0  # below the need, the loop is indeed unstable there
+    # near the layer's pose (PRINTING_POSE is a first layer at the centre): the refined secant, three more steps
+    refined = needed_loss_factor(machine, PRINTING_POSE)
+    print(f"needed loss factor: layer 1 {one['needed_loss_factor']:.4f} (one secant), "
+          f"refined at the printing pose {refined:.4f}")
+    assert one["needed_loss_factor"] == pytest.approx(refined, abs=0.003)

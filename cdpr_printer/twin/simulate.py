@@ -52,7 +52,7 @@ from cdpr_printer.twin.body import Twin, TwinParams
 from cdpr_printer.twin.laser_tracker import LaserTracker
 from cdpr_printer.twin.metrics import contour_errors, error_stats, extruding_of, lag_s, layer_z_mm
 from cdpr_printer.twin.mismatch import Mismatch, perturb
-from cdpr_printer.twin.stability import closed_loop_modes
+from cdpr_printer.twin.stability import closed_loop_modes, needed_loss_factor
 from cdpr_printer.twin.world import TwinWorld
 
 BEFORE_FIRST_LAYER = "start"  # label of what runs before the first layer (homing, the move to Z)
@@ -152,7 +152,8 @@ class SimulateRun:
     period_s: float
     origin_m: np.ndarray  # (3,) G-code X0 Y0 Z0 in the robot frame
     pose_checks: list  # per layer, at its median printing pose (None: no samples): stiffness_min (least
-    # eigenvalue of the twin's static 6×6 stiffness), closed_loop_growth_per_s / _hz / _damping_ratio
+    # eigenvalue of the twin's static 6×6 stiffness), closed_loop_growth_per_s / _hz / _damping_ratio,
+    # loss_factor (configured, None unless that damping model) and needed_loss_factor (what the servo needs)
     calibration: dict | None = None  # --calibrate: the kinematic calibration's report (as circle-test's)
 
     @property
@@ -181,6 +182,8 @@ class SimulateRun:
             for key in ("closed_loop_growth_per_s", "closed_loop_hz", "closed_loop_damping_ratio"):
                 row[key] = chk.get(key)
             row["closed_loop_stable"] = None if not chk else chk["closed_loop_growth_per_s"] < 0
+            row["needed_loss_factor"] = chk.get("needed_loss_factor")
+            row["loss_factor"] = chk.get("loss_factor")
             row.update(error_stats(self.error_m[sel], "error"))
             row.update(error_stats(self.contour_m[sel], "contour"))
             out.append(row)
@@ -400,7 +403,8 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec(), p
     idx = np.clip(np.searchsorted(t_cmd, time_s - 0.5 * period), 0, max(len(t_cmd) - 1, 0))
     extruding_cmd = extruding_of(e_cmd)
     poses_cmd = rec.arrays("poses", (6,))
-    checks = [_pose_checks(twin.machine, robot, poses_cmd, layer_cmd == i, extruding_cmd, spec.params)
+    needed_cache: dict = {}
+    checks = [_pose_checks(twin.machine, robot, poses_cmd, layer_cmd == i, extruding_cmd, spec.params, needed_cache)
               for i in range(len(layers.labels))]
     s_cmd = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(tips, axis=0), axis=1))]) if len(tips) \
         else np.zeros(0)
@@ -420,7 +424,8 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec(), p
         calibration=calibration)
 
 
-def _pose_checks(twin_machine: Machine, robot: CableRobot, poses, in_layer, extruding, params) -> dict | None:
+def _pose_checks(twin_machine: Machine, robot: CableRobot, poses, in_layer, extruding, params,
+                 needed_cache: dict | None = None) -> dict | None:
     """At rest at the layer's median printing pose, with the controller's tensions there: the least eigenvalue
     of the twin's static stiffness (N/m, N·m/rad mixed; negative: the platform tips over whatever the
     controller does) and the worst mode of the linearised closed loop (servo + cables + platform,
@@ -436,7 +441,29 @@ def _pose_checks(twin_machine: Machine, robot: CableRobot, poses, in_layer, extr
     loop = closed_loop_modes(twin_machine, pose, tensions, params)
     return {"stiffness_min": float(np.linalg.eigvalsh(tw.stiffness()).min()),
             "closed_loop_growth_per_s": loop.growth_per_s, "closed_loop_hz": loop.frequency_hz,
-            "closed_loop_damping_ratio": loop.damping_ratio}
+            "closed_loop_damping_ratio": loop.damping_ratio,
+            "loss_factor": loop.loss_factor if tw.params.damping_model == "loss_factor" else None,
+            "needed_loss_factor": _needed_loss_factor(twin_machine, pose, tensions, params, loop, needed_cache)}
+
+
+NEEDED_CELL_M = 0.005  # layers whose pose is within the same 5 mm cell share one needed_loss_factor
+
+
+def _needed_loss_factor(twin_machine: Machine, pose, tensions, params, loop, cache: dict | None) -> float:
+    """The cables' loss factor the servo needs at `pose` (`twin.needed_loss_factor`), made cheap: one secant
+    through η = 0 and the configured loss factor's modes `loop` (already computed), i.e. one more
+    `closed_loop_modes` (≈ 0.4 s), and that only once per NEEDED_CELL_M cell of position (same orientation
+    to 1 mrad): the layers of a print share a few cells. With another damping model, the second point is
+    η = 4 % (two more)."""
+    pose = np.asarray(pose, dtype=float)
+    key = tuple(np.round(pose[:3] / NEEDED_CELL_M).astype(int)) + tuple(np.round(pose[3:] * 1e3).astype(int))
+    if cache is not None and key in cache:
+        return cache[key]
+    known = (loop.loss_factor, loop.growth_per_s) if loop.loss_factor > 0.0 else None
+    eta = needed_loss_factor(twin_machine, pose, tensions, params, iterations=0, known=known)
+    if cache is not None:
+        cache[key] = eta
+    return eta
 
 
 # --- reports -----------------------------------------------------------------------------------------------
@@ -483,6 +510,18 @@ def format_report(run: SimulateRun) -> str:
                      f"{', '.join(str(r['layer']) for r in shaky[:8])}{' …' if len(shaky) > 8 else ''}: a "
                      f"{worst['closed_loop_hz']:.1f} Hz mode grows ×{math.exp(g):.2f} per second (layer "
                      f"{worst['layer']}); the servo gains or the cable layout, not the path (docs/twin.md)")
+    short = [r for r in s["layers"] if r.get("loss_factor") is not None and r.get("needed_loss_factor") is not None
+             and r["loss_factor"] < r["needed_loss_factor"]]
+    if short:
+        worst = max(short, key=lambda r: r["needed_loss_factor"])
+        lines.append(f"  warning: the cables' loss factor {100 * worst['loss_factor']:.2f} % (machine.cfg "
+                     f"twin.cable_loss_factor) is below the {100 * worst['needed_loss_factor']:.2f} % the servo "
+                     f"needs in layer(s) {', '.join(str(r['layer']) for r in short[:8])}"
+                     f"{' …' if len(short) > 8 else ''} (worst: layer {worst['layer']}; docs/twin.md)")
+    needed = [r["needed_loss_factor"] for r in s["layers"] if r.get("needed_loss_factor") is not None]
+    if needed:
+        lines.append(f"  loss factor the servo needs {100 * min(needed):.2f} .. {100 * max(needed):.2f} % over the "
+                     "layers (twin.needed_loss_factor at each layer's pose)")
     lo, hi = s["tension_limits_n"]
     lines += [
         f"  lag along the path {s['lag_ms']:.2f} ms (the CSP interpolation delay is in the same-time error)",

@@ -3,7 +3,7 @@
     closed_loop_modes(machine, pose (6,), tensions_n (8,) = None, params=TwinParams(), *, electrical=None,
                       substeps=None) -> ClosedLoopModes(rates_per_s, locked_modes_hz, loss_factor)
         .growth_per_s, .frequency_hz, .damping_ratio of the worst mode; .stable; .modes(max_hz) [(Hz, ζ)]
-    needed_loss_factor(machine, pose, tensions_n=None, params=TwinParams(), **kw) -> η
+    needed_loss_factor(machine, pose, tensions_n=None, params=TwinParams(), *, iterations=2, known=None, **kw) -> η
         the cables' loss factor at which the worst closed-loop mode is neutral (ζ_needed = η / 2)
 
 Why (docs/twin.md, "Closed-loop stability"): Figure 15's cascade with Table 3's gains feeds negative damping
@@ -126,12 +126,14 @@ def closed_loop_modes(machine: Machine, pose, tensions_n=None, params: TwinParam
 
 def needed_loss_factor(machine: Machine, pose, tensions_n=None, params: TwinParams = _NOMINAL, *,
                        electrical: MotorElectrical | None = None, substeps: int | None = None,
-                       iterations: int = 2) -> float:
+                       iterations: int = 2, known: tuple[float, float] | None = None) -> float:
     """The cables' loss factor η at which the worst closed-loop mode at `pose` is neutral (growth 0): the
     structural damping the servo needs, ζ = η / 2 (0 if the loop is stable without any cable damping).
 
-    Secant on η of the worst growth rate, from η = 0 and η = 4 %, refined `iterations` times: the growth
-    is nearly linear in η (the branches' damping adds to the servo's), so two steps reach < 10⁻³ /s."""
+    Secant on η of the worst growth rate, from η = 0 and η = 4 % (or `known` = (η, growth) already
+    computed, e.g. the configured loss factor's `closed_loop_modes`), refined `iterations` times: the
+    growth is nearly linear in η (the branches' damping adds to the servo's), so two steps reach < 10⁻³ /s.
+    Cost: 1 + (known is None) + iterations `closed_loop_modes` (≈ 0.4 s each)."""
     def growth(eta: float) -> float:
         p = replace(params, damping_model="loss_factor", loss_factor=eta)
         return closed_loop_modes(machine, pose, tensions_n, p, electrical=electrical, substeps=substeps).growth_per_s
@@ -139,11 +141,13 @@ def needed_loss_factor(machine: Machine, pose, tensions_n=None, params: TwinPara
     a, ga = 0.0, growth(0.0)
     if ga < 0.0:
         return 0.0
-    b, gb = 0.04, growth(0.04)
-    for _ in range(iterations):
+    b, gb = known if known is not None else (0.04, growth(0.04))
+    for k in range(iterations + 1):
         if gb == ga:
             break
         c = b - gb * (b - a) / (gb - ga)
         c = min(max(c, 0.0), 0.5)
+        if k == iterations:
+            return float(c)
         a, ga, b, gb = b, gb, c, growth(c)
     return float(b)
