@@ -18,7 +18,10 @@ corner; anchors, winches and lengths stay with their cable. The layout crossed i
 
 Without --all two candidates are scored: machine.cfg's own (identity) and the layout the outside check
 proposed (crossed in y, [6, 5, 0, 3, 7, 4, 1, 2]); with --all every one of the 8! = 40 320 permutations is
-screened by feasibility first (slow: tens of minutes on one core), then the feasible ones are scored.
+screened first, cheapest first: `screen_all` checks tension feasibility at the box's corners and centre and
+σ_min for all of them at once (the wrench columns of every anchor at every corner computed once, the
+feasibility a 2-D polygon test in the null space; ≈ 11 min on the shared machine), then the survivors get
+the exact box check (`score(modal=False)`, ≈ 0.6 s each) and the best `--modal` (by σ_min) the modes.
 """
 
 from __future__ import annotations
@@ -95,17 +98,90 @@ def score(machine, perm, platforms=("optim", "init_x"), modal: bool = True) -> d
     return out
 
 
+def corner_columns(machine, name: str, tips_m: np.ndarray):
+    """For a platform: the wrench matrix column of every anchor at every corner, (P, 6, 8 anchors, 8 corners),
+    at the nozzle tips `tips_m` (P, 3), with the exact pulley model (the machine with every cable on that one
+    corner's pulley), and the external wrench (P, 6), which does not depend on the layout."""
+    m0 = machine.with_platform(name)
+    anchor = np.array([c.anchor_index for c in m0.cables])
+    robot0 = CableRobot(m0)
+    poses = tip_to_platform(robot0, tips_m, np.zeros(3))
+    cols = np.empty((len(tips_m), 6, 8, 8))
+    for corner in range(8):
+        w = CableRobot(relayout(m0, (corner,) * 8)).wrench_matrix(poses)  # (P, 6, cables)
+        cols[:, :, anchor, corner] = w
+    return cols, robot0.external_wrench(poses), robot0
+
+
+def feasible_2d(w_mat: np.ndarray, w_ext: np.ndarray, lo: float, hi: float, tol: float = 1e-9):
+    """Whether tensions t in [lo, hi]⁸ with W t + w = 0 exist, for K wrench matrices (K, 6, 8) at once; and
+    σ_min (K,). Eight cables, six freedoms: t = t_p + N λ over the 2-D null space, so the set is a polygon
+    in λ bounded by 16 half-planes; it is non-empty iff one of the 120 pairwise intersections of their
+    lines satisfies all 16 (it is bounded: N has full rank and t is boxed)."""
+    u, sv, vt = np.linalg.svd(w_mat)
+    rank_ok = sv[:, -1] > 1e-9
+    null = np.transpose(vt[:, 6:, :], (0, 2, 1))  # (K, 8, 2)
+    tp = -np.einsum("kji,kj->ki", vt[:, :6, :], np.einsum("kji,kj->ki", u, w_ext) / sv)  # pinv(W)(−w)
+    # constraints g·λ ≤ h: N λ ≤ hi − t_p and −N λ ≤ t_p − lo
+    g = np.concatenate([null, -null], axis=1)  # (K, 16, 2)
+    h = np.concatenate([hi - tp, tp - lo], axis=1)  # (K, 16)
+    i, j = np.triu_indices(16, 1)
+    a, b = g[:, i], g[:, j]  # (K, 120, 2)
+    det = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    ok_det = np.abs(det) > 1e-12
+    det = np.where(ok_det, det, 1.0)
+    lam = np.stack([(h[:, i] * b[..., 1] - h[:, j] * a[..., 1]) / det,
+                    (a[..., 0] * h[:, j] - b[..., 0] * h[:, i]) / det], axis=-1)  # (K, 120, 2)
+    slack = h[:, None, :] - np.einsum("kcd,kpd->kpc", g, lam)  # (K, 120, 16)
+    vertex_ok = ok_det & (slack.min(axis=-1) >= -tol * (1.0 + np.abs(h).max(axis=-1, keepdims=True)))
+    return rank_ok & vertex_ok.any(axis=-1), sv[:, -1]
+
+
+def screen_all(machine, platforms=("optim", "init_x"), chunk: int = 2016):
+    """Every one of the 8! layouts, vectorised: tension feasibility (with the margin) at the printing box's
+    eight corners and its centre and σ_min of the wrench matrix over the corners, for each platform.
+    Necessary conditions of `score` (the box contains its corners), so no feasible layout is lost.
+    Returns (perms (L, 8), feasible (L,), σ_min (L,) the smaller of the platforms)."""
+    perms = np.array(list(itertools.permutations(range(8))))
+    vol = machine.volume
+    corners = np.array(list(itertools.product(*zip(vol.box_min_m, vol.box_max_m, strict=True))))
+    tips = np.vstack([corners, 0.5 * (np.asarray(vol.box_min_m) + np.asarray(vol.box_max_m))])
+    feasible = np.ones(len(perms), dtype=bool)
+    sigma = np.full(len(perms), np.inf)
+    for name in platforms:
+        cols, w_ext, robot = corner_columns(machine, name, tips)
+        margin = robot.machine.tension.margin_n
+        lo, hi = float(robot.t_min_n) + margin, float(robot.t_max_n) - margin
+        for k0 in range(0, len(perms), chunk):
+            pk = perms[k0:k0 + chunk]
+            w = cols[:, :, np.arange(8)[None, :], pk]  # (P, 6, K, 8)
+            w = np.transpose(w, (2, 0, 1, 3)).reshape(-1, 6, 8)  # (K·P, 6, 8)
+            ok, sv = feasible_2d(w, np.tile(w_ext, (len(pk), 1)), lo, hi)
+            ok, sv = ok.reshape(len(pk), -1), sv.reshape(len(pk), -1)
+            feasible[k0:k0 + chunk] &= ok.all(axis=1)
+            sigma[k0:k0 + chunk] = np.minimum(sigma[k0:k0 + chunk], sv[:, :len(corners)].min(axis=1))
+    return perms, feasible, sigma
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="machine.cfg")
     ap.add_argument("--all", action="store_true", help="screen all 8! permutations (slow)")
     ap.add_argument("--top", type=int, default=10)
+    ap.add_argument("--modal", type=int, default=300, help="with --all: how many of the screened layouts (largest "
+                    "σ_min first) get the modal criteria")
     args = ap.parse_args()
     machine = load_machine(args.config)
     if args.all:
-        feasible = [p for p in itertools.permutations(range(8)) if score(machine, p, modal=False)]
-        print(f"{len(feasible)} feasible layouts of 40320")
-        cands = feasible
+        perms, ok, sigma = screen_all(machine)
+        order = np.flatnonzero(ok)[np.argsort(-sigma[ok])]
+        print(f"{ok.sum()} of 40320 layouts pass the vectorised screen (box corners and centre)")
+        exact = [tuple(int(v) for v in perms[k]) for k in order]
+        exact = [p for p in exact if score(machine, p, modal=False)][: args.modal]
+        print(f"{len(exact)} feasible over the whole box (model.workspace.analyse), scoring their modes")
+        shipped = layout_of(machine)
+        print(f"machine.cfg's layout {list(shipped)} is {'among them' if shipped in exact else 'NOT among them'}")
+        cands = exact
     else:
         cands = list(dict.fromkeys([layout_of(machine), CROSSED_X, CHECK_CROSSED_Y]))
     rows = [r for r in (score(machine, p) for p in cands) if r]
