@@ -317,3 +317,32 @@ def test_simulate_reports_the_loss_factor_each_layer_needs_and_warns_below_it(ma
     print(f"needed loss factor: layer 1 {one['needed_loss_factor']:.4f} (one secant), "
           f"refined at the printing pose {refined:.4f}")
     assert one["needed_loss_factor"] == pytest.approx(refined, abs=0.003)
+
+
+def _layout_search():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "layout_search.py"
+    spec = importlib.util.spec_from_file_location("layout_search", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_layout_screens_polygon_test_agrees_with_a_linear_program():
+    """tools/layout_search.py's vectorised feasibility (the 2-D polygon in the null space) against scipy's
+    linprog on random 6 × 8 wrench matrices and wrenches, feasible and not."""
+    from scipy.optimize import linprog
+
+    ls = _layout_search()
+    rng = np.random.default_rng(7)
+    w = rng.normal(size=(300, 6, 8))
+    t_true = rng.uniform(0.0, 120.0, size=(300, 8))  # some outside [10, 90]: those may be infeasible
+    ext = -np.einsum("kij,kj->ki", w, t_true) + rng.normal(scale=5.0, size=(300, 6))
+    ok, sv = ls.feasible_2d(w, ext, 10.0, 90.0)
+    lp = np.array([linprog(np.zeros(8), A_eq=w[k], b_eq=-ext[k], bounds=[(10.0, 90.0)] * 8).status == 0
+                   for k in range(len(w))])
+    assert 20 < lp.sum() < 280  # both kinds present
+    assert np.array_equal(ok, lp)
+    assert np.allclose(sv, np.linalg.svd(w, compute_uv=False)[:, -1])

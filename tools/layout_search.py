@@ -21,7 +21,8 @@ proposed (crossed in y, [6, 5, 0, 3, 7, 4, 1, 2]); with --all every one of the 8
 screened first, cheapest first: `screen_all` checks tension feasibility at the box's corners and centre and
 σ_min for all of them at once (the wrench columns of every anchor at every corner computed once, the
 feasibility a 2-D polygon test in the null space; ≈ 11 min on the shared machine), then the survivors get
-the exact box check (`score(modal=False)`, ≈ 0.6 s each) and the best `--modal` (by σ_min) the modes.
+the exact box check (`score(modal=False)`, ≈ 0.6 s each) and the locked modes (`lowest_locked_modes`,
+≈ 0.5 s each), and only the best `--modal` (by lowest locked mode) the closed-loop criterion (minutes each).
 """
 
 from __future__ import annotations
@@ -163,13 +164,29 @@ def screen_all(machine, platforms=("optim", "init_x"), chunk: int = 2016):
     return perms, feasible, sigma
 
 
+def lowest_locked_modes(machine, perm, platforms=("optim", "init_x")) -> dict:
+    """The lowest platform mode with the motors locked (Hz, 0: statically unstable) over the circle's poses,
+    per platform: the cheap modal criterion (milliseconds per pose)."""
+    out = {}
+    for name in platforms:
+        m = relayout(machine.with_platform(name), perm)
+        robot = CableRobot(m)
+        locked = []
+        for pose in circle_poses():
+            tw = Twin(m)
+            tw.set_rest(pose, robot.inverse(pose[None, :]).tension_n[0])
+            locked.append(float(tw.modal_frequencies()[0]))
+        out[name] = min(locked)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="machine.cfg")
     ap.add_argument("--all", action="store_true", help="screen all 8! permutations (slow)")
     ap.add_argument("--top", type=int, default=10)
-    ap.add_argument("--modal", type=int, default=300, help="with --all: how many of the screened layouts (largest "
-                    "σ_min first) get the modal criteria")
+    ap.add_argument("--modal", type=int, default=3, help="with --all: how many of the feasible layouts (highest "
+                    "locked mode first) get the closed-loop criterion (minutes each)")
     args = ap.parse_args()
     machine = load_machine(args.config)
     if args.all:
@@ -177,11 +194,17 @@ def main() -> int:
         order = np.flatnonzero(ok)[np.argsort(-sigma[ok])]
         print(f"{ok.sum()} of 40320 layouts pass the vectorised screen (box corners and centre)")
         exact = [tuple(int(v) for v in perms[k]) for k in order]
-        exact = [p for p in exact if score(machine, p, modal=False)][: args.modal]
-        print(f"{len(exact)} feasible over the whole box (model.workspace.analyse), scoring their modes")
+        exact = [p for p in exact if score(machine, p, modal=False)]
+        print(f"{len(exact)} feasible over the whole box (model.workspace.analyse); lowest locked mode (Hz), σ_min:")
+        locked = {p: lowest_locked_modes(machine, p) for p in exact}
+        exact.sort(key=lambda p: -min(locked[p].values()))
+        for p in exact:
+            print(f"  {list(p)}  optim {locked[p]['optim']:5.2f}  init_x {locked[p]['init_x']:5.2f}  "
+                  f"σ_min {float(sigma[np.flatnonzero((perms == p).all(1))[0]]):.4f}")
         shipped = layout_of(machine)
-        print(f"machine.cfg's layout {list(shipped)} is {'among them' if shipped in exact else 'NOT among them'}")
-        cands = exact
+        print(f"machine.cfg's layout {list(shipped)} is "
+              f"{'feasible, rank ' + str(exact.index(shipped) + 1) if shipped in exact else 'NOT feasible'}")
+        cands = exact[: args.modal]
     else:
         cands = list(dict.fromkeys([layout_of(machine), CROSSED_X, CHECK_CROSSED_Y]))
     rows = [r for r in (score(machine, p) for p in cands) if r]
