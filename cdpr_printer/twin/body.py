@@ -512,7 +512,10 @@ def choose_substeps(twin: Twin, period_s: float, rotor_inertia_kg_m2: float | No
         return int(twin.params.substeps)
     need = period_s * twin.highest_rate_rad_s(rotor_inertia_kg_m2) / OMEGA_H_TARGET
     samples = samples_per_period(twin.params, period_s)
-    for n in _SUBSTEP_CHOICES:
+    choices = _SUBSTEP_CHOICES
+    if samples:  # also the multiples of the samples that keep 5 ms whole (4 ms: multiples of 4), e.g. 32, 64
+        choices = sorted(set(choices) | {k * samples for k in range(1, 9) if (k * samples) % 4 == 0})
+    for n in choices:
         if n >= need and (not samples or samples % n == 0 or n % samples == 0):
             return n
     n = int(math.ceil(need))
