@@ -147,6 +147,7 @@ def measure(run, target: str) -> dict:
             "contour_max_um": stats["contour_3d_max_um"], "vibration_rms_um": stats["contour_vibration_3d_rms_um"],
             "vibration_max_um": stats["contour_vibration_3d_max_um"],
             "same_time_vibration_rms_um": stats["error_vibration_3d_rms_um"],
+            "ringing_rms_um": stats["tracking_vibration_3d_rms_um"],
             "tension_min_n": s["tension_min_n"], "tension_max_n": s["tension_max_n"],
             "slack_events": s["slack_events"], "stopped_by": s["stopped_by"]}
 
@@ -207,7 +208,8 @@ def format_row(r: dict) -> str:
     fixed = f", shaper at {r['fixed_hz']:g} Hz" if "fixed_hz" in r else ""
     note = f"  [{r['note']}]" if r.get("note") else ""
     return (f"{head} {r['print_time_s']:8.2f} {whole}  {r['contour_rms_um']:7.1f} {r['contour_max_um']:7.1f}  "
-            f"{r['vibration_rms_um']:7.2f} {r['vibration_max_um']:7.1f}  {r['slack_events']:5d} {r['wall_s']:7.0f}"
+            f"{r['vibration_rms_um']:7.2f} {r['vibration_max_um']:7.1f}  {r['ringing_rms_um']:7.2f}  "
+            f"{r['slack_events']:5d} {r['wall_s']:7.0f}"
             f"{fixed}{note}")
 
 
@@ -236,7 +238,7 @@ def main(argv=None) -> int:
         circle.write_text(circle_gcode())
         files = {"circle": circle, "disc": DISC}
         print(f"{'platform':7} {'target':6} case {'':24} {'print s':>8} {'plan s':>8}  {'path µm':>7} {'max':>7}  "
-              f"{'vib µm':>7} {'max':>7}  {'slack':>5} {'wall s':>7}")
+              f"{'vib µm':>7} {'max':>7}  {'ring µm':>7}  {'slack':>5} {'wall s':>7}")
         for platform in args.platform:
             base = parse_machine(text, src, platform)
             fixed_hz = args.fixed_hz if args.fixed_hz is not None else lowest_mode_hz(base)
@@ -248,7 +250,8 @@ def main(argv=None) -> int:
                     rows.append(r)
                     print(format_row(r), flush=True)
     print("print s: the circle's (circle) or what was streamed up to the cut (disc); plan s: the planner's time "
-          "for the whole file; path: distance to the commanded path, 3-D; vib: its RMS above 5 Hz")
+          "for the whole file; path: distance to the planned path (before the shaper), 3-D; vib: its RMS above "
+          "5 Hz; ring: RMS above 5 Hz of the distance to the streamed (shaped) path, the platform's own ringing")
     checks = check_targets(rows)
     for c in checks:
         detail = f": {c['detail']}" if c["detail"] else ""

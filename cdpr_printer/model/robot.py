@@ -27,7 +27,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from cdpr_printer.config.machine import GRAVITY_M_S2, Machine
 from cdpr_printer.errors import WorkspaceError
@@ -491,6 +490,8 @@ class CableRobot:
             return (r.motor_angle_rad[0] - target) * r.radius_m[0]  # in m of cable, well scaled
 
         scale = np.array([1, 1, 1, 0.1, 0.1, 0.1])
+        from scipy.optimize import least_squares  # here, not at import: it is a third of check's start-up
+
         sol = least_squares(residual, x0, args=(False,), method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12,
                             x_scale=scale)
         if elastic:

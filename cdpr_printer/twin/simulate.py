@@ -166,6 +166,7 @@ class SimulateRun:
     # eigenvalue of the twin's static 6×6 stiffness), closed_loop_growth_per_s / _hz / _damping_ratio,
     # loss_factor (configured, None unless that damping model) and needed_loss_factor (what the servo needs)
     calibration: dict | None = None  # --calibrate: the kinematic calibration's report (as circle-test's)
+    tracking_m: np.ndarray | None = None  # (K, 3) measured − nearest point of the streamed (shaped) path
 
     @property
     def error_m(self) -> np.ndarray:
@@ -179,11 +180,16 @@ class SimulateRun:
     @cached_property
     def _high_passed(self) -> dict:
         """The contour and the same-time error through the vibration high-pass (twin/metrics.py), once."""
-        return {"contour": high_pass(self.time_s, self.contour_m), "error": high_pass(self.time_s, self.error_m)}
+        out = {"contour": high_pass(self.time_s, self.contour_m), "error": high_pass(self.time_s, self.error_m)}
+        if self.tracking_m is not None:  # the platform's own ringing about what the drives were sent
+            out["tracking"] = high_pass(self.time_s, self.tracking_m)
+        return out
 
     def vibration(self, mask: np.ndarray | None = None) -> dict:
         """The vibration error (µm, above 5 Hz; issue 17) of the contour and same-time errors where mask is set
-        (all samples by default): {contour,error}_vibration_{x,y,z,horizontal,3d}_rms_um, _3d_max_um."""
+        (all samples by default): {contour,error}_vibration_{x,y,z,horizontal,3d}_rms_um, _3d_max_um; and
+        tracking_vibration_* of the distance to the streamed path (after the input shaper: its smoothing left
+        out, only the platform's ringing)."""
         out = {}
         for name, (hp, valid) in self._high_passed.items():
             out.update(filtered_stats(hp, valid, name, mask))
@@ -451,6 +457,7 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec(), p
         file=str(path), spec=spec, platform=machine.platform.name, time_s=time_s, measured_m=measured,
         commanded_m=commanded,
         contour_m=contour_errors(measured, idx_plan, plan_tips) if len(plan_tips) else measured * 0,
+        tracking_m=contour_errors(measured, idx, tips) if len(tips) else measured * 0,
         path_s_m=s_cmd[idx] if len(tips) else np.zeros(0),
         extruding=extruding_cmd[idx] if len(tips) else np.zeros(0, dtype=bool),
         layer=layer_cmd[idx] if len(tips) else np.zeros(0, dtype=int),
