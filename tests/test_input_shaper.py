@@ -167,6 +167,24 @@ def test_a_ramp_streamed_in_any_blocks_is_the_closed_form_convolution(kind, cuts
     assert np.all(np.diff(out.t_s) > 0)
 
 
+def test_the_stream_clock_never_goes_back_over_a_dwell_after_a_tail():
+    """A move that ends at rest (the shaper plays its tail), a dwell (a block at rest, handed on unshaped), then
+    another move: the times handed on rise by one period throughout, the dwell's moved by the tail too."""
+    move = ramp_block()
+    n = len(move)
+    dwell = ramp_block(n_rest=50, n_move=0, n_after=0)
+    dwell.t_s = dwell.t_s + (move.t_s[-1] + PERIOD)
+    dwell.poses[:] = move.poses[-1]
+    dwell.e_m[:] = move.e_m[-1]
+    again = ramp_block()
+    again.t_s = again.t_s + (dwell.t_s[-1] + PERIOD)
+    again.poses = again.poses - again.poses[0] + move.poses[-1]
+    again.e_m = again.e_m - again.e_m[0] + move.e_m[-1]
+    out, sh = shape([move, dwell, again], "mzv", FixedModes.of(FREQS, 0.1))
+    assert sh.tail_s > 0 and len(out) == 2 * n + 50 + round(sh.tail_s / PERIOD)
+    assert np.allclose(np.diff(out.t_s), PERIOD, atol=1e-12)
+
+
 @pytest.mark.parametrize("kind", ["zv", "mzv", "ei"])
 def test_a_step_shaped_reaches_the_step_and_rests(kind):
     n = 60

@@ -51,7 +51,7 @@ Cable tensions are not convex in the pose; the stream evaluates the model at eve
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cache
 
 import numpy as np
@@ -283,7 +283,7 @@ class InputShaper:
             return
         if self.kind == "none":
             self._history = _rows(block, slice(-1, None))
-            self.sink(block)
+            self.sink(self._on_stream_clock(block))
             return
         if self._history is None:  # the platform rests on the first pose before the first sample
             first = _rows(block, slice(0, 1))
@@ -296,7 +296,7 @@ class InputShaper:
                       or np.any(block.poses != block.poses[-1]) or np.any(block.e_m != block.e_m[-1]))
         if not (self._moving or moving):  # at rest, and stays there: nothing to shape
             self._history = _rows(block, slice(-1, None))
-            self.sink(block)
+            self.sink(self._on_stream_clock(block))
             return
         parts = [self._history, block]
         if ends_at_rest:
@@ -314,6 +314,13 @@ class InputShaper:
         keep = self._keep
         self._history = _rows(buf, slice(max(0, len(buf) - keep), None))
         self.sink(out)
+
+    def _on_stream_clock(self, block: SetpointBlock) -> SetpointBlock:
+        """block with its times moved by the tails played so far (the stream's clock runs tail_s ahead of the
+        planner's), so that the times handed on never go back."""
+        if not self.tail_s:
+            return block
+        return replace(block, t_s=block.t_s + self.tail_s)
 
     def _modes(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         f, z = self.modes.axis_modes(poses)
