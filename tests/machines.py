@@ -197,3 +197,19 @@ def run_gcode(text: str, **kw):
     interp = GCodeInterpreter(planner, make_volume(), make_platform(), planner.extruder, hooks)
     interp.run(parse_lines(text.splitlines(True)))
     return planner, SetpointBlock.concatenate(blocks), interp, hooks
+
+
+def held_twin(machine, pose):
+    """(twin, drives, held angles): the twin at rest at `pose` with the model's tensions, its drives (Table 3
+    cascade, DirectDrives) holding those angles for 25 periods, so that a kick starts from rest."""
+    from cdpr_printer.twin.body import Twin
+    from cdpr_printer.twin.coupling import DirectDrives
+
+    twin = Twin(machine)
+    theta = twin.set_rest(pose, twin.robot.inverse(pose[None, :]).tension_n[0])
+    drv = DirectDrives(machine, twin)
+    drv.hold_at(theta)
+    hold = drv.position_rad
+    for _ in range(25):
+        drv.cycle(hold)
+    return twin, drv, hold

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from machines import machine_dict, machine_text, make_machine
+from machines import held_twin, machine_dict, machine_text, make_machine
 
 from cdpr_printer.config.loader import parse_machine
 from cdpr_printer.config.machine import Platform
@@ -25,7 +25,6 @@ from cdpr_printer.model.modes import (
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.pose import angular_velocity, rotation_matrices
 from cdpr_printer.twin.body import Twin, rotation_vector
-from cdpr_printer.twin.coupling import DirectDrives
 from cdpr_printer.twin.stability import closed_loop_modes
 
 PLATFORMS = ("init_x", "optim")
@@ -252,13 +251,7 @@ def test_build_names_what_it_accepts(machines):
 def kick_response(machine, pose, axis: int, rate: float, duration_s: float = 1.6):
     """The twin at rest at `pose` with its drives holding (Table 3 cascade, DirectDrives), kicked with a pose
     rate `rate` (m/s or rad/s) along `axis`: that pose coordinate's deviation every bus period, and the period."""
-    twin = Twin(machine)
-    theta = twin.set_rest(pose, twin.robot.inverse(pose[None, :]).tension_n[0])
-    drv = DirectDrives(machine, twin)
-    drv.hold_at(theta)
-    hold = drv.position_rad
-    for _ in range(25):
-        drv.cycle(hold)
+    twin, drv, hold = held_twin(machine, pose)
     p0 = twin.pose.copy()
     rates = np.zeros(6)
     rates[axis] = rate

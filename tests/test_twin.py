@@ -6,13 +6,13 @@ import math
 
 import numpy as np
 import pytest
-from machines import machine_text, make_machine, modified
+from machines import held_twin, machine_text, make_machine, modified
 
 from cdpr_printer.bus.clock import VirtualClock
 from cdpr_printer.bus.master import DriveBus
 from cdpr_printer.config.loader import parse_machine
 from cdpr_printer.twin.body import OMEGA_H_TARGET, Twin, TwinParams, choose_substeps
-from cdpr_printer.twin.coupling import DirectDrives, TwinDrives
+from cdpr_printer.twin.coupling import TwinDrives
 from cdpr_printer.twin.laser_tracker import LaserTracker
 from cdpr_printer.twin.mismatch import Mismatch, perturb
 from cdpr_printer.twin.stability import closed_loop_modes, needed_loss_factor
@@ -178,13 +178,7 @@ def stiffer_velocity_loop(d):
 def tilt_kick_amplitudes(machine, duration_s: float, pose=PRINTING_POSE, kick_rad_s: float = 2e-3):
     """At rest at `pose`, drives holding (DirectDrives), a roll-rate kick: the roll angle's envelope (rad)
     over successive 0.5 s windows."""
-    twin = Twin(machine)
-    theta = twin.set_rest(pose, twin.robot.inverse(pose[None, :]).tension_n[0])
-    drv = DirectDrives(machine, twin)
-    drv.hold_at(theta)
-    hold = drv.position_rad
-    for _ in range(25):
-        drv.cycle(hold)
+    twin, drv, hold = held_twin(machine, pose)
     twin.w_b = twin.w_b + np.array([kick_rad_s, 0.0, 0.0])
     n = int(round(0.5 / drv.period_s))
     env = []

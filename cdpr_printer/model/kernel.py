@@ -67,7 +67,8 @@ def load() -> bool:
 
 
 def _bind() -> None:
-    global inverse_chain, _seg, _radius_at, _angle_for_wound, _winch_span, _worst_slack, _project_onto_polygon
+    global inverse_chain, _seg, _radius_at, _angle_for_wound, _winch_span, _worst_slack, _intersection
+    global _project_onto_polygon
     import numba
 
     inline = numba.njit(inline="always", error_model="numpy")
@@ -76,6 +77,7 @@ def _bind() -> None:
     _angle_for_wound = inline(_angle_for_wound)
     _winch_span = inline(_winch_span)
     _worst_slack = inline(_worst_slack)
+    _intersection = inline(_intersection)
     # the projection is not inlined: it runs for the few poses whose optimum leaves the bounds
     _project_onto_polygon = numba.njit(error_model="numpy")(_project_onto_polygon)
     # contract: a·b + c as one fused multiply-add (one rounding instead of two, within the tests' 1e-10 of the
@@ -411,6 +413,14 @@ def _worst_slack(g, c, k_n, x, y, stop):
     return worst
 
 
+def _intersection(g, c, p, q):
+    """Where the polygon's lines p and q meet: (True, x, y), or (False, 0, 0) when they are parallel."""
+    det = g[0, p] * g[1, q] - g[1, p] * g[0, q]
+    if abs(det) <= 1e-12:
+        return False, 0.0, 0.0
+    return True, (c[p] * g[1, q] - c[q] * g[1, p]) / det, (g[0, p] * c[q] - g[0, q] * c[p]) / det
+
+
 def _project_onto_polygon(wmat, chol, t, tref, lo, hi, z, pm, h, tp, g, c):
     """tension.exact's projection for one pose whose optimum t (m,) leaves [lo, hi]: the same candidates (λ*
     projected onto each of the 2m lines, then the lines' pairwise intersections, in the same order) and the
@@ -503,11 +513,9 @@ def _project_onto_polygon(wmat, chol, t, tref, lo, hi, z, pm, h, tp, g, c):
         for q in range(p + 1, k_n):
             if q - p == m:  # a cable's two parallel bounds
                 continue
-            det = g[0, p] * g[1, q] - g[1, p] * g[0, q]
-            if abs(det) <= 1e-12:
+            meet, x, y = _intersection(g, c, p, q)
+            if not meet:
                 continue
-            x = (c[p] * g[1, q] - c[q] * g[1, p]) / det
-            y = (g[0, p] * c[q] - g[0, q] * c[p]) / det
             d = (x - l0) ** 2 + (y - l1) ** 2
             if d < best and _worst_slack(g, c, k_n, x, y, _VERTEX_TOL) <= _VERTEX_TOL:
                 best, bx, by = d, x, y
@@ -525,11 +533,9 @@ def _project_onto_polygon(wmat, chol, t, tref, lo, hi, z, pm, h, tp, g, c):
             for q in range(p + 1, k_n):
                 if q - p == m:
                     continue
-                det = g[0, p] * g[1, q] - g[1, p] * g[0, q]
-                if abs(det) <= 1e-12:
+                meet, x, y = _intersection(g, c, p, q)
+                if not meet:
                     continue
-                x = (c[p] * g[1, q] - c[q] * g[1, p]) / det
-                y = (g[0, p] * c[q] - g[0, q] * c[p]) / det
                 w = _worst_slack(g, c, k_n, x, y, np.inf)
                 if w < least:
                     least, bx, by = w, x, y
