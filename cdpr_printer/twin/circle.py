@@ -55,8 +55,8 @@ from cdpr_printer.twin.body import Twin, TwinParams
 from cdpr_printer.twin.laser_tracker import LaserTracker
 from cdpr_printer.twin.metrics import vibration_stats
 from cdpr_printer.twin.mismatch import Mismatch, perturb
+from cdpr_printer.twin.procedure import calibrated_controller
 from cdpr_printer.twin.simulate import instant_heaters
-from cdpr_printer.twin.survey import calibrated_controller
 from cdpr_printer.twin.world import TwinWorld
 
 # Table 5: initial preload levels in N of cables 1..8, estimated on the prototype from the motor torques

@@ -16,6 +16,9 @@
     calibrate_chained(nominal, truth, params, *, tracker_noise_m, seed) -> (KinematicFit, steps report, Procedure)
         the chain, then the kinematic calibration starting from its machine; the report adds what the
         kinematic fit did to the steps' pulley points and disk radii
+    calibrated_controller(nominal, true_machine, spec) -> (Machine, report)   what circle-test and simulate
+        --calibrate print with: these steps (skipped when spec.kinematic_only), then the survey and the
+        kinematic fit from their machine, and the report's `calibration` block
     config_updates(proc, fit) -> {key path: value}   machine.cfg's updates: the steps' pulley axes and
         adopted layer angles, then the kinematic fit's values
 
@@ -84,7 +87,15 @@ from cdpr_printer.model.preload import PreloadEquilibrium
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.model.winch import radius_profile
 from cdpr_printer.twin.body import Twin, TwinParams
-from cdpr_printer.twin.survey import SAMPLES_PER_POINT, TRACKER_POINTS, run_survey, settle
+from cdpr_printer.twin.laser_tracker import TRACKER_ACCURACY_M
+from cdpr_printer.twin.survey import (
+    SAMPLES_PER_POINT,
+    TRACKER_POINTS,
+    calibrate_on_twin,
+    parameter_errors,
+    run_survey,
+    settle,
+)
 from cdpr_printer.units import DEG, MM
 
 _NOMINAL = TwinParams()
@@ -407,3 +418,28 @@ def config_updates(proc: Procedure, fit: KinematicFit) -> dict:
             up.update({k: v for k, v in f.config_updates().items() if "theta_" in k})
     up.update(fit.config_updates())
     return up
+
+
+def calibrated_controller(nominal: Machine, true_machine: Machine, spec) -> tuple[Machine, dict]:
+    """What circle-test and simulate --calibrate print with: the §3.3 steps (skipped when spec.kinematic_only),
+    then the survey on the twin (`twin/survey.py`: tracker poses with the spec's noise, encoders, torques) and
+    the kinematic calibration of the controller's machine from it; the report compares each fitted
+    parameter with the twin's truth (which only the report reads)."""
+    seed = spec.mismatch.seed if spec.mismatch else 0
+    noise = getattr(spec, "tracker_noise_m", TRACKER_ACCURACY_M)  # simulate: the tracker as it is
+    steps = None
+    if getattr(spec, "kinematic_only", False):
+        fit, _survey = calibrate_on_twin(nominal, true_machine, spec.params, tracker_noise_m=noise,
+                                         seed=seed + 1000)
+    else:  # the §3.3 steps first, then the kinematic fit from their machine
+        fit, steps, _proc = calibrate_chained(nominal, true_machine, spec.params, tracker_noise_m=noise, seed=seed)
+    report = {"procedure": "kinematic only" if steps is None else "§3.3 steps, then kinematic",
+              "poses": fit.n_poses, "slack_readings_left_out": fit.n_slack,
+              "residual_rms_um": round(fit.rms_m * 1e6, 3),
+              "residual_max_um": round(float(np.abs(fit.residual_m).max()) * 1e6, 3),
+              "residual_before_rms_um": round(fit.rms_before_m * 1e6, 3),
+              "tracker_noise_um": noise * 1e6,
+              "errors_vs_twin": parameter_errors(fit, true_machine)}
+    if steps is not None:
+        report["steps"] = steps
+    return fit.machine, report

@@ -394,7 +394,7 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec(), p
     true_machine = perturb(machine, spec.mismatch)
     calibration = None
     if spec.calibrate:  # the controller prints with the model calibrated on the twin (circle-test's procedure)
-        from cdpr_printer.twin.survey import calibrated_controller
+        from cdpr_printer.twin.procedure import calibrated_controller
 
         machine, calibration = calibrated_controller(machine, true_machine, spec)
     robot = CableRobot(machine)

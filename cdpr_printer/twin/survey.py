@@ -5,9 +5,6 @@
         .data: KinematicData (tracker poses, encoder angles, 0x6077 torques)
     calibrate_on_twin(nominal, twin_machine, ...) -> (KinematicFit, Survey)
     parameter_errors(fit, truth) -> dict   each fitted parameter against the twin's truth (µm, %, …)
-    calibrated_controller(nominal, true_machine, spec) -> (Machine, report)   what circle-test and simulate
-        --calibrate print with: the §3.3 steps (twin/procedure.py; skipped when spec.kinematic_only), the
-        survey and the fit from their machine, and the report's `calibration` block
 
 The procedure (docs/calibration.md, "Kinematic calibration"): the controller drives the platform, with its
 nominal model (machine.cfg), to each pose of a fixed set spread over the workspace: positions on a
@@ -34,7 +31,6 @@ from cdpr_printer.config.machine import Machine
 from cdpr_printer.errors import CalibrationError
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.twin.body import Twin, TwinParams, _rotation_step
-from cdpr_printer.twin.laser_tracker import TRACKER_ACCURACY_M
 
 SURVEY_POSES = 27
 _NOMINAL = TwinParams()
@@ -147,28 +143,3 @@ def parameter_errors(fit: KinematicFit, truth: Machine) -> dict:
         "mass_percent": {"before": round(100 * (fit.nominal.platform.mass_kg / truth.platform.mass_kg - 1), 3),
                          "after": round(100 * (fit.machine.platform.mass_kg / truth.platform.mass_kg - 1), 3)},
     }
-
-
-def calibrated_controller(nominal: Machine, true_machine: Machine, spec) -> tuple[Machine, dict]:
-    """The survey on the twin (`twin/survey.py`: tracker poses with the spec's noise, encoders, torques) and
-    the kinematic calibration of the controller's nominal machine from it; the report compares each fitted
-    parameter with the twin's truth (which only the report reads)."""
-    seed = spec.mismatch.seed if spec.mismatch else 0
-    noise = getattr(spec, "tracker_noise_m", TRACKER_ACCURACY_M)  # simulate: the tracker as it is
-    steps = None
-    if getattr(spec, "kinematic_only", False):
-        fit, _survey = calibrate_on_twin(nominal, true_machine, spec.params, tracker_noise_m=noise,
-                                         seed=seed + 1000)
-    else:  # the §3.3 steps first (twin/procedure.py), then the kinematic fit from their machine
-        from cdpr_printer.twin.procedure import calibrate_chained
-        fit, steps, _proc = calibrate_chained(nominal, true_machine, spec.params, tracker_noise_m=noise, seed=seed)
-    report = {"procedure": "kinematic only" if steps is None else "§3.3 steps, then kinematic",
-              "poses": fit.n_poses, "slack_readings_left_out": fit.n_slack,
-              "residual_rms_um": round(fit.rms_m * 1e6, 3),
-              "residual_max_um": round(float(np.abs(fit.residual_m).max()) * 1e6, 3),
-              "residual_before_rms_um": round(fit.rms_before_m * 1e6, 3),
-              "tracker_noise_um": noise * 1e6,
-              "errors_vs_twin": parameter_errors(fit, true_machine)}
-    if steps is not None:
-        report["steps"] = steps
-    return fit.machine, report
