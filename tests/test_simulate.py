@@ -13,7 +13,8 @@ from cdpr_printer.config.loader import parse_machine
 from cdpr_printer.twin.body import TwinParams
 from cdpr_printer.twin.metrics import contour_errors
 from cdpr_printer.twin.mismatch import Mismatch
-from cdpr_printer.twin.simulate import SimulateSpec, format_report, simulate_file
+from cdpr_printer.twin.simulate import SimulateSpec, simulate_file
+from cdpr_printer.twin.simulate_report import format_report
 
 # Bounds for the nominal twin (its machine = the controller's), init_x platform, elastic + dynamic targets.
 # Measured on this file through the host (docs/simulate.md): distance to the path 19.5 / 16.3 µm RMS, 59 / 43 µm

@@ -288,7 +288,8 @@ def test_simulate_reports_the_loss_factor_each_layer_needs_and_warns_below_it(ma
     through η = 0 and the configured η, shared by the layers in one 5 mm cell) and warns when the configured
     one is below it. optim (the test machine's roll at ≈ 9.7 Hz needs ≈ 3.5 %) with a 2 % rope: warned; the
     per-layer figure agrees with the refined `needed_loss_factor` at the same pose."""
-    from cdpr_printer.twin.simulate import SimulateSpec, format_report, simulate_file
+    from cdpr_printer.twin.simulate import SimulateSpec, simulate_file
+    from cdpr_printer.twin.simulate_report import format_report
 
     lines = ["M109 S210", "G28", "G90", "M83", "G1 Z5 F3000"]
     for z in (0.2, 0.4):

@@ -15,7 +15,8 @@ from cdpr_printer.cli.circle import add_mismatch_args, mismatch_from_args
 from cdpr_printer.cli.progress import Progress
 from cdpr_printer.config.machine import Machine
 from cdpr_printer.paths import input_file, writable_dir
-from cdpr_printer.twin.simulate import SimulateSpec, format_report, simulate_file, write_plots
+from cdpr_printer.twin.simulate import SimulateSpec, simulate_file
+from cdpr_printer.twin.simulate_report import format_report, write_plots
 
 
 def add_parsers(subparsers):
