@@ -113,12 +113,10 @@ class Streaming:
         """The filament position of the last streamed sample (the interpreter's `e_m` reads ahead of it)."""
         return self._last_sample["e_m"] if self._last_sample else self._e_at_rest
 
-    def _stream(self, block: SetpointBlock, start: int, stop: int, inv: InverseResult | None = None) -> None:
-        """Rows start..stop of a block to the drives (inv: the model's answer for them, if made already)."""
+    def _stream(self, block: SetpointBlock, start: int, stop: int, inv: InverseResult) -> None:
+        """Rows start..stop of a block to the drives; inv: the model's answer for them."""
         if stop <= start:
             return
-        if inv is None:
-            inv = self._inverse(block, start, stop)
         targets = np.empty((stop - start, len(self.machine.bus.axes)))
         targets[:, : self.n_cables] = inv.motor_angle_rad - self.offsets
         printing = np.abs(block.velocities[start:stop, :3]).sum(axis=1) > 1e-9

@@ -51,7 +51,7 @@ import numpy as np
 
 from cdpr_printer.config.machine import Machine, Platform
 from cdpr_printer.model.robot import CableRobot
-from cdpr_printer.pose import as_poses, rotation_matrices
+from cdpr_printer.pose import angular_velocity, as_poses, rotation_matrices
 
 AXES = ("x", "y", "z", "a", "b", "c")
 TENSION_CHOICES = ("preload",)
@@ -115,12 +115,14 @@ def stiffness_matrix(robot: CableRobot, poses, tensions_n, free_length_m):
 def pose_jacobian(platform: Platform, poses) -> np.ndarray:
     """(N, 6, 6) T = ∂[c, φ]/∂[x, y, z, a, b, c]: pose increments → CoG displacement and rotation vector."""
     p = as_poses(poses)
-    b, c = p[:, 4], p[:, 5]
-    cb, sb, cc, sc = np.cos(b), np.sin(b), np.cos(c), np.sin(c)
-    e = np.zeros((len(p), 3, 3))  # ω = E [ȧ, ḃ, ċ] (pose.angular_velocity)
-    e[:, 0, 0], e[:, 1, 0], e[:, 2, 0] = cc * cb, sc * cb, -sb
-    e[:, 0, 1], e[:, 1, 1] = -sc, cc
-    e[:, 2, 2] = 1.0
+    # ω = E [ȧ, ḃ, ċ]: E's columns are pose.angular_velocity of a unit rate of each angle
+    unit = np.zeros((len(p), 6))
+    columns = []
+    for j in range(3):
+        unit[:, 3:] = 0.0
+        unit[:, 3 + j] = 1.0
+        columns.append(angular_velocity(p, unit))
+    e = np.stack(columns, axis=-1)
     cog = rotation_matrices(p) @ np.asarray(platform.cog_m, dtype=float)
     t = np.zeros((len(p), 6, 6))
     t[:, :3, :3] = np.eye(3)
