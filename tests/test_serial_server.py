@@ -157,15 +157,22 @@ def test_busy_lines_carry_the_temperatures_and_m113_sets_their_interval():
     assert len(busy) >= 2 and all(rest[i + 1] == "T:25.0 /0.0 B:25.0 /0.0 @:0 B@:0" for i in busy)
 
 
-def test_m112_acts_while_another_command_runs():
+def interrupted(host, first: str, second: str) -> Lines:
+    """The server's output once both have their ok, when `second` arrives while `first` (a G4 or an M109, in
+    which the host blocks) runs."""
     out = Lines()
-    host = SlowHost()
     server = SerialServer(host, out)
-    server.receive(numbered(1, "G4 S30"))
+    server.receive(numbered(1, first))
     assert host.blocked.wait(30)
-    server.receive(numbered(2, "M112"))
+    server.receive(numbered(2, second))
     out.wait_for(lambda lines: lines.count("ok") == 2)
     server.close()
+    return out
+
+
+def test_m112_acts_while_another_command_runs():
+    host = SlowHost()
+    out = interrupted(host, "G4 S30", "M112")
     assert host.calls[:2] == ["G4 S30", "request_stop M112 from the print host"]
     assert "coordinated_stop M112 from the print host" in host.calls
     lines = out.lines
@@ -176,14 +183,8 @@ def test_m112_acts_while_another_command_runs():
 
 
 def test_m108_breaks_a_heat_wait_as_it_arrives_and_nothing_stops():
-    out = Lines()
     host = HeatWaitHost()
-    server = SerialServer(host, out)
-    server.receive(numbered(1, "M109 S200"))
-    assert host.blocked.wait(30)
-    server.receive(numbered(2, "M108"))
-    out.wait_for(lambda lines: lines.count("ok") == 2)  # the wait ended without closing the server
-    server.close()
+    out = interrupted(host, "M109 S200", "M108")  # both ok: the wait ended without closing the server
     assert host.calls == ["M109 S200", "break_heat_wait"]  # no stop requested, M108 itself not run
     assert out.lines == ["ok", "ok"]
 
@@ -199,14 +200,8 @@ def test_m108_on_a_host_that_cannot_break_a_heat_wait_says_so_without_a_halt():
 
 
 def test_m410_stops_the_queue_as_it_arrives_and_is_no_halt():
-    out = Lines()
     host = SlowHost()
-    server = SerialServer(host, out)
-    server.receive(numbered(1, "G4 S30"))
-    assert host.blocked.wait(30)
-    server.receive(numbered(2, "M410"))
-    out.wait_for(lambda lines: lines.count("ok") == 2)
-    server.close()
+    out = interrupted(host, "G4 S30", "M410")
     assert host.calls[:3] == ["G4 S30", "request_stop M410 quick stop from the print host",
                               "coordinated_stop M410 quick stop from the print host"]
     assert not [line for line in out.lines if line.startswith(("!!", "Error:"))], out.lines
