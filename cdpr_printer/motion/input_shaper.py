@@ -5,10 +5,13 @@
     duration_s(kind, freq_hz, damping) -> the shaper's length, the time from its first impulse to its last
     FixedModes(freq_hz (6,), damping (6,))   a `ModeSource` (motion/protocols.py) with one mode per axis
     compensated(amplitudes, times_s, delay_s) -> the smoothing-compensated shaper F = S·(2·D_d − S)
-    InputShaper(sink, period_s, kind="none", modes=None, min_freq_hz=MIN_FREQ_HZ, compensate=False)
+    InputShaper(sink, period_s, kind="none", modes=None, min_freq_hz=MIN_FREQ_HZ, compensate=False,
+                max_rounding_m=None)
         a planner sink: shapes each `SetpointBlock` and hands it on to `sink`
-        .configure(kind, modes, compensate=False)   at rest only (after a flush); .at_rest ; .reset() ; .tail_s
-        ; .delay_s (the shaped stream's delay behind the plan: 2·d when compensated)
+        .configure(kind, modes, compensate=False, max_rounding_m=None)   at rest only (after a flush); .at_rest ;
+        .reset() ; .tail_s ; .delay_s (the shaped stream's delay behind the plan: d, 2·d when compensated, plus
+        the rounding limit's look-ahead)
+    rounding_spread, limited_strength, blend   the rounding limit's three steps (below)
         .modes_at(poses (N, 6)) -> (freq_hz, damping) (N, 6)   the modes it shapes with there, floor and range applied
     OverrideModes(source, freq_hz=None, damping=None)   a ModeSource with fixed frequencies or damping
 
@@ -51,6 +54,37 @@ Each axis is a convex combination of its own values over the shaper's window (al
 a shaped pose lies inside the axis-aligned box of the unshaped poses of that window: the printing box holds.
 Cable tensions are not convex in the pose; the stream evaluates the model at every shaped pose (host/stream.py).
 
+The rounding limit (`max_rounding_m`, machine.cfg `input_shaper.max_rounding`). Every shaper that cancels a
+mode of period T lasts about T (MZV ¾ T_d), and it rounds any feature of the path shorter than that: a solid
+infill's U-turn (a stop, 0.45 mm sideways, back: ~100 ms) is rounded by tens of µm at 15 Hz, more than the
+ringing the shaper removes on a platform that rings little (docs/simulate.md, issue 17). So the shaper limits
+its own rounding, per stretch of path, as Klipper limits its shapers' smoothing through max_accel: the output is
+
+    y = x_d + α·(S x − x_d),    α ∈ [0, 1] per sample,
+
+x_d the plan delayed by the shaped stream's delay (what the shaper would send if it rounded nothing), S x the
+shaped stream (F x when compensated). B = S x − x_d is the rounding, known exactly on the host. α is the
+largest strength that keeps its spread within the limit, α = min(1, max_rounding / spread), spread the RMS of B
+about its mean over ±16 ms, counting only B's part across the path (the part along it is a shift along the
+path, a delay, not a departure from it; a constant B, the circle's steady shrink, has no spread): where the path
+is smooth (perimeters, the circle) α = 1 and the shaper shapes fully; at a U-turn α drops and the turn is
+followed more closely, at the price of part of the ringing an unshaped turn excites ((1 − α) of it for a
+constant α, by linearity). α is then averaged twice over ±16 ms (a triangle of ±32 ms), so that it changes
+slowly next to the mode's period: a quick change of α would itself excite the mode (by α̈ times B; with one
+±8 ms average an lsim mode rang more after a U-turn than without any shaper). At constant velocity S x = x_d,
+so α changes nothing there. The window needs a look-ahead: the limit holds
+its samples back by `lead` periods (52 ms at 4 ms), added to the common delay (`delay_s`) and to the tail at
+rest, so the stream stays causal. E gets the same α (its shaped and delayed values blended alike), so on a
+line the tip and E stay in step (both blends sit at the same fraction between two points of the same line);
+at α = 1 the output is the full shaper's bit for bit, at α = 0 the delayed plan, and a block that ends at rest
+ends exactly on the commanded pose (both S x and x_d rest there). This limits the shaper's rounding, not a
+metric: it is what the shaper does to the path, evaluated before the poses are sent.
+
+(Not built: choosing α to minimise a predicted total error, α* = ∫A·(A − B) / ∫|A − B|² with A the unshaped
+ringing predicted by a second-order response of each axis's mode. Against the twin, that prediction was 38×
+(init_x) and 16× (optim) the twin's ringing, with a correlation of 0.02: the host's inertial targets cancel
+most of what a locked-motor mode would do, and what is left is not that mode's response.)
+
 Smoothing compensation (`compensate`): a shaper S rounds the path it shapes. Write S = e^(−sd)·G(s) with d its
 centroid (the common delay) and G centred (G(0) = 1, G'(0) = 0, G''(0) = σ², σ² its variance): a smooth path
 comes out as x(t − d) + ½σ²·x''(t − d) + …, rounded at second order. The compensated shaper
@@ -86,6 +120,8 @@ MAX_DAMPING = 0.5  # damping ratios beyond this are refused (the EI table ends h
 MIN_FREQ_HZ = 5.0  # modes below this are shaped as if at this frequency (bounds the history a shaper holds)
 AXES = "xyzabc"
 _REST_TOL = 1e-9  # m/s, rad/s: a block whose last sample moves slower than this ends at rest
+ROUNDING_HALF_WINDOW_S = 0.016  # the rounding limit: its spread is taken over ±16 ms about each sample
+STRENGTH_HALF_WINDOW_S = 0.016  # and the strength that follows from it averaged twice over ±16 ms (gradual)
 
 # --- the shaper families -------------------------------------------------------------------------------
 
@@ -264,6 +300,111 @@ def _e_weights(v: np.ndarray, rows: np.ndarray, window: np.ndarray) -> np.ndarra
     return w / w.sum(axis=1, keepdims=True)
 
 
+def _window_sums(x: np.ndarray, half: int) -> np.ndarray:
+    """Sums of x (L, ...) over the rows within ±half of each row that has all of them: (L − 2·half, ...); each
+    window summed on its own (a running sum would carry its rounding from row to row: a window of ones sums to
+    exactly 2·half + 1)."""
+    return np.lib.stride_tricks.sliding_window_view(x, 2 * half + 1, axis=0).sum(axis=-1)
+
+
+def rounding_spread(shaped: np.ndarray, delayed: np.ndarray, velocities: np.ndarray, half: int) -> np.ndarray:
+    """The shaper's rounding across the path, its spread over ±half samples: for rows (L, 3) of the shaped and
+    the delayed plan's positions and the delayed plan's velocities, the RMS about its window mean of
+    B = shaped − delayed without its component along the path (a shift along the path is a delay, not a
+    departure from it), (L − 2·half,) m. A constant B (a circle's steady shrink) has none."""
+    b = shaped - delayed
+    speed = np.linalg.norm(velocities, axis=1)
+    u = np.where(speed[:, None] > _REST_TOL, velocities / np.where(speed > _REST_TOL, speed, 1.0)[:, None], 0.0)
+    b = b - np.einsum("ij,ij->i", b, u)[:, None] * u
+    n = 2 * half + 1
+    mean = _window_sums(b, half) / n
+    mean_sq = _window_sums(np.einsum("ij,ij->i", b, b), half) / n
+    return np.sqrt(np.maximum(mean_sq - np.einsum("ij,ij->i", mean, mean), 0.0))
+
+
+def limited_strength(spread_m: np.ndarray, max_rounding_m: float, half: int) -> np.ndarray:
+    """α (L − 4·half,) in [0, 1]: min(1, max_rounding / spread) (spread_m (L,) from `rounding_spread`) averaged
+    twice over ±half rows (a triangle of ±2·half), so that α, and with it the output, changes slowly next to
+    the mode's period: a quick change of α would itself excite the mode (α̈ times the rounding)."""
+    raw = np.minimum(1.0, max_rounding_m / np.maximum(spread_m, 1e-300))
+    n = 2 * half + 1
+    return _window_sums(_window_sums(raw, half) / n, half) / n
+
+
+def blend(shaped: np.ndarray, delayed: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """delayed + α·(shaped − delayed), rows (N, ...) with α (N,): exactly `shaped` where α = 1 and exactly
+    `delayed` where α = 0 (each half of [0, 1] is computed from its nearer end)."""
+    a = alpha.reshape((-1,) + (1,) * (shaped.ndim - 1))
+    return np.where(a >= 0.5, shaped + (1.0 - a) * (delayed - shaped), delayed + a * (shaped - delayed))
+
+
+class _RoundingLimit:
+    """The rounding limit behind the shaper (the module text): holds the shaped rows (S x) and the delayed plan
+    (x_d) of the last `lead` samples back, picks the strength α of each sample from the window about it, and
+    hands on x_d + α·(S x − x_d), `lead` samples later. α's look-ahead is the stream's extra delay lead_s."""
+
+    def __init__(self, max_rounding_m: float, period_s: float, shaped_delay_s: float):
+        self.max_rounding_m = float(max_rounding_m)
+        self.period_s = float(period_s)
+        self.spread_half = max(1, int(round(ROUNDING_HALF_WINDOW_S / period_s)))
+        self.strength_half = max(1, int(round(STRENGTH_HALF_WINDOW_S / period_s)))
+        # rows each side of a sample that its α depends on; +1 for the central difference of α
+        self.lead = self.spread_half + 2 * self.strength_half + 1
+        self.lead_s = self.lead * self.period_s
+        self._shaped: SetpointBlock | None = None  # the last 2·lead shaped rows: lead handed on, lead held
+        self._delayed: SetpointBlock | None = None
+        self.samples = 0  # samples handed on while moving, Σα over them, and how many had α < 1
+        self.alpha_sum = 0.0
+        self.limited = 0
+
+    def reset(self) -> None:
+        self._shaped = self._delayed = None
+
+    def __call__(self, shaped: SetpointBlock, delayed: SetpointBlock, ends_at_rest: bool) -> SetpointBlock:
+        g = self.lead
+        if self._shaped is None:  # at rest on the first pose before the first sample
+            self._shaped = _before(shaped, 2 * g, self.period_s)
+            self._delayed = _before(delayed, 2 * g, self.period_s)
+        zs = SetpointBlock.concatenate([self._shaped, shaped])
+        xs = SetpointBlock.concatenate([self._delayed, delayed])
+        n = len(shaped)
+        out_rows = slice(g, g + n)  # rows handed on now: g behind the newest; each has g rows either side
+        sh, ah = self.spread_half, 2 * self.strength_half
+        # α on rows g−1 .. g+n (one more each side for α̇): spread on rows g−1−ah .. g+n+ah
+        lo = g - 1 - ah - sh
+        spread = rounding_spread(zs.poses[lo:, :3], xs.poses[lo:, :3], xs.velocities[lo:, :3], sh)
+        alpha = limited_strength(spread, self.max_rounding_m, self.strength_half)
+        a, rate = alpha[1:-1], (alpha[2:] - alpha[:-2]) / (2.0 * self.period_s)
+        z, x = _rows(zs, out_rows), _rows(xs, out_rows)
+        out = _rows(zs, out_rows)
+        out.poses = blend(z.poses, x.poses, a)
+        out.e_m = blend(z.e_m, x.e_m, a)
+        # d/dt of x_d + α(S x − x_d): the blend of the rates plus α̇ times the rounding
+        out.velocities = blend(z.velocities, x.velocities, a) + rate[:, None] * (z.poses - x.poses)
+        out.e_velocity_m_s = blend(z.e_velocity_m_s, x.e_velocity_m_s, a) + rate * (z.e_m - x.e_m)
+        out.t_s = zs.t_s[g + g: g + g + n]  # the clock of the rows that came in: the output is lead_s later
+        moving = np.any(out.velocities != 0.0, axis=1) | (out.e_velocity_m_s != 0.0)
+        self.samples += int(moving.sum())
+        self.alpha_sum += float(a[moving].sum())
+        self.limited += int((a[moving] < 1.0).sum())
+        if ends_at_rest:  # the rows held are the rest pose: the next motion starts from it afresh
+            self.reset()
+        else:
+            self._shaped = _rows(zs, slice(len(zs) - 2 * g, None))
+            self._delayed = _rows(xs, slice(len(xs) - 2 * g, None))
+        return out
+
+
+def _before(block: SetpointBlock, k: int, period_s: float) -> SetpointBlock:
+    """k samples at rest on the first sample of block, on the grid before it."""
+    first = _rows(block, slice(0, 1))
+    rep = SetpointBlock(**{n: np.repeat(getattr(first, n), k, axis=0) for n in _FIELDS})
+    rep.t_s = first.t_s[0] - period_s * np.arange(k, 0, -1)
+    for name in ("velocities", "e_velocity_m_s", "path_rate", "path_accel", "path_jerk"):
+        getattr(rep, name)[...] = 0.0
+    return rep
+
+
 class InputShaper:
     """A planner sink that shapes the platform trajectory and E, then hands each block to `sink`.
 
@@ -273,7 +414,7 @@ class InputShaper:
     """
 
     def __init__(self, sink, period_s: float, kind: str = "none", modes=None, min_freq_hz: float = MIN_FREQ_HZ,
-                 compensate: bool = False):
+                 compensate: bool = False, max_rounding_m: float | None = None):
         self.sink = sink
         self.period_s = float(period_s)
         self.min_freq_hz = float(min_freq_hz)
@@ -288,7 +429,9 @@ class InputShaper:
         self._moving = False  # the history holds motion: the shaped output is not yet at rest
         self._fixed = None  # (amplitudes, times) (1, 6, n) of fixed modes
         self._keep = 1  # rows of history kept
-        self.configure(kind, modes, compensate)
+        self.max_rounding_m: float | None = None  # the rounding limit (the module text); None: full shaping
+        self._limit: _RoundingLimit | None = None
+        self.configure(kind, modes, compensate, max_rounding_m)
 
     # --- settings ---------------------------------------------------------------------------------------
 
@@ -297,9 +440,11 @@ class InputShaper:
         """True when everything handed in has been handed on and the output rests on the last input pose."""
         return not self._moving
 
-    def configure(self, kind: str, modes=None, compensate: bool = False) -> None:
-        """Use shaper `kind` with `modes` for the samples from now on, smoothing-compensated if `compensate`;
-        only at rest."""
+    def configure(self, kind: str, modes=None, compensate: bool = False, max_rounding_m: float | None = None) -> None:
+        """Use shaper `kind` with `modes` for the samples from now on, smoothing-compensated if `compensate`,
+        its rounding limited to max_rounding_m (m; None: full shaping); only at rest."""
+        if max_rounding_m is not None and not max_rounding_m > 0:
+            raise ValueError(f"max_rounding_m must be positive or None, got {max_rounding_m!r}")
         if kind not in KINDS:
             raise ValueError(f"unknown shaper kind {kind!r}; expected one of {', '.join(KINDS)}")
         if kind != "none" and modes is None:
@@ -314,7 +459,11 @@ class InputShaper:
         lowest = getattr(modes, "lowest_freq_hz", None)  # a pose-following source's own lower bound (ModeMap)
         self._floor_hz = max(self.min_freq_hz, float(lowest)) if lowest is not None else self.min_freq_hz
         self._d_s = self._largest_centroid() if kind != "none" else 0.0
-        self.delay_s = self._d_s * (2.0 if self.compensate else 1.0)
+        self._shaped_delay_s = self._d_s * (2.0 if self.compensate else 1.0)  # S's (F's) delay behind the plan
+        self.max_rounding_m = None if kind == "none" or max_rounding_m is None else float(max_rounding_m)
+        self._limit = None if self.max_rounding_m is None else \
+            _RoundingLimit(self.max_rounding_m, self.period_s, self._shaped_delay_s)
+        self.delay_s = self._shaped_delay_s + (self._limit.lead_s if self._limit else 0.0)
         if isinstance(modes, FixedModes):
             self._fixed = self._final(*self._centred(*impulses(kind, *self.modes_at(np.zeros((1, 6))))))
         self._keep = self._history_rows() if kind != "none" else 1
@@ -323,6 +472,8 @@ class InputShaper:
         """Forget the history (a new planner after a stop: the stream restarts where the platform is)."""
         self._history = None
         self._moving = False
+        if self._limit is not None:
+            self._limit.reset()
 
     # --- the sink ---------------------------------------------------------------------------------------
 
@@ -350,10 +501,14 @@ class InputShaper:
         parts = [self._history, block]
         if ends_at_rest:
             tail = int(math.ceil(self._impulses(block.poses[-1:])[1][0].max() / self.period_s)) + 1
+            if self._limit is not None:
+                tail += self._limit.lead  # the limit's look-ahead drains onto the rest pose too
             parts.append(_hold(block, tail, self.period_s))
         buf = SetpointBlock.concatenate(parts)
         h = len(self._history)
         out = self._shape(buf, h)
+        if self._limit is not None:
+            out = self._limit(out, self._delayed(buf, h), ends_at_rest)
         out.t_s = out.t_s + self.tail_s
         if ends_at_rest:
             self.tail_s += (len(buf) - h - n) * self.period_s
@@ -411,6 +566,20 @@ class InputShaper:
             shape = (poses.shape[0],) + self._fixed[0].shape[1:]
             return np.broadcast_to(self._fixed[0], shape), np.broadcast_to(self._fixed[1], shape)
         return self._final(*self._centred(*impulses(self.kind, *self.modes_at(poses))))
+
+    def _delayed(self, buf: SetpointBlock, h: int) -> SetpointBlock:
+        """Rows h.. of buf delayed by the shaped stream's delay (d, 2d compensated): the plan where the shaper
+        would put it if it did not round it (poses, velocities and E; the rest as in buf)."""
+        pos = np.clip(np.arange(h, len(buf)) - self._shaped_delay_s / self.period_s, 0.0, len(buf) - 1)
+        i0 = np.floor(pos).astype(np.int64)
+        frac = pos - i0
+        i1 = np.minimum(i0 + 1, len(buf) - 1)
+        out = _rows(buf, slice(h, None))
+        for name in ("poses", "velocities", "e_m", "e_velocity_m_s"):
+            x = getattr(buf, name)
+            f = frac.reshape((-1,) + (1,) * (x.ndim - 1))
+            setattr(out, name, x[i0] + f * (x[i1] - x[i0]))
+        return out
 
     def _shape(self, buf: SetpointBlock, h: int) -> SetpointBlock:
         """Rows h.. of buf shaped, reaching back into rows 0..h−1 (the history)."""

@@ -1,0 +1,299 @@
+"""The input shaper's rounding limit (motion/input_shaper.py, "The rounding limit"): the blend of the shaped
+stream and the delayed plan, exact at both ends of its strength; the stream still ends at rest on the commanded
+pose; E in step on a line; the strength rule against a brute-force grid; and on a planned U-turn, less rounding
+than the full shaper with less residual vibration of an lsim mode than the unshaped command."""
+
+import contextlib
+import dataclasses
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import signal
+
+import cdpr_printer.motion.input_shaper as input_shaper
+from cdpr_printer.config.loader import parse_machine
+from cdpr_printer.errors import ConfigError, GCodeError
+from cdpr_printer.motion.input_shaper import FixedModes, InputShaper, blend, limited_strength, rounding_spread
+from cdpr_printer.motion.trajectory import LINE, SetpointBlock
+from cdpr_printer.twin.metrics import contour_errors, high_pass
+
+sys.path.insert(0, str(Path(__file__).parent))
+from machines import run_gcode  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+PERIOD = 0.004
+MODES = FixedModes.of((15.0, 18.0, 18.0, 30.0, 33.0, 45.0), 0.02)
+FIELDS = tuple(SetpointBlock.__dataclass_fields__)
+
+
+def zigzag_block(corners, speed=0.05, n_rest=10):
+    """Rest, then straight legs at constant speed between the corner points (N, 2) in x, y, then rest: a
+    piecewise-linear path with a kink at each corner, sampled on the grid; E at 0.033 per mm of travel."""
+    pts = np.concatenate([[[0.0, 0.0]], np.asarray(corners, dtype=float)])
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    s_knots = np.concatenate([[0.0], np.cumsum(seg)])
+    n_move = int(math.ceil(s_knots[-1] / speed / PERIOD))
+    n = n_rest + n_move + n_rest
+    t = np.arange(n) * PERIOD
+    s = np.clip((t - n_rest * PERIOD) * speed, 0.0, s_knots[-1])
+    xy = np.stack([np.interp(s, s_knots, pts[:, j]) for j in range(2)], axis=1)
+    poses = np.zeros((n, 6))
+    poses[:, :2] = xy
+    poses[:, 2] = 0.3
+    vel = np.gradient(poses, PERIOD, axis=0)
+    vel[:n_rest] = 0.0
+    vel[-n_rest:] = 0.0
+    e = 0.001 + 33.0 * s * 1e-3
+    ev = np.gradient(e, PERIOD)
+    return SetpointBlock(t_s=t, poses=poses, velocities=vel, e_m=e, e_velocity_m_s=ev, line_no=np.arange(n),
+                         offset=np.arange(n), path_rate=np.linalg.norm(vel[:, :3], axis=1), path_accel=np.zeros(n),
+                         path_jerk=np.zeros(n), segment=np.zeros(n, int), kind=np.full(n, LINE))
+
+
+def split(block, cuts):
+    edges = [0, *sorted(set(c for c in cuts if 0 < c < len(block))), len(block)]
+    return [SetpointBlock(**{n: getattr(block, n)[a:b] for n in FIELDS})
+            for a, b in zip(edges, edges[1:], strict=False)]
+
+
+def shape(blocks, kind="mzv", modes=MODES, **kw):
+    out = []
+    sh = InputShaper(out.append, PERIOD, kind, modes, **kw)
+    for b in blocks:
+        sh(b)
+    return SetpointBlock.concatenate(out), sh
+
+
+@contextlib.contextmanager
+def forced_strength(alpha):
+    """The rounding limit with its strength α forced to a constant (None: as computed)."""
+    real = input_shaper.limited_strength
+    if alpha is not None:
+        input_shaper.limited_strength = lambda *args: np.full_like(real(*args), alpha)
+    try:
+        yield
+    finally:
+        input_shaper.limited_strength = real
+
+
+corners = st.lists(st.tuples(st.floats(-0.01, 0.01), st.floats(-0.01, 0.01)), min_size=1, max_size=5).filter(
+    lambda pts: np.linalg.norm(np.diff(np.concatenate([[[0.0, 0.0]], pts]), axis=0), axis=1).min() > 1e-3)
+
+
+@settings(max_examples=25, deadline=None)
+@given(corners, st.lists(st.integers(1, 400), max_size=4), st.sampled_from(["zv", "mzv", "ei"]), st.booleans())
+def test_with_full_strength_the_output_is_the_full_shaper_bit_for_bit_later(pts, cuts, kind, compensate):
+    block = zigzag_block(pts)
+    full, sh_full = shape(split(block, cuts), kind, compensate=compensate)
+    with forced_strength(1.0):
+        limited, sh = shape(split(block, cuts), kind, compensate=compensate, max_rounding_m=1e-6)
+    g = sh._limit.lead
+    assert sh.delay_s == pytest.approx(sh_full.delay_s + g * PERIOD, abs=1e-15)
+    # blocks at rest before the motion pass through alike (p rows); from the motion on, the full shaper's
+    # stream g samples later, the same values bit for bit, with g samples at rest on the first pose before it
+    p = 0
+    for part in split(block, cuts):
+        if part.velocities.any() or np.any(part.poses != block.poses[0]):
+            break
+        p += len(part)
+    for name in ("poses", "velocities", "e_m", "e_velocity_m_s", "line_no", "segment"):
+        a, b = getattr(limited, name), getattr(full, name)
+        assert np.array_equal(a[:p], b[:p]) and np.array_equal(a[p + g:], b[p:]), name
+    assert np.array_equal(limited.poses[p:p + g], np.repeat(block.poses[:1], g, axis=0))
+    assert not limited.velocities[p:p + g].any()
+    assert np.all(np.diff(limited.t_s) > 0) and len(limited) == len(full) + g
+
+
+@settings(max_examples=25, deadline=None)
+@given(corners, st.lists(st.integers(1, 400), max_size=4), st.booleans())
+def test_with_zero_strength_the_output_is_the_delayed_plan(pts, cuts, compensate):
+    block = zigzag_block(pts)
+    with forced_strength(0.0):
+        out, sh = shape(split(block, cuts), "mzv", compensate=compensate, max_rounding_m=1e-6)
+    # the plan, delayed by the whole delay (the shaper's and the limit's look-ahead), linearly interpolated
+    t_out = np.arange(len(out)) * PERIOD
+    for j in range(6):
+        expect = np.interp(t_out - sh.delay_s, block.t_s, block.poses[:, j])
+        assert np.abs(out.poses[:, j] - expect).max() < 1e-15 + 1e-12 * np.abs(expect).max()
+    assert np.abs(out.e_m - np.interp(t_out - sh.delay_s, block.t_s, block.e_m)).max() < 1e-15
+
+
+@settings(max_examples=30, deadline=None)
+@given(corners, st.lists(st.integers(1, 400), max_size=4), st.sampled_from(["zv", "mzv", "ei"]), st.booleans(),
+       st.floats(0.2e-6, 50e-6))
+def test_the_limited_stream_ends_at_rest_exactly_on_the_commanded_pose(pts, cuts, kind, compensate, limit_m):
+    block = zigzag_block(pts)
+    out, sh = shape(split(block, cuts), kind, compensate=compensate, max_rounding_m=limit_m)
+    assert np.array_equal(out.poses[-1], block.poses[-1]) and not out.velocities[-1].any()
+    assert out.e_m[-1] == block.e_m[-1] and out.e_velocity_m_s[-1] == 0.0
+    assert sh.at_rest and abs(sh.tail_s - (len(out) - len(block)) * PERIOD) < 1e-12
+    assert np.all(np.diff(out.t_s) > 0)
+    # the strength was limited somewhere: every zigzag corner is rounded by more than 0.2 µm
+    assert sh._limit.limited > 0 and 0.0 < sh._limit.alpha_sum < sh._limit.samples
+
+
+def test_blend_is_exact_at_both_ends_and_continuous():
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=(50, 6)), rng.normal(size=(50, 6))
+    assert np.array_equal(blend(a, b, np.ones(50)), a) and np.array_equal(blend(a, b, np.zeros(50)), b)
+    alpha = np.linspace(0.0, 1.0, 50)
+    got = blend(a, b, alpha)
+    assert np.abs(got - (b + alpha[:, None] * (a - b))).max() < 1e-15 * 10
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(0.0, 1e-4), min_size=1, max_size=30), st.floats(1e-7, 1e-4))
+def test_the_strength_is_the_largest_that_keeps_the_rounding_within_the_limit(spreads, limit):
+    # brute force: on a grid of α in [0, 1] the largest α with α·spread ≤ limit (half = 0: no averaging)
+    spread = np.array(spreads)
+    grid = np.linspace(0.0, 1.0, 100001)
+    got = limited_strength(spread, limit, 0)
+    for s, a in zip(spread, got, strict=True):
+        best = grid[grid * s <= limit].max()
+        assert best <= a <= best + 1e-5
+        assert a * s <= limit * (1 + 1e-12)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(0, 2 ** 32 - 1), st.tuples(*[st.floats(-1e-3, 1e-3)] * 3))
+def test_the_spread_ignores_a_constant_offset_and_shifts_along_the_path(seed, offset):
+    # on a straight stretch (one direction, any speeds), a constant rounding and one along the path have none
+    rng = np.random.default_rng(seed)
+    n, half = 40, 4
+    u = rng.normal(size=3)
+    u /= np.linalg.norm(u)
+    v = rng.uniform(0.01, 0.1, size=n)[:, None] * u
+    delayed = np.cumsum(v, axis=0) * PERIOD
+    across = rng.normal(size=(n, 3)) * 1e-6
+    across -= (across @ u)[:, None] * u
+    along = rng.normal(size=n)[:, None] * u * 1e-5
+    base = rounding_spread(delayed + across, delayed, v, half)
+    moved = rounding_spread(delayed + across + along + np.array(offset), delayed, v, half)
+    assert np.allclose(moved, base, rtol=1e-7, atol=1e-13)
+    assert np.all(rounding_spread(delayed + along + np.array(offset), delayed, v, half) < 1e-10)  # cancellation
+    # the spread of a rounding is its RMS about the window mean: brute force for one row
+    k = 10
+    w = across[k - half:k + half + 1]
+    assert base[k - half] == pytest.approx(math.sqrt(np.mean(np.sum((w - w.mean(axis=0)) ** 2, axis=1))), rel=1e-9)
+
+
+def test_e_stays_in_step_with_the_tip_on_a_straight_line_with_speed_changes():
+    # a line along (3, 4, 0)/5 at speeds changing with time: the shaped and the delayed tips lie on the line
+    # at (generally different) path parameters; the blend keeps the tip on it and E ∝ the distance travelled
+    n = 600
+    t = np.arange(n) * PERIOD
+    speed = np.where((t > 0.2) & (t < 2.2), 0.03 + 0.02 * np.sin(7 * t) ** 2, 0.0)
+    s = np.cumsum(speed) * PERIOD
+    u = np.array([0.6, 0.8, 0.0])
+    poses = np.zeros((n, 6))
+    poses[:, :3] = np.array([0.01, -0.02, 0.3]) + s[:, None] * u
+    vel = np.zeros((n, 6))
+    vel[:, :3] = speed[:, None] * u
+    e = 0.002 + 0.033 * s
+    block = SetpointBlock(t_s=t, poses=poses, velocities=vel, e_m=e, e_velocity_m_s=0.033 * speed,
+                          line_no=np.arange(n), offset=np.arange(n), path_rate=speed, path_accel=np.zeros(n),
+                          path_jerk=np.zeros(n), segment=np.zeros(n, int), kind=np.full(n, LINE))
+    modes = FixedModes.of(16.0, 0.05)  # equal x, y, z modes: the shaped E follows the shaped tip on a line
+    for alpha in (None, 0.0, 0.37, 1.0):
+        with forced_strength(alpha):
+            out, _ = shape([block], "mzv", modes, max_rounding_m=1e-6)
+        rel = out.poses[:, :3] - poses[0, :3]
+        along = rel @ u
+        assert np.abs(rel - along[:, None] * u).max() < 1e-15  # on the line
+        assert np.abs((out.e_m - 0.002) - 0.033 * along).max() < 1e-15  # E in step
+        assert out.e_m[-1] == e[-1]
+
+
+UTURN = ("G90\nM83\nG1 X0 Y0 F6000\nM400\nG1 X20 Y0 E0.66 F3000\nG1 X20 Y0.45 E0.015\nG1 X0 Y0.45 E0.66\n"
+         "G1 X0 Y0.9 E0.015\nG1 X20 Y0.9 E0.66\nM400\n")
+
+
+def _residual_vibration(cmd: np.ndarray, freq_hz: float, zeta: float) -> float:
+    """The free vibration a mode (x'' + 2ζωx' + ω²x = ω²u, scipy.signal.lsim) is left with when the command
+    cmd (N, 2), sampled at PERIOD and held, has come to rest: the RMS of its distance from the rest pose over
+    the 0.4 s after the command's last change (Singer & Seering's measure of a shaper, summed over the moves)."""
+    w = 2 * math.pi * freq_hz
+    mode = signal.lti([w * w], [1, 2 * zeta * w, w * w])
+    moving = np.flatnonzero(np.any(cmd != cmd[-1], axis=1))
+    end = moving[-1] + 1
+    padded = np.concatenate([cmd, np.repeat(cmd[-1:], end + 100 - len(cmd), axis=0)]) if end + 100 > len(cmd) \
+        else cmd
+    t = np.arange(len(padded)) * PERIOD
+    y = np.stack([signal.lsim(mode, padded[:, j], t, interp=False)[1] for j in range(2)], axis=1)
+    after = slice(end, end + 100)
+    return float(np.sqrt(np.mean(np.sum((y[after] - padded[-1]) ** 2, axis=1))))
+
+
+def test_on_a_planned_u_turn_the_limit_rounds_less_than_the_full_shaper_and_rings_less_than_none():
+    _, raw, _, _ = run_gcode(UTURN)
+    modes = FixedModes.of(15.0, 0.02)
+    full, sh_full = shape([raw], "mzv", modes)
+    limited, sh = shape([raw], "mzv", modes, max_rounding_m=2e-6)
+    assert 0.0 < sh._limit.alpha_sum / sh._limit.samples < 1.0
+
+    def rounding(out, delay_s):
+        """The high-passed 3-D distance (µm RMS) of out's positions to the planned path."""
+        t = np.arange(len(out)) * PERIOD
+        idx = np.clip(np.searchsorted(raw.t_s, t - delay_s), 0, len(raw) - 1)
+        c = contour_errors(out.poses[:, :3], idx, raw.poses[:, :3])
+        hp, valid = high_pass(t, c, edge_s=0.1)
+        return math.sqrt(np.mean(np.sum(hp[valid] ** 2, axis=1))) * 1e6
+
+    r_full, r_lim = rounding(full, sh_full.delay_s), rounding(limited, sh.delay_s)
+    assert r_lim < 0.5 * r_full  # the limit removes most of the U-turns' rounding
+    # the mode's residual vibration after the last stop: the plan alone, delayed alike, rings most
+    t = np.arange(len(limited)) * PERIOD
+    none = np.stack([np.interp(t - sh.delay_s, raw.t_s, raw.poses[:, j]) for j in range(2)], axis=1)
+    v = {name: _residual_vibration(x, 15.0, 0.02) for name, x in
+         (("none", none), ("limited", limited.poses[:, :2]), ("full", full.poses[:, :2]))}
+    assert v["full"] < v["limited"] < v["none"]
+    assert v["full"] < 0.05 * v["none"]  # the check can fail: MZV at the mode leaves almost none
+
+
+def test_max_rounding_option_and_set_input_shaper(tmp_path):
+    text = (ROOT / "machine.cfg").read_text()
+    from cdpr_printer.config.writer import update_text
+
+    m = parse_machine(update_text(text, {"input_shaper.type": "mzv", "input_shaper.max_rounding": 2.5}, "m.cfg"),
+                      "m.cfg", "init_x")
+    assert m.input_shaper.max_rounding_m == pytest.approx(2.5e-6)
+    m = parse_machine(update_text(text, {"input_shaper.max_rounding": "none"}, "m.cfg"), "m.cfg", "init_x")
+    assert m.input_shaper.max_rounding_m is None
+    for bad in (0, -1, "loose", True):
+        with pytest.raises(ConfigError, match="max_rounding"):
+            parse_machine(update_text(text, {"input_shaper.max_rounding": bad}, "m.cfg"), "m.cfg", "init_x")
+    from test_print import MACHINE
+
+    from cdpr_printer.config.machine import InputShaperConfig
+    from cdpr_printer.launch import make_host
+
+    h = make_host(dataclasses.replace(MACHINE, input_shaper=InputShaperConfig("mzv", (20.0,) * 6, (0.1,) * 6)),
+                  tmp_path)
+    h.start()
+    said = []
+    h.respond_fn = said.append
+    try:
+        h.run_line("G28")
+        h.run_line("SET_INPUT_SHAPER MAX_ROUNDING=3")
+        assert h.shaper.max_rounding_m == pytest.approx(3e-6) and said[-1].endswith("; rounding limited to 3 µm")
+        assert h.shaper.delay_s == pytest.approx(h.shaper._shaped_delay_s + h.shaper._limit.lead_s)
+        h.run_line("G1 X10 Y5 F3000")
+        h.run_line("G1 X10 Y5.45")
+        h.run_line("G1 X0 Y5.45")
+        h.flush()
+        assert np.allclose(h._tip_of(h.pose), h.planner.position, atol=1e-12)  # ended on the commanded pose
+        assert h.shaper._limit.limited > 0  # the U-turn was followed more closely than the full shaper would
+        h.run_line("SET_INPUT_SHAPER MAX_ROUNDING=NONE")
+        assert h.shaper.max_rounding_m is None and "rounding" not in said[-1]
+        assert h.shaper.delay_s == pytest.approx(h.shaper._shaped_delay_s)
+        with pytest.raises(GCodeError, match="MAX_ROUNDING=0 must be a rounding in µm > 0, or NONE"):
+            h.run_line("SET_INPUT_SHAPER MAX_ROUNDING=0")
+        with pytest.raises(GCodeError, match="MAX_ROUNDING='loose' is not a number"):
+            h.run_line("SET_INPUT_SHAPER MAX_ROUNDING=loose")
+    finally:
+        h.close()
