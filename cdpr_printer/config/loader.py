@@ -53,7 +53,7 @@ from cdpr_printer.config.section import (
 )
 from cdpr_printer.config.yaml_lines import parse_yaml, to_plain
 from cdpr_printer.errors import ConfigError
-from cdpr_printer.units import DEG, G_PER_M, GPA, KG_MM2, MM, MM3, MS, RPM, TWO_PI
+from cdpr_printer.units import DEG, G_PER_M, GPA, KG_MM2, MM, MM3, MS, RPM, TWO_PI, UM
 
 N_CABLES = 8
 
@@ -93,13 +93,17 @@ def _per_axis(what: str, lo: float, hi: float):
 
 
 def _input_shaper(s: Section) -> InputShaperConfig:
-    """`input_shaper:` type, frequency (Hz) and damping_ratio; each may be `follow` (the pose's modes)."""
+    """`input_shaper:` type, frequency (Hz) and damping_ratio (each may be `follow`: the pose's modes),
+    compensate, and max_rounding (µm, or none: full shaping)."""
     d = InputShaperConfig()
+    rounding = scaled(UM, "a rounding in µm > 0, or none", positive=True)
     cfg = InputShaperConfig(
         kind=s.get("type", choice("none", "zv", "mzv", "ei"), d.kind),
         freq_hz=s.get("frequency", _per_axis("a frequency in Hz within [5, 500]", 5.0, 500.0), d.freq_hz),
         damping=s.get("damping_ratio", _per_axis("a damping ratio within [0, 0.5]", 0.0, 0.5), d.damping),
         compensate=s.get("compensate", boolean, d.compensate),
+        max_rounding_m=s.get("max_rounding", lambda v, where: None if v == "none" else rounding(v, where),
+                             d.max_rounding_m),
     )
     s.done()
     return cfg

@@ -1,7 +1,7 @@
 """The host's input shaper: machine.cfg `input_shaper:` to a shaper on the planner's sink, and SET_INPUT_SHAPER.
 
     ShaperSettings.of(config: InputShaperConfig)   kind, freq_hz (6,), damping (6,), follow_freq, follow_damping,
-                                                   compensate
+                                                   compensate, max_rounding_m
         .modes(machine, cache) -> ModeSource | None   FixedModes, or the pose-following ModeMap (model/modes.py)
     ShaperControl(machine, sink, flush, respond)   machine.cfg's shaper (.shaper) in front of a planner sink
         .register(gcode)   SET_INPUT_SHAPER on a G-code registry; .settings
@@ -27,10 +27,11 @@ from cdpr_printer.motion.input_shaper import (
     InputShaper,
     OverrideModes,
 )
+from cdpr_printer.units import UM
 
 HELP = ("Set or report the input shaper: SHAPER_TYPE=none|zv|mzv|ei, SHAPER_FREQ_X= _Y= _Z= _A= _B= _C= (Hz), "
         "DAMPING_RATIO_X= … _C=, FOLLOW=1 (the platform's modes along the path) or 0, COMPENSATE=1 (compensate the "
-        "shaper's smoothing) or 0; after the queued moves")
+        "shaper's smoothing) or 0, MAX_ROUNDING= (µm: limit the shaper's rounding) or NONE; after the queued moves")
 FREQ_RANGE_HZ = (MIN_FREQ_HZ, 500.0)  # as machine.cfg accepts (config/loader.py)
 _DEFAULT = InputShaperConfig()
 
@@ -45,11 +46,12 @@ class ShaperSettings:
     follow_freq: bool
     follow_damping: bool
     compensate: bool = False
+    max_rounding_m: float | None = None
 
     @classmethod
     def of(cls, cfg: InputShaperConfig) -> ShaperSettings:
         return cls(cfg.kind, cfg.freq_hz or _DEFAULT.freq_hz, cfg.damping or _DEFAULT.damping,
-                   cfg.freq_hz is None, cfg.damping is None, cfg.compensate)
+                   cfg.freq_hz is None, cfg.damping is None, cfg.compensate, cfg.max_rounding_m)
 
     def modes(self, machine, cache: dict):
         """The ModeSource of these settings (None for `none`); the pose-following map is built once into
@@ -73,7 +75,8 @@ class ShaperSettings:
         z = "following the modes" if self.follow_damping else " ".join(
             f"{a}={x:g}" for a, x in zip(AXES, self.damping, strict=True))
         comp = "; smoothing compensated" if self.compensate else ""
-        return f"input shaper: {self.kind}; frequency (Hz) {f}; damping ratio {z}{comp}"
+        rounding = "" if self.max_rounding_m is None else f"; rounding limited to {self.max_rounding_m / UM:g} µm"
+        return f"input shaper: {self.kind}; frequency (Hz) {f}; damping ratio {z}{comp}{rounding}"
 
 
 class ShaperControl:
@@ -88,7 +91,8 @@ class ShaperControl:
         self.settings = ShaperSettings.of(machine.input_shaper)
         self.cache: dict = {}  # the pose-following mode map, built once
         self.shaper = InputShaper(sink, machine.bus.period_s, self.settings.kind,
-                                  self.settings.modes(machine, self.cache), compensate=self.settings.compensate)
+                                  self.settings.modes(machine, self.cache), compensate=self.settings.compensate,
+                                  max_rounding_m=self.settings.max_rounding_m)
         self.flush = flush
         self.respond = respond
 
@@ -97,12 +101,13 @@ class ShaperControl:
         gcode.register("SET_INPUT_SHAPER", lambda line: self.set_input_shaper(gcode, line), HELP)
 
     def set_input_shaper(self, gcode, line: GCodeLine) -> None:
-        names = {"SHAPER_TYPE", "FOLLOW", "COMPENSATE"} | {f"{p}_{a.upper()}" for p in ("SHAPER_FREQ", "DAMPING_RATIO")
-                                             for a in AXES}
+        names = {"SHAPER_TYPE", "FOLLOW", "COMPENSATE", "MAX_ROUNDING"} | {
+            f"{p}_{a.upper()}" for p in ("SHAPER_FREQ", "DAMPING_RATIO") for a in AXES}
         unknown = sorted(set(line.params) - names)
         if unknown:
             raise gcode.error(line, f"unknown parameter {unknown[0]}; takes SHAPER_TYPE, SHAPER_FREQ_X…_C, "
-                                    "DAMPING_RATIO_X…_C, FOLLOW, COMPENSATE (one shaper type for every axis)")
+                                    "DAMPING_RATIO_X…_C, FOLLOW, COMPENSATE, MAX_ROUNDING (one shaper type for "
+                                    "every axis)")
         old = self.settings
         if not line.params:
             self.respond(old.describe())
@@ -120,7 +125,8 @@ class ShaperControl:
         if compensate not in (None, 0.0, 1.0):
             raise gcode.error(line, f"COMPENSATE={compensate:g} must be 0 or 1")
         new = replace(old, kind=kind, freq_hz=freq, damping=damping,
-                      compensate=old.compensate if compensate is None else bool(compensate))
+                      compensate=old.compensate if compensate is None else bool(compensate),
+                      max_rounding_m=_max_rounding(gcode, line, old.max_rounding_m))
         if follow is not None:
             new = replace(new, follow_freq=bool(follow), follow_damping=bool(follow))
         else:  # a frequency or damping given explicitly is fixed from now on
@@ -133,9 +139,21 @@ class ShaperControl:
         except ConfigError as e:
             raise gcode.error(line, str(e)) from None
         self.flush()  # the queued moves end at rest and the shaper plays its tail
-        self.shaper.configure(new.kind, modes, new.compensate)
+        self.shaper.configure(new.kind, modes, new.compensate, new.max_rounding_m)
         self.settings = new
         self.respond(new.describe())
+
+
+def _max_rounding(gcode, line: GCodeLine, old: float | None) -> float | None:
+    """MAX_ROUNDING=<µm> (> 0, m returned) or NONE (full shaping); the old value when not given."""
+    if "MAX_ROUNDING" not in line.params:
+        return old
+    if str(line.params["MAX_ROUNDING"]).strip().lower() == "none":
+        return None
+    v = gcode.number(line, "MAX_ROUNDING")
+    if not v > 0:
+        raise gcode.error(line, f"MAX_ROUNDING={v:g} must be a rounding in µm > 0, or NONE")
+    return v * UM
 
 
 def _axis_values(gcode, line: GCodeLine, prefix: str, old: tuple, lo: float, hi: float, what: str) -> tuple:

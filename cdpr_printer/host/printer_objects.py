@@ -22,7 +22,8 @@ cable: name, length_mm, free_length_mm, tension_n, winch_angle_deg, layer, drive
 `damping_ratio_<a>`, as Klipper's SET_INPUT_SHAPER reports them (Klipper's `InputShaperParams.get_status`;
 Klipper formats them as text, here they are numbers). While they follow the platform's modes they are the
 mode the shaper uses at the pose streamed last (null before the pose is known). Ours: `shaper_type`,
-`follow_freq`, `follow_damping` (FOLLOW=1) and `delay` (s: every axis's common delay, the largest centroid).
+`follow_freq`, `follow_damping` (FOLLOW=1), `delay` (s: every axis's common delay, the largest centroid, plus the
+rounding limit's look-ahead) and `max_rounding` (µm, the rounding limit, or null).
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from cdpr_printer.bus.cia402 import state_from_statusword
 from cdpr_printer.gcode.position import tip_from_gcode
 from cdpr_printer.motion.input_shaper import AXES
 from cdpr_printer.motion.trajectory import platform_to_tip
-from cdpr_printer.units import DEG, MM
+from cdpr_printer.units import DEG, MM, UM
 
 # Klipper's names for our two heaters
 HEATER_NAMES = {"extruder": "extruder", "heater_bed": "bed"}
@@ -237,6 +238,8 @@ class PrinterObjects:
                 float(shaper.freq_hz[i])
             settings["input_shaper"][f"damping_ratio_{axis}"] = "follow" if shaper.damping is None else \
                 float(shaper.damping[i])
+        settings["input_shaper"]["max_rounding"] = "none" if shaper.max_rounding_m is None else \
+            shaper.max_rounding_m / UM
         for i, axis in enumerate("xyz"):
             settings[f"stepper_{axis}"] = {"position_min": float(lo[i]), "position_max": float(hi[i])}
         for macro in ("pause", "resume", "cancel_print"):
@@ -317,7 +320,8 @@ class PrinterObjects:
             out[f"shaper_freq_{a}"] = None if freq is None else _finite(freq[i])
             out[f"damping_ratio_{a}"] = None if damping is None else _finite(damping[i])
         out.update({"shaper_type": st.kind, "follow_freq": bool(st.follow_freq),
-                    "follow_damping": bool(st.follow_damping), "delay": _finite(host.shaper.delay_s)})
+                    "follow_damping": bool(st.follow_damping), "delay": _finite(host.shaper.delay_s),
+                    "max_rounding": None if st.max_rounding_m is None else _finite(st.max_rounding_m / UM)})
         return out
 
     def _shaper_modes(self) -> tuple:
