@@ -55,3 +55,11 @@ def test_the_cases_are_machine_cfg_edits_the_loader_checks():
         assert b.motion.max_jerk_m_s3 != pytest.approx(50.0)
     with pytest.raises(ConfigError, match="machine.cfg"):  # a refused edit: the loader's one-line message
         bench.case_machine(text, "machine.cfg", "optim", "c", "no-such-shaper", 12.0, 0.1)
+
+
+def test_max_rounding_goes_to_case_d_only():
+    text = (ROOT / "machine.cfg").read_text()
+    c, _ = bench.case_machine(text, "machine.cfg", "optim", "c", "mzv", 12.0, 0.1, max_rounding_um=2.5)
+    d, _ = bench.case_machine(text, "machine.cfg", "optim", "d", "mzv", 12.0, 0.1, max_rounding_um=2.5)
+    assert d.input_shaper.max_rounding_m == pytest.approx(2.5e-6) and d.input_shaper.freq_hz is None
+    assert c.input_shaper.max_rounding_m is None

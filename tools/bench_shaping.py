@@ -2,7 +2,8 @@
 
   python tools/bench_shaping.py [--platform init_x optim] [--cases a b c d] [--targets circle disc]
                                 [--layers N] [--shaper mzv] [--fixed-hz HZ] [--damping ZETA]
-                                [--compensate] [--quick] [--config machine.cfg] [--json FILE]
+                                [--compensate] [--max-rounding UM] [--quick] [--config machine.cfg]
+                                [--json FILE]
 
 Each run goes through the real print host on the digital twin (`twin.simulate.simulate_file`, what
 `cdpr-printer simulate` runs: planner, stream, DriveBus, simulated CAN, the twin), elastic + dynamic targets,
@@ -18,6 +19,9 @@ the nominal twin, for each platform, target and case. The cases are machine.cfg 
      damping_ratio: follow}
 
 --compensate: cases c and d with `input_shaper.compensate: true` (the smoothing-compensated shaper).
+--max-rounding UM: case d with `input_shaper.max_rounding: UM` (the shaper's rounding limit, µm; without it
+case d has machine.cfg's); the strength α it chose (its mean and the share of samples below 1, from the planner
+and the shaper alone on the same cut) is listed after the run.
 A case whose configuration the loader refuses (before the shaper is merged: c and d) is reported as
 "not available: <the loader's message>" and the others go on. Where `max_jerk: none` is refused, b–d run with
 max_jerk 1e9 mm/s³ (no limit in practice: a 2000 mm/s² ramp in 2 µs) and say so.
@@ -54,9 +58,15 @@ import numpy as np
 from cdpr_printer.config.loader import parse_machine
 from cdpr_printer.config.writer import update_text
 from cdpr_printer.errors import ConfigError
+from cdpr_printer.gcode.interpreter import FollowedHeaters, GCodeInterpreter
+from cdpr_printer.gcode.parser import read_file
+from cdpr_printer.host.input_shaping import ShaperSettings
 from cdpr_printer.host.plan import plan_file
+from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.model.preload import preload_distribution
 from cdpr_printer.model.robot import CableRobot
+from cdpr_printer.motion.input_shaper import InputShaper
+from cdpr_printer.motion.planner import Planner
 from cdpr_printer.twin.body import Twin, TwinParams
 from cdpr_printer.twin.simulate import SimulateSpec, simulate_file
 
@@ -94,7 +104,7 @@ def lowest_mode_hz(machine) -> float:
 
 
 def case_attempts(case: str, shaper: str, fixed_hz: float, damping: float,
-                  compensate: bool = False) -> list[tuple[dict, str]]:
+                  compensate: bool = False, max_rounding_um: float | None = None) -> list[tuple[dict, str]]:
     """The machine.cfg edits for a case (`config.writer` key path → value), in the order tried, each with the
     note a run on it carries: the intended one first, then (a, b) without the input_shaper section the loader may
     not know yet, and (b–d) with a finite jerk where `max_jerk: none` is refused."""
@@ -110,6 +120,8 @@ def case_attempts(case: str, shaper: str, fixed_hz: float, damping: float,
                     "input_shaper.damping_ratio": "follow"}]
     if compensate and case in "cd":
         shaping = [{**sh, "input_shaper.compensate": True} for sh in shaping]
+    if max_rounding_um is not None and case == "d":
+        shaping = [{**sh, "input_shaper.max_rounding": max_rounding_um} for sh in shaping]
     jerks = [({}, "")] if case == "a" else [
         ({"motion.max_jerk": "none"}, ""),
         ({"motion.max_jerk": NO_JERK_FALLBACK_MM_S3}, f"max_jerk {NO_JERK_FALLBACK_MM_S3:g} mm/s³ for none")]
@@ -124,11 +136,11 @@ def case_attempts(case: str, shaper: str, fixed_hz: float, damping: float,
 
 
 def case_machine(text: str, src: str, platform: str, case: str, shaper: str, fixed_hz: float, damping: float,
-                 compensate: bool = False):
+                 compensate: bool = False, max_rounding_um: float | None = None):
     """(machine, note) for the first of a case's edits the loader accepts; a ConfigError with each refusal
     when it accepts none (cases c and d until the shaper is merged)."""
     refused: list[str] = []
-    for upd, note in case_attempts(case, shaper, fixed_hz, damping, compensate):
+    for upd, note in case_attempts(case, shaper, fixed_hz, damping, compensate, max_rounding_um):
         try:
             return parse_machine(update_text(text, upd, src), src, platform), note
         except ConfigError as e:
@@ -157,10 +169,35 @@ def measure(run, target: str) -> dict:
             "slack_events": s["slack_events"], "stopped_by": s["stopped_by"]}
 
 
+def strength(machine, path: Path, layers: int | None) -> dict | None:
+    """What the rounding limit's strength α did (motion/input_shaper.py, "The rounding limit"), from the planner
+    and the shaper alone on the same file and cut (no twin: α depends on the plan only): its mean over the
+    moving samples and the share of them below 1; None without a limit."""
+    cfg = machine.input_shaper
+    if cfg.kind == "none" or cfg.max_rounding_m is None:
+        return None
+    settings = ShaperSettings.of(cfg)
+    shaper = InputShaper(lambda block: None, machine.bus.period_s, cfg.kind, settings.modes(machine, {}),
+                         compensate=cfg.compensate, max_rounding_m=cfg.max_rounding_m)
+    planner = Planner.of(machine, CableRobotLimits.of(CableRobot(machine)), sink=shaper, source=str(path))
+    interp = GCodeInterpreter.of(machine, planner, FollowedHeaters.of(machine), source=str(path))
+    lines, seen = [], 0
+    for line in read_file(path):
+        if line.marker == "LAYER":
+            seen += 1
+            if layers and seen > layers:
+                break
+        lines.append(line)
+    interp.run(lines)
+    lim = shaper._limit
+    return {"alpha_mean": lim.alpha_sum / max(lim.samples, 1), "alpha_below_1": lim.limited / max(lim.samples, 1)}
+
+
 def one(text, src, platform, target, case, args, fixed_hz, files) -> dict:
     row = {"platform": platform, "target": target, "case": case, "label": CASES[case]}
     try:
-        machine, note = case_machine(text, src, platform, case, args.shaper, fixed_hz, args.damping, args.compensate)
+        machine, note = case_machine(text, src, platform, case, args.shaper, fixed_hz, args.damping, args.compensate,
+                                     args.max_rounding)
     except ConfigError as e:
         return {**row, "status": f"not available: {e}"}
     row["note"] = note or None
@@ -173,6 +210,9 @@ def one(text, src, platform, target, case, args, fixed_hz, files) -> dict:
         row.update(measure(run, target))
         if target == "disc":
             row["planned_whole_file_s"] = plan_file(files[target], machine, CableRobot(machine)).print_time_s
+        alpha = strength(machine, files[target], spec.layers)
+        if alpha is not None:
+            row.update(alpha)
     except Exception as e:  # a run that fails (a limit, a fault) is a result of the case, not of the bench
         return {**row, "status": f"failed: {type(e).__name__}: {e}", "wall_s": time.perf_counter() - wall0}
     return {**row, "status": "ok", "wall_s": time.perf_counter() - wall0}
@@ -211,6 +251,8 @@ def format_row(r: dict) -> str:
         return f"{head} {r['status']}"
     whole = f"{r['planned_whole_file_s']:8.1f}" if "planned_whole_file_s" in r else f"{'-':>8}"
     fixed = f", shaper at {r['fixed_hz']:g} Hz" if "fixed_hz" in r else ""
+    if "alpha_mean" in r:
+        fixed += f", strength α mean {r['alpha_mean']:.3f}, below 1 on {100 * r['alpha_below_1']:.1f} %"
     note = f"  [{r['note']}]" if r.get("note") else ""
     return (f"{head} {r['print_time_s']:8.2f} {whole}  {r['contour_rms_um']:7.1f} {r['contour_max_um']:7.1f}  "
             f"{r['vibration_rms_um']:7.2f} {r['vibration_max_um']:7.1f}  {r['ringing_rms_um']:7.2f}  "
@@ -230,6 +272,8 @@ def main(argv=None) -> int:
                     help="case c's frequency (default: the lowest mode at the box centre, per platform)")
     ap.add_argument("--damping", type=float, default=0.1, help="case c's damping ratio (default 0.1)")
     ap.add_argument("--compensate", action="store_true", help="cases c and d smoothing-compensated")
+    ap.add_argument("--max-rounding", type=float, default=None, metavar="UM",
+                    help="case d with input_shaper.max_rounding UM (µm; default: machine.cfg's)")
     ap.add_argument("--quick", action="store_true", help="the circle and the disc's first layer")
     ap.add_argument("--config", default=str(ROOT / "machine.cfg"))
     ap.add_argument("--json", metavar="FILE", help="write the rows and the checks as JSON")
@@ -264,6 +308,7 @@ def main(argv=None) -> int:
         print(f"{c['result']:4}  {c['platform']:7} {c['target']:6} {c['check']}{detail}")
     if args.json:
         doc = {"layers": args.layers, "shaper": args.shaper, "damping": args.damping, "compensate": args.compensate,
+               "max_rounding_um": args.max_rounding,
                "rows": rows,
                "checks": checks}
         Path(args.json).write_text(json.dumps(doc, indent=1, default=_plain) + "\n")
