@@ -1,7 +1,9 @@
 """The input shaper's rounding limit (motion/input_shaper.py, "The rounding limit"): the blend of the shaped
 stream and the delayed plan, exact at both ends of its strength; the stream still ends at rest on the commanded
-pose; E in step on a line; the strength rule against a brute-force grid; and on a planned U-turn, less rounding
-than the full shaper with less residual vibration of an lsim mode than the unshaped command."""
+pose; E in step on a line; the strength rule against brute force; on a planned U-turn less rounding than the full
+shaper; and on the twin's solid-infill U-turns less vibration than both the unshaped plan and the full shaper.
+(An lsim of a bare second-order mode, with no inertial targets, rings as much after the U-turns with the limit as
+without any shaper: that check is the twin's, whose drives get the host's inertial targets.)"""
 
 import contextlib
 import dataclasses
@@ -13,12 +15,18 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy import signal
 
 import cdpr_printer.motion.input_shaper as input_shaper
 from cdpr_printer.config.loader import parse_machine
 from cdpr_printer.errors import ConfigError, GCodeError
-from cdpr_printer.motion.input_shaper import FixedModes, InputShaper, blend, limited_strength, rounding_spread
+from cdpr_printer.motion.input_shaper import (
+    FixedModes,
+    InputShaper,
+    blend,
+    limited_strength,
+    raw_strength,
+    rounding_spread,
+)
 from cdpr_printer.motion.trajectory import LINE, SetpointBlock
 from cdpr_printer.twin.metrics import contour_errors, high_pass
 
@@ -123,9 +131,16 @@ def test_with_zero_strength_the_output_is_the_delayed_plan(pts, cuts, compensate
     assert np.abs(out.e_m - np.interp(t_out - sh.delay_s, block.t_s, block.e_m)).max() < 1e-15
 
 
+def turns(pts) -> bool:
+    """The zigzag from the origin through pts turns by more than 30° somewhere."""
+    d = np.diff(np.concatenate([[[0.0, 0.0]], pts]), axis=0)
+    u = d / np.linalg.norm(d, axis=1)[:, None]
+    return bool(np.any(np.einsum("ij,ij->i", u[1:], u[:-1]) < math.cos(math.radians(30))))
+
+
 @settings(max_examples=30, deadline=None)
-@given(corners, st.lists(st.integers(1, 400), max_size=4), st.sampled_from(["zv", "mzv", "ei"]), st.booleans(),
-       st.floats(0.2e-6, 50e-6))
+@given(corners.filter(turns), st.lists(st.integers(1, 400), max_size=4), st.sampled_from(["zv", "mzv", "ei"]),
+       st.booleans(), st.floats(0.2e-6, 5e-6))
 def test_the_limited_stream_ends_at_rest_exactly_on_the_commanded_pose(pts, cuts, kind, compensate, limit_m):
     block = zigzag_block(pts)
     out, sh = shape(split(block, cuts), kind, compensate=compensate, max_rounding_m=limit_m)
@@ -133,7 +148,7 @@ def test_the_limited_stream_ends_at_rest_exactly_on_the_commanded_pose(pts, cuts
     assert out.e_m[-1] == block.e_m[-1] and out.e_velocity_m_s[-1] == 0.0
     assert sh.at_rest and abs(sh.tail_s - (len(out) - len(block)) * PERIOD) < 1e-12
     assert np.all(np.diff(out.t_s) > 0)
-    # the strength was limited somewhere: every zigzag corner is rounded by more than 0.2 µm
+    # the strength was limited somewhere: a corner of more than 30° at 50 mm/s is rounded by more than 5 µm
     assert sh._limit.limited > 0 and 0.0 < sh._limit.alpha_sum < sh._limit.samples
 
 
@@ -148,15 +163,34 @@ def test_blend_is_exact_at_both_ends_and_continuous():
 
 @settings(max_examples=200, deadline=None)
 @given(st.lists(st.floats(0.0, 1e-4), min_size=1, max_size=30), st.floats(1e-7, 1e-4))
-def test_the_strength_is_the_largest_that_keeps_the_rounding_within_the_limit(spreads, limit):
-    # brute force: on a grid of α in [0, 1] the largest α with α·spread ≤ limit (half = 0: no averaging)
+def test_the_raw_strength_is_the_largest_that_keeps_the_rounding_within_the_limit(spreads, limit):
+    # brute force: on a grid of α in [0, 1] the largest α with α·spread ≤ limit
     spread = np.array(spreads)
     grid = np.linspace(0.0, 1.0, 100001)
-    got = limited_strength(spread, limit, 0)
+    got = raw_strength(spread, limit)
     for s, a in zip(spread, got, strict=True):
         best = grid[grid * s <= limit].max()
         assert best <= a <= best + 1e-5
         assert a * s <= limit * (1 + 1e-12)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(0.0, 1.0), min_size=12, max_size=60), st.integers(0, 4), st.integers(0, 4),
+       st.integers(0, 2))
+def test_the_strength_is_the_least_raw_one_about_each_row_then_averaged(raw, back, ahead, half):
+    # brute force: the least over rows k − back .. k + ahead, then the mean over ±half of those
+    raw = np.array(raw)
+    if len(raw) <= back + ahead + 2 * half:
+        return
+    got = limited_strength(raw, back, ahead, half)
+    least = np.array([raw[k - back:k + ahead + 1].min() for k in range(back, len(raw) - ahead)])
+    expect = np.array([least[i - half:i + half + 1].mean() for i in range(half, len(least) - half)])
+    assert got.shape == expect.shape and np.allclose(got, expect, rtol=0, atol=1e-15)
+    # never above the raw strength of its own row: the rounding stays within the limit where α is held
+    assert np.all(got <= raw[back + half:len(raw) - ahead - half] + 1e-15) or half > 0
+    assert np.all((got >= 0) & (got <= 1))
+    if np.all(raw == 1.0):
+        assert np.all(got == 1.0)  # exactly: full shaping where nothing is limited
 
 
 @settings(max_examples=100, deadline=None)
@@ -213,27 +247,11 @@ UTURN = ("G90\nM83\nG1 X0 Y0 F6000\nM400\nG1 X20 Y0 E0.66 F3000\nG1 X20 Y0.45 E0
          "G1 X0 Y0.9 E0.015\nG1 X20 Y0.9 E0.66\nM400\n")
 
 
-def _residual_vibration(cmd: np.ndarray, freq_hz: float, zeta: float) -> float:
-    """The free vibration a mode (x'' + 2ζωx' + ω²x = ω²u, scipy.signal.lsim) is left with when the command
-    cmd (N, 2), sampled at PERIOD and held, has come to rest: the RMS of its distance from the rest pose over
-    the 0.4 s after the command's last change (Singer & Seering's measure of a shaper, summed over the moves)."""
-    w = 2 * math.pi * freq_hz
-    mode = signal.lti([w * w], [1, 2 * zeta * w, w * w])
-    moving = np.flatnonzero(np.any(cmd != cmd[-1], axis=1))
-    end = moving[-1] + 1
-    padded = np.concatenate([cmd, np.repeat(cmd[-1:], end + 100 - len(cmd), axis=0)]) if end + 100 > len(cmd) \
-        else cmd
-    t = np.arange(len(padded)) * PERIOD
-    y = np.stack([signal.lsim(mode, padded[:, j], t, interp=False)[1] for j in range(2)], axis=1)
-    after = slice(end, end + 100)
-    return float(np.sqrt(np.mean(np.sum((y[after] - padded[-1]) ** 2, axis=1))))
-
-
-def test_on_a_planned_u_turn_the_limit_rounds_less_than_the_full_shaper_and_rings_less_than_none():
+def test_on_a_planned_u_turn_the_limit_rounds_less_than_the_full_shaper():
     _, raw, _, _ = run_gcode(UTURN)
     modes = FixedModes.of(15.0, 0.02)
     full, sh_full = shape([raw], "mzv", modes)
-    limited, sh = shape([raw], "mzv", modes, max_rounding_m=2e-6)
+    limited, sh = shape([raw], "mzv", modes, max_rounding_m=3e-6)
     assert 0.0 < sh._limit.alpha_sum / sh._limit.samples < 1.0
 
     def rounding(out, delay_s):
@@ -244,15 +262,41 @@ def test_on_a_planned_u_turn_the_limit_rounds_less_than_the_full_shaper_and_ring
         hp, valid = high_pass(t, c, edge_s=0.1)
         return math.sqrt(np.mean(np.sum(hp[valid] ** 2, axis=1))) * 1e6
 
-    r_full, r_lim = rounding(full, sh_full.delay_s), rounding(limited, sh.delay_s)
-    assert r_lim < 0.5 * r_full  # the limit removes most of the U-turns' rounding
-    # the mode's residual vibration after the last stop: the plan alone, delayed alike, rings most
-    t = np.arange(len(limited)) * PERIOD
-    none = np.stack([np.interp(t - sh.delay_s, raw.t_s, raw.poses[:, j]) for j in range(2)], axis=1)
-    v = {name: _residual_vibration(x, 15.0, 0.02) for name, x in
-         (("none", none), ("limited", limited.poses[:, :2]), ("full", full.poses[:, :2]))}
-    assert v["full"] < v["limited"] < v["none"]
-    assert v["full"] < 0.05 * v["none"]  # the check can fail: MZV at the mode leaves almost none
+    assert rounding(limited, sh.delay_s) < 0.5 * rounding(full, sh_full.delay_s)
+
+
+def infill_gcode(legs: int) -> str:
+    """A solid infill patch: legs of 20 mm at 50 mm/s, each joined to the next by a 0.45 mm step (a U-turn)."""
+    g = ["M104 S210", "M109 S210", "G28", "G90", "M83", "G1 Z0.2 F3000", "G1 X-10 Y-10 F6000"]
+    y = -10.0
+    for k in range(legs):
+        g.append(f"G1 X{10 if k % 2 == 0 else -10} Y{y:.2f} E0.66 F3000")
+        y += 0.45
+        g.append(f"G1 X{10 if k % 2 == 0 else -10} Y{y:.2f} E0.015")
+    return "\n".join(g + ["M400"]) + "\n"
+
+
+def test_on_the_twin_u_turns_with_the_limit_vibrate_less_than_unshaped_and_than_fully_shaped(tmp_path):
+    # the twin (simulate_file: planner, stream, drives, twin) on init_x's solid-infill U-turns: with a 3 µm limit
+    # the distance to the plan above 5 Hz is below both the unshaped plan's and the full shaper's, and the
+    # platform's own ringing about the stream below the unshaped plan's
+    from cdpr_printer.config.writer import update_text
+    from cdpr_printer.twin.simulate import SimulateSpec, simulate_file
+
+    path = tmp_path / "infill.gcode"
+    path.write_text(infill_gcode(8))
+    text = (ROOT / "machine.cfg").read_text()
+    follow = {"motion.max_jerk": "none", "input_shaper.type": "mzv", "input_shaper.frequency": "follow",
+              "input_shaper.damping_ratio": "follow"}
+    got = {}
+    for name, upd in (("none", {"motion.max_jerk": "none", "input_shaper.type": "none"}), ("full", follow),
+                      ("limited", {**follow, "input_shaper.max_rounding": 3})):
+        m = parse_machine(update_text(text, upd, "m.cfg"), "m.cfg", "init_x")
+        s = simulate_file(m, path, SimulateSpec(dynamic=True)).summary()["extruding"]
+        got[name] = (s["contour_vibration_3d_rms_um"], s["tracking_vibration_3d_rms_um"])
+    assert got["limited"][0] < got["none"][0] and got["limited"][0] < 0.5 * got["full"][0]
+    assert got["limited"][1] < got["none"][1]
+    assert got["full"][1] < 0.5 * got["none"][1]  # the full shaper removes most of the ringing: the check can fail
 
 
 def test_max_rounding_option_and_set_input_shaper(tmp_path):

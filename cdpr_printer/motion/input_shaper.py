@@ -11,7 +11,7 @@
         .configure(kind, modes, compensate=False, max_rounding_m=None)   at rest only (after a flush); .at_rest ;
         .reset() ; .tail_s ; .delay_s (the shaped stream's delay behind the plan: d, 2·d when compensated, plus
         the rounding limit's look-ahead)
-    rounding_spread, limited_strength, blend   the rounding limit's three steps (below)
+    rounding_spread, raw_strength, limited_strength, blend   the rounding limit's steps (below)
         .modes_at(poses (N, 6)) -> (freq_hz, damping) (N, 6)   the modes it shapes with there, floor and range applied
     OverrideModes(source, freq_hz=None, damping=None)   a ModeSource with fixed frequencies or damping
 
@@ -63,16 +63,19 @@ its own rounding, per stretch of path, as Klipper limits its shapers' smoothing 
     y = x_d + α·(S x − x_d),    α ∈ [0, 1] per sample,
 
 x_d the plan delayed by the shaped stream's delay (what the shaper would send if it rounded nothing), S x the
-shaped stream (F x when compensated). B = S x − x_d is the rounding, known exactly on the host. α is the
-largest strength that keeps its spread within the limit, α = min(1, max_rounding / spread), spread the RMS of B
-about its mean over ±16 ms, counting only B's part across the path (the part along it is a shift along the
-path, a delay, not a departure from it; a constant B, the circle's steady shrink, has no spread): where the path
-is smooth (perimeters, the circle) α = 1 and the shaper shapes fully; at a U-turn α drops and the turn is
-followed more closely, at the price of part of the ringing an unshaped turn excites ((1 − α) of it for a
-constant α, by linearity). α is then averaged twice over ±16 ms (a triangle of ±32 ms), so that it changes
-slowly next to the mode's period: a quick change of α would itself excite the mode (by α̈ times B; with one
-±8 ms average an lsim mode rang more after a U-turn than without any shaper). At constant velocity S x = x_d,
-so α changes nothing there. The window needs a look-ahead: the limit holds
+shaped stream (F x when compensated). B = S x − x_d is the rounding, known exactly on the host. Per sample the
+raw strength is the largest that keeps B's spread within the limit, min(1, max_rounding / spread), spread the
+RMS of B about its mean over ±16 ms, counting only B's part across the path (the part along it is a shift
+along the path, a delay, not a departure from it; its direction that of the summed velocities of S x and x_d,
+since at a start from rest S x moves first; a constant B, the circle's steady shrink, has no spread). α is the
+least raw strength from 24 ms ahead of the sample to 200 ms behind it, averaged over ±8 ms: where the path is
+smooth (perimeters, the circle) α = 1 and the shaper shapes fully; at a U-turn α drops before the rounding
+grows and stays low through it and through the next U-turn close behind, so the turn is followed more closely,
+at the price of (1 − α) of the ringing an unshaped turn excites (linearity, for a constant α). α rises again
+only after 200 ms without a feature, on a straight line at constant speed, where S x = x_d and α changes
+nothing. A change of α inside a feature would itself excite the mode (α̈ times B): with α following the raw
+strength (averaged over ±8–32 ms) the twin's ringing on solid-infill U-turns was higher than with no shaper at
+all (7.2 against 6.0 µm on init_x); held, it is lower (5.5). The window needs a look-ahead: the limit holds
 its samples back by `lead` periods (52 ms at 4 ms), added to the common delay (`delay_s`) and to the tail at
 rest, so the stream stays causal. E gets the same α (its shaped and delayed values blended alike), so on a
 line the tip and E stay in step (both blends sit at the same fraction between two points of the same line);
@@ -120,8 +123,10 @@ MAX_DAMPING = 0.5  # damping ratios beyond this are refused (the EI table ends h
 MIN_FREQ_HZ = 5.0  # modes below this are shaped as if at this frequency (bounds the history a shaper holds)
 AXES = "xyzabc"
 _REST_TOL = 1e-9  # m/s, rad/s: a block whose last sample moves slower than this ends at rest
-ROUNDING_HALF_WINDOW_S = 0.016  # the rounding limit: its spread is taken over ±16 ms about each sample
-STRENGTH_HALF_WINDOW_S = 0.016  # and the strength that follows from it averaged twice over ±16 ms (gradual)
+ROUNDING_HALF_WINDOW_S = 0.016  # the rounding limit: its spread is taken over ±16 ms about each sample,
+STRENGTH_AHEAD_S = 0.024  # the strength is the least the spread allows from this far ahead of a sample
+STRENGTH_HOLD_S = 0.2  # to this far behind it (held low through a feature and the next one close behind),
+STRENGTH_HALF_WINDOW_S = 0.008  # then averaged over ±8 ms (no step)
 
 # --- the shaper families -------------------------------------------------------------------------------
 
@@ -309,9 +314,11 @@ def _window_sums(x: np.ndarray, half: int) -> np.ndarray:
 
 def rounding_spread(shaped: np.ndarray, delayed: np.ndarray, velocities: np.ndarray, half: int) -> np.ndarray:
     """The shaper's rounding across the path, its spread over ±half samples: for rows (L, 3) of the shaped and
-    the delayed plan's positions and the delayed plan's velocities, the RMS about its window mean of
+    the delayed plan's positions and the sum of their velocities, the RMS about its window mean of
     B = shaped − delayed without its component along the path (a shift along the path is a delay, not a
-    departure from it), (L − 2·half,) m. A constant B (a circle's steady shrink) has none."""
+    departure from it), (L − 2·half,) m. A constant B (a circle's steady shrink) has none. The direction is
+    that of the summed velocities: at a start from rest the shaped stream moves before the delayed plan does,
+    and B then lies along the direction the shaped one moves."""
     b = shaped - delayed
     speed = np.linalg.norm(velocities, axis=1)
     u = np.where(speed[:, None] > _REST_TOL, velocities / np.where(speed > _REST_TOL, speed, 1.0)[:, None], 0.0)
@@ -322,13 +329,18 @@ def rounding_spread(shaped: np.ndarray, delayed: np.ndarray, velocities: np.ndar
     return np.sqrt(np.maximum(mean_sq - np.einsum("ij,ij->i", mean, mean), 0.0))
 
 
-def limited_strength(spread_m: np.ndarray, max_rounding_m: float, half: int) -> np.ndarray:
-    """α (L − 4·half,) in [0, 1]: min(1, max_rounding / spread) (spread_m (L,) from `rounding_spread`) averaged
-    twice over ±half rows (a triangle of ±2·half), so that α, and with it the output, changes slowly next to
-    the mode's period: a quick change of α would itself excite the mode (α̈ times the rounding)."""
-    raw = np.minimum(1.0, max_rounding_m / np.maximum(spread_m, 1e-300))
-    n = 2 * half + 1
-    return _window_sums(_window_sums(raw, half) / n, half) / n
+def raw_strength(spread_m: np.ndarray, max_rounding_m: float) -> np.ndarray:
+    """The largest α ≤ 1 with α·spread ≤ max_rounding, per row of spread_m (from `rounding_spread`)."""
+    return np.minimum(1.0, max_rounding_m / np.maximum(spread_m, 1e-300))
+
+
+def limited_strength(raw: np.ndarray, back: int, ahead: int, half: int) -> np.ndarray:
+    """α (L − back − ahead − 2·half,): the least of the raw strengths (L,) from `back` rows before each row to
+    `ahead` rows after it, averaged over ±half rows. Held at its least over a feature of the path and a while
+    after it, α changes where the rounding is nil (on a straight line at constant speed S x = x_d, so α changes
+    nothing there) instead of inside the feature, where its change would itself excite the mode (α̈ times B)."""
+    least = np.lib.stride_tricks.sliding_window_view(raw, back + ahead + 1).min(axis=-1)
+    return _window_sums(least, half) / (2 * half + 1)
 
 
 def blend(shaped: np.ndarray, delayed: np.ndarray, alpha: np.ndarray) -> np.ndarray:
@@ -347,18 +359,21 @@ class _RoundingLimit:
         self.max_rounding_m = float(max_rounding_m)
         self.period_s = float(period_s)
         self.spread_half = max(1, int(round(ROUNDING_HALF_WINDOW_S / period_s)))
+        self.ahead = max(1, int(round(STRENGTH_AHEAD_S / period_s)))
+        self.back = max(1, int(round(STRENGTH_HOLD_S / period_s)))
         self.strength_half = max(1, int(round(STRENGTH_HALF_WINDOW_S / period_s)))
-        # rows each side of a sample that its α depends on; +1 for the central difference of α
-        self.lead = self.spread_half + 2 * self.strength_half + 1
+        # rows after a sample that its α depends on; +1 for the central difference of α
+        self.lead = self.spread_half + self.ahead + self.strength_half + 1
         self.lead_s = self.lead * self.period_s
         self._shaped: SetpointBlock | None = None  # the last 2·lead shaped rows: lead handed on, lead held
         self._delayed: SetpointBlock | None = None
+        self._raw: np.ndarray | None = None  # raw strengths up to the newest row with a whole spread window
         self.samples = 0  # samples handed on while moving, Σα over them, and how many had α < 1
         self.alpha_sum = 0.0
         self.limited = 0
 
     def reset(self) -> None:
-        self._shaped = self._delayed = None
+        self._shaped = self._delayed = self._raw = None
 
     def __call__(self, shaped: SetpointBlock, delayed: SetpointBlock, ends_at_rest: bool) -> SetpointBlock:
         g = self.lead
@@ -369,11 +384,18 @@ class _RoundingLimit:
         xs = SetpointBlock.concatenate([self._delayed, delayed])
         n = len(shaped)
         out_rows = slice(g, g + n)  # rows handed on now: g behind the newest; each has g rows either side
-        sh, ah = self.spread_half, 2 * self.strength_half
-        # α on rows g−1 .. g+n (one more each side for α̇): spread on rows g−1−ah .. g+n+ah
-        lo = g - 1 - ah - sh
-        spread = rounding_spread(zs.poses[lo:, :3], xs.poses[lo:, :3], xs.velocities[lo:, :3], sh)
-        alpha = limited_strength(spread, self.max_rounding_m, self.strength_half)
+        sh, back, ahead, half = self.spread_half, self.back, self.ahead, self.strength_half
+        keep = back + ahead + 2 * half + 2  # raw rows before the new ones that the next α reach back to
+        if self._raw is None:  # the rows before the first sample rest: no rounding, full strength
+            self._raw = np.ones(keep)
+        # the new rows' raw strength: rows 2g − sh .. 2g + n − 1 − sh of zs have a whole spread window now
+        lo = 2 * g - 2 * sh
+        spread = rounding_spread(zs.poses[lo:, :3], xs.poses[lo:, :3],
+                                 zs.velocities[lo:, :3] + xs.velocities[lo:, :3], sh)
+        raw = np.concatenate([self._raw, raw_strength(spread, self.max_rounding_m)])
+        # α on rows g−1 .. g+n (one more each side for α̇): raw rows g − 1 − half − back .. 2g + n − 1 − sh
+        alpha = limited_strength(raw[len(raw) - (n + keep):], back, ahead, half)
+        self._raw = raw[len(raw) - keep:]
         a, rate = alpha[1:-1], (alpha[2:] - alpha[:-2]) / (2.0 * self.period_s)
         z, x = _rows(zs, out_rows), _rows(xs, out_rows)
         out = _rows(zs, out_rows)
