@@ -132,10 +132,12 @@ def test_with_zero_strength_the_output_is_the_delayed_plan(pts, cuts, compensate
 
 
 def turns(pts) -> bool:
-    """The zigzag from the origin through pts turns by more than 30° somewhere."""
+    """The zigzag from the origin through pts turns by 30°–150° somewhere (a reversal stays on its line: its
+    rounding is all along the path, which the limit does not count)."""
     d = np.diff(np.concatenate([[[0.0, 0.0]], pts]), axis=0)
     u = d / np.linalg.norm(d, axis=1)[:, None]
-    return bool(np.any(np.einsum("ij,ij->i", u[1:], u[:-1]) < math.cos(math.radians(30))))
+    c = np.einsum("ij,ij->i", u[1:], u[:-1])
+    return bool(np.any(np.abs(c) < math.cos(math.radians(30))))
 
 
 @settings(max_examples=30, deadline=None)
@@ -148,7 +150,7 @@ def test_the_limited_stream_ends_at_rest_exactly_on_the_commanded_pose(pts, cuts
     assert out.e_m[-1] == block.e_m[-1] and out.e_velocity_m_s[-1] == 0.0
     assert sh.at_rest and abs(sh.tail_s - (len(out) - len(block)) * PERIOD) < 1e-12
     assert np.all(np.diff(out.t_s) > 0)
-    # the strength was limited somewhere: a corner of more than 30° at 50 mm/s is rounded by more than 5 µm
+    # the strength was limited somewhere: a corner of 30°–150° at 50 mm/s is rounded by more than 5 µm
     assert sh._limit.limited > 0 and 0.0 < sh._limit.alpha_sum < sh._limit.samples
 
 
