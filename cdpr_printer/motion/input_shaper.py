@@ -352,10 +352,11 @@ def blend(shaped: np.ndarray, delayed: np.ndarray, alpha: np.ndarray) -> np.ndar
 
 class _RoundingLimit:
     """The rounding limit behind the shaper (the module text): holds the shaped rows (S x) and the delayed plan
-    (x_d) of the last `lead` samples back, picks the strength α of each sample from the window about it, and
-    hands on x_d + α·(S x − x_d), `lead` samples later. α's look-ahead is the stream's extra delay lead_s."""
+    (x_d) of the last 2·`lead` samples and the raw strengths of the last `back` and more, picks each sample's α
+    from the samples about it, and hands on x_d + α·(S x − x_d), `lead` samples later. α's look-ahead is the
+    stream's extra delay lead_s."""
 
-    def __init__(self, max_rounding_m: float, period_s: float, shaped_delay_s: float):
+    def __init__(self, max_rounding_m: float, period_s: float):
         self.max_rounding_m = float(max_rounding_m)
         self.period_s = float(period_s)
         self.spread_half = max(1, int(round(ROUNDING_HALF_WINDOW_S / period_s)))
@@ -484,7 +485,7 @@ class InputShaper:
         self._shaped_delay_s = self._d_s * (2.0 if self.compensate else 1.0)  # S's (F's) delay behind the plan
         self.max_rounding_m = None if kind == "none" or max_rounding_m is None else float(max_rounding_m)
         self._limit = None if self.max_rounding_m is None else \
-            _RoundingLimit(self.max_rounding_m, self.period_s, self._shaped_delay_s)
+            _RoundingLimit(self.max_rounding_m, self.period_s)
         self.delay_s = self._shaped_delay_s + (self._limit.lead_s if self._limit else 0.0)
         if isinstance(modes, FixedModes):
             self._fixed = self._final(*self._centred(*impulses(kind, *self.modes_at(np.zeros((1, 6))))))
