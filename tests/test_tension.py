@@ -1,7 +1,7 @@
 """The exact tension distribution (eqs. 26–27): the Cholesky route to the unconstrained optimum against QR."""
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from machines import make_machine
 
@@ -45,6 +45,7 @@ def wrenches(seed, n, cond_log10, rank_drop):
 @settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 2**31), cond_log10=st.floats(0.0, 9.0), rank_drop=st.booleans(),
        per_cable=st.booleans())
+@example(seed=0, cond_log10=0.015625, rank_drop=True, per_cable=False)  # R1 with an exactly zero pivot
 def test_the_cholesky_optimum_equals_the_qr_one_or_hands_the_pose_to_qr(seed, cond_log10, rank_drop, per_cable):
     """Where W Wᵀ factors safely, the optimum matches the QR projection to 1e-12 relative; where it does not
     (ill-conditioned or singular W), the pose is flagged, and `exact` then gives the QR answer bit for bit."""
@@ -67,6 +68,21 @@ def test_the_cholesky_optimum_equals_the_qr_one_or_hands_the_pose_to_qr(seed, co
     same = ~solved
     np.testing.assert_array_equal(got.tension_n[same], want.tension_n[same])  # the QR path, bit for bit
     np.testing.assert_array_less(np.abs(got.tension_n - want.tension_n).max(axis=1), 1e-12 * scale + 1e-300)
+
+
+def test_a_singular_wrench_matrix_is_infeasible_not_an_error():
+    """A wrench matrix with a zero row (no cable acts on one direction) and one of rank 5 (two equal rows),
+    each asked to balance a wrench along that direction: no tensions do, so the pose is infeasible (the QR's
+    zero pivot used to raise LinAlgError), and the regular poses beside them come out as they do alone."""
+    w, w_ext = wrenches(3, 4, 1.0, False)
+    w[0, 5] = 0.0
+    w[1, 5] = w[1, 4]
+    w_ext[:2, 4], w_ext[:2, 5] = 0.0, 1.0
+    for solve in (lambda w, e: tension.exact(w, e, 5.0, 60.0), lambda w, e: exact_by_qr(w, e, 5.0, 60.0, 32.5)):
+        got, alone = solve(w, w_ext), solve(w[2:], w_ext[2:])
+        assert not got.feasible[:2].any()
+        np.testing.assert_array_equal(got.feasible[2:], alone.feasible)
+        np.testing.assert_array_equal(got.tension_n[2:], alone.tension_n)
 
 
 @settings(max_examples=30, deadline=None)

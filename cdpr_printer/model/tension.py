@@ -56,9 +56,17 @@ class TensionResult:
 
 def _decompose(w: np.ndarray, w_ext: np.ndarray):
     """Particular solution t_p (N, 8) of W t = −w_ext (minimum norm) and an orthonormal kernel basis
-    H (N, 8, 2), from one QR of Wᵀ."""
+    H (N, 8, 2), from one QR of Wᵀ. A singular W (a wrench no cable can balance: R1 has a zero pivot) would
+    stop the solve; its pivot is raised to eps times the pose's largest, as an ill-conditioned W's already is
+    by rounding, so t_p comes out enormous and the bounds mark the pose infeasible."""
     q, r = np.linalg.qr(np.transpose(w, (0, 2, 1)), mode="complete")  # Wᵀ = Q R, Q (N,8,8)
     r1 = r[:, :6, :]  # (N, 6, 6) upper triangular
+    pivots = np.abs(np.diagonal(r1, axis1=1, axis2=2))
+    floor = np.finfo(float).eps * np.maximum(pivots.max(axis=1, keepdims=True), np.finfo(float).tiny)
+    zero = pivots < floor
+    if zero.any():
+        n, k = np.nonzero(zero)
+        r1[n, k, k] = floor[n, 0]
     # W = R1ᵀ Q1ᵀ, so t_p = Q1 R1⁻ᵀ (−w_ext)
     y = np.linalg.solve(np.transpose(r1, (0, 2, 1)), -w_ext[..., None])[..., 0]
     t_p = np.einsum("nij,nj->ni", q[:, :, :6], y)
