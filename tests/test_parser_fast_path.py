@@ -252,7 +252,13 @@ class OffsetPlanner(RecordingPlanner):
                           modal.map(lambda t: t + "\n"), slicer_lines(),
                           st.sampled_from(["\n", ";LAYER:7\n", "G1 X1 Y2 ;TYPE:Skirt\n", "G1 X1 (why) Y2\n",
                                            "G01 X3\n", "G1 X1 X2\n", "G1 X4 S1\n", "N5 G1 X1*3\n", "G1 F-5\n",
-                                           "G1 X400 E1\n", "G1 X2 E900\n"])),
+                                           "G1 X400 E1\n", "G1 X2 E900\n",
+                                           # parser.PLAIN_MOVE's shape, and lines one step past it
+                                           "G1 Z1.002 X-2.8 Y8.5 E.026 ; perimeter\n", "G1 Z1 X2 Z3\n",
+                                           "G1 X1 Y2 Z.4 E+.5 F1200 \t;c\n", "G0 Z.2\n", "G1\n", "G0;\n",
+                                           "G1 X1. Y-0\n", "G1 X.\n", "G1 X1.2.3\n", "G1 Y1 X2\n",
+                                           "G1 X1 Y2 ; LAYER 3\n", "G1 E.3 ;TYPE:Skirt\n", "G1 X1 Y2\r\n",
+                                           "G1  X1\n", "G1 X1\tY2\n", "G1 E-.8 F2400 ;  ; unretract\n"])),
                 max_size=30),
        st.sampled_from(["", "\ufeff".encode().decode("latin-1")]), st.integers(0, 6))
 def test_a_file_read_as_text_runs_as_its_parsed_lines_run(body, bom, skip):

@@ -32,6 +32,7 @@ from cdpr_printer.gcode.move import GCodeMove, GCodeState
 from cdpr_printer.gcode.parser import (
     MARKER_PREFIXES,
     PLAIN_LINE,
+    PLAIN_MOVE,
     GCodeFile,
     GCodeLine,
     parse_line,
@@ -83,9 +84,10 @@ class GCodeInterpreter(GCodeDispatch):
         for nearly every move, `G1 X1.5 Y-2 E.03 ; comment` (G0 or G1, words X Y Z E F each at most once,
         numbers float() reads, no marker in the comment), goes to `GCodeMove.plain_move` without a GCodeLine;
         every other line, errors included, is parse_line's and `execute`'s (tests/test_parser_fast_path.py
-        runs random files both ways). With a planner that takes runs of moves (`Planner.add_moves`), the plain
-        lines are gathered and run at once by `GCodeMove.plain_moves` (in numpy, runs of `move.PlainRun` to the
-        planner) before any other line runs."""
+        runs random files both ways); the commonest of those lines, words in the order slicers write them
+        (`parser.PLAIN_MOVE`), are read by one regular expression match. With a planner that takes runs of
+        moves (`Planner.add_moves`), the plain lines are gathered and run at once by `GCodeMove.plain_moves` (in
+        numpy, runs of `move.PlainRun` to the planner) before any other line runs."""
         source = file.source
         raws = file.raw_lines()
         line_no = file.first_line - 1
@@ -93,6 +95,7 @@ class GCodeInterpreter(GCodeDispatch):
         execute = self.execute
         plain = self.move.plain_move
         fast = PLAIN_LINE.fullmatch
+        move_line = PLAIN_MOVE.fullmatch
         words_of = plain_text
         markers = MARKER_PREFIXES
         batches = self.batches_moves
@@ -109,6 +112,19 @@ class GCodeInterpreter(GCodeDispatch):
             line_no += 1
             here = offset
             offset += len(raw)
+            m = move_line(raw)  # most lines of a print: one match for what the steps below find
+            if m is not None:
+                c, z, x, y, z2, e, f = m.groups()
+                if z2 is None or z is None:
+                    row = (c, line_no, here, None if x is None else float(x), None if y is None else float(y),
+                           None if z is None and z2 is None else float(z2 if z is None else z),
+                           None if e is None else float(e), None if f is None else float(f))
+                    if not batches:
+                        self.lines = line_no
+                        plain(*row)
+                    else:
+                        rows.append(row)
+                    continue
             s = words_of(raw, markers)
             if s is not None:
                 if not s:

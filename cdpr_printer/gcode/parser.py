@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 from cdpr_printer.errors import GCodeError, GCodeErrorKind
 from cdpr_printer.gcode.framing import checksum, unframe
 
-__all__ = ["GCodeFile", "GCodeLine", "MARKER_PREFIXES", "PLAIN_LINE", "TEXT_COMMANDS", "checksum", "command_name",
-           "command_word", "parse_line", "parse_lines", "read_file"]
+__all__ = ["GCodeFile", "GCodeLine", "MARKER_PREFIXES", "PLAIN_LINE", "PLAIN_MOVE", "TEXT_COMMANDS", "checksum",
+           "command_name", "command_word", "parse_line", "parse_lines", "read_file"]
 
 # The common slicer shape, `G1 X10.5 Y-3 E.25`, upper case and spaced: parsed with str.split and float().
 # A word here is a letter and characters of [-+.0-9] only, where float() reads exactly the numbers _WORD reads
@@ -52,6 +52,14 @@ _TYPE_PREFIXES = ("TYPE:", " TYPE:", "FEATURE:", " FEATURE:", " feature ", "feat
 # a comment that starts with none of these marks nothing (`_marker` gives ("", ""))
 MARKER_PREFIXES = _LAYER_PREFIXES + _TYPE_PREFIXES
 PLAIN_LINE = _FAST_LINE  # for a reader of raw lines (interpreter.GCodeInterpreter): the shape parse_line splits
+# The commonest of those lines whole, as raw text: G0 or G1, then words Z X Y Z E F in this order, each a single
+# space after the one before and a number as _WORD reads it, then blanks, a comment that marks nothing and the
+# newline. Its groups are the command and the numbers' text (Z before X, Z after Y; both is a Z repeated).
+# A line it matches is one `plain_text`, PLAIN_LINE and str.split take as plain, with the same number texts;
+# GCodeInterpreter reads it with one match instead of those steps (tests/test_parser_fast_path.py).
+_NUMBER = r"([-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+))"
+PLAIN_MOVE = re.compile(r"(G[01])" + "".join(rf"(?: {letter}{_NUMBER})?" for letter in "ZXYZEF") +
+                        r"[ \t]*+(?:;(?!" + "|".join(re.escape(m) for m in MARKER_PREFIXES) + r")[^\n]*+)?\n?")
 
 _command_names: dict[str, str] = {}
 _BOM_LATIN1 = "\ufeff".encode().decode("latin-1")  # the UTF-8 byte-order mark, read one byte per character
