@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import platform
 
 import numpy as np
 import pytest
@@ -127,20 +126,33 @@ def test_planner_blends_keep_speed_and_stay_within_tolerance():
 
 
 def _arc_length_table_simple(ctrl, knots=blending.TABLE_POINTS):
-    """The table as first written: a stacked matmul per blend and numpy's sums over the short axes."""
-    sigma, weights, basis_t = blending._QUADRATURE[knots]
+    """The table as first written: 4-point Gauss-Legendre per knot interval of |`derivative`| (the Bernstein
+    derivative of any six control points), every node computed, numpy's sums over the short axes."""
+    sigma = np.linspace(0.0, 1.0, knots)
+    x, w = np.polynomial.legendre.leggauss(4)
+    h = sigma[1] - sigma[0]
+    nodes = (sigma[:-1, None] + 0.5 * h * (x + 1.0)).ravel()
     m = ctrl.shape[0]
-    d1 = np.matmul(np.ascontiguousarray(basis_t.T), np.diff(ctrl, axis=1))  # (M, nodes, 3)
+    d1 = blending.derivative(ctrl, np.broadcast_to(nodes, (m, nodes.size)).copy(), 1)  # (M, nodes, 3)
     speed = np.sqrt((d1 * d1).sum(axis=-1))
-    pieces = (speed * weights).reshape(m, knots - 1, 4).sum(axis=-1)
+    pieces = (speed * np.tile(w * 0.5 * h, knots - 1)).reshape(m, knots - 1, 4).sum(axis=-1)
     s = np.zeros((m, knots))
     np.cumsum(pieces, axis=1, out=s[:, 1:])
     return sigma, s
 
 
+# The blends' control points are rounded to doubles at corners within 0.3 m (a few 1e-17 m), so the curve is of
+# the blend form (`blending.frames`) only to that: the collected sums of `arc_length_table` and
+# `point_and_direction` agree with the general Bernstein sums within a femtometre (and a direction within a
+# femtometre over the blend's size d).
+FEMTOMETRE = 1e-15
+
+
 @settings(max_examples=60, deadline=None)
-@given(st.integers(1, 40), st.integers(0, 2**32 - 1))
-def test_arc_length_table_equals_the_simple_form_bit_for_bit(m, seed):
+@given(st.integers(1, 40), st.integers(0, 2**32 - 1), st.sampled_from([blending.TABLE_POINTS, 2, 3, 4, 10, 66]))
+def test_arc_length_table_equals_the_simple_form_to_rounding(m, seed, knots):
+    """The closed-form speed over the first half of the intervals, mirrored, against every node of the
+    general derivative; odd and even interval counts."""
     rng = np.random.default_rng(seed)
     theta = rng.uniform(0.01, 2.3, m)
     u_in = rng.normal(size=(m, 3))
@@ -150,14 +162,11 @@ def test_arc_length_table_equals_the_simple_form_bit_for_bit(m, seed):
     u_out /= np.linalg.norm(u_out, axis=1)[:, None]
     u_out = np.cos(theta)[:, None] * u_in + np.sin(theta)[:, None] * u_out
     ctrl = blending.control_points(rng.uniform(-0.3, 0.3, (m, 3)), u_in, u_out, rng.uniform(1e-6, 5e-3, m))
-    sigma, table = blending.arc_length_table(ctrl)
-    _, simple = _arc_length_table_simple(ctrl)
-    # Bit-identical with the x86-64 OpenBLAS this was measured on (check's figures unchanged); another BLAS may
-    # order the five products of a dot differently, which is rounding.
-    if platform.machine() == "x86_64":
-        assert np.array_equal(table, simple)
-    else:
-        np.testing.assert_allclose(table, simple, rtol=1e-14, atol=0.0)
+    sigma, table = blending.arc_length_table(ctrl, knots)
+    simple_sigma, simple = _arc_length_table_simple(ctrl, knots)
+    assert np.array_equal(sigma, simple_sigma)
+    assert table[:, 0].tolist() == [0.0] * m and np.all(np.diff(table, axis=1) > 0)
+    np.testing.assert_allclose(table, simple, rtol=1e-12, atol=FEMTOMETRE)
 
 
 @settings(max_examples=60, deadline=None)
@@ -201,11 +210,14 @@ def test_sigma_at_rows_equals_sigma_at_of_the_gathered_rows_bit_for_bit(m, n, se
 
 @settings(max_examples=60, deadline=None)
 @given(st.integers(1, 300), st.integers(0, 2**32 - 1))
-def test_point_and_tangent_equal_evaluate_and_derivative_bit_for_bit(n, seed):
+def test_point_and_direction_equal_evaluate_and_derivative_to_rounding(n, seed):
     rng = np.random.default_rng(seed)
     ctrl = _random_blends(rng, n)
     sigma = rng.uniform(0.0, 1.0, n)
     sigma[rng.random(n) < 0.2] = rng.choice([0.0, 1.0, 0.5])
-    point, tangent = blending.point_and_tangent(ctrl, sigma)
-    assert point.tobytes() == blending.evaluate(ctrl, sigma).tobytes()
-    assert tangent.tobytes() == blending.derivative(ctrl, sigma, 1).tobytes()
+    point, direction = blending.point_and_direction(blending.frames(ctrl), sigma)
+    np.testing.assert_allclose(point, blending.evaluate(ctrl, sigma), rtol=0.0, atol=FEMTOMETRE)
+    tangent = blending.derivative(ctrl, sigma, 1)
+    size = np.linalg.norm(ctrl[:, 2] - ctrl[:, 0], axis=1)  # d
+    err = np.abs(direction - tangent / np.linalg.norm(tangent, axis=1)[:, None]).max(axis=1)
+    assert np.all(err <= FEMTOMETRE / size + 1e-15)

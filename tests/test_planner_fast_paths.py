@@ -178,9 +178,19 @@ def simple_sample(seg, times, tool_offset_m):
 
 
 def _same_blocks(a: SetpointBlock, b: SetpointBlock) -> None:
+    """Every field bit for bit, but the xyz of the poses and velocities on blends: there `point_and_direction`
+    (the Bernstein sums collected) and `evaluate`/`derivative` agree to rounding (a femtometre, a femtometre
+    per second at these speeds)."""
+    on_blend = a.kind == BLEND
     for name in SetpointBlock.__dataclass_fields__:
         x, y = getattr(a, name), getattr(b, name)
-        assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
+        assert x.dtype == y.dtype and x.shape == y.shape, name
+        if name in ("poses", "velocities"):
+            assert x[~on_blend].tobytes() == y[~on_blend].tobytes(), name
+            assert x[on_blend, 3:].tobytes() == y[on_blend, 3:].tobytes(), name
+            np.testing.assert_allclose(x[on_blend, :3], y[on_blend, :3], rtol=0.0, atol=1e-15, err_msg=name)
+        else:
+            assert x.tobytes() == y.tobytes(), name
 
 
 def _planned_segments(monkeypatch) -> list:
@@ -200,14 +210,14 @@ def _planned_segments(monkeypatch) -> list:
     return calls
 
 
-def test_sample_equals_the_simple_sample_on_a_planned_print_bit_for_bit(monkeypatch):
+def test_sample_equals_the_simple_sample_on_a_planned_print(monkeypatch):
     for seg, times, offset in _planned_segments(monkeypatch):
         _same_blocks(sample(seg, times, offset), simple_sample(seg, times, offset))
 
 
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 2**32 - 1))
-def test_sample_equals_the_simple_sample_at_random_and_boundary_times_bit_for_bit(seed):
+def test_sample_equals_the_simple_sample_at_random_and_boundary_times(seed):
     """Times anywhere in the planned segments, on their phase boundaries and their ends too."""
     import _pytest.monkeypatch
     with _pytest.monkeypatch.MonkeyPatch.context() as mp:

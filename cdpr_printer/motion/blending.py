@@ -81,37 +81,74 @@ def derivative(ctrl: np.ndarray, sigma: np.ndarray, order: int = 1) -> np.ndarra
 
 
 def _quadrature(knots: int):
-    """Gauss-Legendre nodes (4 per knot interval) on [0, 1], their weights, and the degree-4 basis there
-    transposed (5, nodes), so that one matrix product gives the derivative of every blend at every node."""
+    """Gauss-Legendre nodes (4 per knot interval) on [0, 1] and, at the nodes of the first half of the intervals
+    (the middle one included when their count is odd), w²·G and w²·H (w the node's weight): a blend's speed
+    there is |p'(σ)| = d·sqrt(G + H·cos θ) (`arc_length_table`), so w·|p'| = d·sqrt(w²·G + w²·H·cos θ)."""
     sigma = np.linspace(0.0, 1.0, knots)
     x, w = np.polynomial.legendre.leggauss(4)
     h = sigma[1] - sigma[0]
-    nodes = (sigma[:-1, None] + 0.5 * h * (x + 1.0)).ravel()
-    return sigma, np.tile(w * 0.5 * h, knots - 1), np.ascontiguousarray(5.0 * _bernstein(nodes, _C4).T)
+    half = knots // 2  # intervals computed: ceil((knots − 1) / 2)
+    nodes = (sigma[:half, None] + 0.5 * h * (x + 1.0)).ravel()
+    weights = np.tile(w * 0.5 * h, half)
+    g_in, g_out = _speed_weights(nodes)
+    w2 = weights * weights
+    return sigma, w2 * (g_in * g_in + g_out * g_out), w2 * (2.0 * g_in * g_out)
+
+
+def _speed_weights(sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(g_in, g_out) at sigma: dp/dσ = g_in·(C − A) + g_out·(B − C) for a blend of the module's form (the five
+    control-point differences of the Bernstein derivative are d/2·u1, d/2·u1, 0, d/2·u2, d/2·u2)."""
+    q = 1.0 - sigma
+    return 2.5 * q * q * q * (1.0 + 3.0 * sigma), 2.5 * sigma * sigma * sigma * (1.0 + 3.0 * q)
 
 
 _QUADRATURE = {TABLE_POINTS: _quadrature(TABLE_POINTS)}
 
 
-def arc_length_table(ctrl: np.ndarray, knots: int = TABLE_POINTS) -> tuple[np.ndarray, np.ndarray]:
-    """(sigma (knots,), s (M, knots)): cumulative arc length at uniform σ knots, by 4-point Gauss-Legendre.
+def frames(ctrl: np.ndarray) -> np.ndarray:
+    """(M, 3, 3): each blend's corner C and the vectors C − A = d·u1 and B − C = d·u2, from its control points
+    (M, 6, 3) of the module's form (A, C − d/2·u1, C, C, C + d/2·u2, B)."""
+    out = np.empty((ctrl.shape[0], 3, 3))
+    corner = ctrl[:, 2]
+    out[:, 0] = corner
+    np.subtract(corner, ctrl[:, 0], out=out[:, 1])
+    np.subtract(ctrl[:, 5], corner, out=out[:, 2])
+    return out
 
-    The x, y and z rows of every blend's control-point differences go through one (3M, 5)·(5, nodes)
-    product, and the speed and the sums run on contiguous (M, nodes) arrays (a reduction over an axis of
-    3 or 4 costs several times more in numpy); the four nodes of an interval are added in index order."""
+
+def arc_length_table(ctrl: np.ndarray, knots: int = TABLE_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """(sigma (knots,), s (M, knots)): cumulative arc length at uniform σ knots, by 4-point Gauss-Legendre, of
+    blends of the module's form (control points (M, 6, 3)).
+
+    Their speed is |p'(σ)| = d·sqrt(G(σ) + H(σ)·cos θ) with G = g_in² + g_out², H = 2·g_in·g_out
+    (`_speed_weights`; |C − A| = |B − C| = d, cos θ = u1·u2), one product, sum and root per node; and the
+    curve is symmetric (p(1 − σ) mirrors p(σ)), so the second half of the knot intervals repeats the first
+    half's lengths in reverse. The four nodes of an interval are added in index order."""
     if knots not in _QUADRATURE:
         _QUADRATURE[knots] = _quadrature(knots)
-    sigma, weights, basis_t = _QUADRATURE[knots]
+    sigma, w2g, w2h = _QUADRATURE[knots]
     m = ctrl.shape[0]
-    diff = np.diff(ctrl, axis=1)  # (M, 5, 3)
-    d1 = diff.transpose(2, 0, 1).reshape(3 * m, 5) @ basis_t  # dp/dσ at the nodes: x rows, y rows, z rows
-    np.multiply(d1, d1, out=d1)  # in place from here: x², y², z², then the speed (M, nodes) in the x rows
-    speed = d1[:m]
-    np.add(speed, d1[m:2 * m], out=speed)
-    np.add(speed, d1[2 * m:], out=speed)
+    f = frames(ctrl)
+    d_in, d_out = f[:, 1], f[:, 2]
+    a = np.sqrt(np.einsum("ij,ij->i", d_in, d_in))
+    b = np.sqrt(np.einsum("ij,ij->i", d_out, d_out))
+    ab = a * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cos = np.where(ab > 0.0, np.einsum("ij,ij->i", d_in, d_out) / ab, 1.0)
+    np.clip(cos, -1.0, 1.0, out=cos)
+    speed = np.multiply.outer(cos, w2h)  # w·|p'|/d at the first half's nodes (M, 4·half)
+    speed += w2g
     np.sqrt(speed, out=speed)
-    r = np.multiply(speed, weights, out=speed).reshape(m, knots - 1, 4)
-    pieces = ((r[..., 0] + r[..., 1]) + r[..., 2]) + r[..., 3]
+    r = speed.reshape(m, -1, 4)
+    intervals = knots - 1
+    half = r.shape[1]
+    pieces = np.empty((m, intervals))
+    first = pieces[:, :half]
+    np.add(r[..., 0], r[..., 1], out=first)
+    first += r[..., 2]
+    first += r[..., 3]
+    pieces[:, half:] = first[:, intervals - half - 1::-1] if intervals > half else first[:, :0]
+    pieces *= (0.5 * (a + b))[:, None]
     s = np.zeros((m, knots))
     np.cumsum(pieces, axis=1, out=s[:, 1:])
     return sigma, s
@@ -167,16 +204,23 @@ def sigma_at_rows(table_flat: np.ndarray, knots: int, rows: np.ndarray, s: np.nd
     return (idx + np.clip(frac, 0.0, 1.0)) / (knots - 1)
 
 
-def point_and_tangent(ctrl: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(`evaluate(ctrl, sigma)`, `derivative(ctrl, sigma, 1)`) for sigma (M,), bit for bit, the powers
-    σ^k and (1 − σ)^k computed once for both bases."""
-    s = sigma[:, None]
-    k = np.arange(6)
-    pw = s ** k
-    qw = (1.0 - s) ** k
-    b5 = _C5 * pw * qw[:, ::-1]
-    b4 = _C4 * pw[:, :5] * qw[:, 4::-1]
-    return np.einsum("mk,mkc->mc", b5, ctrl), 5 * np.einsum("mk,mkc->mc", b4, np.diff(ctrl, axis=1))
+def point_and_direction(frame: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(points (N, 3), unit tangents (N, 3)) of blends at sigma (N,), each given by its `frames` row (N, 3, 3):
+    the Bernstein sum of the module's control points collected, p = C − F(σ)·(C − A) + F(1 − σ)·(B − C) with
+    F(σ) = (1 − σ)⁴·(1 + 1.5·σ), and p' = g_in·(C − A) + g_out·(B − C) (`_speed_weights`) normalised. What
+    `evaluate` and `derivative` give to rounding, with a few products per sample instead of two Bernstein bases."""
+    q = 1.0 - sigma
+    s3 = sigma * sigma * sigma
+    q3 = q * q * q
+    f_in = q3 * q * (1.0 + 1.5 * sigma)
+    f_out = s3 * sigma * (1.0 + 1.5 * q)
+    corner, d_in, d_out = frame[:, 0], frame[:, 1], frame[:, 2]
+    point = corner - f_in[:, None] * d_in
+    point += f_out[:, None] * d_out
+    tangent = (q3 * (1.0 + 3.0 * sigma))[:, None] * d_in
+    tangent += (s3 * (1.0 + 3.0 * q))[:, None] * d_out
+    tangent /= np.sqrt(np.einsum("ij,ij->i", tangent, tangent))[:, None]
+    return point, tangent
 
 
 def geometry_bounds(ctrl: np.ndarray, samples: int = 257) -> tuple[np.ndarray, np.ndarray]:

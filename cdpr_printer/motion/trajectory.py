@@ -140,7 +140,7 @@ def sample(seg: Segments, times: np.ndarray, tool_offset_m: np.ndarray) -> Setpo
 
     Row gathers are ndarray.take (the same values as fancy indexing, a third of its cost), the phase of each
     sample is counted by one small matrix product, and the blends' samples go through one table search
-    and one evaluation of the curve and its tangent (`blending.sigma_at_rows`, `point_and_tangent`)."""
+    and one evaluation of the curve and its direction (`blending.sigma_at_rows`, `point_and_direction`)."""
     m = len(seg)
     idx = np.searchsorted(seg.t0_s, times, side="right") - 1
     np.clip(idx, 0, m - 1, out=idx)
@@ -191,10 +191,9 @@ def sample(seg: Segments, times: np.ndarray, tool_offset_m: np.ndarray) -> Setpo
         bi = idx[blend]
         table = seg.blend_table
         sigma = blending.sigma_at_rows(table.ravel(), table.shape[1], bi, s[blend])
-        point, tangent = blending.point_and_tangent(seg.blend_ctrl.take(bi, axis=0), sigma)
+        point, tangent = blending.point_and_direction(blending.frames(seg.blend_ctrl).take(bi, axis=0), sigma)
         tips[blend, :3] = point
         tips[blend, 3:] = seg.start.take(bi, axis=0)[:, 3:]
-        tangent /= np.linalg.norm(tangent, axis=1)[:, None]
         tip_rates[blend, :3] = tangent * sd[blend, None]
         tip_rates[blend, 3:] = 0.0
     # de/ds per segment, then gathered (an elementwise function of the gathered values: the same floats)
