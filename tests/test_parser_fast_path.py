@@ -24,6 +24,7 @@ from test_gcode_parser import RecordingPlanner
 
 from cdpr_printer.config.machine import PrintVolume
 from cdpr_printer.errors import GCodeError
+from cdpr_printer.gcode import interpreter as interpreter_module
 from cdpr_printer.gcode import move as move_module
 from cdpr_printer.gcode import parser as parser_module
 from cdpr_printer.gcode.extrusion import ExtrusionRules
@@ -384,24 +385,47 @@ def run_file_with(planner, path, hooks=None):
 
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.one_of(move_line(), move_line(), move_line().map(lambda t: t[:-1] + " ; perimeter\n"),
-                          modal.map(lambda t: t + "\n"),
+                          modal.map(lambda t: t + "\n"), st.sampled_from([";LAYER_CHANGE\nG92 E0\n", "G92 E1.5\n"]),
                           st.sampled_from(["\n", ";LAYER:7\n", "G1 X1 (why) Y2\n", "G1 F-5\n", "G1 X400 E1\n",
                                            "G1 X2 E900\n", "M400\n", "G1 X3 Y-4 E0.2 F4800\n", "G0 F900\n",
                                            "G1 E-90\n", "G1 X5 E-90\n", "G1 X1 X2\n", "G1 X4 S1\n", "G01 X3\n",
-                                           "G1 X1 G1\n", "G1\tX2  Y-1.5\t\n", "G1 Y.\n", "G1 X1.2.3\n"])),
+                                           "G1 X1 G1\n", "G1\tX2  Y-1.5\t\n", "G1 Y.\n", "G1 X1.2.3\n",
+                                           # lines a run goes on across (GCodeMove.commutes) and ones it does not
+                                           ";LAYER_CHANGE\n", ";TYPE:Skirt\n", "G92 E0\n", "G92 E2.5\n",
+                                           "G92 X1 E0\n", "G92 E0 ;LAYER:2\n", "(note)\n", "M114\n", "G1 Y\n"])),
                 max_size=60),
        st.sets(st.integers(1, 70), max_size=2), st.sampled_from([1, 3, 48]), st.sampled_from([1, 2, 5, 16]),
-       st.sampled_from([Hot, Cold]))
-def test_runs_of_plain_lines_queue_what_line_by_line_queues(body, refuse, short, vector, hooks):
+       st.sampled_from([Hot, Cold]), st.sampled_from([2, 4096]))
+def test_runs_of_plain_lines_queue_what_line_by_line_queues(body, refuse, short, vector, hooks, run_lines):
     """The same moves (bit for bit), state, box and extruder reports and errors whether the plain lines' moves go
     to the planner one by one or gathered in runs (`move.PlainRun`, runs of every length: SHORT 1 batches even
     a run of one; VECTOR 1 takes even one line through numpy, `GCodeMove.plain_moves`; a hot and a cold
-    hotend); a move the planner refuses in the middle of a run leaves the state as before its line."""
+    hotend); a move the planner refuses in the middle of a run leaves the state as before its line. A run goes
+    on across markers and G92 E (relative E), which then run after its moves with the E of their place (the
+    layer count, the feature and the E offset compared), up to RUN_LINES lines."""
     text = "G1 Z20 F3000\nM83\n" + "".join(body)
     with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as mp:
         mp.setattr(move_module.PlainRun, "SHORT", short)
         mp.setattr(move_module.PlainRun, "VECTOR", vector)
+        mp.setattr(interpreter_module, "RUN_LINES", run_lines)
         path = Path(tmp) / "part.gcode"
         path.write_bytes(text.encode("latin-1"))
         assert (run_file_with(RunPlanner(make_motion(), refuse), path, hooks()) ==
                 run_file_with(RefusingPlanner(make_motion(), refuse), path, hooks()))
+
+
+@pytest.mark.parametrize("refuse", [set(), {2}, {5}, {40}])
+@pytest.mark.parametrize("vector", [1, 24])
+def test_a_run_goes_on_across_a_sliced_layer_change(refuse, vector):
+    """A sliced file's layer change (marker, travel, G92 E0, feed) inside a run of extruding lines: the G92 sets the
+    E offset from the E of its place, not of the run's end, and a refusal before or after it leaves the layer
+    count and the offset as line by line leaves them."""
+    layer = "".join(f"G1 X{k % 7}.5 Y{k % 5}.25 E.03{k} ; perimeter\n" for k in range(30))
+    text = "G1 Z20 F3000\nM83\n" + layer + ";LAYER_CHANGE\n;Z:0.4\nG1 Z20.2 F7800\nG92 E0\nG1 F1200\n" + layer
+    with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as mp:
+        mp.setattr(move_module.PlainRun, "VECTOR", vector)
+        path = Path(tmp) / "part.gcode"
+        path.write_bytes(text.encode("latin-1"))
+        batched = run_file_with(RunPlanner(make_motion(), refuse), path)
+        assert batched == run_file_with(RefusingPlanner(make_motion(), refuse), path)
+        assert batched[1][5] == (1 if refuse in (set(), {40}) else 0)  # the layer count (moves 2, 5 before it)

@@ -24,6 +24,7 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
+from cdpr_printer.errors import GCodeError
 from cdpr_printer.gcode.dispatch import GCodeDispatch
 from cdpr_printer.gcode.extrusion import ExtrusionRules, Refusal
 from cdpr_printer.gcode.hooks import FollowedHeaters, HostHooks, MotionQueue, NullHooks, RecordingHooks
@@ -41,6 +42,8 @@ from cdpr_printer.gcode.parser import (
 )
 from cdpr_printer.gcode.peripherals import Peripherals
 from cdpr_printer.gcode.retraction import FirmwareRetraction, Retraction
+
+RUN_LINES = 4096  # plain lines gathered across commuting lines at most (the memory of a run stays small)
 
 # the hooks are part of what a caller needs to build an interpreter
 __all__ = ["FollowedHeaters", "GCodeInterpreter", "GCodeState", "HostHooks", "NullHooks", "RecordingHooks", "Refusal",
@@ -87,7 +90,10 @@ class GCodeInterpreter(GCodeDispatch):
         runs random files both ways); the commonest of those lines, words in the order slicers write them
         (`parser.PLAIN_MOVE`), are read by one regular expression match. With a planner that takes runs of
         moves (`Planner.add_moves`), the plain lines are gathered and run at once by `GCodeMove.plain_moves` (in
-        numpy, runs of `move.PlainRun` to the planner) before any other line runs."""
+        numpy, runs of `move.PlainRun` to the planner) before any other line runs, but for the lines that
+        change nothing the moves read (`GCodeMove.commutes`: the layer markers and G92 E0 between a sliced
+        file's layers), which run after the moves as they would have in their place, and the run goes on (up to
+        RUN_LINES lines)."""
         source = file.source
         raws = file.raw_lines()
         line_no = file.first_line - 1
@@ -100,7 +106,9 @@ class GCodeInterpreter(GCodeDispatch):
         markers = MARKER_PREFIXES
         batches = self.batches_moves
         rows: list[tuple] = []  # the plain lines waiting for `GCodeMove.plain_moves` (with a run only)
+        between: list[tuple] = []  # the lines among them that commute with their moves: (row index, GCodeLine)
         batch = self.move.plain_rows
+        commutes = self.move.commutes
         for raw in raws:  # the first line: parse_lines skips a byte-order mark there
             line_no += 1
             here = offset
@@ -161,13 +169,25 @@ class GCodeInterpreter(GCodeDispatch):
                                 rows.append((c, line_no, here, X, Y, Z, E, F))
                             continue
             if rows:
-                batch(rows)
+                try:
+                    line = parse_line(raw, line_no, here, source)
+                except GCodeError:
+                    batch(rows, between)  # the moves before a line that cannot be read are queued first
+                    raise
+                if line is None:
+                    continue
+                if len(rows) < RUN_LINES and commutes(line):
+                    between.append((len(rows), line))  # run after the run's moves (`GCodeMove.plain_rows`)
+                    continue
+                batch(rows, between)
                 rows = []
-            line = parse_line(raw, line_no, here, source)
+                between = []
+            else:
+                line = parse_line(raw, line_no, here, source)
             if line is not None:
                 execute(line)
         if rows:
-            batch(rows)
+            batch(rows, between)
 
     @property
     def state(self) -> GCodeState:

@@ -131,6 +131,7 @@ class GCodeMove:
         self.arc_tolerance_m = arc_tolerance_m
         self.on_box_violation = on_box_violation
         self.state = GCodeState()
+        self.plain_e_mm = None  # (N + 1,) of the last `plain_moves`
         self.e_m = 0.0  # machine filament position: what the extruder has fed, retraction included
         home_tip = platform_to_tip(np.asarray(volume.home_pose, dtype=float)[None, :], platform.tool_offset_m)[0]
         # G28 moves to the park pose (a cable robot has no end stops: see HOME_CALIBRATE)
@@ -348,19 +349,69 @@ class GCodeMove:
         pm[2] = z
         pm[3] = e
 
-    def plain_rows(self, rows: list[tuple]) -> None:
-        """`plain_moves` of rows (command, line_no, offset, X, Y, Z, E, F; None: absent)."""
-        if len(rows) < PlainRun.VECTOR:
-            run = PlainRun(self)
-            plain = self.plain_move
-            gcode = self.gcode
-            for row in rows:
-                gcode.lines = row[1]
-                plain(*row, None, run)
-            run.flush()
+    def commutes(self, line: GCodeLine) -> bool:
+        """Whether a line changes nothing that plain G0/G1 lines read, so that it may run after the moves of the
+        plain lines that follow it (`plain_rows`): a layer or feature marker alone, or G92 E alone while E is
+        relative (M83 or G91: only an absolute E word reads the E offset)."""
+        if not line.command:
+            return bool(line.marker)
+        st = self.state
+        return line.command == "G92" and not line.marker and len(line.params) == 1 and "E" in line.params and \
+            not (st.absolute_coord and st.absolute_extrude)
+
+    def plain_rows(self, rows: list[tuple], between: list[tuple] = ()) -> None:
+        """`plain_moves` of rows (command, line_no, offset, X, Y, Z, E, F; None: absent), and the lines between
+        them: each (k, GCodeLine) a line that came before rows[k] and `commutes`, run after the moves with the E
+        position of its place (G92 E reads it), as if in its place; when a row raises, the lines before that
+        row are run and the error raised."""
+        gcode = self.gcode
+        pm = self.state.position_mm
+        e_at: list[float] = []  # the E position (mm) at each line of between reached
+        try:
+            if len(rows) < PlainRun.VECTOR:
+                run = PlainRun(self)
+                plain = self.plain_move
+                at = 0
+                for i, row in enumerate(rows):
+                    while at < len(between) and between[at][0] == i:
+                        e_at.append(float(pm[3]))
+                        at += 1
+                    gcode.lines = row[1]
+                    plain(*row, None, run)
+                e_at += [float(pm[3])] * (len(between) - at)
+                run.flush()
+            else:
+                commands, line_no, offset, X, Y, Z, E, F = zip(*rows, strict=True)
+                self.plain_e_mm = None
+                try:
+                    self.plain_moves(commands, line_no, offset, np.array((X, Y, Z, E, F), dtype=float))
+                finally:
+                    if self.plain_e_mm is not None:
+                        e_at = self.plain_e_mm[[k for k, _ in between]].tolist()
+        except BaseException:
+            self._run_between(between, e_at, gcode.lines)
+            raise
+        self._run_between(between, e_at, None)
+
+    def _run_between(self, between, e_at: list[float], failed_line: int | None) -> None:
+        """Run the lines of `plain_rows`' between, each with its E position, all of them or (failed_line) those
+        before the line that raised; the dispatcher's line number is then the last line run."""
+        if not between:
             return
-        commands, line_no, offset, X, Y, Z, E, F = zip(*rows, strict=True)
-        self.plain_moves(commands, line_no, offset, np.array((X, Y, Z, E, F), dtype=float))
+        gcode = self.gcode
+        last = gcode.lines
+        pm = self.state.position_mm
+        now = pm[3]
+        try:
+            for (_k, line), e_mm in zip(between, e_at, strict=False):
+                if failed_line is not None and line.line_no >= failed_line:
+                    break
+                pm[3] = e_mm
+                gcode.execute(line)
+                last = max(last, line.line_no)
+        finally:
+            pm[3] = now
+            gcode.lines = last if failed_line is None else failed_line
 
     def plain_moves(self, commands, line_no, offset, words: np.ndarray) -> None:
         """`plain_move(command, line_no, offset, X, Y, Z, E, F, run=...)` for N consecutive plain lines
@@ -394,6 +445,7 @@ class GCodeMove:
         last = np.zeros((5, n + 1), dtype=np.intp)
         np.multiply(has, np.arange(1, n + 1), out=last[:, 1:])
         pos = table[_ROWS5, np.maximum.accumulate(last, axis=1)]  # x y z e feed, (5, N + 1)
+        self.plain_e_mm = pos[3]  # the E position before each line and after the last (`plain_rows`)
         xyz = pos[:3, 1:]
         box = self.box_limits_mm
         bad = words[4] <= 0.0  # a feed word not > 0 (absent: nan)
