@@ -7,8 +7,9 @@ G28 G90 G91 G92 M82 M83 M114 M220 M221 M400.
     .tip(pos_mm, orient_deg)      the robot-frame tip (6,) m/rad of a G-code machine position
     .feed_filament(line, e_m, speed_m_s)   move E alone to e_m (firmware retraction)
     .plain_move(command, line_no, offset, X, Y, Z, E, F)   a G0/G1 of those words only, without a GCodeLine
-    .plain_moves(commands, line_no, offset, words (5, N)) / .plain_rows(rows)   N consecutive plain_moves
-                                  at once in numpy, the same bits, runs and reports (a file's plain lines)
+    .plain_moves(commands, line_no, offset, words (5, N)) / .plain_rows(rows, between)   N consecutive
+                                  plain_moves at once in numpy, the same bits, runs and reports (a file's plain
+                                  lines), and the lines between them that `commutes` says may run after them
     .save() / .restore(saved)     the modal state and E, for a line that is refused (see dispatch.execute)
 
 G-code millimetres, mm/min and degrees are converted to SI here, once: robot tip = volume.origin_m +

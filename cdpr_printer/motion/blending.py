@@ -8,6 +8,9 @@ the tangent is the line's and the curvature is zero: position, velocity and acce
 (C2) when the planner runs the blend at constant speed. The curve is symmetric; its point furthest from
 the corner is the middle, p(½) = C + 7d/64·(u2 − u1), at 7d/32·sin(θ/2) from C, θ the turning angle;
 the rest of the curve is nearer the original path still. So d = tol·32 / (7·sin(θ/2)) keeps it within tol.
+Collected, the Bernstein sum is p(σ) = C − F(σ)·d·u1 + F(1 − σ)·d·u2 with F(σ) = (1 − σ)⁴·(1 + 1.5·σ): the
+planner's arc-length tables and the sampled points and directions use that form (`frames`, `arc_length_table`,
+`point_and_direction`), `evaluate` and `derivative` the general one (the same to rounding).
 Shapes: control points (M, 6, 3), parameters (M,) or (M, K); units are the caller's (metres).
 """
 
