@@ -429,3 +429,44 @@ def test_a_run_goes_on_across_a_sliced_layer_change(refuse, vector):
         batched = run_file_with(RunPlanner(make_motion(), refuse), path)
         assert batched == run_file_with(RefusingPlanner(make_motion(), refuse), path)
         assert batched[1][5] == (1 if refuse in (set(), {40}) else 0)  # the layer count (moves 2, 5 before it)
+
+
+def _plain_row_by_steps(raw):
+    """(command, X, Y, Z, E, F) of a raw line as GCodeInterpreter's reader took it before PLAIN_MOVE: plain_text,
+    PLAIN_LINE on the words, str.split, each of X Y Z E F at most once through float(); None if not plain."""
+    s = parser_module.plain_text(raw)
+    if not s or not parser_module.PLAIN_LINE.fullmatch(s):
+        return None
+    tokens = s.split()
+    if tokens[0] not in ("G0", "G1"):
+        return None
+    got = dict.fromkeys("XYZEF")
+    try:
+        for t in tokens[1:]:
+            if t[0] not in got or got[t[0]] is not None:
+                return None
+            got[t[0]] = float(t[1:])
+    except ValueError:
+        return None
+    return (tokens[0], *got.values())
+
+
+@settings(max_examples=1500, deadline=None)
+@given(st.one_of(slicer_lines(), move_line(), move_line().map(lambda t: t[:-1] + " ; perimeter\n"),
+                 st.tuples(st.sampled_from(["G1", "G0"]), st.lists(st.sampled_from("ZXYZEF"), max_size=6),
+                           st.sampled_from(["", " ", " ;", " ; perimeter", ";LAYER:2", " ; LAYER 2", "\t;c"]),
+                           st.sampled_from(["\n", "", "\r\n"]))
+                 .map(lambda t: t[0] + "".join(f" {c}{k % 3 - 0.5:g}" for k, c in enumerate(t[1])) + t[2] + t[3])))
+def test_plain_move_takes_only_lines_the_steps_take_with_the_same_words(raw):
+    """PLAIN_MOVE's one match stands for the steps it replaced: a line it matches is plain by them too, with the
+    same command and numbers (its groups through float()); lines it leaves go through the steps as before."""
+    m = parser_module.PLAIN_MOVE.fullmatch(raw)
+    if m is None:
+        return
+    c, z, x, y, z2, e, f = m.groups()
+    expected = _plain_row_by_steps(raw)
+    if z is not None and z2 is not None:  # Z twice: the reader leaves it to the steps, which refuse it
+        assert expected is None
+        return
+    words = [None if v is None else float(v) for v in (x, y, z if z is not None else z2, e, f)]
+    assert expected == (c, *words)
