@@ -208,7 +208,7 @@ def test_sigma_at_rows_equals_sigma_at_of_the_gathered_rows_bit_for_bit(m, n, se
     assert got.tobytes() == expected.tobytes()
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(st.integers(1, 300), st.integers(0, 2**32 - 1))
 def test_point_and_direction_equal_evaluate_and_derivative_to_rounding(n, seed):
     rng = np.random.default_rng(seed)
@@ -219,5 +219,8 @@ def test_point_and_direction_equal_evaluate_and_derivative_to_rounding(n, seed):
     np.testing.assert_allclose(point, blending.evaluate(ctrl, sigma), rtol=0.0, atol=FEMTOMETRE)
     tangent = blending.derivative(ctrl, sigma, 1)
     size = np.linalg.norm(ctrl[:, 2] - ctrl[:, 0], axis=1)  # d
-    err = np.abs(direction - tangent / np.linalg.norm(tangent, axis=1)[:, None]).max(axis=1)
-    assert np.all(err <= FEMTOMETRE / size + 1e-15)
+    speed = np.linalg.norm(tangent, axis=1)
+    err = np.abs(direction - tangent / speed[:, None]).max(axis=1)
+    # |p'| is of the order of 5·d, but near a reversal its two terms cancel in the middle of the blend, and the
+    # direction of either form is then only as good as the rounding over |p'| (the planner blends up to 135°)
+    assert np.all(err <= (FEMTOMETRE / size + 1e-15) * np.maximum(1.0, 5.0 * size / speed))
