@@ -367,11 +367,11 @@ class Cold(RecordingHooks):
         return 25.0
 
 
-def run_file_with(planner, path, hooks=None):
+def run_file_with(planner, path, hooks=None, run_across=True):
     boxes, refusals = [], []
     it = GCodeInterpreter(planner, odd_volume(), make_platform(), make_extruder(), hooks or Hot(), source=str(path),
                           on_box_violation=lambda n, tip, msg: boxes.append((n, tuple(tip), msg)),
-                          on_refusal=lambda n, r: refusals.append((n, r)))
+                          on_refusal=lambda n, r: refusals.append((n, r)), run_across=run_across)
     try:
         it.run(read_file(path), finish=False)
         error = None
@@ -395,14 +395,14 @@ def run_file_with(planner, path, hooks=None):
                                            "G92 X1 E0\n", "G92 E0 ;LAYER:2\n", "(note)\n", "M114\n", "G1 Y\n"])),
                 max_size=60),
        st.sets(st.integers(1, 70), max_size=2), st.sampled_from([1, 3, 48]), st.sampled_from([1, 2, 5, 16]),
-       st.sampled_from([Hot, Cold]), st.sampled_from([2, 4096]))
-def test_runs_of_plain_lines_queue_what_line_by_line_queues(body, refuse, short, vector, hooks, run_lines):
+       st.sampled_from([Hot, Cold]), st.sampled_from([2, 4096]), st.booleans())
+def test_runs_of_plain_lines_queue_what_line_by_line_queues(body, refuse, short, vector, hooks, run_lines, across):
     """The same moves (bit for bit), state, box and extruder reports and errors whether the plain lines' moves go
     to the planner one by one or gathered in runs (`move.PlainRun`, runs of every length: SHORT 1 batches even
     a run of one; VECTOR 1 takes even one line through numpy, `GCodeMove.plain_moves`; a hot and a cold
     hotend); a move the planner refuses in the middle of a run leaves the state as before its line. A run goes
     on across markers and G92 E (relative E), which then run after its moves with the E of their place (the
-    layer count, the feature and the E offset compared), up to RUN_LINES lines."""
+    layer count, the feature and the E offset compared), up to RUN_LINES lines, with run_across (the check's)."""
     text = "G1 Z20 F3000\nM83\n" + "".join(body)
     with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as mp:
         mp.setattr(move_module.PlainRun, "SHORT", short)
@@ -410,8 +410,8 @@ def test_runs_of_plain_lines_queue_what_line_by_line_queues(body, refuse, short,
         mp.setattr(interpreter_module, "RUN_LINES", run_lines)
         path = Path(tmp) / "part.gcode"
         path.write_bytes(text.encode("latin-1"))
-        assert (run_file_with(RunPlanner(make_motion(), refuse), path, hooks()) ==
-                run_file_with(RefusingPlanner(make_motion(), refuse), path, hooks()))
+        assert (run_file_with(RunPlanner(make_motion(), refuse), path, hooks(), across) ==
+                run_file_with(RefusingPlanner(make_motion(), refuse), path, hooks(), across))
 
 
 @pytest.mark.parametrize("refuse", [set(), {2}, {5}, {40}])

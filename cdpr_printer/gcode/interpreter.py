@@ -2,7 +2,7 @@
 firmware_retraction and the toolhead's limit commands together.
 
   GCodeInterpreter(planner: MotionQueue, volume, platform, extruder, hooks: HostHooks | None = None,
-                   source=None, arc_tolerance_m=None, on_box_violation=None, on_refusal=None)
+                   source=None, arc_tolerance_m=None, on_box_violation=None, on_refusal=None, run_across=False)
   GCodeInterpreter.of(machine, planner, hooks, ...)   the same with a Machine's volume, platform and extruder
     .execute(line) / .run(lines, finish)     see `dispatch.GCodeDispatch`, with register, help_lines, error,
                                              number, planner and motion_failed; run(read_file(path)) reads
@@ -61,11 +61,15 @@ class GCodeInterpreter(GCodeDispatch):
     def __init__(self, planner: MotionQueue, volume, platform, extruder, hooks: HostHooks | None = None,
                  source: str | None = None, arc_tolerance_m: float | None = None,
                  on_box_violation: Callable[[int, np.ndarray, str], None] | None = None,
-                 on_refusal: Callable[[int, Refusal], None] | None = None):
+                 on_refusal: Callable[[int, Refusal], None] | None = None, run_across: bool = False):
         """on_box_violation(line_no, tip_m (3,), message): called instead of raising for a target outside the
         printing box, which is then planned anyway (the pre-flight check reports every violation);
-        on_refusal(line_no, refusal) the same for a line the extruder's rules refuse (gcode/extrusion.py)."""
+        on_refusal(line_no, refusal) the same for a line the extruder's rules refuse (gcode/extrusion.py).
+        run_across: let a file's runs of plain lines go on across the lines that commute with their moves (see
+        `_run_text`), for a caller that reads the layer and the feature only at the end (the pre-flight check):
+        while a run is queued they still hold the values of before it, which a print's progress would show."""
         super().__init__(planner, hooks, source)
+        self.run_across = run_across
         tolerance = arc_tolerance_m if arc_tolerance_m is not None else planner.motion.arc_tolerance_m
         self.move = GCodeMove(self, volume, platform, tolerance, on_box_violation, ExtrusionRules(extruder),
                               on_refusal)
@@ -90,10 +94,10 @@ class GCodeInterpreter(GCodeDispatch):
         runs random files both ways); the commonest of those lines, words in the order slicers write them
         (`parser.PLAIN_MOVE`), are read by one regular expression match. With a planner that takes runs of
         moves (`Planner.add_moves`), the plain lines are gathered and run at once by `GCodeMove.plain_moves` (in
-        numpy, runs of `move.PlainRun` to the planner) before any other line runs, but for the lines that
-        change nothing the moves read (`GCodeMove.commutes`: the layer markers and G92 E0 between a sliced
-        file's layers), which run after the moves as they would have in their place, and the run goes on (up to
-        RUN_LINES lines)."""
+        numpy, runs of `move.PlainRun` to the planner) before any other line runs; with run_across, but for the
+        lines that change nothing the moves read (`GCodeMove.commutes`: the layer markers and G92 E0 between a
+        sliced file's layers), which run after the moves as they would have in their place, and the run goes on
+        (up to RUN_LINES lines)."""
         source = file.source
         raws = file.raw_lines()
         line_no = file.first_line - 1
@@ -109,6 +113,7 @@ class GCodeInterpreter(GCodeDispatch):
         between: list[tuple] = []  # the lines among them that commute with their moves: (row index, GCodeLine)
         batch = self.move.plain_rows
         commutes = self.move.commutes
+        across = self.run_across
         for raw in raws:  # the first line: parse_lines skips a byte-order mark there
             line_no += 1
             here = offset
@@ -176,7 +181,7 @@ class GCodeInterpreter(GCodeDispatch):
                     raise
                 if line is None:
                     continue
-                if len(rows) < RUN_LINES and commutes(line):
+                if across and len(rows) < RUN_LINES and commutes(line):
                     between.append((len(rows), line))  # run after the run's moves (`GCodeMove.plain_rows`)
                     continue
                 batch(rows, between)

@@ -550,7 +550,7 @@ def check_file(machine, path, robot: CableRobot | None = None, *, spacing_m: flo
     planner = Planner.of(machine, CableRobotLimits.of(robot, reject_infeasible=False), sink=shaper,
                          source=str(path), model_batch_moves=MODEL_BATCH_MOVES)
     interp = GCodeInterpreter.of(machine, planner, FollowedHeaters.of(machine), source=str(path),
-                                 on_box_violation=checker.box_target, on_refusal=checker.refused)
+                                 on_box_violation=checker.box_target, on_refusal=checker.refused, run_across=True)
     shaping.register(interp)
     interp.run(read_file(path))
     checker.finish()
