@@ -24,6 +24,7 @@ from test_gcode_parser import RecordingPlanner
 
 from cdpr_printer.config.machine import PrintVolume
 from cdpr_printer.errors import GCodeError
+from cdpr_printer.gcode import interpreter as interpreter_module
 from cdpr_printer.gcode import move as move_module
 from cdpr_printer.gcode import parser as parser_module
 from cdpr_printer.gcode.extrusion import ExtrusionRules
@@ -252,7 +253,13 @@ class OffsetPlanner(RecordingPlanner):
                           modal.map(lambda t: t + "\n"), slicer_lines(),
                           st.sampled_from(["\n", ";LAYER:7\n", "G1 X1 Y2 ;TYPE:Skirt\n", "G1 X1 (why) Y2\n",
                                            "G01 X3\n", "G1 X1 X2\n", "G1 X4 S1\n", "N5 G1 X1*3\n", "G1 F-5\n",
-                                           "G1 X400 E1\n", "G1 X2 E900\n"])),
+                                           "G1 X400 E1\n", "G1 X2 E900\n",
+                                           # parser.PLAIN_MOVE's shape, and lines one step past it
+                                           "G1 Z1.002 X-2.8 Y8.5 E.026 ; perimeter\n", "G1 Z1 X2 Z3\n",
+                                           "G1 X1 Y2 Z.4 E+.5 F1200 \t;c\n", "G0 Z.2\n", "G1\n", "G0;\n",
+                                           "G1 X1. Y-0\n", "G1 X.\n", "G1 X1.2.3\n", "G1 Y1 X2\n",
+                                           "G1 X1 Y2 ; LAYER 3\n", "G1 E.3 ;TYPE:Skirt\n", "G1 X1 Y2\r\n",
+                                           "G1  X1\n", "G1 X1\tY2\n", "G1 E-.8 F2400 ;  ; unretract\n"])),
                 max_size=30),
        st.sampled_from(["", "\ufeff".encode().decode("latin-1")]), st.integers(0, 6))
 def test_a_file_read_as_text_runs_as_its_parsed_lines_run(body, bom, skip):
@@ -360,11 +367,11 @@ class Cold(RecordingHooks):
         return 25.0
 
 
-def run_file_with(planner, path, hooks=None):
+def run_file_with(planner, path, hooks=None, run_across=True):
     boxes, refusals = [], []
     it = GCodeInterpreter(planner, odd_volume(), make_platform(), make_extruder(), hooks or Hot(), source=str(path),
                           on_box_violation=lambda n, tip, msg: boxes.append((n, tuple(tip), msg)),
-                          on_refusal=lambda n, r: refusals.append((n, r)))
+                          on_refusal=lambda n, r: refusals.append((n, r)), run_across=run_across)
     try:
         it.run(read_file(path), finish=False)
         error = None
@@ -378,24 +385,88 @@ def run_file_with(planner, path, hooks=None):
 
 @settings(max_examples=300, deadline=None)
 @given(st.lists(st.one_of(move_line(), move_line(), move_line().map(lambda t: t[:-1] + " ; perimeter\n"),
-                          modal.map(lambda t: t + "\n"),
+                          modal.map(lambda t: t + "\n"), st.sampled_from([";LAYER_CHANGE\nG92 E0\n", "G92 E1.5\n"]),
                           st.sampled_from(["\n", ";LAYER:7\n", "G1 X1 (why) Y2\n", "G1 F-5\n", "G1 X400 E1\n",
                                            "G1 X2 E900\n", "M400\n", "G1 X3 Y-4 E0.2 F4800\n", "G0 F900\n",
                                            "G1 E-90\n", "G1 X5 E-90\n", "G1 X1 X2\n", "G1 X4 S1\n", "G01 X3\n",
-                                           "G1 X1 G1\n", "G1\tX2  Y-1.5\t\n", "G1 Y.\n", "G1 X1.2.3\n"])),
+                                           "G1 X1 G1\n", "G1\tX2  Y-1.5\t\n", "G1 Y.\n", "G1 X1.2.3\n",
+                                           # lines a run goes on across (GCodeMove.commutes) and ones it does not
+                                           ";LAYER_CHANGE\n", ";TYPE:Skirt\n", "G92 E0\n", "G92 E2.5\n",
+                                           "G92 X1 E0\n", "G92 E0 ;LAYER:2\n", "(note)\n", "M114\n", "G1 Y\n"])),
                 max_size=60),
        st.sets(st.integers(1, 70), max_size=2), st.sampled_from([1, 3, 48]), st.sampled_from([1, 2, 5, 16]),
-       st.sampled_from([Hot, Cold]))
-def test_runs_of_plain_lines_queue_what_line_by_line_queues(body, refuse, short, vector, hooks):
+       st.sampled_from([Hot, Cold]), st.sampled_from([2, 4096]), st.booleans())
+def test_runs_of_plain_lines_queue_what_line_by_line_queues(body, refuse, short, vector, hooks, run_lines, across):
     """The same moves (bit for bit), state, box and extruder reports and errors whether the plain lines' moves go
     to the planner one by one or gathered in runs (`move.PlainRun`, runs of every length: SHORT 1 batches even
     a run of one; VECTOR 1 takes even one line through numpy, `GCodeMove.plain_moves`; a hot and a cold
-    hotend); a move the planner refuses in the middle of a run leaves the state as before its line."""
+    hotend); a move the planner refuses in the middle of a run leaves the state as before its line. A run goes
+    on across markers and G92 E (relative E), which then run after its moves with the E of their place (the
+    layer count, the feature and the E offset compared), up to RUN_LINES lines, with run_across (the check's)."""
     text = "G1 Z20 F3000\nM83\n" + "".join(body)
     with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as mp:
         mp.setattr(move_module.PlainRun, "SHORT", short)
         mp.setattr(move_module.PlainRun, "VECTOR", vector)
+        mp.setattr(interpreter_module, "RUN_LINES", run_lines)
         path = Path(tmp) / "part.gcode"
         path.write_bytes(text.encode("latin-1"))
-        assert (run_file_with(RunPlanner(make_motion(), refuse), path, hooks()) ==
-                run_file_with(RefusingPlanner(make_motion(), refuse), path, hooks()))
+        assert (run_file_with(RunPlanner(make_motion(), refuse), path, hooks(), across) ==
+                run_file_with(RefusingPlanner(make_motion(), refuse), path, hooks(), across))
+
+
+@pytest.mark.parametrize("refuse", [set(), {2}, {5}, {40}])
+@pytest.mark.parametrize("vector", [1, 24])
+def test_a_run_goes_on_across_a_sliced_layer_change(refuse, vector):
+    """A sliced file's layer change (marker, travel, G92 E0, feed) inside a run of extruding lines: the G92 sets the
+    E offset from the E of its place, not of the run's end, and a refusal before or after it leaves the layer
+    count and the offset as line by line leaves them."""
+    layer = "".join(f"G1 X{k % 7}.5 Y{k % 5}.25 E.03{k} ; perimeter\n" for k in range(30))
+    text = "G1 Z20 F3000\nM83\n" + layer + ";LAYER_CHANGE\n;Z:0.4\nG1 Z20.2 F7800\nG92 E0\nG1 F1200\n" + layer
+    with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as mp:
+        mp.setattr(move_module.PlainRun, "VECTOR", vector)
+        path = Path(tmp) / "part.gcode"
+        path.write_bytes(text.encode("latin-1"))
+        batched = run_file_with(RunPlanner(make_motion(), refuse), path)
+        assert batched == run_file_with(RefusingPlanner(make_motion(), refuse), path)
+        assert batched[1][5] == (1 if refuse in (set(), {40}) else 0)  # the layer count (moves 2, 5 before it)
+
+
+def _plain_row_by_steps(raw):
+    """(command, X, Y, Z, E, F) of a raw line as GCodeInterpreter's reader took it before PLAIN_MOVE: plain_text,
+    PLAIN_LINE on the words, str.split, each of X Y Z E F at most once through float(); None if not plain."""
+    s = parser_module.plain_text(raw)
+    if not s or not parser_module.PLAIN_LINE.fullmatch(s):
+        return None
+    tokens = s.split()
+    if tokens[0] not in ("G0", "G1"):
+        return None
+    got = dict.fromkeys("XYZEF")
+    try:
+        for t in tokens[1:]:
+            if t[0] not in got or got[t[0]] is not None:
+                return None
+            got[t[0]] = float(t[1:])
+    except ValueError:
+        return None
+    return (tokens[0], *got.values())
+
+
+@settings(max_examples=1500, deadline=None)
+@given(st.one_of(slicer_lines(), move_line(), move_line().map(lambda t: t[:-1] + " ; perimeter\n"),
+                 st.tuples(st.sampled_from(["G1", "G0"]), st.lists(st.sampled_from("ZXYZEF"), max_size=6),
+                           st.sampled_from(["", " ", " ;", " ; perimeter", ";LAYER:2", " ; LAYER 2", "\t;c"]),
+                           st.sampled_from(["\n", "", "\r\n"]))
+                 .map(lambda t: t[0] + "".join(f" {c}{k % 3 - 0.5:g}" for k, c in enumerate(t[1])) + t[2] + t[3])))
+def test_plain_move_takes_only_lines_the_steps_take_with_the_same_words(raw):
+    """PLAIN_MOVE's one match stands for the steps it replaced: a line it matches is plain by them too, with the
+    same command and numbers (its groups through float()); lines it leaves go through the steps as before."""
+    m = parser_module.PLAIN_MOVE.fullmatch(raw)
+    if m is None:
+        return
+    c, z, x, y, z2, e, f = m.groups()
+    expected = _plain_row_by_steps(raw)
+    if z is not None and z2 is not None:  # Z twice: the reader leaves it to the steps, which refuse it
+        assert expected is None
+        return
+    words = [None if v is None else float(v) for v in (x, y, z if z is not None else z2, e, f)]
+    assert expected == (c, *words)

@@ -2,7 +2,7 @@
 firmware_retraction and the toolhead's limit commands together.
 
   GCodeInterpreter(planner: MotionQueue, volume, platform, extruder, hooks: HostHooks | None = None,
-                   source=None, arc_tolerance_m=None, on_box_violation=None, on_refusal=None)
+                   source=None, arc_tolerance_m=None, on_box_violation=None, on_refusal=None, run_across=False)
   GCodeInterpreter.of(machine, planner, hooks, ...)   the same with a Machine's volume, platform and extruder
     .execute(line) / .run(lines, finish)     see `dispatch.GCodeDispatch`, with register, help_lines, error,
                                              number, planner and motion_failed; run(read_file(path)) reads
@@ -24,6 +24,7 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
+from cdpr_printer.errors import GCodeError
 from cdpr_printer.gcode.dispatch import GCodeDispatch
 from cdpr_printer.gcode.extrusion import ExtrusionRules, Refusal
 from cdpr_printer.gcode.hooks import FollowedHeaters, HostHooks, MotionQueue, NullHooks, RecordingHooks
@@ -32,6 +33,7 @@ from cdpr_printer.gcode.move import GCodeMove, GCodeState
 from cdpr_printer.gcode.parser import (
     MARKER_PREFIXES,
     PLAIN_LINE,
+    PLAIN_MOVE,
     GCodeFile,
     GCodeLine,
     parse_line,
@@ -40,6 +42,8 @@ from cdpr_printer.gcode.parser import (
 )
 from cdpr_printer.gcode.peripherals import Peripherals
 from cdpr_printer.gcode.retraction import FirmwareRetraction, Retraction
+
+RUN_LINES = 4096  # plain lines gathered across commuting lines at most (the memory of a run stays small)
 
 # the hooks are part of what a caller needs to build an interpreter
 __all__ = ["FollowedHeaters", "GCodeInterpreter", "GCodeState", "HostHooks", "NullHooks", "RecordingHooks", "Refusal",
@@ -57,11 +61,15 @@ class GCodeInterpreter(GCodeDispatch):
     def __init__(self, planner: MotionQueue, volume, platform, extruder, hooks: HostHooks | None = None,
                  source: str | None = None, arc_tolerance_m: float | None = None,
                  on_box_violation: Callable[[int, np.ndarray, str], None] | None = None,
-                 on_refusal: Callable[[int, Refusal], None] | None = None):
+                 on_refusal: Callable[[int, Refusal], None] | None = None, run_across: bool = False):
         """on_box_violation(line_no, tip_m (3,), message): called instead of raising for a target outside the
         printing box, which is then planned anyway (the pre-flight check reports every violation);
-        on_refusal(line_no, refusal) the same for a line the extruder's rules refuse (gcode/extrusion.py)."""
+        on_refusal(line_no, refusal) the same for a line the extruder's rules refuse (gcode/extrusion.py).
+        run_across: let a file's runs of plain lines go on across the lines that commute with their moves (see
+        `_run_text`), for a caller that reads the layer and the feature only at the end (the pre-flight check):
+        while a run is queued they still hold the values of before it, which a print's progress would show."""
         super().__init__(planner, hooks, source)
+        self.run_across = run_across
         tolerance = arc_tolerance_m if arc_tolerance_m is not None else planner.motion.arc_tolerance_m
         self.move = GCodeMove(self, volume, platform, tolerance, on_box_violation, ExtrusionRules(extruder),
                               on_refusal)
@@ -83,9 +91,13 @@ class GCodeInterpreter(GCodeDispatch):
         for nearly every move, `G1 X1.5 Y-2 E.03 ; comment` (G0 or G1, words X Y Z E F each at most once,
         numbers float() reads, no marker in the comment), goes to `GCodeMove.plain_move` without a GCodeLine;
         every other line, errors included, is parse_line's and `execute`'s (tests/test_parser_fast_path.py
-        runs random files both ways). With a planner that takes runs of moves (`Planner.add_moves`), the plain
-        lines are gathered and run at once by `GCodeMove.plain_moves` (in numpy, runs of `move.PlainRun` to the
-        planner) before any other line runs."""
+        runs random files both ways); the commonest of those lines, words in the order slicers write them
+        (`parser.PLAIN_MOVE`), are read by one regular expression match. With a planner that takes runs of
+        moves (`Planner.add_moves`), the plain lines are gathered and run at once by `GCodeMove.plain_moves` (in
+        numpy, runs of `move.PlainRun` to the planner) before any other line runs; with run_across, but for the
+        lines that change nothing the moves read (`GCodeMove.commutes`: the layer markers and G92 E0 between a
+        sliced file's layers), which run after the moves as they would have in their place, and the run goes on
+        (up to RUN_LINES lines)."""
         source = file.source
         raws = file.raw_lines()
         line_no = file.first_line - 1
@@ -93,11 +105,15 @@ class GCodeInterpreter(GCodeDispatch):
         execute = self.execute
         plain = self.move.plain_move
         fast = PLAIN_LINE.fullmatch
+        move_line = PLAIN_MOVE.fullmatch
         words_of = plain_text
         markers = MARKER_PREFIXES
         batches = self.batches_moves
         rows: list[tuple] = []  # the plain lines waiting for `GCodeMove.plain_moves` (with a run only)
+        between: list[tuple] = []  # the lines among them that commute with their moves: (row index, GCodeLine)
         batch = self.move.plain_rows
+        commutes = self.move.commutes
+        across = self.run_across
         for raw in raws:  # the first line: parse_lines skips a byte-order mark there
             line_no += 1
             here = offset
@@ -109,6 +125,19 @@ class GCodeInterpreter(GCodeDispatch):
             line_no += 1
             here = offset
             offset += len(raw)
+            m = move_line(raw)  # most lines of a print: one match for what the steps below find
+            if m is not None:
+                c, z, x, y, z2, e, f = m.groups()
+                if z2 is None or z is None:
+                    row = (c, line_no, here, None if x is None else float(x), None if y is None else float(y),
+                           None if z is None and z2 is None else float(z2 if z is None else z),
+                           None if e is None else float(e), None if f is None else float(f))
+                    if not batches:
+                        self.lines = line_no
+                        plain(*row)
+                    else:
+                        rows.append(row)
+                    continue
             s = words_of(raw, markers)
             if s is not None:
                 if not s:
@@ -145,13 +174,25 @@ class GCodeInterpreter(GCodeDispatch):
                                 rows.append((c, line_no, here, X, Y, Z, E, F))
                             continue
             if rows:
-                batch(rows)
+                try:
+                    line = parse_line(raw, line_no, here, source)
+                except GCodeError:
+                    batch(rows, between)  # the moves before a line that cannot be read are queued first
+                    raise
+                if line is None:
+                    continue
+                if across and len(rows) < RUN_LINES and commutes(line):
+                    between.append((len(rows), line))  # run after the run's moves (`GCodeMove.plain_rows`)
+                    continue
+                batch(rows, between)
                 rows = []
-            line = parse_line(raw, line_no, here, source)
+                between = []
+            else:
+                line = parse_line(raw, line_no, here, source)
             if line is not None:
                 execute(line)
         if rows:
-            batch(rows)
+            batch(rows, between)
 
     @property
     def state(self) -> GCodeState:
