@@ -186,6 +186,27 @@ def test_the_stream_clock_never_goes_back_over_a_dwell_after_a_tail():
 
 
 @pytest.mark.parametrize("kind", ["zv", "mzv", "ei"])
+def test_a_position_set_at_rest_restarts_the_shaper_there(kind):
+    """A move that ends at rest, then the planner's position set elsewhere (print --resume sets E to where the
+    filament stopped): the next move is shaped as a fresh shaper shapes it alone, from its own first pose and
+    E, not blended with the old rest pose (which made the extruder's target jump at a resume)."""
+    modes = FixedModes.of(FREQS, 0.1)
+    first = ramp_block()
+    again = ramp_block()
+    again.t_s = again.t_s + (first.t_s[-1] + PERIOD)
+    again.poses = again.poses + np.array([0.002, -0.001, 0.0005, 0, 0, 0])
+    again.e_m = again.e_m + 0.005
+    out, sh = shape([first, again], kind, modes)
+    alone, fresh = shape([again], kind, modes)
+    tail = sh.tail_s - fresh.tail_s  # the first move's tail, played before the second move
+    second = slice(len(out) - len(alone), None)
+    np.testing.assert_array_equal(out.poses[second], alone.poses)
+    np.testing.assert_array_equal(out.e_m[second], alone.e_m)
+    np.testing.assert_allclose(out.t_s[second], alone.t_s + tail, rtol=0, atol=1e-12)
+    assert np.abs(np.diff(out.e_m[second])).max() <= np.abs(np.diff(again.e_m)).max() + 1e-15
+
+
+@pytest.mark.parametrize("kind", ["zv", "mzv", "ei"])
 def test_a_step_shaped_reaches_the_step_and_rests(kind):
     n = 60
     block = ramp_block(n_rest=n, n_move=0, n_after=0)
@@ -468,6 +489,38 @@ def test_a_print_with_the_shaper_ends_on_the_commanded_pose_with_the_same_filame
     v_max = np.linalg.norm(np.diff(t0[:, :3], axis=0), axis=1).max() / PERIOD
     gap = np.min(np.linalg.norm(t1[::3, None, :3] - t0[None, :, :3], axis=2), axis=1)
     assert gap.max() <= v_max * d + 1e-9
+
+
+def test_a_print_stopped_and_resumed_with_the_shaper_ends_as_the_whole_print(tmp_path):
+    """print --resume with a shaper: the resume sets E to where the filament stopped, at rest; the shaped stream
+    restarts from there (the extruder's drive had refused the jump) and ends on the same pose and filament."""
+    import json
+
+    from test_print import square_layers
+
+    from cdpr_printer.host.host import StopRequested
+
+    g = square_layers(tmp_path / "part.gcode", layers=3)
+    ref = _host(tmp_path / "ref", "mzv")
+    try:
+        ref.run_file(g)
+        want_pose, want_e = ref.pose.copy(), ref.gcode.e_m
+    finally:
+        ref.close()
+    h = _host(tmp_path / "run", "mzv")
+    size = g.stat().st_size
+    h.progress_fn = lambda off, total, line, layer, t: off > 0.55 * size and h.request_stop("Ctrl-C (test)")
+    with pytest.raises(StopRequested):
+        h.run_file(g)
+    h.close()
+    stopped_e = json.loads((tmp_path / "run" / "job.json").read_text())["e_m"]
+    h2 = _host(tmp_path / "run", "mzv")
+    try:
+        h2.run_file(g, resume=h2.load_job())
+        assert np.allclose(h2.pose, want_pose, atol=1e-9)
+        assert h2.gcode.e_m == pytest.approx(want_e, abs=1e-12) and h2.gcode.e_m > stopped_e
+    finally:
+        h2.close()
 
 
 def test_check_verifies_the_shaped_poses(tmp_path):
