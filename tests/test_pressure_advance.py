@@ -21,6 +21,20 @@ def test_the_advance_is_the_trailing_window_average_across_chunks():
     np.testing.assert_allclose((out - e) * 1e3, expected_mm, rtol=0, atol=1e-12)
 
 
+def test_a_retract_while_the_nozzle_moves_gets_no_advance():
+    """Ė < 0 with the nozzle moving (a wipe, or a retract that an input shaper spread into the travel beside
+    it): no advance, so E never goes past the commanded retract (K·Ė there had added 1.4 mm at 35 mm/s);
+    the extrusion before it keeps its advance, which the window then lets go of."""
+    pa = PressureAdvance(0.04, 0.012, 0.004)
+    v = np.array([20.0, 20.0, 20.0, -35.0, -35.0, -35.0, -35.0, 0.0]) * 1e-3
+    e = np.concatenate([[0.0], np.cumsum(v[:-1] * 0.004)])
+    out = pa.apply(e, v, np.ones(8, dtype=bool))
+    adv = np.array([0.8, 0.8, 0.8, 0.0, 0.0, 0.0, 0.0, 0.0])  # mm: K·Ė where Ė > 0
+    expected_mm = np.array([adv[max(0, k - 2):k + 1].sum() / 3 for k in range(8)])
+    np.testing.assert_allclose((out - e) * 1e3, expected_mm, rtol=0, atol=1e-12)
+    assert out[5:].min() >= e.min()
+
+
 def test_one_chunk_or_many_give_the_same_stream():
     rng = np.random.default_rng(3)
     e, v = np.cumsum(rng.uniform(0, 1e-4, 200)), rng.uniform(-0.01, 0.02, 200)

@@ -2,7 +2,7 @@
 
     PressureAdvance(k_s, smooth_s, period_s).apply(e_m (N,), e_velocity_m_s (N,), printing (N,) bool) -> (N,) m
 
-E + K·Ė, the advance term averaged over a trailing window of n = round(smooth_s / period_s) samples that
+E + K·Ė where the nozzle moves and extrudes (Ė > 0), the advance term averaged over a trailing window of n = round(smooth_s / period_s) samples that
 carries over from one call to the next (the stream is cut into chunks); K = 0 returns E unchanged.
 """
 
@@ -12,7 +12,7 @@ import numpy as np
 
 
 class PressureAdvance:
-    """Klipper-style pressure advance: E + K·Ė, the advance term averaged over a trailing window."""
+    """Klipper-style pressure advance: E + K·Ė where the nozzle moves and extrudes (Ė > 0), the advance term averaged over a trailing window."""
 
     def __init__(self, k_s: float, smooth_s: float, period_s: float):
         self.k_s = k_s
@@ -20,11 +20,12 @@ class PressureAdvance:
         self._tail = np.zeros(self.n - 1)
 
     def apply(self, e_m: np.ndarray, e_velocity_m_s: np.ndarray, printing: np.ndarray) -> np.ndarray:
-        """printing (N,) bool: the nozzle moves while extruding; as Klipper, retracts and extrude-only
-        moves get no advance."""
+        """printing (N,) bool: the nozzle moves. As Klipper, only extrusion while the nozzle moves is advanced:
+        retracts (Ė < 0, also while moving: a wipe, or a retract an input shaper spread into the travel beside
+        it) and extrude-only moves get no advance."""
         if self.k_s == 0.0:
             return e_m
-        adv = self.k_s * e_velocity_m_s * printing
+        adv = self.k_s * e_velocity_m_s * (printing & (e_velocity_m_s > 0.0))
         ext = np.concatenate([self._tail, adv])
         c = np.cumsum(np.concatenate([[0.0], ext]))
         smooth = (c[self.n:] - c[:-self.n]) / self.n
