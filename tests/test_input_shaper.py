@@ -539,6 +539,26 @@ def test_check_verifies_the_shaped_poses(tmp_path):
     assert shaped.margin_min_n != plain.margin_min_n  # other poses were evaluated
 
 
+def test_plan_counts_the_shapers_tails_as_check_does_and_takes_set_input_shaper(tmp_path):
+    """`plan` with a shaper (machine.cfg's, or SET_INPUT_SHAPER in the file, which it had refused as unknown)
+    reports the print time `check` reports: the planner's plus the tail the shaper plays at each stop."""
+    from test_print import MACHINE, square_layers
+
+    from cdpr_printer.host.plan import plan_file
+    from cdpr_printer.host.preflight import check_file
+
+    plain = square_layers(tmp_path / "plain.gcode", layers=2)
+    shaped = tmp_path / "shaped.gcode"
+    shaped.write_text(plain.read_text().replace("G21\n", "G21\nSET_INPUT_SHAPER SHAPER_TYPE=mzv SHAPER_FREQ_X=20 "
+                                                        "SHAPER_FREQ_Y=20 SHAPER_FREQ_Z=20\n", 1))
+    zv = dataclasses.replace(MACHINE, input_shaper=InputShaperConfig("zv", (30.0,) * 6, (0.1,) * 6))
+    unshaped = plan_file(plain, MACHINE).print_time_s
+    for machine, path in ((MACHINE, shaped), (zv, plain)):
+        planned, checked = plan_file(path, machine).print_time_s, check_file(machine, path).print_time_s
+        assert planned >= unshaped + 0.02  # at least the tail at the end: ZV at 30 Hz 24 ms, MZV at 20 Hz 44 ms
+        assert planned == pytest.approx(checked, abs=1e-9)
+
+
 def test_check_follows_set_input_shaper_in_the_file(tmp_path):
     from test_print import MACHINE, square_layers
 

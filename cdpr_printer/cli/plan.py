@@ -1,7 +1,8 @@
 """`cdpr-printer plan FILE`: parse and plan a G-code file against the machine model, without hardware.
 
-Reports lines, moves, the estimated print time, filament, the highest speed, the moves slowed by the
-winch limits and the planning wall time. A line the planner rejects (unknown command, outside the box,
+Reports lines, moves, the estimated print time (with an input shaper on, machine.cfg's or SET_INPUT_SHAPER's,
+the plan is sampled through it and the time counts the tail it plays at each stop, as `print` does), filament,
+the highest speed, the moves slowed by the winch limits and the planning wall time. A line the planner rejects (unknown command, outside the box,
 infeasible pose) or `print` would refuse (a cold extrusion, the extrusion limits) ends the run with its
 GCodeError and exit status 1.
 """
@@ -39,7 +40,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("file", metavar="FILE", help="G-code file")
     p.add_argument("--json", action="store_true", help="print the report as JSON (SI units)")
     p.add_argument("--sample", action="store_true",
-                   help="also sample the trajectory at the control period (as printing would)")
+                   help="also sample the trajectory at the control period (as printing would; always with a shaper on)")
     p.add_argument("--no-model", action="store_true",
                    help="skip the workspace checks and winch limits (plan the Cartesian path only)")
     add_log_args(p)

@@ -5,6 +5,8 @@
 `cdpr-printer plan` prints the report; a line the planner rejects (unknown command, outside the box,
 infeasible pose) or the extruder's rules refuse (cold extrusion with the heater commands followed as
 `check` follows them, the cross-section and extrude-only limits: gcode/extrusion.py) raises its GCodeError.
+With an input shaper on (machine.cfg's, or SET_INPUT_SHAPER in the file) the plan is sampled through it, so the
+print time counts the tail the shaper plays at each stop, as `print` and `check` count it.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from dataclasses import dataclass
 
 from cdpr_printer.gcode.interpreter import FollowedHeaters, GCodeInterpreter
 from cdpr_printer.gcode.parser import read_file
+from cdpr_printer.host.input_shaping import ShaperControl
 from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.motion.planner import Planner
 
@@ -37,16 +40,25 @@ class PlanReport:
 
 
 def plan_file(path, machine, robot=None, sample: bool = False) -> PlanReport:
-    """Plan a G-code file on machine (machine.py objects) with robot (the machine model, or None)."""
-    sink = (lambda block: None) if sample else None
+    """Plan a G-code file on machine (machine.py objects) with robot (the machine model, or None); sample: at
+    the control period even without a shaper (to time it)."""
     model = CableRobotLimits.of(robot) if robot is not None else None
-    planner = Planner.of(machine, model, sink=sink, source=str(path))
+    shaping = ShaperControl(machine, lambda block: None, lambda: planner.flush(), lambda message: None,
+                            on_change=lambda: sampled())
+    planner = Planner.of(machine, model, source=str(path))
+
+    def sampled() -> None:  # samples are needed only to shape them (or to time the sampling)
+        planner.sink = shaping.shaper if sample or shaping.shaper.kind != "none" else None
+
+    sampled()
     interp = GCodeInterpreter.of(machine, planner, FollowedHeaters.of(machine), source=str(path))
+    shaping.register(interp)
     start = time.perf_counter()
     interp.run(read_file(path))
     wall = time.perf_counter() - start
     st = planner.stats
     return PlanReport(file=str(path), lines=interp.lines, moves=st.moves, segments=st.segments,
-                      blends=st.blends, layers=interp.state.layers, print_time_s=st.print_time_s,
-                      filament_m=st.filament_m, max_speed_m_s=st.max_speed_m_s,
-                      slowed_by_joints=st.slowed_by_joints, samples=st.samples, planning_wall_s=wall)
+                      blends=st.blends, layers=interp.state.layers,
+                      print_time_s=st.print_time_s + shaping.shaper.tail_s, filament_m=st.filament_m,
+                      max_speed_m_s=st.max_speed_m_s, slowed_by_joints=st.slowed_by_joints, samples=st.samples,
+                      planning_wall_s=wall)

@@ -2,8 +2,9 @@
 
     PressureAdvance(k_s, smooth_s, period_s).apply(e_m (N,), e_velocity_m_s (N,), printing (N,) bool) -> (N,) m
 
-E + K·Ė where the nozzle moves and extrudes (Ė > 0), the advance term averaged over a trailing window of n = round(smooth_s / period_s) samples that
-carries over from one call to the next (the stream is cut into chunks); K = 0 returns E unchanged.
+E + K·Ė where the nozzle moves and extrudes (Ė > 0), the advance term averaged over a trailing window of
+n = round(smooth_s / period_s) samples that carries over from one call to the next (the stream is cut into
+chunks); K = 0 returns E unchanged.
 """
 
 from __future__ import annotations
@@ -12,7 +13,8 @@ import numpy as np
 
 
 class PressureAdvance:
-    """Klipper-style pressure advance: E + K·Ė where the nozzle moves and extrudes (Ė > 0), the advance term averaged over a trailing window."""
+    """Klipper-style pressure advance: E + K·Ė where the nozzle moves and extrudes (Ė > 0), the advance term
+    averaged over a trailing window."""
 
     def __init__(self, k_s: float, smooth_s: float, period_s: float):
         self.k_s = k_s
