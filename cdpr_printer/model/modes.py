@@ -9,6 +9,7 @@
     servo_stiffness(machine, omega_rad_s) -> the drive's dynamic stiffness at its shaft (N·m/rad, complex)
     ModeMap.build(machine, *, tensions="preload", grid=DEFAULT_GRID, preload_n=None) -> ModeMap
         .axis_modes(poses (N, 6)) -> (freq_hz (N, 6), damping_ratio (N, 6))   interpolated, per axis
+        .axis_modes_reference(poses)   the same the plain way (all 48 values interpolated, then the argmax)
         .all_modes(poses (N, 6)) -> (freq_hz (N, 6), damping_ratio (N, 6), share (N, 6, 6))   interpolated
         .modes_at(pose (6,)) -> (freq_hz (6,), damping (6,), shapes (6, 6))     exact, all six modes
 
@@ -58,6 +59,7 @@ TENSION_CHOICES = ("preload",)
 # grid nodes along x, y, z of the platform's box at orientation 0: 25 mm steps over machine.cfg's 300 mm box
 # (≤ 0.015 Hz interpolation error, ≈ 0.2 s to build; 50 mm steps: 0.06 Hz, 30 ms)
 DEFAULT_GRID = (13, 13, 13)
+PICK_MARGIN = 1e-12  # a mode ahead of every other by more than this at a cell's corners is its axis's pick there
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -251,6 +253,35 @@ class ModeMap:
         corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
         self._corners = corners  # (8, 3)
         self._corner_offsets = corners @ self._strides
+        self._cell_strides = np.array([(self.shape[1] - 1) * (self.shape[2] - 1), self.shape[2] - 1, 1])
+        self._cell_modes, self._cell_decided = self._cell_picks()
+
+    def _cell_picks(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per grid cell, the mode each axis picks wherever a query falls in it, where that is known in advance:
+        (cells, 8, 12) its corners' frequencies (6 axes) and damping ratios (6 axes) of those modes, and
+        (cells,) bool, True where every axis's pick is known.
+
+        A mode m whose share of an axis exceeds every other mode's by more than PICK_MARGIN at all eight
+        corners of a cell has the largest interpolated share anywhere in it: the interpolation is a convex
+        combination of the corners (weights ≥ 0 summing to 1), so the margin carries over, and the rounding of
+        the computed sums (each within ~1e-15 of exact: eight products of values ≤ 1) cannot undo it. There
+        `axis_modes` interpolates only the 12 values it returns instead of 48 and skips the argmax; the same
+        sums over the same corners in the same order give the same floats bit for bit. Elsewhere (an axis
+        whose strongest mode changes inside the cell, or two shares within the margin) it interpolates all
+        48 and picks as before."""
+        nx, ny, nz = self.shape
+        cells = np.stack(np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), np.arange(nz - 1), indexing="ij"),
+                         axis=-1).reshape(-1, 3)
+        rows = self._table[(cells @ self._strides)[:, None] + self._corner_offsets[None, :]]  # (cells, 8, 48)
+        share = rows[:, :, 12:].reshape(len(cells), 8, 6, 6)  # [cell, corner, mode, axis]
+        pick = np.argmax(share[:, 0], axis=1)  # (cells, 6): the strongest mode of each axis at corner 0
+        best = np.take_along_axis(share, pick[:, None, None, :], axis=2)  # (cells, 8, 1, 6)
+        ahead = best - share  # > margin for every other mode at every corner: decided
+        ahead[np.broadcast_to(np.arange(6)[None, None, :, None] == pick[:, None, None, :], ahead.shape)] = np.inf
+        decided = (ahead > PICK_MARGIN).all(axis=(1, 2)).all(axis=1)  # (cells,)
+        f = np.take_along_axis(rows[:, :, :6], np.broadcast_to(pick[:, None, :], (len(cells), 8, 6)), axis=2)
+        z = np.take_along_axis(rows[:, :, 6:12], np.broadcast_to(pick[:, None, :], (len(cells), 8, 6)), axis=2)
+        return np.ascontiguousarray(np.concatenate([f, z], axis=2)), decided
 
     @classmethod
     def build(cls, machine: Machine, *, tensions: str = "preload", grid: int | tuple = DEFAULT_GRID,
@@ -282,21 +313,48 @@ class ModeMap:
         of node values, all at or above their node's lowest mode). The input shaper sizes its common delay by it."""
         return float(self._table[:, 0].min())
 
-    def interpolate(self, poses) -> np.ndarray:
-        """(N, 48) the grid's values (6 frequencies, 6 damping ratios, 36 shares [mode, axis]) at N poses."""
+    def _cells(self, poses) -> tuple[np.ndarray, np.ndarray]:
+        """(cell (N, 3) the grid cell of each pose, clamped to the box; w (N, 8) its trilinear weights, corner order
+        `_corners`: per corner, frac on the axes where it is the upper node, 1 − frac elsewhere)."""
         p = as_poses(poses)
         x = np.clip((p[:, :3] - self._lo) / self._step, 0.0, np.array(self.shape) - 1.0)
         cell = np.minimum(x.astype(np.intp), self._hi_cell)
-        frac = x - cell
-        # (N, 8) trilinear weights: per corner, frac on the axes where it is the upper node, 1 − frac elsewhere;
+        hi = x - cell
+        lo = 1.0 - hi
+        # the product over the three axes in x, y, z order, as a product over a (N, 8, 3) stack would take it
+        wxy = np.empty((len(p), 2, 2))
+        wxy[:, 0, 0] = lo[:, 0] * lo[:, 1]
+        wxy[:, 0, 1] = lo[:, 0] * hi[:, 1]
+        wxy[:, 1, 0] = hi[:, 0] * lo[:, 1]
+        wxy[:, 1, 1] = hi[:, 0] * hi[:, 1]
+        w = np.empty((len(p), 4, 2))
+        w[:, :, 0] = wxy.reshape(-1, 4) * lo[:, 2:3]
+        w[:, :, 1] = wxy.reshape(-1, 4) * hi[:, 2:3]
+        return cell, w.reshape(-1, 8)
+
+    def interpolate(self, poses) -> np.ndarray:
+        """(N, 48) the grid's values (6 frequencies, 6 damping ratios, 36 shares [mode, axis]) at N poses."""
+        cell, w = self._cells(poses)
         # one gather of the 8 corners' rows and one contraction (the per-corner loop cost twice as much)
-        w = np.where(self._corners[None, :, :], frac[:, None, :], 1.0 - frac[:, None, :]).prod(axis=2)
         rows = self._table[(cell @ self._strides)[:, None] + self._corner_offsets[None, :]]  # (N, 8, 48)
         return np.einsum("nc,ncv->nv", w, rows)
 
     def axis_modes(self, poses) -> tuple[np.ndarray, np.ndarray]:
         """poses (N, 6) platform poses m/rad -> (freq_hz (N, 6), damping_ratio (N, 6)): for each platform axis
-        x y z a b c the mode an acceleration along it excites most, its frequency and damping there."""
+        x y z a b c the mode an acceleration along it excites most, its frequency and damping there. Where a
+        pose's cell decides every pick (`_cell_picks`) only the picked modes' values are interpolated: the same
+        floats as `interpolate` and the argmax over its shares give (`axis_modes_reference`)."""
+        cell, w = self._cells(poses)
+        index = cell @ self._cell_strides
+        v = np.einsum("nc,ncv->nv", w, self._cell_modes[index])  # (N, 12)
+        open_ = ~self._cell_decided[index]
+        if open_.any():
+            f, z = self.axis_modes_reference(as_poses(poses)[open_])
+            v[open_, :6], v[open_, 6:] = f, z
+        return v[:, :6], v[:, 6:]
+
+    def axis_modes_reference(self, poses) -> tuple[np.ndarray, np.ndarray]:
+        """`axis_modes` the plain way: all 48 values interpolated, then per axis the mode of largest share."""
         v = self.interpolate(poses)
         share = v[:, 12:].reshape(-1, 6, 6)  # [pose, mode, axis]
         pick = np.argmax(share, axis=1)  # (N, 6 axes)

@@ -196,17 +196,23 @@ def impulses(kind: str, freq_hz, damping) -> tuple[np.ndarray, np.ndarray]:
     f = np.asarray(freq_hz, dtype=float)
     z = np.asarray(damping, dtype=float)
     f, z = np.broadcast_arrays(f, z)
-    td = 1.0 / (f * _damped_factor(z))
     if kind == "none":
         return np.ones(f.shape + (1,)), np.zeros(f.shape + (1,))
+    root = _damped_factor(z)
+    td = 1.0 / (f * root)
     if kind == "zv":
-        k = np.exp(-z * math.pi / _damped_factor(z))
-        amps = np.stack([np.ones_like(k), k], axis=-1)
-        unit_times = np.array([0.0, 0.5])
+        k = np.exp(-z * math.pi / root)
+        amps = np.empty(f.shape + (2,))
+        amps[..., 0] = 1.0
+        amps[..., 1] = k
+        unit_times = (0.0, 0.5)
     elif kind == "mzv":
-        k = np.exp(-0.75 * z * math.pi / _damped_factor(z))
-        amps = np.stack([np.ones_like(k), math.sqrt(2.0) * k, k * k], axis=-1)
-        unit_times = np.array([0.0, 0.375, 0.75])
+        k = np.exp(-0.75 * z * math.pi / root)
+        amps = np.empty(f.shape + (3,))
+        amps[..., 0] = 1.0
+        np.multiply(k, math.sqrt(2.0), out=amps[..., 1])
+        np.multiply(k, k, out=amps[..., 2])
+        unit_times = (0.0, 0.375, 0.75)
     elif kind == "ei":
         grid, table_a, table_t = _ei_table()
         pos = np.clip(z / grid[-1] * (grid.size - 1), 0.0, grid.size - 1)
@@ -217,7 +223,12 @@ def impulses(kind: str, freq_hz, damping) -> tuple[np.ndarray, np.ndarray]:
         return amps / amps.sum(axis=-1, keepdims=True), times * td[..., None]
     else:
         raise ValueError(f"unknown shaper kind {kind!r}; expected one of {', '.join(KINDS)}")
-    return amps / amps.sum(axis=-1, keepdims=True), unit_times * td[..., None]
+    # the closed forms' columns filled in place (a stack of them cost twice as much); the total in column order
+    amps /= _sum_sequential(amps, axis=-1)[..., None]
+    times = np.empty(amps.shape)
+    for i, unit in enumerate(unit_times):
+        np.multiply(td, unit, out=times[..., i])
+    return amps, times
 
 
 def centroid_s(amplitudes: np.ndarray, times_s: np.ndarray) -> np.ndarray:
@@ -565,7 +576,9 @@ class InputShaper:
 
     def _centred(self, amps: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The impulses moved so that each shaper's centroid is at d (every axis delayed alike)."""
-        return amps, np.maximum(times + (self._d_s - centroid_s(amps, times))[..., None], 0.0)
+        centroid = _sum_sequential(amps * times, axis=-1) if amps.shape[-1] < 8 else centroid_s(amps, times)
+        moved = times + (self._d_s - centroid)[..., None]
+        return amps, np.maximum(moved, 0.0, out=moved)
 
     def _final(self, amps: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The centred shapers S as streamed: F = S·(2·D_d − S) when compensating, else S."""
@@ -604,42 +617,98 @@ class InputShaper:
         return out
 
     def _shape(self, buf: SetpointBlock, h: int) -> SetpointBlock:
-        """Rows h.. of buf shaped, reaching back into rows 0..h−1 (the history)."""
+        """Rows h.. of buf shaped, reaching back into rows 0..h−1 (the history).
+
+        Each output is its own sample plus Σ_i A_i·(x(t − t_i) − x(t)), x at the fractional row k − t_i/period
+        between rows i0 and i0 + 1. The taps are gathered by flat row index (a 2-D fancy index costs ~9× a
+        take): poses and velocities side by side, one take of each end for all six axes and every impulse, E
+        and its rate likewise; the tables carry one row past the end repeating the last, so i0 + 1 needs no
+        clamp (at i0 = the last row frac is 0 and the sum is the same). The sums run in the order numpy's own
+        sums over the impulses took, so the stream is that of the plain form (`axis-by-axis` gathers and
+        `.sum`) bit for bit; tests/test_input_shaper_fast.py keeps the plain form and compares."""
         length = len(buf)
         k = np.arange(h, length)
         amps, times = self._impulses(buf.poses[h:])  # (N, 6, n)
         pos = k[:, None, None] - times / self.period_s
         np.clip(pos, 0.0, length - 1, out=pos)
-        i0 = np.floor(pos).astype(np.int64)
+        i0 = pos.astype(np.int64)  # pos ≥ 0: truncation is the floor
         frac = pos - i0
-        i1 = np.minimum(i0 + 1, length - 1)
-        axis = np.arange(6)[None, :, None]
-
-        def taps(x: np.ndarray) -> np.ndarray:
-            """x (L, 6) at the impulse times, relative to each row's own sample: (N, 6, n)."""
-            a, b = x[i0, axis], x[i1, axis]
-            return a + frac * (b - a) - x[k][:, :, None]
-
+        pv = np.empty((2, length + 1, 6))  # [(pose, velocity), row, axis], the last row twice
+        pv[0, :length] = buf.poses
+        pv[1, :length] = buf.velocities
+        pv[:, length] = pv[:, length - 1]
+        taps = _lerp_taps(pv.reshape(2, -1), i0 * 6 + _AXIS, 6, frac, pv[:, h:length, :, None])  # (2, N, 6, n)
+        taps *= amps
+        moved = _sum_sequential(taps, axis=3)  # (2, N, 6)
         out = _rows(buf, slice(h, None))
-        out.poses = buf.poses[h:] + (amps * taps(buf.poses)).sum(axis=2)
-        out.velocities = buf.velocities[h:] + (amps * taps(buf.velocities)).sum(axis=2)
+        out.poses = buf.poses[h:] + moved[0]
+        out.velocities = buf.velocities[h:] + moved[1]
         # E: the mix of the X, Y, Z shapers with weights w_j = v_j² / |v|² (the squared direction cosines of
         # the tip's motion), averaged over the shaper's window weighted by speed, so that they change
         # gradually through a corner instead of switching from one axis's shaper to another's at once
-        w = _e_weights(buf.velocities[:, :3], k, np.ceil(times[:, :3].max(axis=(1, 2)) / self.period_s) + 1)
-        wa = amps[:, :3] * w[:, :, None]  # (N, 3, n), sums to 1 per row
-        for name, vel in (("e_m", "e_velocity_m_s"),):
-            for field in (name, vel):
-                x = getattr(buf, field)
-                ea, eb = x[i0[:, :3]], x[i1[:, :3]]
-                d = ea + frac[:, :3] * (eb - ea) - x[k][:, None, None]
-                setattr(out, field, x[h:] + (wa * d).sum(axis=(1, 2)))
+        xyz_times = times[:, :3].reshape(len(k), -1)  # (N, 3n)
+        w = _e_weights(buf.velocities[:, :3], k, np.ceil(xyz_times.max(axis=1) / self.period_s) + 1)
+        wa = (amps[:, :3] * w[:, :, None]).reshape(len(k), -1)  # (N, 3n), sums to 1 per row
+        ee = np.empty((2, length + 1))  # [(e, e rate), row], the last row twice
+        ee[0, :length] = buf.e_m
+        ee[1, :length] = buf.e_velocity_m_s
+        ee[:, length] = ee[:, length - 1]
+        e_taps = _lerp_taps(ee, i0[:, :3].reshape(len(k), -1), 1, frac[:, :3].reshape(len(k), -1),
+                            ee[:, h:length, None])  # (2, N, 3n)
+        e_taps *= wa
+        e_moved = _sum_as_numpy(e_taps, axis=2)  # (2, N)
+        out.e_m = buf.e_m[h:] + e_moved[0]
+        out.e_velocity_m_s = buf.e_velocity_m_s[h:] + e_moved[1]
         # what the sample belongs to: the input sample at the shaper's centroid
-        centroid = (wa * times[:, :3]).sum(axis=(1, 2))
+        centroid = _sum_as_numpy(wa * xyz_times, axis=1)
         src = np.clip(k - np.rint(centroid / self.period_s).astype(np.int64), 0, length - 1)
         for name in ("line_no", "offset", "path_rate", "path_accel", "path_jerk", "segment", "kind"):
-            setattr(out, name, getattr(buf, name)[src])
+            setattr(out, name, getattr(buf, name).take(src, axis=0))
         return out
+
+
+_AXIS = np.arange(6)[None, :, None]
+
+
+def _lerp_taps(flat: np.ndarray, index: np.ndarray, row: int, frac: np.ndarray, own: np.ndarray) -> np.ndarray:
+    """For each field (rows of `flat` (F, R)) its values at the fractional positions index + frac (index an int
+    array, `row` entries per sample so that index + row is the next sample's), relative to `own`:
+    a + frac·(b − a) − own (F, *index.shape), in place on the gathered b (the same floats as the expression).
+    The field axis first keeps numpy's loops long and contiguous."""
+    a = flat.take(index, axis=1)
+    b = flat.take(index + row, axis=1)
+    b -= a
+    b *= frac
+    b += a
+    b -= own
+    return b
+
+
+def _sum_sequential(x: np.ndarray, axis: int) -> np.ndarray:
+    """x summed along `axis` in order, ((x0 + x1) + x2) + …: what numpy's sum over a short (≤ 7) axis gives."""
+    parts = np.moveaxis(x, axis, 0)
+    total = parts[0].copy()
+    for part in parts[1:]:
+        total += part
+    return total
+
+
+def _sum_as_numpy(x: np.ndarray, axis: int) -> np.ndarray:
+    """x summed along `axis` in the order numpy's pairwise sum takes a contiguous run of K values (what
+    `.sum(axis=(1, 2))` over a (N, 3, n) array gives): in order below 8, else eight running partial sums over
+    whole groups of 8, joined pairwise, then the rest in order."""
+    k = x.shape[axis]
+    if k < 8:
+        return _sum_sequential(x, axis)
+    parts = np.moveaxis(x, axis, 0)
+    whole = k - k % 8
+    r = parts[:8].copy()
+    for i in range(8, whole, 8):
+        r += parts[i:i + 8]
+    total = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    for i in range(whole, k):
+        total += parts[i]
+    return total
 
 
 @dataclass(frozen=True)
