@@ -302,25 +302,49 @@ def _hold(block: SetpointBlock, k: int, period_s: float) -> SetpointBlock:
 
 def _e_weights(v: np.ndarray, rows: np.ndarray, window: np.ndarray) -> np.ndarray:
     """(N, 3) weights summing to 1 for rows of v (L, 3) tip velocities: Σ v_j²/|v| / Σ |v| over the `window`
-    (N,) samples up to each row; equal weights where nothing moved in the window."""
-    speed = np.linalg.norm(v, axis=1)
-    share = np.where(speed[:, None] > 0, v * v / np.where(speed > 0, speed, 1.0)[:, None], 0.0)
-    c_share = np.concatenate([np.zeros((1, 3)), np.cumsum(share, axis=0)])
-    c_speed = np.concatenate([[0.0], np.cumsum(speed)])
+    (N,) samples up to each row; equal weights where nothing moved in the window. (Running sums over the
+    whole buffer, each window their difference; every step written to its own array, no masks.)"""
+    vv = v * v
+    speed = np.sqrt(_add_in_order(vv.T))  # |v| as np.linalg.norm sums it
+    c_share = np.zeros((len(v) + 1, 3))
+    np.divide(vv, speed[:, None], out=c_share[1:], where=speed[:, None] > 0)
+    np.cumsum(c_share[1:], axis=0, out=c_share[1:])
+    c_speed = np.zeros(len(v) + 1)
+    np.cumsum(speed, out=c_speed[1:])
     lo = np.maximum(rows + 1 - window.astype(np.int64), 0)
-    num = c_share[rows + 1] - c_share[lo]
-    den = c_speed[rows + 1] - c_speed[lo]
-    moving = den > 1e-300
+    num = c_share.take(rows + 1, axis=0) - c_share.take(lo, axis=0)
+    den = c_speed.take(rows + 1) - c_speed.take(lo)
     w = np.full(num.shape, 1.0 / 3.0)
-    w[moving] = num[moving] / den[moving, None]
-    return w / w.sum(axis=1, keepdims=True)
+    np.divide(num, den[:, None], out=w, where=den[:, None] > 1e-300)
+    w /= _add_in_order(w.T)[:, None]
+    return w
 
 
 def _window_sums(x: np.ndarray, half: int) -> np.ndarray:
     """Sums of x (L, ...) over the rows within ±half of each row that has all of them: (L − 2·half, ...); each
     window summed on its own (a running sum would carry its rounding from row to row: a window of ones sums to
-    exactly 2·half + 1)."""
-    return np.lib.stride_tricks.sliding_window_view(x, 2 * half + 1, axis=0).sum(axis=-1)
+    exactly 2·half + 1), by shifted adds in the order numpy's sum over a sliding window view takes (pairwise
+    for one column, in order for several): the same floats, without the reduction over a strided view that
+    cost 30× as much."""
+    m = len(x) - 2 * half
+    parts = [x[i:i + m] for i in range(2 * half + 1)]
+    return _add_pairwise(parts) if x.ndim == 1 else _add_in_order(parts)
+
+
+def _sliding_min(x: np.ndarray, width: int) -> np.ndarray:
+    """The least of x (L,) over each run of `width` rows: (L − width + 1,), exactly (van Herk / Gil–Werman: the
+    minimum from each row to the end of its block of `width` rows, and from that block's start to each row;
+    a run spans at most two blocks). Three passes instead of one reduction of width values a row."""
+    n = len(x) - width + 1
+    if n <= 0:
+        return np.empty(0)
+    blocks = -(-len(x) // width)
+    padded = np.full(blocks * width, np.inf)
+    padded[:len(x)] = x
+    grid = padded.reshape(blocks, width)
+    from_start = np.minimum.accumulate(grid, axis=1).reshape(-1)
+    to_end = np.minimum.accumulate(grid[:, ::-1], axis=1)[:, ::-1].reshape(-1)
+    return np.minimum(to_end[:n], from_start[width - 1:width - 1 + n])
 
 
 def rounding_spread(shaped: np.ndarray, delayed: np.ndarray, velocities: np.ndarray, half: int) -> np.ndarray:
@@ -350,7 +374,7 @@ def limited_strength(raw: np.ndarray, back: int, ahead: int, half: int) -> np.nd
     `ahead` rows after it, averaged over ±half rows. Held at its least over a feature of the path and a while
     after it, α changes where the rounding is nil (on a straight line at constant speed S x = x_d, so α changes
     nothing there) instead of inside the feature, where its change would itself excite the mode (α̈ times B)."""
-    least = np.lib.stride_tricks.sliding_window_view(raw, back + ahead + 1).min(axis=-1)
+    least = _sliding_min(raw, back + ahead + 1)
     return _window_sums(least, half) / (2 * half + 1)
 
 
@@ -684,31 +708,40 @@ def _lerp_taps(flat: np.ndarray, index: np.ndarray, row: int, frac: np.ndarray, 
     return b
 
 
-def _sum_sequential(x: np.ndarray, axis: int) -> np.ndarray:
-    """x summed along `axis` in order, ((x0 + x1) + x2) + …: what numpy's sum over a short (≤ 7) axis gives."""
-    parts = np.moveaxis(x, axis, 0)
-    total = parts[0].copy()
-    for part in parts[1:]:
+def _add_in_order(parts) -> np.ndarray:
+    """((p0 + p1) + p2) + … of arrays of one shape: what numpy's sum gives over a short run (< 8) or along an
+    axis that is not the innermost."""
+    total = parts[0] + parts[1] if len(parts) > 1 else parts[0].copy()
+    for part in parts[2:]:
         total += part
     return total
 
 
-def _sum_as_numpy(x: np.ndarray, axis: int) -> np.ndarray:
-    """x summed along `axis` in the order numpy's pairwise sum takes a contiguous run of K values (what
-    `.sum(axis=(1, 2))` over a (N, 3, n) array gives): in order below 8, else eight running partial sums over
-    whole groups of 8, joined pairwise, then the rest in order."""
-    k = x.shape[axis]
+def _add_pairwise(parts) -> np.ndarray:
+    """p0 + p1 + … in the order numpy's pairwise sum takes a contiguous run of up to 128 values: in order
+    below 8, else eight running partial sums over whole groups of 8, joined pairwise, then the rest in order."""
+    k = len(parts)
     if k < 8:
-        return _sum_sequential(x, axis)
-    parts = np.moveaxis(x, axis, 0)
+        return _add_in_order(parts)
     whole = k - k % 8
-    r = parts[:8].copy()
+    r = [part.copy() for part in parts[:8]]
     for i in range(8, whole, 8):
-        r += parts[i:i + 8]
+        for j in range(8):
+            r[j] += parts[i + j]
     total = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
-    for i in range(whole, k):
-        total += parts[i]
+    for part in parts[whole:]:
+        total += part
     return total
+
+
+def _sum_sequential(x: np.ndarray, axis: int) -> np.ndarray:
+    """x summed along a short axis (< 8) as numpy's `.sum(axis)` does, without its reduction machinery."""
+    return _add_in_order(np.moveaxis(x, axis, 0))
+
+
+def _sum_as_numpy(x: np.ndarray, axis: int) -> np.ndarray:
+    """x summed along `axis` in the order numpy's `.sum` takes a contiguous run of values (`_add_pairwise`)."""
+    return _add_pairwise(np.moveaxis(x, axis, 0))
 
 
 @dataclass(frozen=True)
