@@ -380,9 +380,15 @@ def limited_strength(raw: np.ndarray, back: int, ahead: int, half: int) -> np.nd
 
 def blend(shaped: np.ndarray, delayed: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     """delayed + α·(shaped − delayed), rows (N, ...) with α (N,): exactly `shaped` where α = 1 and exactly
-    `delayed` where α = 0 (each half of [0, 1] is computed from its nearer end)."""
-    a = alpha.reshape((-1,) + (1,) * (shaped.ndim - 1))
-    return np.where(a >= 0.5, shaped + (1.0 - a) * (delayed - shaped), delayed + a * (shaped - delayed))
+    `delayed` where α = 0 (each half of [0, 1] is computed from its nearer end: shaped + (1 − α)·d, or
+    delayed − α·d, with d = delayed − shaped, so one difference serves both halves)."""
+    near = alpha >= 0.5
+    weight = np.where(near, 1.0 - alpha, -alpha)
+    base = np.where(near.reshape((-1,) + (1,) * (shaped.ndim - 1)), shaped, delayed)
+    out = delayed - shaped
+    out *= weight.reshape((-1,) + (1,) * (shaped.ndim - 1))
+    out += base
+    return out
 
 
 class _RoundingLimit:
@@ -628,16 +634,25 @@ class InputShaper:
 
     def _delayed(self, buf: SetpointBlock, h: int) -> SetpointBlock:
         """Rows h.. of buf delayed by the shaped stream's delay (d, 2d compensated): the plan where the shaper
-        would put it if it did not round it (poses, velocities and E; the rest as in buf)."""
-        pos = np.clip(np.arange(h, len(buf)) - self._shaped_delay_s / self.period_s, 0.0, len(buf) - 1)
+        would put it if it did not round it (poses, velocities and E; the rest as in buf). The four fields side
+        by side, one gather of each end."""
+        length = len(buf)
+        pos = np.clip(np.arange(h, length) - self._shaped_delay_s / self.period_s, 0.0, length - 1)
         i0 = np.floor(pos).astype(np.int64)
         frac = pos - i0
-        i1 = np.minimum(i0 + 1, len(buf) - 1)
+        i1 = np.minimum(i0 + 1, length - 1)
+        x = np.empty((length, 14))
+        x[:, :6] = buf.poses
+        x[:, 6:12] = buf.velocities
+        x[:, 12] = buf.e_m
+        x[:, 13] = buf.e_velocity_m_s
+        a = x[i0]
+        y = x[i1]
+        y -= a
+        y *= frac[:, None]
+        y += a
         out = _rows(buf, slice(h, None))
-        for name in ("poses", "velocities", "e_m", "e_velocity_m_s"):
-            x = getattr(buf, name)
-            f = frac.reshape((-1,) + (1,) * (x.ndim - 1))
-            setattr(out, name, x[i0] + f * (x[i1] - x[i0]))
+        out.poses, out.velocities, out.e_m, out.e_velocity_m_s = y[:, :6], y[:, 6:12], y[:, 12], y[:, 13]
         return out
 
     def _shape(self, buf: SetpointBlock, h: int) -> SetpointBlock:
