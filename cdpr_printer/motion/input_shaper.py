@@ -355,9 +355,11 @@ def rounding_spread(shaped: np.ndarray, delayed: np.ndarray, velocities: np.ndar
     that of the summed velocities: at a start from rest the shaped stream moves before the delayed plan does,
     and B then lies along the direction the shaped one moves."""
     b = shaped - delayed
-    speed = np.linalg.norm(velocities, axis=1)
-    u = np.where(speed[:, None] > _REST_TOL, velocities / np.where(speed > _REST_TOL, speed, 1.0)[:, None], 0.0)
-    b = b - np.einsum("ij,ij->i", b, u)[:, None] * u
+    speed = np.sqrt(_add_in_order((velocities * velocities).T))  # |v| as np.linalg.norm sums it
+    u = np.zeros(velocities.shape)
+    np.divide(velocities, speed[:, None], out=u, where=speed[:, None] > _REST_TOL)
+    along = np.einsum("ij,ij->i", b, u)[:, None] * u
+    b -= along
     n = 2 * half + 1
     mean = _window_sums(b, half) / n
     mean_sq = _window_sums(np.einsum("ij,ij->i", b, b), half) / n
@@ -668,8 +670,9 @@ class InputShaper:
         length = len(buf)
         k = np.arange(h, length)
         amps, times = self._impulses(buf.poses[h:])  # (N, 6, n)
-        pos = k[:, None, None] - times / self.period_s
-        np.clip(pos, 0.0, length - 1, out=pos)
+        pos = times / self.period_s
+        np.subtract(k[:, None, None], pos, out=pos)  # ≤ k: every time is ≥ 0, so only the lower clamp acts
+        np.maximum(pos, 0.0, out=pos)
         i0 = pos.astype(np.int64)  # pos ≥ 0: truncation is the floor
         frac = pos - i0
         pv = np.empty((2, length + 1, 6))  # [(pose, velocity), row, axis], the last row twice
@@ -686,7 +689,10 @@ class InputShaper:
         # the tip's motion), averaged over the shaper's window weighted by speed, so that they change
         # gradually through a corner instead of switching from one axis's shaper to another's at once
         xyz_times = times[:, :3].reshape(len(k), -1)  # (N, 3n)
-        w = _e_weights(buf.velocities[:, :3], k, np.ceil(xyz_times.max(axis=1) / self.period_s) + 1)
+        longest = xyz_times[:, 0].copy()  # the largest, by passes over the columns (a per-row max reduces slowly)
+        for i in range(1, xyz_times.shape[1]):
+            np.maximum(longest, xyz_times[:, i], out=longest)
+        w = _e_weights(buf.velocities[:, :3], k, np.ceil(longest / self.period_s) + 1)
         wa = (amps[:, :3] * w[:, :, None]).reshape(len(k), -1)  # (N, 3n), sums to 1 per row
         ee = np.empty((2, length + 1))  # [(e, e rate), row], the last row twice
         ee[0, :length] = buf.e_m
