@@ -327,6 +327,8 @@ def _window_sums(x: np.ndarray, half: int) -> np.ndarray:
     for one column, in order for several): the same floats, without the reduction over a strided view that
     cost 30× as much."""
     m = len(x) - 2 * half
+    if m <= 0:  # no row has a whole window
+        return np.zeros((0,) + x.shape[1:])
     parts = [x[i:i + m] for i in range(2 * half + 1)]
     return _add_pairwise(parts) if x.ndim == 1 else _add_in_order(parts)
 
