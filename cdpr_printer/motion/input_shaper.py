@@ -450,7 +450,9 @@ class _RoundingLimit:
         out.velocities = blend(z.velocities, x.velocities, a) + rate[:, None] * (z.poses - x.poses)
         out.e_velocity_m_s = blend(z.e_velocity_m_s, x.e_velocity_m_s, a) + rate * (z.e_m - x.e_m)
         out.t_s = zs.t_s[g + g: g + g + n]  # the clock of the rows that came in: the output is lead_s later
-        moving = np.any(out.velocities != 0.0, axis=1) | (out.e_velocity_m_s != 0.0)
+        moving = out.e_velocity_m_s != 0.0  # any rate not zero (column by column: a per-row any reduces slowly)
+        for j in range(6):
+            moving |= out.velocities[:, j] != 0.0
         self.samples += int(moving.sum())
         self.alpha_sum += float(a[moving].sum())
         self.limited += int((a[moving] < 1.0).sum())
