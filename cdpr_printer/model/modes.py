@@ -347,10 +347,10 @@ class ModeMap:
         cell, w = self._cells(poses)
         index = cell @ self._cell_strides
         v = np.einsum("nc,ncv->nv", w, self._cell_modes[index])  # (N, 12)
-        open_ = ~self._cell_decided[index]
-        if open_.any():
-            f, z = self.axis_modes_reference(as_poses(poses)[open_])
-            v[open_, :6], v[open_, 6:] = f, z
+        undecided = ~self._cell_decided[index]
+        if undecided.any():
+            f, z = self.axis_modes_reference(as_poses(poses)[undecided])
+            v[undecided, :6], v[undecided, 6:] = f, z
         return v[:, :6], v[:, 6:]
 
     def axis_modes_reference(self, poses) -> tuple[np.ndarray, np.ndarray]:

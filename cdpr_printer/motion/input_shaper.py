@@ -685,7 +685,7 @@ class InputShaper:
         pv[:, length] = pv[:, length - 1]
         taps = _lerp_taps(pv.reshape(2, -1), i0 * 6 + _AXIS, 6, frac, pv[:, h:length, :, None])  # (2, N, 6, n)
         taps *= amps
-        moved = _sum_sequential(taps, axis=3)  # (2, N, 6)
+        moved = _sum_as_numpy(taps, axis=3)  # (2, N, 6)
         out = _rows(buf, slice(h, None))
         out.poses = buf.poses[h:] + moved[0]
         out.velocities = buf.velocities[h:] + moved[1]
