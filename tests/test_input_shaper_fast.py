@@ -377,7 +377,8 @@ def test_the_stream_is_the_plain_shapers(maps, platform, corners, speed, cuts, k
              "fixed_f": OverrideModes(fine, freq_hz=(14.0, 16.0, 20.0, 30.0, 30.0, 40.0))}[follow]
     block = path_block(m, corners, speed)
     edges = [0, *sorted({c for c in cuts if 0 < c < len(block)}), len(block)]
-    blocks = [SetpointBlock(**{n: getattr(block, n)[a:b] for n in FIELDS}) for a, b in zip(edges, edges[1:])]
+    blocks = [SetpointBlock(**{n: getattr(block, n)[a:b] for n in FIELDS})
+              for a, b in zip(edges, edges[1:], strict=False)]
     kw = {"compensate": compensate, "max_rounding_m": None if max_rounding_um is None else max_rounding_um * 1e-6}
     got, fast = stream(InputShaper, blocks, kind, modes, **kw)
     with plain_rounding_limit():
