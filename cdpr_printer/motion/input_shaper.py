@@ -199,17 +199,23 @@ def impulses(kind: str, freq_hz, damping) -> tuple[np.ndarray, np.ndarray]:
     f = np.asarray(freq_hz, dtype=float)
     z = np.asarray(damping, dtype=float)
     f, z = np.broadcast_arrays(f, z)
-    td = 1.0 / (f * _damped_factor(z))
     if kind == "none":
         return np.ones(f.shape + (1,)), np.zeros(f.shape + (1,))
+    root = _damped_factor(z)
+    td = 1.0 / (f * root)
     if kind == "zv":
-        k = np.exp(-z * math.pi / _damped_factor(z))
-        amps = np.stack([np.ones_like(k), k], axis=-1)
-        unit_times = np.array([0.0, 0.5])
+        k = np.exp(-z * math.pi / root)
+        amps = np.empty(f.shape + (2,))
+        amps[..., 0] = 1.0
+        amps[..., 1] = k
+        unit_times = (0.0, 0.5)
     elif kind == "mzv":
-        k = np.exp(-0.75 * z * math.pi / _damped_factor(z))
-        amps = np.stack([np.ones_like(k), math.sqrt(2.0) * k, k * k], axis=-1)
-        unit_times = np.array([0.0, 0.375, 0.75])
+        k = np.exp(-0.75 * z * math.pi / root)
+        amps = np.empty(f.shape + (3,))
+        amps[..., 0] = 1.0
+        np.multiply(k, math.sqrt(2.0), out=amps[..., 1])
+        np.multiply(k, k, out=amps[..., 2])
+        unit_times = (0.0, 0.375, 0.75)
     elif kind == "ei":
         grid, table_a, table_t = _ei_table()
         pos = np.clip(z / grid[-1] * (grid.size - 1), 0.0, grid.size - 1)
@@ -220,7 +226,12 @@ def impulses(kind: str, freq_hz, damping) -> tuple[np.ndarray, np.ndarray]:
         return amps / amps.sum(axis=-1, keepdims=True), times * td[..., None]
     else:
         raise ValueError(f"unknown shaper kind {kind!r}; expected one of {', '.join(KINDS)}")
-    return amps / amps.sum(axis=-1, keepdims=True), unit_times * td[..., None]
+    # the closed forms' columns filled in place (a stack of them cost twice as much); the total in column order
+    amps /= _sum_sequential(amps, axis=-1)[..., None]
+    times = np.empty(amps.shape)
+    for i, unit in enumerate(unit_times):
+        np.multiply(td, unit, out=times[..., i])
+    return amps, times
 
 
 def centroid_s(amplitudes: np.ndarray, times_s: np.ndarray) -> np.ndarray:
@@ -294,25 +305,51 @@ def _hold(block: SetpointBlock, k: int, period_s: float) -> SetpointBlock:
 
 def _e_weights(v: np.ndarray, rows: np.ndarray, window: np.ndarray) -> np.ndarray:
     """(N, 3) weights summing to 1 for rows of v (L, 3) tip velocities: Σ v_j²/|v| / Σ |v| over the `window`
-    (N,) samples up to each row; equal weights where nothing moved in the window."""
-    speed = np.linalg.norm(v, axis=1)
-    share = np.where(speed[:, None] > 0, v * v / np.where(speed > 0, speed, 1.0)[:, None], 0.0)
-    c_share = np.concatenate([np.zeros((1, 3)), np.cumsum(share, axis=0)])
-    c_speed = np.concatenate([[0.0], np.cumsum(speed)])
+    (N,) samples up to each row; equal weights where nothing moved in the window. (Running sums over the
+    whole buffer, each window their difference; every step written to its own array, no masks.)"""
+    vv = v * v
+    speed = np.sqrt(_add_in_order(vv.T))  # |v| as np.linalg.norm sums it
+    c_share = np.zeros((len(v) + 1, 3))
+    np.divide(vv, speed[:, None], out=c_share[1:], where=speed[:, None] > 0)
+    np.cumsum(c_share[1:], axis=0, out=c_share[1:])
+    c_speed = np.zeros(len(v) + 1)
+    np.cumsum(speed, out=c_speed[1:])
     lo = np.maximum(rows + 1 - window.astype(np.int64), 0)
-    num = c_share[rows + 1] - c_share[lo]
-    den = c_speed[rows + 1] - c_speed[lo]
-    moving = den > 1e-300
+    num = c_share.take(rows + 1, axis=0) - c_share.take(lo, axis=0)
+    den = c_speed.take(rows + 1) - c_speed.take(lo)
     w = np.full(num.shape, 1.0 / 3.0)
-    w[moving] = num[moving] / den[moving, None]
-    return w / w.sum(axis=1, keepdims=True)
+    np.divide(num, den[:, None], out=w, where=den[:, None] > 1e-300)
+    w /= _add_in_order(w.T)[:, None]
+    return w
 
 
 def _window_sums(x: np.ndarray, half: int) -> np.ndarray:
     """Sums of x (L, ...) over the rows within ±half of each row that has all of them: (L − 2·half, ...); each
     window summed on its own (a running sum would carry its rounding from row to row: a window of ones sums to
-    exactly 2·half + 1)."""
-    return np.lib.stride_tricks.sliding_window_view(x, 2 * half + 1, axis=0).sum(axis=-1)
+    exactly 2·half + 1), by shifted adds in the order numpy's sum over a sliding window view takes (pairwise
+    for one column, in order for several): the same floats, without the reduction over a strided view that
+    cost 30× as much."""
+    m = len(x) - 2 * half
+    if m <= 0:  # no row has a whole window
+        return np.zeros((0,) + x.shape[1:])
+    parts = [x[i:i + m] for i in range(2 * half + 1)]
+    return _add_pairwise(parts) if x.ndim == 1 else _add_in_order(parts)
+
+
+def _sliding_min(x: np.ndarray, width: int) -> np.ndarray:
+    """The least of x (L,) over each run of `width` rows: (L − width + 1,), exactly (van Herk / Gil–Werman: the
+    minimum from each row to the end of its block of `width` rows, and from that block's start to each row;
+    a run spans at most two blocks). Three passes instead of one reduction of width values a row."""
+    n = len(x) - width + 1
+    if n <= 0:
+        return np.empty(0)
+    blocks = -(-len(x) // width)
+    padded = np.full(blocks * width, np.inf)
+    padded[:len(x)] = x
+    grid = padded.reshape(blocks, width)
+    from_start = np.minimum.accumulate(grid, axis=1).reshape(-1)
+    to_end = np.minimum.accumulate(grid[:, ::-1], axis=1)[:, ::-1].reshape(-1)
+    return np.minimum(to_end[:n], from_start[width - 1:width - 1 + n])
 
 
 def rounding_spread(shaped: np.ndarray, delayed: np.ndarray, velocities: np.ndarray, half: int) -> np.ndarray:
@@ -323,9 +360,11 @@ def rounding_spread(shaped: np.ndarray, delayed: np.ndarray, velocities: np.ndar
     that of the summed velocities: at a start from rest the shaped stream moves before the delayed plan does,
     and B then lies along the direction the shaped one moves."""
     b = shaped - delayed
-    speed = np.linalg.norm(velocities, axis=1)
-    u = np.where(speed[:, None] > _REST_TOL, velocities / np.where(speed > _REST_TOL, speed, 1.0)[:, None], 0.0)
-    b = b - np.einsum("ij,ij->i", b, u)[:, None] * u
+    speed = np.sqrt(_add_in_order((velocities * velocities).T))  # |v| as np.linalg.norm sums it
+    u = np.zeros(velocities.shape)
+    np.divide(velocities, speed[:, None], out=u, where=speed[:, None] > _REST_TOL)
+    along = np.einsum("ij,ij->i", b, u)[:, None] * u
+    b -= along
     n = 2 * half + 1
     mean = _window_sums(b, half) / n
     mean_sq = _window_sums(np.einsum("ij,ij->i", b, b), half) / n
@@ -342,15 +381,21 @@ def limited_strength(raw: np.ndarray, back: int, ahead: int, half: int) -> np.nd
     `ahead` rows after it, averaged over ±half rows. Held at its least over a feature of the path and a while
     after it, α changes where the rounding is nil (on a straight line at constant speed S x = x_d, so α changes
     nothing there) instead of inside the feature, where its change would itself excite the mode (α̈ times B)."""
-    least = np.lib.stride_tricks.sliding_window_view(raw, back + ahead + 1).min(axis=-1)
+    least = _sliding_min(raw, back + ahead + 1)
     return _window_sums(least, half) / (2 * half + 1)
 
 
 def blend(shaped: np.ndarray, delayed: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     """delayed + α·(shaped − delayed), rows (N, ...) with α (N,): exactly `shaped` where α = 1 and exactly
-    `delayed` where α = 0 (each half of [0, 1] is computed from its nearer end)."""
-    a = alpha.reshape((-1,) + (1,) * (shaped.ndim - 1))
-    return np.where(a >= 0.5, shaped + (1.0 - a) * (delayed - shaped), delayed + a * (shaped - delayed))
+    `delayed` where α = 0 (each half of [0, 1] is computed from its nearer end: shaped + (1 − α)·d, or
+    delayed − α·d, with d = delayed − shaped, so one difference serves both halves)."""
+    near = alpha >= 0.5
+    weight = np.where(near, 1.0 - alpha, -alpha)
+    base = np.where(near.reshape((-1,) + (1,) * (shaped.ndim - 1)), shaped, delayed)
+    out = delayed - shaped
+    out *= weight.reshape((-1,) + (1,) * (shaped.ndim - 1))
+    out += base
+    return out
 
 
 class _RoundingLimit:
@@ -409,7 +454,9 @@ class _RoundingLimit:
         out.velocities = blend(z.velocities, x.velocities, a) + rate[:, None] * (z.poses - x.poses)
         out.e_velocity_m_s = blend(z.e_velocity_m_s, x.e_velocity_m_s, a) + rate * (z.e_m - x.e_m)
         out.t_s = zs.t_s[g + g: g + g + n]  # the clock of the rows that came in: the output is lead_s later
-        moving = np.any(out.velocities != 0.0, axis=1) | (out.e_velocity_m_s != 0.0)
+        moving = out.e_velocity_m_s != 0.0  # any rate not zero (column by column: a per-row any reduces slowly)
+        for j in range(6):
+            moving |= out.velocities[:, j] != 0.0
         self.samples += int(moving.sum())
         self.alpha_sum += float(a[moving].sum())
         self.limited += int((a[moving] < 1.0).sum())
@@ -572,7 +619,9 @@ class InputShaper:
 
     def _centred(self, amps: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The impulses moved so that each shaper's centroid is at d (every axis delayed alike)."""
-        return amps, np.maximum(times + (self._d_s - centroid_s(amps, times))[..., None], 0.0)
+        centroid = _sum_sequential(amps * times, axis=-1) if amps.shape[-1] < 8 else centroid_s(amps, times)
+        moved = times + (self._d_s - centroid)[..., None]
+        return amps, np.maximum(moved, 0.0, out=moved)
 
     def _final(self, amps: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The centred shapers S as streamed: F = S·(2·D_d − S) when compensating, else S."""
@@ -598,55 +647,133 @@ class InputShaper:
 
     def _delayed(self, buf: SetpointBlock, h: int) -> SetpointBlock:
         """Rows h.. of buf delayed by the shaped stream's delay (d, 2d compensated): the plan where the shaper
-        would put it if it did not round it (poses, velocities and E; the rest as in buf)."""
-        pos = np.clip(np.arange(h, len(buf)) - self._shaped_delay_s / self.period_s, 0.0, len(buf) - 1)
-        i0 = np.floor(pos).astype(np.int64)
-        frac = pos - i0
-        i1 = np.minimum(i0 + 1, len(buf) - 1)
-        out = _rows(buf, slice(h, None))
-        for name in ("poses", "velocities", "e_m", "e_velocity_m_s"):
-            x = getattr(buf, name)
-            f = frac.reshape((-1,) + (1,) * (x.ndim - 1))
-            setattr(out, name, x[i0] + f * (x[i1] - x[i0]))
-        return out
-
-    def _shape(self, buf: SetpointBlock, h: int) -> SetpointBlock:
-        """Rows h.. of buf shaped, reaching back into rows 0..h−1 (the history)."""
+        would put it if it did not round it (poses, velocities and E; the rest as in buf). The four fields side
+        by side, one gather of each end."""
         length = len(buf)
-        k = np.arange(h, length)
-        amps, times = self._impulses(buf.poses[h:])  # (N, 6, n)
-        pos = k[:, None, None] - times / self.period_s
-        np.clip(pos, 0.0, length - 1, out=pos)
+        pos = np.clip(np.arange(h, length) - self._shaped_delay_s / self.period_s, 0.0, length - 1)
         i0 = np.floor(pos).astype(np.int64)
         frac = pos - i0
         i1 = np.minimum(i0 + 1, length - 1)
-        axis = np.arange(6)[None, :, None]
-
-        def taps(x: np.ndarray) -> np.ndarray:
-            """x (L, 6) at the impulse times, relative to each row's own sample: (N, 6, n)."""
-            a, b = x[i0, axis], x[i1, axis]
-            return a + frac * (b - a) - x[k][:, :, None]
-
+        x = np.empty((length, 14))
+        x[:, :6] = buf.poses
+        x[:, 6:12] = buf.velocities
+        x[:, 12] = buf.e_m
+        x[:, 13] = buf.e_velocity_m_s
+        a = x[i0]
+        y = x[i1]
+        y -= a
+        y *= frac[:, None]
+        y += a
         out = _rows(buf, slice(h, None))
-        out.poses = buf.poses[h:] + (amps * taps(buf.poses)).sum(axis=2)
-        out.velocities = buf.velocities[h:] + (amps * taps(buf.velocities)).sum(axis=2)
+        out.poses, out.velocities, out.e_m, out.e_velocity_m_s = y[:, :6], y[:, 6:12], y[:, 12], y[:, 13]
+        return out
+
+    def _shape(self, buf: SetpointBlock, h: int) -> SetpointBlock:
+        """Rows h.. of buf shaped, reaching back into rows 0..h−1 (the history).
+
+        Each output is its own sample plus Σ_i A_i·(x(t − t_i) − x(t)), x at the fractional row k − t_i/period
+        between rows i0 and i0 + 1. The taps are gathered by flat row index (a 2-D fancy index costs ~9× a
+        take): poses and velocities side by side, one take of each end for all six axes and every impulse, E
+        and its rate likewise; the tables carry one row past the end repeating the last, so i0 + 1 needs no
+        clamp (at i0 = the last row frac is 0 and the sum is the same). The sums run in the order numpy's own
+        sums over the impulses took, so the stream is that of the plain form (`axis-by-axis` gathers and
+        `.sum`) bit for bit; tests/test_input_shaper_fast.py keeps the plain form and compares."""
+        length = len(buf)
+        k = np.arange(h, length)
+        amps, times = self._impulses(buf.poses[h:])  # (N, 6, n)
+        pos = times / self.period_s
+        np.subtract(k[:, None, None], pos, out=pos)  # ≤ k: every time is ≥ 0, so only the lower clamp acts
+        np.maximum(pos, 0.0, out=pos)
+        i0 = pos.astype(np.int64)  # pos ≥ 0: truncation is the floor
+        frac = pos - i0
+        pv = np.empty((2, length + 1, 6))  # [(pose, velocity), row, axis], the last row twice
+        pv[0, :length] = buf.poses
+        pv[1, :length] = buf.velocities
+        pv[:, length] = pv[:, length - 1]
+        taps = _lerp_taps(pv.reshape(2, -1), i0 * 6 + _AXIS, 6, frac, pv[:, h:length, :, None])  # (2, N, 6, n)
+        taps *= amps
+        moved = _sum_as_numpy(taps, axis=3)  # (2, N, 6)
+        out = _rows(buf, slice(h, None))
+        out.poses = buf.poses[h:] + moved[0]
+        out.velocities = buf.velocities[h:] + moved[1]
         # E: the mix of the X, Y, Z shapers with weights w_j = v_j² / |v|² (the squared direction cosines of
         # the tip's motion), averaged over the shaper's window weighted by speed, so that they change
         # gradually through a corner instead of switching from one axis's shaper to another's at once
-        w = _e_weights(buf.velocities[:, :3], k, np.ceil(times[:, :3].max(axis=(1, 2)) / self.period_s) + 1)
-        wa = amps[:, :3] * w[:, :, None]  # (N, 3, n), sums to 1 per row
-        for name, vel in (("e_m", "e_velocity_m_s"),):
-            for field in (name, vel):
-                x = getattr(buf, field)
-                ea, eb = x[i0[:, :3]], x[i1[:, :3]]
-                d = ea + frac[:, :3] * (eb - ea) - x[k][:, None, None]
-                setattr(out, field, x[h:] + (wa * d).sum(axis=(1, 2)))
+        xyz_times = times[:, :3].reshape(len(k), -1)  # (N, 3n)
+        longest = xyz_times[:, 0].copy()  # the largest, by passes over the columns (a per-row max reduces slowly)
+        for i in range(1, xyz_times.shape[1]):
+            np.maximum(longest, xyz_times[:, i], out=longest)
+        w = _e_weights(buf.velocities[:, :3], k, np.ceil(longest / self.period_s) + 1)
+        wa = (amps[:, :3] * w[:, :, None]).reshape(len(k), -1)  # (N, 3n), sums to 1 per row
+        ee = np.empty((2, length + 1))  # [(e, e rate), row], the last row twice
+        ee[0, :length] = buf.e_m
+        ee[1, :length] = buf.e_velocity_m_s
+        ee[:, length] = ee[:, length - 1]
+        e_taps = _lerp_taps(ee, i0[:, :3].reshape(len(k), -1), 1, frac[:, :3].reshape(len(k), -1),
+                            ee[:, h:length, None])  # (2, N, 3n)
+        e_taps *= wa
+        e_moved = _sum_as_numpy(e_taps, axis=2)  # (2, N)
+        out.e_m = buf.e_m[h:] + e_moved[0]
+        out.e_velocity_m_s = buf.e_velocity_m_s[h:] + e_moved[1]
         # what the sample belongs to: the input sample at the shaper's centroid
-        centroid = (wa * times[:, :3]).sum(axis=(1, 2))
+        centroid = _sum_as_numpy(wa * xyz_times, axis=1)
         src = np.clip(k - np.rint(centroid / self.period_s).astype(np.int64), 0, length - 1)
         for name in ("line_no", "offset", "path_rate", "path_accel", "path_jerk", "segment", "kind"):
-            setattr(out, name, getattr(buf, name)[src])
+            setattr(out, name, getattr(buf, name).take(src, axis=0))
         return out
+
+
+_AXIS = np.arange(6)[None, :, None]
+
+
+def _lerp_taps(flat: np.ndarray, index: np.ndarray, row: int, frac: np.ndarray, own: np.ndarray) -> np.ndarray:
+    """For each field (rows of `flat` (F, R)) its values at the fractional positions index + frac (index an int
+    array, `row` entries per sample so that index + row is the next sample's), relative to `own`:
+    a + frac·(b − a) − own (F, *index.shape), in place on the gathered b (the same floats as the expression).
+    The field axis first keeps numpy's loops long and contiguous."""
+    a = flat.take(index, axis=1)
+    b = flat.take(index + row, axis=1)
+    b -= a
+    b *= frac
+    b += a
+    b -= own
+    return b
+
+
+def _add_in_order(parts) -> np.ndarray:
+    """((p0 + p1) + p2) + … of arrays of one shape: what numpy's sum gives over a short run (< 8) or along an
+    axis that is not the innermost."""
+    total = parts[0] + parts[1] if len(parts) > 1 else parts[0].copy()
+    for part in parts[2:]:
+        total += part
+    return total
+
+
+def _add_pairwise(parts) -> np.ndarray:
+    """p0 + p1 + … in the order numpy's pairwise sum takes a contiguous run of up to 128 values: in order
+    below 8, else eight running partial sums over whole groups of 8, joined pairwise, then the rest in order."""
+    k = len(parts)
+    if k < 8:
+        return _add_in_order(parts)
+    whole = k - k % 8
+    r = [part.copy() for part in parts[:8]]
+    for i in range(8, whole, 8):
+        for j in range(8):
+            r[j] += parts[i + j]
+    total = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    for part in parts[whole:]:
+        total += part
+    return total
+
+
+def _sum_sequential(x: np.ndarray, axis: int) -> np.ndarray:
+    """x summed along a short axis (< 8) as numpy's `.sum(axis)` does, without its reduction machinery."""
+    return _add_in_order(np.moveaxis(x, axis, 0))
+
+
+def _sum_as_numpy(x: np.ndarray, axis: int) -> np.ndarray:
+    """x summed along `axis` in the order numpy's `.sum` takes a contiguous run of values (`_add_pairwise`)."""
+    return _add_pairwise(np.moveaxis(x, axis, 0))
 
 
 @dataclass(frozen=True)
