@@ -2,9 +2,9 @@
 
 Reports lines, moves, the estimated print time (with an input shaper on, machine.cfg's or SET_INPUT_SHAPER's,
 the plan is sampled through it and the time counts the tail it plays at each stop, as `print` does), filament,
-the highest speed, the moves slowed by the winch limits and the planning wall time. A line the planner rejects (unknown command, outside the box,
-infeasible pose) or `print` would refuse (a cold extrusion, the extrusion limits) ends the run with its
-GCodeError and exit status 1.
+the highest speed, the moves slowed by the winch limits and the planning wall time. A line the planner
+rejects (unknown command, outside the box, infeasible pose) or `print` would refuse (a cold extrusion, the
+extrusion limits) ends the run with its GCodeError and exit status 1.
 """
 
 from __future__ import annotations
