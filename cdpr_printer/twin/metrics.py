@@ -1,7 +1,8 @@
 """Path errors of a simulated print: statistics, the distance to the commanded path, the lag along it.
 
     error_stats(err_m (K, 3), name) -> {name_{3d,horizontal,vertical}_{rms,max}_um: float}
-    contour_errors(points_m (K, 3), index (K,), path_m (M, 3), window=CONTOUR_WINDOW) -> (K, 3) m
+    contour_errors(points_m (K, 3), index (K,), path_m (M, 3), window=CONTOUR_WINDOW, behind=0) -> (K, 3) m
+    behind_samples(delay_s (K,) or s, period_s) -> samples the contour search reaches back for a stream delay
     lag_s(time_s (K,), commanded_m (K, 3), error_m (K, 3)) -> s   delay along the path where it is fast
     layer_z_mm(tips_m (K, 3), extruding (K,), origin_z_m) -> G-code Z (mm) of a layer, or None
     extruding_of(e_m (K,)) -> (K,) bool   the filament position rises at that sample
@@ -20,6 +21,16 @@ extension of the signal (scipy's `padtype="odd"`, VIBRATION_EDGE_S long), which 
 through without a step; what is left of its start-up transient decays with the slowest pole,
 ω_c·sin(π/8) ≈ 12 /s, so the first and last VIBRATION_EDGE_S (0.4 s, ≈ 5 time constants) of each stretch are
 left out of the RMS (`valid`); a stretch shorter than 3 × VIBRATION_EDGE_S gives no samples.
+
+The contour error (the distance to the commanded path) is a nearest-point search over the path's segments
+near each point's same-time sample: CONTOUR_WINDOW samples either side, and `behind` samples further back
+where the points follow the path late by a known delay. An input shaper delays the whole stream behind the
+plan by its `delay_s` (d, 2d compensated, plus the rounding limit's 52 ms look-ahead: 103–118 ms for the
+compensated limited MZV), so the platform at time t is near the plan at t − delay_s, past the ±100 ms window;
+`simulate` passes behind = the shaper's delay in samples (`behind_samples`) and the search then covers ±100 ms
+about the delayed sample as well. Widening the search changes a point's error only where a nearer point lies
+in the samples added, so a run whose nearest points lay within ±100 ms keeps its figures
+(tests/test_contour_window.py checks both on runs through the host).
 """
 
 from __future__ import annotations
@@ -66,16 +77,26 @@ def lag_s(time_s, commanded_m, error_m) -> float:
     return float(-np.mean(along / speed[fast]))
 
 
+def behind_samples(delay_s, period_s: float) -> np.ndarray:
+    """Samples (int, scalar or per point) the contour search reaches back beyond its window for a stream
+    that runs delay_s (s, ≥ 0) behind the path sampled every period_s: the delay rounded up."""
+    return np.ceil(np.asarray(delay_s, dtype=float) / period_s - 1e-9).clip(0).astype(int)
+
+
 def contour_errors(points_m: np.ndarray, index: np.ndarray, path_m: np.ndarray,
-                   window: int = CONTOUR_WINDOW) -> np.ndarray:
-    """(K, 3) points (K, 3) − their nearest point on the polyline path (M, 3), searched over the segments
-    within `window` samples of index (K,) (each point's same-time sample)."""
+                   window: int = CONTOUR_WINDOW, behind=0) -> np.ndarray:
+    """(K, 3) points (K, 3) − their nearest point on the polyline path (M, 3), searched over the segments from
+    window + behind samples before index (K,) (each point's same-time sample) to window samples after it;
+    behind (int or (K,) ints, ≥ 0): how many samples the points follow the path late (the stream's delay)."""
     m = len(path_m)
     if m < 2:
         return points_m - path_m[np.clip(index, 0, m - 1)] if m else np.zeros_like(points_m)
+    back = np.broadcast_to(np.asarray(behind, dtype=int), (len(points_m),))
+    if back.size and back.min() < 0:
+        raise ValueError("behind must be ≥ 0 samples")
     best = np.full(len(points_m), np.inf)
     out = np.zeros_like(points_m)
-    for o in range(-window, window):
+    for o in range(-window - (int(back.max()) if back.size else 0), window):
         j = np.clip(index + o, 0, m - 2)
         a, b = path_m[j], path_m[j + 1]
         ab = b - a
@@ -83,7 +104,7 @@ def contour_errors(points_m: np.ndarray, index: np.ndarray, path_m: np.ndarray,
         u = np.where(den > 0, np.einsum("ij,ij->i", points_m - a, ab) / np.where(den > 0, den, 1.0), 0.0)
         d = points_m - (a + np.clip(u, 0.0, 1.0)[:, None] * ab)
         dist = np.einsum("ij,ij->i", d, d)
-        closer = dist < best
+        closer = (dist < best) & (o >= -window - back)
         best[closer] = dist[closer]
         out[closer] = d[closer]
     return out

@@ -52,6 +52,7 @@ from cdpr_printer.motion.trajectory import platform_to_tip
 from cdpr_printer.twin.body import Twin, TwinParams
 from cdpr_printer.twin.laser_tracker import LaserTracker
 from cdpr_printer.twin.metrics import (
+    behind_samples,
     contour_errors,
     error_stats,
     extruding_of,
@@ -308,11 +309,14 @@ class _Recorder:
         self.samples = 0
         self.planned_t: list[np.ndarray] = []  # the planner's samples before the input shaper
         self.planned_tips: list[np.ndarray] = []
+        self.planned_delay_s: list[np.ndarray] = []  # the input shaper's delay behind the plan, per planned sample
 
-    def planned(self, block, tail_s: float) -> None:
+    def planned(self, block, tail_s: float, delay_s: float) -> None:
         """Record a planner block as the G-code path (tap in front of the input shaper), on the stream's clock:
-        the planner's time plus the tails the shaper has added to the stream before this block."""
+        the planner's time plus the tails the shaper has added to the stream before this block; and the delay
+        (s) the shaper streams it with, which the contour search reaches back by."""
         self.planned_t.append(block.t_s + tail_s)
+        self.planned_delay_s.append(np.full(len(block), float(delay_s)))
         self.planned_tips.append(platform_to_tip(block.poses, self.tool_offset_m)[:, :3])
 
     def __call__(self, chunk: StreamChunk, res) -> None:
@@ -414,7 +418,8 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec(), p
             host.begin_job(path)
             host.chunk_observer = rec
             shaped = host.planner.sink
-            host.planner.sink = lambda block: (rec.planned(block, host.shaper.tail_s), shaped(block))
+            host.planner.sink = lambda block: (rec.planned(block, host.shaper.tail_s, host.shaper.delay_s),
+                                               shaped(block))
             host.progress_fn = progress
             tracker.restart(twin.time_s)
             twin.reset_stats()
@@ -451,10 +456,11 @@ def simulate_file(machine: Machine, path, spec: SimulateSpec = SimulateSpec(), p
         else np.zeros(0)
     t_plan, plan_tips = rec.arrays("planned_t"), rec.arrays("planned_tips", (3,))
     idx_plan = np.clip(np.searchsorted(t_plan, time_s - 0.5 * period), 0, max(len(t_plan) - 1, 0))
+    behind = behind_samples(rec.arrays("planned_delay_s")[idx_plan], period) if len(t_plan) else 0
     return SimulateRun(
         file=str(path), spec=spec, platform=machine.platform.name, time_s=time_s, measured_m=measured,
         commanded_m=commanded,
-        contour_m=contour_errors(measured, idx_plan, plan_tips) if len(plan_tips) else measured * 0,
+        contour_m=contour_errors(measured, idx_plan, plan_tips, behind=behind) if len(plan_tips) else measured * 0,
         tracking_m=contour_errors(measured, idx, tips) if len(tips) else measured * 0,
         path_s_m=s_cmd[idx] if len(tips) else np.zeros(0),
         extruding=extruding_cmd[idx] if len(tips) else np.zeros(0, dtype=bool),
