@@ -186,24 +186,35 @@ def test_the_stream_clock_never_goes_back_over_a_dwell_after_a_tail():
 
 
 @pytest.mark.parametrize("kind", ["zv", "mzv", "ei"])
-def test_a_position_set_at_rest_restarts_the_shaper_there(kind):
-    """A move that ends at rest, then the planner's position set elsewhere (print --resume sets E to where the
-    filament stopped): the next move is shaped as a fresh shaper shapes it alone, from its own first pose and
-    E, not blended with the old rest pose (which made the extruder's target jump at a resume)."""
+def test_a_move_from_rest_continues_the_history_and_reset_restarts_it(kind):
+    """A block that ends at rest, then a move whose first sample is already one period into it (as the
+    planner's are): shaped as one stream with the rest before it, the same as one block. After `reset()` (the
+    host's, where it sets the planner's position elsewhere at rest: print --resume's E) the next move is shaped
+    as a fresh shaper shapes it alone, not blended with the old rest pose."""
     modes = FixedModes.of(FREQS, 0.1)
-    first = ramp_block()
+    whole = ramp_block(n_rest=20, n_move=120, n_after=40)
+    whole.velocities[20], whole.e_velocity_m_s[20], whole.path_rate[20] = 0.0, 0.0, 0.0  # rows 0..20 rest
+    rest, move = split(whole, [21])
+    assert np.any(move.poses[0] != rest.poses[-1])  # the move's first sample has left the rest pose
+    out, _ = shape([rest, move], kind, modes)
+    one, _ = shape([whole], kind, modes)
+    np.testing.assert_allclose(out.poses, one.poses, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(out.e_m, one.e_m, rtol=0, atol=1e-15)
+
     again = ramp_block()
-    again.t_s = again.t_s + (first.t_s[-1] + PERIOD)
+    again.t_s = again.t_s + (whole.t_s[-1] + PERIOD)
     again.poses = again.poses + np.array([0.002, -0.001, 0.0005, 0, 0, 0])
     again.e_m = again.e_m + 0.005
-    out, sh = shape([first, again], kind, modes)
+    got = []
+    sh = InputShaper(got.append, PERIOD, kind, modes)
+    sh(whole)
+    sh.reset()
+    sh(again)
     alone, fresh = shape([again], kind, modes)
-    tail = sh.tail_s - fresh.tail_s  # the first move's tail, played before the second move
-    second = slice(len(out) - len(alone), None)
-    np.testing.assert_array_equal(out.poses[second], alone.poses)
-    np.testing.assert_array_equal(out.e_m[second], alone.e_m)
-    np.testing.assert_allclose(out.t_s[second], alone.t_s + tail, rtol=0, atol=1e-12)
-    assert np.abs(np.diff(out.e_m[second])).max() <= np.abs(np.diff(again.e_m)).max() + 1e-15
+    second = SetpointBlock.concatenate(got[1:])
+    np.testing.assert_array_equal(second.poses, alone.poses)
+    np.testing.assert_array_equal(second.e_m, alone.e_m)
+    np.testing.assert_allclose(second.t_s, alone.t_s + (sh.tail_s - fresh.tail_s), rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("kind", ["zv", "mzv", "ei"])

@@ -42,9 +42,10 @@ source's own lower bound `lowest_freq_hz` (a ModeMap's least grid frequency), wh
 When a block ends at rest (the planner's final release: the last sample's velocities and path rate zero)
 the shaper appends the tail that lets every impulse reach the rest pose, so the last sample is the commanded
 pose exactly with zero velocity; the stream then runs `tail_s` longer than the planner's clock.
-A block that starts at rest somewhere else than the rest pose held (the planner's position was set, not
-moved to: `print --resume` puts E where the filament stopped) starts the shaper afresh on its own first
-sample; blending the two rest poses would make a jump of the coordinate change.
+Where the planner's position is set at rest to somewhere else than the rest pose held (not moved to: `print
+--resume` puts E where the filament stopped), the host calls `reset()`, so the shaper starts afresh on the next
+block's first sample; blending the two rest poses would make a jump of the coordinate change. (The shaper cannot
+tell that from a start: a block's first sample is already one period into the move.)
 
 Extruder: E is shaped with a mix of the X, Y, Z shapers, weights the squared direction cosines of the tip's
 motion (v_j²/|v|²) averaged over the shaper's window (weighted by speed). With equal X, Y, Z modes the shaped
@@ -558,9 +559,6 @@ class InputShaper:
             self._history = _rows(block, slice(-1, None))
             self.sink(self._on_stream_clock(block))
             return
-        if self._history is not None and not self._moving and (
-                np.any(self._history.poses[-1] != block.poses[0]) or self._history.e_m[-1] != block.e_m[0]):
-            self._history = None  # at rest, and the plan restarts elsewhere: the position was set, not moved to
         if self._history is None:  # the platform rests on the first pose before the first sample
             first = _rows(block, slice(0, 1))
             first.velocities = np.zeros_like(first.velocities)
