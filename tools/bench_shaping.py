@@ -53,24 +53,26 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
-from cdpr_printer.config.loader import parse_machine
-from cdpr_printer.config.writer import update_text
-from cdpr_printer.errors import ConfigError
-from cdpr_printer.gcode.interpreter import FollowedHeaters, GCodeInterpreter
-from cdpr_printer.gcode.parser import read_file
-from cdpr_printer.host.input_shaping import ShaperSettings
-from cdpr_printer.host.plan import plan_file
-from cdpr_printer.model.motion_limits import CableRobotLimits
-from cdpr_printer.model.preload import preload_distribution
-from cdpr_printer.model.robot import CableRobot
-from cdpr_printer.motion.input_shaper import InputShaper
-from cdpr_printer.motion.planner import Planner
-from cdpr_printer.twin.body import Twin, TwinParams
-from cdpr_printer.twin.simulate import SimulateSpec, simulate_file
-
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # this tree's package, not an installed one
+
+import numpy as np  # noqa: E402
+
+from cdpr_printer.config.loader import parse_machine  # noqa: E402
+from cdpr_printer.config.writer import update_text  # noqa: E402
+from cdpr_printer.errors import ConfigError  # noqa: E402
+from cdpr_printer.gcode.interpreter import FollowedHeaters, GCodeInterpreter  # noqa: E402
+from cdpr_printer.gcode.parser import read_file  # noqa: E402
+from cdpr_printer.host.input_shaping import ShaperSettings  # noqa: E402
+from cdpr_printer.host.plan import plan_file  # noqa: E402
+from cdpr_printer.model.motion_limits import CableRobotLimits  # noqa: E402
+from cdpr_printer.model.preload import preload_distribution  # noqa: E402
+from cdpr_printer.model.robot import CableRobot  # noqa: E402
+from cdpr_printer.motion.input_shaper import InputShaper  # noqa: E402
+from cdpr_printer.motion.planner import Planner  # noqa: E402
+from cdpr_printer.twin.body import Twin, TwinParams  # noqa: E402
+from cdpr_printer.twin.simulate import SimulateSpec, simulate_file  # noqa: E402
+
 DISC = ROOT / "gcode" / "disc_short.gcode"
 CASES = {"a": "jerk limit, no shaper", "b": "no jerk limit, no shaper", "c": "fixed-frequency shaper",
          "d": "pose-following shaper"}
