@@ -505,11 +505,7 @@ def test_a_print_with_the_shaper_ends_on_the_commanded_pose_with_the_same_filame
 def test_a_print_stopped_and_resumed_with_the_shaper_ends_as_the_whole_print(tmp_path):
     """print --resume with a shaper: the resume sets E to where the filament stopped, at rest; the shaped stream
     restarts from there (the extruder's drive had refused the jump) and ends on the same pose and filament."""
-    import json
-
-    from test_print import square_layers
-
-    from cdpr_printer.host.host import StopRequested
+    from test_print import square_layers, stop_partway
 
     g = square_layers(tmp_path / "part.gcode", layers=3)
     ref = _host(tmp_path / "ref", "mzv")
@@ -518,13 +514,7 @@ def test_a_print_stopped_and_resumed_with_the_shaper_ends_as_the_whole_print(tmp
         want_pose, want_e = ref.pose.copy(), ref.gcode.e_m
     finally:
         ref.close()
-    h = _host(tmp_path / "run", "mzv")
-    size = g.stat().st_size
-    h.progress_fn = lambda off, total, line, layer, t: off > 0.55 * size and h.request_stop("Ctrl-C (test)")
-    with pytest.raises(StopRequested):
-        h.run_file(g)
-    h.close()
-    stopped_e = json.loads((tmp_path / "run" / "job.json").read_text())["e_m"]
+    stopped_e = stop_partway(_host(tmp_path / "run", "mzv"), g, 0.55)["e_m"]
     h2 = _host(tmp_path / "run", "mzv")
     try:
         h2.run_file(g, resume=h2.load_job())

@@ -46,6 +46,17 @@ def new_host(state_dir, **kw) -> Host:
     return h
 
 
+def stop_partway(h: Host, g: Path, share: float, reason: str = "Ctrl-C (test)") -> dict:
+    """Print g on h and stop once share of the file is read, as Ctrl-C would; close h, return job.json."""
+    size = g.stat().st_size
+    h.progress_fn = lambda off, total, line, layer, t: off > share * size and h.request_stop(reason)
+    with pytest.raises(StopRequested):
+        h.run_file(g)
+    assert h.bus.stopped
+    h.close()
+    return json.loads(h.job_file.read_text())
+
+
 def test_home_calibration_round_trips_through_a_restart(tmp_path):
     h = new_host(tmp_path)
     assert (tmp_path / "home.json").exists()  # first start on the simulated bus calibrates on the fixture
@@ -148,16 +159,9 @@ def test_stop_mid_print_and_resume_gives_same_total_e_and_final_pose(tmp_path, r
     ref_filament = ref.stats.filament_m
     ref.close()
 
-    h = new_host(tmp_path / "run")
-    size = g.stat().st_size
-    h.progress_fn = lambda off, total, line, layer, t: off > 0.55 * size and h.request_stop("Ctrl-C (test)")
-    with pytest.raises(StopRequested):
-        h.run_file(g)
-    assert h.bus.stopped
-    job = json.loads((tmp_path / "run" / "job.json").read_text())
+    job = stop_partway(new_host(tmp_path / "run"), g, 0.55)
     assert job["kind"] == "cdpr-printer job state" and job["line"] > 10
     stopped_e = job["e_m"]  # where the filament physically was (the interpreter reads ahead of it)
-    h.close()
 
     h2 = new_host(tmp_path / "run")  # restart: pose from encoders, then resume
     h2.run_file(g, resume=h2.load_job())
@@ -448,13 +452,7 @@ def test_the_progress_line_fits_80_columns_shows_heating_and_messages_get_their_
 
 def test_a_resumed_print_says_so_in_its_summary(tmp_path, capsys):
     g = square_layers(tmp_path / "part.gcode", layers=3)
-    h = new_host(tmp_path / "run")
-    size = g.stat().st_size
-    h.progress_fn = lambda off, total, line, layer, t: off > 0.5 * size and h.request_stop("test")
-    with pytest.raises(StopRequested):
-        h.run_file(g)
-    h.close()
-    line = json.loads((tmp_path / "run" / "job.json").read_text())["line"]
+    line = stop_partway(new_host(tmp_path / "run"), g, 0.5, "test")["line"]
     args = ["print", str(g), "--config", str(ROOT / "machine.cfg"), "--state-dir", str(tmp_path / "run"), "--quiet",
             "--resume"]
     assert main(args) == 0
