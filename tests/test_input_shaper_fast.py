@@ -1,4 +1,5 @@
-"""The input shaper's fast paths against the plain forms they replace (motion/input_shaper.py, model/modes.py).
+"""The input shaper's fast paths against the plain forms they replace (motion/input_shaper.py,
+rounding_limit.py, model/modes.py).
 
 The plain forms are kept here, as they were written before the hot paths were rewritten: the taps gathered with
 a 2-D fancy index and summed with `.sum`, the impulses stacked, the window sums and least strength over
@@ -19,22 +20,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from machines import make_machine
 
-import cdpr_printer.motion.input_shaper as input_shaper
+import cdpr_printer.motion.rounding_limit as rounding_limit
 from cdpr_printer.model.modes import ModeMap, printing_box
-from cdpr_printer.motion.input_shaper import (
-    FixedModes,
-    InputShaper,
-    OverrideModes,
-    _add_pairwise,
-    _e_weights,
-    _sliding_min,
-    _window_sums,
-    blend,
-    centroid_s,
-    impulses,
-    limited_strength,
-    rounding_spread,
-)
+from cdpr_printer.motion.input_shaper import FixedModes, InputShaper, OverrideModes, _e_weights, centroid_s, impulses
+from cdpr_printer.motion.ordered_sums import add_pairwise
+from cdpr_printer.motion.rounding_limit import _sliding_min, _window_sums, blend, limited_strength, rounding_spread
 from cdpr_printer.motion.trajectory import LINE, SetpointBlock
 
 PERIOD = 0.004
@@ -79,7 +69,7 @@ def plain_window_sums(x, half):
 def plain_rounding_spread(shaped, delayed, velocities, half):
     b = shaped - delayed
     speed = np.linalg.norm(velocities, axis=1)
-    tol = input_shaper._REST_TOL
+    tol = rounding_limit._MOVING_TOL
     u = np.where(speed[:, None] > tol, velocities / np.where(speed > tol, speed, 1.0)[:, None], 0.0)
     b = b - np.einsum("ij,ij->i", b, u)[:, None] * u
     n = 2 * half + 1
@@ -113,7 +103,7 @@ class PlainShaper(InputShaper):
         i0 = np.floor(pos).astype(np.int64)
         frac = pos - i0
         i1 = np.minimum(i0 + 1, len(buf) - 1)
-        out = input_shaper._rows(buf, slice(h, None))
+        out = buf.rows(slice(h, None))
         for name in ("poses", "velocities", "e_m", "e_velocity_m_s"):
             x = getattr(buf, name)
             f = frac.reshape((-1,) + (1,) * (x.ndim - 1))
@@ -134,7 +124,7 @@ class PlainShaper(InputShaper):
             a, b = x[i0, axis], x[i1, axis]
             return a + frac * (b - a) - x[k][:, :, None]
 
-        out = input_shaper._rows(buf, slice(h, None))
+        out = buf.rows(slice(h, None))
         out.poses = buf.poses[h:] + (amps * taps(buf.poses)).sum(axis=2)
         out.velocities = buf.velocities[h:] + (amps * taps(buf.velocities)).sum(axis=2)
         w = plain_e_weights(buf.velocities[:, :3], k, np.ceil(times[:, :3].max(axis=(1, 2)) / self.period_s) + 1)
@@ -154,15 +144,15 @@ class PlainShaper(InputShaper):
 @contextlib.contextmanager
 def plain_rounding_limit():
     """The rounding limit's steps in their plain forms (the limit calls them by module name)."""
-    saved = {n: getattr(input_shaper, n) for n in ("rounding_spread", "limited_strength", "blend")}
-    input_shaper.rounding_spread = plain_rounding_spread
-    input_shaper.limited_strength = plain_limited_strength
-    input_shaper.blend = plain_blend
+    saved = {n: getattr(rounding_limit, n) for n in ("rounding_spread", "limited_strength", "blend")}
+    rounding_limit.rounding_spread = plain_rounding_spread
+    rounding_limit.limited_strength = plain_limited_strength
+    rounding_limit.blend = plain_blend
     try:
         yield
     finally:
         for n, f in saved.items():
-            setattr(input_shaper, n, f)
+            setattr(rounding_limit, n, f)
 
 
 def close(got, want, what):
@@ -324,7 +314,7 @@ def test_the_impulses_are_the_stacked_closed_forms(kind, modes):
 @given(st.integers(1, 40), st.integers(0, 2**32 - 1))
 def test_the_pairwise_order_is_a_sum(k, seed):
     x = np.random.default_rng(seed).normal(size=(k, 7))
-    close(_add_pairwise(list(x)), x.sum(axis=0), "sum")
+    close(add_pairwise(list(x)), x.sum(axis=0), "sum")
 
 
 # --- the whole stream --------------------------------------------------------------------------------------

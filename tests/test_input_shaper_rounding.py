@@ -1,4 +1,4 @@
-"""The input shaper's rounding limit (motion/input_shaper.py, "The rounding limit"): the blend of the shaped
+"""The input shaper's rounding limit (motion/rounding_limit.py): the blend of the shaped
 stream and the delayed plan, exact at both ends of its strength; the stream still ends at rest on the commanded
 pose; E in step on a line; the strength rule against brute force; on a planned U-turn less rounding than the full
 shaper; and on the twin's solid-infill U-turns less vibration than both the unshaped plan and the full shaper.
@@ -16,17 +16,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import cdpr_printer.motion.input_shaper as input_shaper
+import cdpr_printer.motion.rounding_limit as rounding_limit
 from cdpr_printer.config.loader import parse_machine
 from cdpr_printer.errors import ConfigError, GCodeError
-from cdpr_printer.motion.input_shaper import (
-    FixedModes,
-    InputShaper,
-    blend,
-    limited_strength,
-    raw_strength,
-    rounding_spread,
-)
+from cdpr_printer.motion.input_shaper import FixedModes, InputShaper
+from cdpr_printer.motion.rounding_limit import blend, limited_strength, raw_strength, rounding_spread
 from cdpr_printer.motion.trajectory import LINE, SetpointBlock
 from cdpr_printer.twin.metrics import contour_errors, high_pass
 
@@ -80,13 +74,13 @@ def shape(blocks, kind="mzv", modes=MODES, **kw):
 @contextlib.contextmanager
 def forced_strength(alpha):
     """The rounding limit with its strength α forced to a constant (None: as computed)."""
-    real = input_shaper.limited_strength
+    real = rounding_limit.limited_strength
     if alpha is not None:
-        input_shaper.limited_strength = lambda *args: np.full_like(real(*args), alpha)
+        rounding_limit.limited_strength = lambda *args: np.full_like(real(*args), alpha)
     try:
         yield
     finally:
-        input_shaper.limited_strength = real
+        rounding_limit.limited_strength = real
 
 
 corners = st.lists(st.tuples(st.floats(-0.01, 0.01), st.floats(-0.01, 0.01)), min_size=1, max_size=5).filter(

@@ -196,7 +196,7 @@ class InputShaperConfig:
     freq_hz: (6,) Hz for x, y, z, a, b, c, or None to follow the platform's modes along the path;
     damping: (6,) ratios, or None to follow the modes' damping. compensate: shape with S·(2·D_d − S), the
     smoothing-compensated shaper (motion/input_shaper.py). max_rounding_m: the shaper's rounding limit, m
-    (motion/input_shaper.py, "The rounding limit"), or None: full shaping everywhere."""
+    (motion/rounding_limit.py), or None: full shaping everywhere."""
 
     kind: str = "none"
     freq_hz: tuple | None = (40.0,) * 6

@@ -11,7 +11,6 @@
         .configure(kind, modes, compensate=False, max_rounding_m=None)   at rest only (after a flush); .at_rest ;
         .reset() ; .tail_s ; .delay_s (the shaped stream's delay behind the plan: d, 2·d when compensated, plus
         the rounding limit's look-ahead)
-    rounding_spread, raw_strength, limited_strength, blend   the rounding limit's steps (below)
         .modes_at(poses (N, 6)) -> (freq_hz, damping) (N, 6)   the modes it shapes with there, floor and range applied
     OverrideModes(source, freq_hz=None, damping=None)   a ModeSource with fixed frequencies or damping
 
@@ -58,39 +57,9 @@ Each axis is a convex combination of its own values over the shaper's window (al
 a shaped pose lies inside the axis-aligned box of the unshaped poses of that window: the printing box holds.
 Cable tensions are not convex in the pose; the stream evaluates the model at every shaped pose (host/stream.py).
 
-The rounding limit (`max_rounding_m`, machine.cfg `input_shaper.max_rounding`). Every shaper that cancels a
-mode of period T lasts about T (MZV ¾ T_d), and it rounds any feature of the path shorter than that: a solid
-infill's U-turn (a stop, 0.45 mm sideways, back: ~100 ms) is rounded by tens of µm at 15 Hz, more than the
-ringing the shaper removes on a platform that rings little (docs/simulate.md, issue 17). So the shaper limits
-its own rounding, per stretch of path, as Klipper limits its shapers' smoothing through max_accel: the output is
-
-    y = x_d + α·(S x − x_d),    α ∈ [0, 1] per sample,
-
-x_d the plan delayed by the shaped stream's delay (what the shaper would send if it rounded nothing), S x the
-shaped stream (F x when compensated). B = S x − x_d is the rounding, known exactly on the host. Per sample the
-raw strength is the largest that keeps B's spread within the limit, min(1, max_rounding / spread), spread the
-RMS of B about its mean over ±16 ms, counting only B's part across the path (the part along it is a shift
-along the path, a delay, not a departure from it; its direction that of the summed velocities of S x and x_d,
-since at a start from rest S x moves first; a constant B, the circle's steady shrink, has no spread). α is the
-least raw strength from 24 ms ahead of the sample to 200 ms behind it, averaged over ±8 ms: where the path is
-smooth (perimeters, the circle) α = 1 and the shaper shapes fully; at a U-turn α drops before the rounding
-grows and stays low through it and through the next U-turn close behind, so the turn is followed more closely,
-at the price of (1 − α) of the ringing an unshaped turn excites (linearity, for a constant α). α rises again
-only after 200 ms without a feature, on a straight line at constant speed, where S x = x_d and α changes
-nothing. A change of α inside a feature would itself excite the mode (α̈ times B): with α following the raw
-strength (averaged over ±8–32 ms) the twin's ringing on solid-infill U-turns was higher than with no shaper at
-all (7.2 against 6.0 µm on init_x); held, it is lower (5.5). The window needs a look-ahead: the limit holds
-its samples back by `lead` periods (52 ms at 4 ms), added to the common delay (`delay_s`) and to the tail at
-rest, so the stream stays causal. E gets the same α (its shaped and delayed values blended alike), so on a
-line the tip and E stay in step (both blends sit at the same fraction between two points of the same line);
-at α = 1 the output is the full shaper's bit for bit, at α = 0 the delayed plan, and a block that ends at rest
-ends exactly on the commanded pose (both S x and x_d rest there). This limits the shaper's rounding, not a
-metric: it is what the shaper does to the path, evaluated before the poses are sent.
-
-(Not built: choosing α to minimise a predicted total error, α* = ∫A·(A − B) / ∫|A − B|² with A the unshaped
-ringing predicted by a second-order response of each axis's mode. Against the twin, that prediction was 38×
-(init_x) and 16× (optim) the twin's ringing, with a correlation of 0.02: the host's inertial targets cancel
-most of what a locked-motor mode would do, and what is left is not that mode's response.)
+The rounding limit (`max_rounding_m`, machine.cfg `input_shaper.max_rounding`): the shaper may hand on
+x_d + α·(S x − x_d) instead of S x, α per sample chosen so that its own rounding of the path stays within the
+limit (motion/rounding_limit.py, whose text says how and why).
 
 Smoothing compensation (`compensate`): a shaper S rounds the path it shapes. Write S = e^(−sd)·G(s) with d its
 centroid (the common delay) and G centred (G(0) = 1, G'(0) = 0, G''(0) = σ², σ² its variance): a smooth path
@@ -119,6 +88,8 @@ from functools import cache
 import numpy as np
 
 from cdpr_printer.errors import CdprError
+from cdpr_printer.motion.ordered_sums import add_in_order, sum_as_numpy, sum_sequential
+from cdpr_printer.motion.rounding_limit import RoundingLimit
 from cdpr_printer.motion.trajectory import SetpointBlock
 
 KINDS = ("none", "zv", "mzv", "ei")
@@ -127,10 +98,6 @@ MAX_DAMPING = 0.5  # damping ratios beyond this are refused (the EI table ends h
 MIN_FREQ_HZ = 5.0  # modes below this are shaped as if at this frequency (bounds the history a shaper holds)
 AXES = "xyzabc"
 _REST_TOL = 1e-9  # m/s, rad/s: a block whose last sample moves slower than this ends at rest
-ROUNDING_HALF_WINDOW_S = 0.016  # the rounding limit: its spread is taken over ±16 ms about each sample,
-STRENGTH_AHEAD_S = 0.024  # the strength is the least the spread allows from this far ahead of a sample
-STRENGTH_HOLD_S = 0.2  # to this far behind it (held low through a feature and the next one close behind),
-STRENGTH_HALF_WINDOW_S = 0.008  # then averaged over ±8 ms (no step)
 
 # --- the shaper families -------------------------------------------------------------------------------
 
@@ -228,7 +195,7 @@ def impulses(kind: str, freq_hz, damping) -> tuple[np.ndarray, np.ndarray]:
     else:
         raise ValueError(f"unknown shaper kind {kind!r}; expected one of {', '.join(KINDS)}")
     # the closed forms' columns filled in place (a stack of them cost twice as much); the total in column order
-    amps /= _sum_sequential(amps, axis=-1)[..., None]
+    amps /= sum_sequential(amps, axis=-1)[..., None]
     times = np.empty(amps.shape)
     for i, unit in enumerate(unit_times):
         np.multiply(td, unit, out=times[..., i])
@@ -287,29 +254,12 @@ class FixedModes:
 
 # --- the streaming shaper --------------------------------------------------------------------------------
 
-_FIELDS = tuple(SetpointBlock.__dataclass_fields__)
-
-
-def _rows(block: SetpointBlock, sl) -> SetpointBlock:
-    return SetpointBlock(**{n: getattr(block, n)[sl] for n in _FIELDS})
-
-
-def _hold(block: SetpointBlock, k: int, period_s: float) -> SetpointBlock:
-    """k samples at rest on the last sample of block, on the grid after it."""
-    last = _rows(block, slice(-1, None))
-    rep = SetpointBlock(**{n: np.repeat(getattr(last, n), k, axis=0) for n in _FIELDS})
-    rep.t_s = last.t_s[0] + period_s * np.arange(1, k + 1)
-    for name in ("velocities", "e_velocity_m_s", "path_rate", "path_accel", "path_jerk"):
-        getattr(rep, name)[...] = 0.0
-    return rep
-
-
 def _e_weights(v: np.ndarray, rows: np.ndarray, window: np.ndarray) -> np.ndarray:
     """(N, 3) weights summing to 1 for rows of v (L, 3) tip velocities: Σ v_j²/|v| / Σ |v| over the `window`
     (N,) samples up to each row; equal weights where nothing moved in the window. (Running sums over the
     whole buffer, each window their difference; every step written to its own array, no masks.)"""
     vv = v * v
-    speed = np.sqrt(_add_in_order(vv.T))  # |v| as np.linalg.norm sums it
+    speed = np.sqrt(add_in_order(vv.T))  # |v| as np.linalg.norm sums it
     c_share = np.zeros((len(v) + 1, 3))
     np.divide(vv, speed[:, None], out=c_share[1:], where=speed[:, None] > 0)
     np.cumsum(c_share[1:], axis=0, out=c_share[1:])
@@ -320,163 +270,8 @@ def _e_weights(v: np.ndarray, rows: np.ndarray, window: np.ndarray) -> np.ndarra
     den = c_speed.take(rows + 1) - c_speed.take(lo)
     w = np.full(num.shape, 1.0 / 3.0)
     np.divide(num, den[:, None], out=w, where=den[:, None] > 1e-300)
-    w /= _add_in_order(w.T)[:, None]
+    w /= add_in_order(w.T)[:, None]
     return w
-
-
-def _window_sums(x: np.ndarray, half: int) -> np.ndarray:
-    """Sums of x (L, ...) over the rows within ±half of each row that has all of them: (L − 2·half, ...); each
-    window summed on its own (a running sum would carry its rounding from row to row: a window of ones sums to
-    exactly 2·half + 1), by shifted adds in the order numpy's sum over a sliding window view takes (pairwise
-    for one column, in order for several): the same floats, without the reduction over a strided view that
-    cost 30× as much."""
-    m = len(x) - 2 * half
-    if m <= 0:  # no row has a whole window
-        return np.zeros((0,) + x.shape[1:])
-    parts = [x[i:i + m] for i in range(2 * half + 1)]
-    return _add_pairwise(parts) if x.ndim == 1 else _add_in_order(parts)
-
-
-def _sliding_min(x: np.ndarray, width: int) -> np.ndarray:
-    """The least of x (L,) over each run of `width` rows: (L − width + 1,), exactly (van Herk / Gil–Werman: the
-    minimum from each row to the end of its block of `width` rows, and from that block's start to each row;
-    a run spans at most two blocks). Three passes instead of one reduction of width values a row."""
-    n = len(x) - width + 1
-    if n <= 0:
-        return np.empty(0)
-    blocks = -(-len(x) // width)
-    padded = np.full(blocks * width, np.inf)
-    padded[:len(x)] = x
-    grid = padded.reshape(blocks, width)
-    from_start = np.minimum.accumulate(grid, axis=1).reshape(-1)
-    to_end = np.minimum.accumulate(grid[:, ::-1], axis=1)[:, ::-1].reshape(-1)
-    return np.minimum(to_end[:n], from_start[width - 1:width - 1 + n])
-
-
-def rounding_spread(shaped: np.ndarray, delayed: np.ndarray, velocities: np.ndarray, half: int) -> np.ndarray:
-    """The shaper's rounding across the path, its spread over ±half samples: for rows (L, 3) of the shaped and
-    the delayed plan's positions and the sum of their velocities, the RMS about its window mean of
-    B = shaped − delayed without its component along the path (a shift along the path is a delay, not a
-    departure from it), (L − 2·half,) m. A constant B (a circle's steady shrink) has none. The direction is
-    that of the summed velocities: at a start from rest the shaped stream moves before the delayed plan does,
-    and B then lies along the direction the shaped one moves."""
-    b = shaped - delayed
-    speed = np.sqrt(_add_in_order((velocities * velocities).T))  # |v| as np.linalg.norm sums it
-    u = np.zeros(velocities.shape)
-    np.divide(velocities, speed[:, None], out=u, where=speed[:, None] > _REST_TOL)
-    along = np.einsum("ij,ij->i", b, u)[:, None] * u
-    b -= along
-    n = 2 * half + 1
-    mean = _window_sums(b, half) / n
-    mean_sq = _window_sums(np.einsum("ij,ij->i", b, b), half) / n
-    return np.sqrt(np.maximum(mean_sq - np.einsum("ij,ij->i", mean, mean), 0.0))
-
-
-def raw_strength(spread_m: np.ndarray, max_rounding_m: float) -> np.ndarray:
-    """The largest α ≤ 1 with α·spread ≤ max_rounding, per row of spread_m (from `rounding_spread`)."""
-    return np.minimum(1.0, max_rounding_m / np.maximum(spread_m, 1e-300))
-
-
-def limited_strength(raw: np.ndarray, back: int, ahead: int, half: int) -> np.ndarray:
-    """α (L − back − ahead − 2·half,): the least of the raw strengths (L,) from `back` rows before each row to
-    `ahead` rows after it, averaged over ±half rows. Held at its least over a feature of the path and a while
-    after it, α changes where the rounding is nil (on a straight line at constant speed S x = x_d, so α changes
-    nothing there) instead of inside the feature, where its change would itself excite the mode (α̈ times B)."""
-    least = _sliding_min(raw, back + ahead + 1)
-    return _window_sums(least, half) / (2 * half + 1)
-
-
-def blend(shaped: np.ndarray, delayed: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """delayed + α·(shaped − delayed), rows (N, ...) with α (N,): exactly `shaped` where α = 1 and exactly
-    `delayed` where α = 0 (each half of [0, 1] is computed from its nearer end: shaped + (1 − α)·d, or
-    delayed − α·d, with d = delayed − shaped, so one difference serves both halves)."""
-    near = alpha >= 0.5
-    weight = np.where(near, 1.0 - alpha, -alpha)
-    base = np.where(near.reshape((-1,) + (1,) * (shaped.ndim - 1)), shaped, delayed)
-    out = delayed - shaped
-    out *= weight.reshape((-1,) + (1,) * (shaped.ndim - 1))
-    out += base
-    return out
-
-
-class _RoundingLimit:
-    """The rounding limit behind the shaper (the module text): holds the shaped rows (S x) and the delayed plan
-    (x_d) of the last 2·`lead` samples and the raw strengths of the last `back` and more, picks each sample's α
-    from the samples about it, and hands on x_d + α·(S x − x_d), `lead` samples later. α's look-ahead is the
-    stream's extra delay lead_s."""
-
-    def __init__(self, max_rounding_m: float, period_s: float):
-        self.max_rounding_m = float(max_rounding_m)
-        self.period_s = float(period_s)
-        self.spread_half = max(1, int(round(ROUNDING_HALF_WINDOW_S / period_s)))
-        self.ahead = max(1, int(round(STRENGTH_AHEAD_S / period_s)))
-        self.back = max(1, int(round(STRENGTH_HOLD_S / period_s)))
-        self.strength_half = max(1, int(round(STRENGTH_HALF_WINDOW_S / period_s)))
-        # rows after a sample that its α depends on; +1 for the central difference of α
-        self.lead = self.spread_half + self.ahead + self.strength_half + 1
-        self.lead_s = self.lead * self.period_s
-        self._shaped: SetpointBlock | None = None  # the last 2·lead shaped rows: lead handed on, lead held
-        self._delayed: SetpointBlock | None = None
-        self._raw: np.ndarray | None = None  # raw strengths up to the newest row with a whole spread window
-        self.samples = 0  # samples handed on while moving, Σα over them, and how many had α < 1
-        self.alpha_sum = 0.0
-        self.limited = 0
-
-    def reset(self) -> None:
-        self._shaped = self._delayed = self._raw = None
-
-    def __call__(self, shaped: SetpointBlock, delayed: SetpointBlock, ends_at_rest: bool) -> SetpointBlock:
-        g = self.lead
-        if self._shaped is None:  # at rest on the first pose before the first sample
-            self._shaped = _before(shaped, 2 * g, self.period_s)
-            self._delayed = _before(delayed, 2 * g, self.period_s)
-        zs = SetpointBlock.concatenate([self._shaped, shaped])
-        xs = SetpointBlock.concatenate([self._delayed, delayed])
-        n = len(shaped)
-        out_rows = slice(g, g + n)  # rows handed on now: g behind the newest; each has g rows either side
-        sh, back, ahead, half = self.spread_half, self.back, self.ahead, self.strength_half
-        keep = back + ahead + 2 * half + 2  # raw rows before the new ones that the next α reach back to
-        if self._raw is None:  # the rows before the first sample rest: no rounding, full strength
-            self._raw = np.ones(keep)
-        # the new rows' raw strength: rows 2g − sh .. 2g + n − 1 − sh of zs have a whole spread window now
-        lo = 2 * g - 2 * sh
-        spread = rounding_spread(zs.poses[lo:, :3], xs.poses[lo:, :3],
-                                 zs.velocities[lo:, :3] + xs.velocities[lo:, :3], sh)
-        raw = np.concatenate([self._raw, raw_strength(spread, self.max_rounding_m)])
-        # α on rows g−1 .. g+n (one more each side for α̇): raw rows g − 1 − half − back .. 2g + n − 1 − sh
-        alpha = limited_strength(raw[len(raw) - (n + keep):], back, ahead, half)
-        self._raw = raw[len(raw) - keep:]
-        a, rate = alpha[1:-1], (alpha[2:] - alpha[:-2]) / (2.0 * self.period_s)
-        z, x = _rows(zs, out_rows), _rows(xs, out_rows)
-        out = _rows(zs, out_rows)
-        out.poses = blend(z.poses, x.poses, a)
-        out.e_m = blend(z.e_m, x.e_m, a)
-        # d/dt of x_d + α(S x − x_d): the blend of the rates plus α̇ times the rounding
-        out.velocities = blend(z.velocities, x.velocities, a) + rate[:, None] * (z.poses - x.poses)
-        out.e_velocity_m_s = blend(z.e_velocity_m_s, x.e_velocity_m_s, a) + rate * (z.e_m - x.e_m)
-        out.t_s = zs.t_s[g + g: g + g + n]  # the clock of the rows that came in: the output is lead_s later
-        moving = out.e_velocity_m_s != 0.0  # any rate not zero (column by column: a per-row any reduces slowly)
-        for j in range(6):
-            moving |= out.velocities[:, j] != 0.0
-        self.samples += int(moving.sum())
-        self.alpha_sum += float(a[moving].sum())
-        self.limited += int((a[moving] < 1.0).sum())
-        if ends_at_rest:  # the rows held are the rest pose: the next motion starts from it afresh
-            self.reset()
-        else:
-            self._shaped = _rows(zs, slice(len(zs) - 2 * g, None))
-            self._delayed = _rows(xs, slice(len(xs) - 2 * g, None))
-        return out
-
-
-def _before(block: SetpointBlock, k: int, period_s: float) -> SetpointBlock:
-    """k samples at rest on the first sample of block, on the grid before it."""
-    first = _rows(block, slice(0, 1))
-    rep = SetpointBlock(**{n: np.repeat(getattr(first, n), k, axis=0) for n in _FIELDS})
-    rep.t_s = first.t_s[0] - period_s * np.arange(k, 0, -1)
-    for name in ("velocities", "e_velocity_m_s", "path_rate", "path_accel", "path_jerk"):
-        getattr(rep, name)[...] = 0.0
-    return rep
 
 
 class InputShaper:
@@ -504,7 +299,7 @@ class InputShaper:
         self._fixed = None  # (amplitudes, times) (1, 6, n) of fixed modes
         self._keep = 1  # rows of history kept
         self.max_rounding_m: float | None = None  # the rounding limit (the module text); None: full shaping
-        self._limit: _RoundingLimit | None = None
+        self._limit: RoundingLimit | None = None
         self.configure(kind, modes, compensate, max_rounding_m)
 
     # --- settings ---------------------------------------------------------------------------------------
@@ -527,7 +322,7 @@ class InputShaper:
             raise CdprError("the input shaper can change only at rest (flush the queued moves first)")
         self.kind, self.modes = kind, modes
         self.compensate = bool(compensate) and kind != "none"
-        self._history = None if self._history is None else _rows(self._history, slice(-1, None))
+        self._history = None if self._history is None else self._history.rows(slice(-1, None))
         # fixed modes: one shaper per axis, computed once
         self._fixed = None
         lowest = getattr(modes, "lowest_freq_hz", None)  # a pose-following source's own lower bound (ModeMap)
@@ -536,7 +331,7 @@ class InputShaper:
         self._shaped_delay_s = self._d_s * (2.0 if self.compensate else 1.0)  # S's (F's) delay behind the plan
         self.max_rounding_m = None if kind == "none" or max_rounding_m is None else float(max_rounding_m)
         self._limit = None if self.max_rounding_m is None else \
-            _RoundingLimit(self.max_rounding_m, self.period_s)
+            RoundingLimit(self.max_rounding_m, self.period_s)
         self.delay_s = self._shaped_delay_s + (self._limit.lead_s if self._limit else 0.0)
         if isinstance(modes, FixedModes):
             self._fixed = self._final(*self._centred(*impulses(kind, *self.modes_at(np.zeros((1, 6))))))
@@ -556,11 +351,11 @@ class InputShaper:
         if n == 0:
             return
         if self.kind == "none":
-            self._history = _rows(block, slice(-1, None))
+            self._history = block.rows(slice(-1, None))
             self.sink(self._on_stream_clock(block))
             return
         if self._history is None:  # the platform rests on the first pose before the first sample
-            first = _rows(block, slice(0, 1))
+            first = block.rows(slice(0, 1))
             first.velocities = np.zeros_like(first.velocities)
             first.e_velocity_m_s = np.zeros_like(first.e_velocity_m_s)
             self._history = first
@@ -569,7 +364,7 @@ class InputShaper:
         moving = bool(np.abs(block.velocities).max() > 0.0 or np.abs(block.e_velocity_m_s).max() > 0.0
                       or np.any(block.poses != block.poses[-1]) or np.any(block.e_m != block.e_m[-1]))
         if not (self._moving or moving):  # at rest, and stays there: nothing to shape
-            self._history = _rows(block, slice(-1, None))
+            self._history = block.rows(slice(-1, None))
             self.sink(self._on_stream_clock(block))
             return
         parts = [self._history, block]
@@ -577,7 +372,7 @@ class InputShaper:
             tail = int(math.ceil(self._impulses(block.poses[-1:])[1][0].max() / self.period_s)) + 1
             if self._limit is not None:
                 tail += self._limit.lead  # the limit's look-ahead drains onto the rest pose too
-            parts.append(_hold(block, tail, self.period_s))
+            parts.append(block.held(tail, self.period_s))
         buf = SetpointBlock.concatenate(parts)
         h = len(self._history)
         out = self._shape(buf, h)
@@ -590,7 +385,7 @@ class InputShaper:
         else:
             self._moving = True
         keep = self._keep
-        self._history = _rows(buf, slice(max(0, len(buf) - keep), None))
+        self._history = buf.rows(slice(max(0, len(buf) - keep), None))
         self.sink(out)
 
     def _on_stream_clock(self, block: SetpointBlock) -> SetpointBlock:
@@ -617,7 +412,7 @@ class InputShaper:
 
     def _centred(self, amps: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The impulses moved so that each shaper's centroid is at d (every axis delayed alike)."""
-        centroid = _sum_sequential(amps * times, axis=-1) if amps.shape[-1] < 8 else centroid_s(amps, times)
+        centroid = sum_sequential(amps * times, axis=-1) if amps.shape[-1] < 8 else centroid_s(amps, times)
         moved = times + (self._d_s - centroid)[..., None]
         return amps, np.maximum(moved, 0.0, out=moved)
 
@@ -662,7 +457,7 @@ class InputShaper:
         y -= a
         y *= frac[:, None]
         y += a
-        out = _rows(buf, slice(h, None))
+        out = buf.rows(slice(h, None))
         out.poses, out.velocities, out.e_m, out.e_velocity_m_s = y[:, :6], y[:, 6:12], y[:, 12], y[:, 13]
         return out
 
@@ -690,8 +485,8 @@ class InputShaper:
         pv[:, length] = pv[:, length - 1]
         taps = _lerp_taps(pv.reshape(2, -1), i0 * 6 + _AXIS, 6, frac, pv[:, h:length, :, None])  # (2, N, 6, n)
         taps *= amps
-        moved = _sum_as_numpy(taps, axis=3)  # (2, N, 6)
-        out = _rows(buf, slice(h, None))
+        moved = sum_as_numpy(taps, axis=3)  # (2, N, 6)
+        out = buf.rows(slice(h, None))
         out.poses = buf.poses[h:] + moved[0]
         out.velocities = buf.velocities[h:] + moved[1]
         # E: the mix of the X, Y, Z shapers with weights w_j = v_j² / |v|² (the squared direction cosines of
@@ -710,11 +505,11 @@ class InputShaper:
         e_taps = _lerp_taps(ee, i0[:, :3].reshape(len(k), -1), 1, frac[:, :3].reshape(len(k), -1),
                             ee[:, h:length, None])  # (2, N, 3n)
         e_taps *= wa
-        e_moved = _sum_as_numpy(e_taps, axis=2)  # (2, N)
+        e_moved = sum_as_numpy(e_taps, axis=2)  # (2, N)
         out.e_m = buf.e_m[h:] + e_moved[0]
         out.e_velocity_m_s = buf.e_velocity_m_s[h:] + e_moved[1]
         # what the sample belongs to: the input sample at the shaper's centroid
-        centroid = _sum_as_numpy(wa * xyz_times, axis=1)
+        centroid = sum_as_numpy(wa * xyz_times, axis=1)
         src = np.clip(k - np.rint(centroid / self.period_s).astype(np.int64), 0, length - 1)
         for name in ("line_no", "offset", "path_rate", "path_accel", "path_jerk", "segment", "kind"):
             setattr(out, name, getattr(buf, name).take(src, axis=0))
@@ -736,42 +531,6 @@ def _lerp_taps(flat: np.ndarray, index: np.ndarray, row: int, frac: np.ndarray, 
     b += a
     b -= own
     return b
-
-
-def _add_in_order(parts) -> np.ndarray:
-    """((p0 + p1) + p2) + … of arrays of one shape: what numpy's sum gives over a short run (< 8) or along an
-    axis that is not the innermost."""
-    total = parts[0] + parts[1] if len(parts) > 1 else parts[0].copy()
-    for part in parts[2:]:
-        total += part
-    return total
-
-
-def _add_pairwise(parts) -> np.ndarray:
-    """p0 + p1 + … in the order numpy's pairwise sum takes a contiguous run of up to 128 values: in order
-    below 8, else eight running partial sums over whole groups of 8, joined pairwise, then the rest in order."""
-    k = len(parts)
-    if k < 8:
-        return _add_in_order(parts)
-    whole = k - k % 8
-    r = [part.copy() for part in parts[:8]]
-    for i in range(8, whole, 8):
-        for j in range(8):
-            r[j] += parts[i + j]
-    total = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
-    for part in parts[whole:]:
-        total += part
-    return total
-
-
-def _sum_sequential(x: np.ndarray, axis: int) -> np.ndarray:
-    """x summed along a short axis (< 8) as numpy's `.sum(axis)` does, without its reduction machinery."""
-    return _add_in_order(np.moveaxis(x, axis, 0))
-
-
-def _sum_as_numpy(x: np.ndarray, axis: int) -> np.ndarray:
-    """x summed along `axis` in the order numpy's `.sum` takes a contiguous run of values (`_add_pairwise`)."""
-    return _add_pairwise(np.moveaxis(x, axis, 0))
 
 
 @dataclass(frozen=True)

@@ -99,6 +99,24 @@ class SetpointBlock:
         names = SetpointBlock.__dataclass_fields__
         return SetpointBlock(**{n: np.concatenate([getattr(b, n) for b in blocks]) for n in names})
 
+    def rows(self, sl) -> SetpointBlock:
+        """The samples sl (a slice or an index array) of every field."""
+        return SetpointBlock(**{n: getattr(self, n)[sl] for n in SetpointBlock.__dataclass_fields__})
+
+    def held(self, k: int, period_s: float, before: bool = False) -> SetpointBlock:
+        """k samples at rest on the last sample, on the grid after it (before: on the first, on the grid before
+        it): the same pose, E and line, every rate zero."""
+        edge = self.rows(slice(0, 1) if before else slice(-1, None))
+        names = SetpointBlock.__dataclass_fields__
+        rep = SetpointBlock(**{n: np.repeat(getattr(edge, n), k, axis=0) for n in names})
+        if before:
+            rep.t_s = edge.t_s[0] - period_s * np.arange(k, 0, -1)
+        else:
+            rep.t_s = edge.t_s[0] + period_s * np.arange(1, k + 1)
+        for name in ("velocities", "e_velocity_m_s", "path_rate", "path_accel", "path_jerk"):
+            getattr(rep, name)[...] = 0.0
+        return rep
+
 
 @dataclass
 class Segments:
