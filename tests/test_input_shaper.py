@@ -218,6 +218,28 @@ def test_a_move_from_rest_continues_the_history_and_reset_restarts_it(kind):
 
 
 @pytest.mark.parametrize("kind", ["zv", "mzv", "ei"])
+def test_a_position_set_at_rest_is_the_rest_the_next_move_starts_from(kind):
+    """A move that ends at rest, then `set_position` elsewhere (print --resume's E): a move from there whose first
+    sample is already one period into it is shaped as one block with a rest at the new position before it."""
+    modes = FixedModes.of(FREQS, 0.1)
+    shift, de = np.array([0.002, -0.001, 0.0005, 0, 0, 0]), 0.005
+    first = ramp_block()
+    whole = ramp_block(n_rest=20, n_move=120, n_after=40)
+    whole.velocities[20], whole.e_velocity_m_s[20], whole.path_rate[20] = 0.0, 0.0, 0.0  # rows 0..20 rest
+    whole.poses, whole.e_m = whole.poses + shift, whole.e_m + de
+    rest, move = split(whole, [21])
+    got = []
+    sh = InputShaper(got.append, PERIOD, kind, modes)
+    sh(first)
+    sh.set_position(rest.poses[-1], rest.e_m[-1])
+    sh(move)
+    one, _ = shape([rest, move], kind, modes)
+    n = len(got[-1])
+    np.testing.assert_allclose(got[-1].poses, one.poses[-n:], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(got[-1].e_m, one.e_m[-n:], rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("kind", ["zv", "mzv", "ei"])
 def test_a_step_shaped_reaches_the_step_and_rests(kind):
     n = 60
     block = ramp_block(n_rest=n, n_move=0, n_after=0)

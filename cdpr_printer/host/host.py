@@ -559,7 +559,7 @@ class Host(Streaming, Heating, Preloading, HostHooks):
         restore_gcode_state(job, g.state, g.retraction)
         g.e_m = job.e_before_m
         self.planner.set_position(stop_tip, job.e_m)
-        self.shaper.reset()  # at rest: its history holds the E before the jump to e_stop, not a motion to blend
+        self.shaper.set_position(job.pose, job.e_m)  # at rest; it held the E before, not a motion to blend
         # the filament motor is where it stopped: from here on E = e_stop maps to its present angle
         self.e_motor_offset = float(self._last_targets[self.n_cables]) - job.e_m * self.machine.extruder.motor_rad_per_m
         self.pa = self._new_pressure_advance()

@@ -9,8 +9,8 @@
                 max_rounding_m=None)
         a planner sink: shapes each `SetpointBlock` and hands it on to `sink`
         .configure(kind, modes, compensate=False, max_rounding_m=None)   at rest only (after a flush); .at_rest ;
-        .reset() ; .tail_s ; .delay_s (the shaped stream's delay behind the plan: d, 2·d when compensated, plus
-        the rounding limit's look-ahead)
+        .reset() ; .set_position(pose, e_m) at rest ; .tail_s ; .delay_s (the shaped stream's delay behind the
+        plan: d, 2·d when compensated, plus the rounding limit's look-ahead)
         .modes_at(poses (N, 6)) -> (freq_hz, damping) (N, 6)   the modes it shapes with there, floor and range applied
     OverrideModes(source, freq_hz=None, damping=None)   a ModeSource with fixed frequencies or damping
 
@@ -42,9 +42,9 @@ When a block ends at rest (the planner's final release: the last sample's veloci
 the shaper appends the tail that lets every impulse reach the rest pose, so the last sample is the commanded
 pose exactly with zero velocity; the stream then runs `tail_s` longer than the planner's clock.
 Where the planner's position is set at rest to somewhere else than the rest pose held (not moved to: `print
---resume` puts E where the filament stopped), the host calls `reset()`, so the shaper starts afresh on the next
-block's first sample; blending the two rest poses would make a jump of the coordinate change. (The shaper cannot
-tell that from a start: a block's first sample is already one period into the move.)
+--resume` puts E where the filament stopped), the host tells the shaper (`set_position`), which moves the rest
+it holds there; blending the two rest poses would make a jump of the coordinate change. (The shaper cannot tell
+that from a start: a block's first sample is already one period into the move.)
 
 Extruder: E is shaped with a mix of the X, Y, Z shapers, weights the squared direction cosines of the tip's
 motion (v_j²/|v|²) averaged over the shaper's window (weighted by speed). With equal X, Y, Z modes the shaped
@@ -343,6 +343,18 @@ class InputShaper:
         self._moving = False
         if self._limit is not None:
             self._limit.reset()
+
+    def set_position(self, pose, e_m: float) -> None:
+        """The planner's position was set at rest, not moved to (`print --resume` puts E where the filament
+        stopped): the rest held becomes platform pose (6,) m/rad and filament e_m, so the next move is shaped
+        from there. (Forgetting the history instead, `reset`, would take the next block's first sample, already
+        one period into its move, for the rest pose.) Only at rest."""
+        if not self.at_rest:
+            raise CdprError("the input shaper's position can be set only at rest (flush the queued moves first)")
+        if self._history is not None:
+            k = len(self._history)
+            self._history = replace(self._history, poses=np.tile(np.asarray(pose, dtype=float), (k, 1)),
+                                    e_m=np.full(k, float(e_m)))
 
     # --- the sink ---------------------------------------------------------------------------------------
 
