@@ -125,6 +125,7 @@ class GCodeInterpreter(GCodeDispatch):
             line_no += 1
             here = offset
             offset += len(raw)
+            row = None
             m = move_line(raw)  # most lines of a print: one match for what the steps below find
             if m is not None:
                 c, z, x, y, z2, e, f = m.groups()
@@ -132,13 +133,7 @@ class GCodeInterpreter(GCodeDispatch):
                     row = (c, line_no, here, None if x is None else float(x), None if y is None else float(y),
                            None if z is None and z2 is None else float(z2 if z is None else z),
                            None if e is None else float(e), None if f is None else float(f))
-                    if not batches:
-                        self.lines = line_no
-                        plain(*row)
-                    else:
-                        rows.append(row)
-                    continue
-            s = words_of(raw, markers)
+            s = words_of(raw, markers) if row is None else None
             if s is not None:
                 if not s:
                     continue
@@ -167,12 +162,14 @@ class GCodeInterpreter(GCodeDispatch):
                         except ValueError:
                             words = False
                         if words:
-                            if not batches:
-                                self.lines = line_no
-                                plain(c, line_no, here, X, Y, Z, E, F)
-                            else:
-                                rows.append((c, line_no, here, X, Y, Z, E, F))
-                            continue
+                            row = (c, line_no, here, X, Y, Z, E, F)
+            if row is not None:  # a plain G0/G1, read either way
+                if not batches:
+                    self.lines = line_no
+                    plain(*row)
+                else:
+                    rows.append(row)
+                continue
             if rows:
                 try:
                     line = parse_line(raw, line_no, here, source)
