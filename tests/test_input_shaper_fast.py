@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from machines import make_machine
 
+import cdpr_printer.motion.input_shaper as input_shaper
 import cdpr_printer.motion.rounding_limit as rounding_limit
 from cdpr_printer.model.modes import ModeMap, printing_box
 from cdpr_printer.motion.input_shaper import FixedModes, InputShaper, OverrideModes, _e_weights, centroid_s, impulses
@@ -153,6 +155,14 @@ def plain_rounding_limit():
     finally:
         for n, f in saved.items():
             setattr(rounding_limit, n, f)
+
+
+def require_kernel():
+    """The compiled kernel must have been built wherever a C compiler is (setup.py builds it at install)."""
+    if input_shaper._kernel is None:
+        if shutil.which("cc") is None and shutil.which("gcc") is None:
+            pytest.skip("no C compiler: the shaper's kernel is not built here and its numpy form runs")
+        pytest.fail("the shaper's compiled kernel was not built (pip install -e . builds it; see setup.py)")
 
 
 def close(got, want, what):
@@ -356,12 +366,22 @@ corner = st.tuples(st.floats(0.0, 1.0), st.floats(0.0, 1.0), st.floats(0.0, 1.0)
        speed=st.floats(0.02, 0.15), cuts=st.lists(st.integers(1, 3000), max_size=4),
        kind=st.sampled_from(["zv", "mzv", "ei"]), follow=st.sampled_from(["map", "coarse", "fixed", "fixed_f"]),
        compensate=st.booleans(), max_rounding_um=st.sampled_from([None, 3.0, 30.0]))
+@pytest.mark.parametrize("taps", ["compiled", "numpy"])
 def test_the_stream_is_the_plain_shapers(maps, platform, corners, speed, cuts, kind, follow, compensate,
-                                         max_rounding_um):
+                                         max_rounding_um, taps):
     """The whole stream (every field of every sample, the tails and the times) of the fast shaper against the
     shaper with every hot path in its plain form, on paths through the box cut into blocks anywhere: the
     pose-following map (fine and coarse grids: open cells too), fixed modes, and fixed frequencies with the
-    map's damping; compensated or not; with and without the rounding limit."""
+    map's damping; compensated or not; with and without the rounding limit. Both forms of the taps: the compiled
+    kernel (motion/shaper_kernel.pyx) and numpy's (where no compiler built the kernel)."""
+    if taps == "compiled":
+        require_kernel()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(input_shaper, "_use_kernel", taps == "compiled")
+        compare_streams(maps, platform, corners, speed, cuts, kind, follow, compensate, max_rounding_um)
+
+
+def compare_streams(maps, platform, corners, speed, cuts, kind, follow, compensate, max_rounding_um):
     m, fine, rough = maps[platform]
     modes = {"map": fine, "coarse": rough, "fixed": FixedModes.of((15.0, 18.0, 18.0, 30.0, 33.0, 45.0), 0.05),
              "fixed_f": OverrideModes(fine, freq_hz=(14.0, 16.0, 20.0, 30.0, 30.0, 40.0))}[follow]

@@ -82,6 +82,7 @@ violation. E likewise may step back a little at an abrupt start or stop (a small
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, replace
 from functools import cache
 
@@ -91,6 +92,12 @@ from cdpr_printer.errors import CdprError
 from cdpr_printer.motion.ordered_sums import add_in_order, sum_as_numpy, sum_sequential
 from cdpr_printer.motion.rounding_limit import RoundingLimit
 from cdpr_printer.motion.trajectory import SetpointBlock
+
+try:  # the compiled taps, built at install where a C compiler is (setup.py); else _shape's numpy form runs
+    from cdpr_printer.motion import shaper_kernel as _kernel
+except ImportError:
+    _kernel = None
+_use_kernel = not os.environ.get("CDPR_PRINTER_NO_KERNEL")  # set: the numpy form, as without a compiler
 
 KINDS = ("none", "zv", "mzv", "ei")
 EI_VIBRATION = 0.05  # the EI shaper's tolerated residual vibration at its design frequency (Klipper's 1/20)
@@ -296,7 +303,8 @@ class InputShaper:
         self._floor_hz = self.min_freq_hz  # modes below this are shaped as at it: min_freq_hz or the source's lowest
         self._history: SetpointBlock | None = None  # the last samples seen, at least one once anything came
         self._moving = False  # the history holds motion: the shaped output is not yet at rest
-        self._fixed = None  # (amplitudes, times) (1, 6, n) of fixed modes
+        self._fixed = None  # (amplitudes, times) (1, 6, n) of fixed modes as streamed (F when compensating)
+        self._fixed_s = None  # and the centred shapers S they come from
         self._keep = 1  # rows of history kept
         self.max_rounding_m: float | None = None  # the rounding limit (the module text); None: full shaping
         self._limit: RoundingLimit | None = None
@@ -324,7 +332,7 @@ class InputShaper:
         self.compensate = bool(compensate) and kind != "none"
         self._history = None if self._history is None else self._history.rows(slice(-1, None))
         # fixed modes: one shaper per axis, computed once
-        self._fixed = None
+        self._fixed = self._fixed_s = None
         lowest = getattr(modes, "lowest_freq_hz", None)  # a pose-following source's own lower bound (ModeMap)
         self._floor_hz = max(self.min_freq_hz, float(lowest)) if lowest is not None else self.min_freq_hz
         self._d_s = self._largest_centroid() if kind != "none" else 0.0
@@ -334,7 +342,8 @@ class InputShaper:
             RoundingLimit(self.max_rounding_m, self.period_s)
         self.delay_s = self._shaped_delay_s + (self._limit.lead_s if self._limit else 0.0)
         if isinstance(modes, FixedModes):
-            self._fixed = self._final(*self._centred(*impulses(kind, *self.modes_at(np.zeros((1, 6))))))
+            self._fixed_s = self._centred(*impulses(kind, *self.modes_at(np.zeros((1, 6)))))
+            self._fixed = self._final(*self._fixed_s)
         self._keep = self._history_rows() if kind != "none" else 1
 
     def reset(self) -> None:
@@ -443,12 +452,15 @@ class InputShaper:
             longest = (self._d_s + float((t[..., -1] - centroid_s(a, t)).max())) * (2.0 if self.compensate else 1.0)
         return int(math.ceil(longest / self.period_s)) + 2
 
-    def _impulses(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(amplitudes, times) (N, 6, n) of each pose's shapers."""
+    def _impulses(self, poses: np.ndarray, final: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """(amplitudes, times) (N, 6, n) of each pose's shapers as streamed (F when compensating), or with
+        final=False the centred shapers S they come from."""
         if self._fixed is not None:
-            shape = (poses.shape[0],) + self._fixed[0].shape[1:]
-            return np.broadcast_to(self._fixed[0], shape), np.broadcast_to(self._fixed[1], shape)
-        return self._final(*self._centred(*impulses(self.kind, *self.modes_at(poses))))
+            fixed = self._fixed if final else self._fixed_s
+            shape = (poses.shape[0],) + fixed[0].shape[1:]
+            return np.broadcast_to(fixed[0], shape), np.broadcast_to(fixed[1], shape)
+        centred = self._centred(*impulses(self.kind, *self.modes_at(poses)))
+        return self._final(*centred) if final else centred
 
     def _delayed(self, buf: SetpointBlock, h: int) -> SetpointBlock:
         """Rows h.. of buf delayed by the shaped stream's delay (d, 2d compensated): the plan where the shaper
@@ -474,7 +486,46 @@ class InputShaper:
         return out
 
     def _shape(self, buf: SetpointBlock, h: int) -> SetpointBlock:
-        """Rows h.. of buf shaped, reaching back into rows 0..h−1 (the history).
+        """Rows h.. of buf shaped, reaching back into rows 0..h−1 (the history): compiled (motion/shaper_kernel.pyx)
+        where it was built, else `_shape_numpy`; the same sums in another order."""
+        if _kernel is None or not _use_kernel:
+            return self._shape_numpy(buf, h)
+        length = len(buf)
+        k = np.arange(h, length)
+        amps, times = self._impulses(buf.poses[h:], final=False)  # S's (N, 6, n); F is expanded in the kernel
+        pv = np.empty((2, length + 1, 6))  # [(pose, velocity), row, axis], the last row twice
+        pv[0, :length] = buf.poses
+        pv[1, :length] = buf.velocities
+        pv[:, length] = pv[:, length - 1]
+        ee = np.empty((2, length + 1))  # [(e, e rate), row], the last row twice
+        ee[0, :length] = buf.e_m
+        ee[1, :length] = buf.e_velocity_m_s
+        ee[:, length] = ee[:, length - 1]
+        last = times[:, :3].max(axis=(1, 2))  # each row's latest X, Y, Z impulse of S; F's is 2·that or that + d
+        longest = last + np.maximum(last, self._d_s) if self.compensate else last
+        w = _e_weights(buf.velocities[:, :3], k, np.ceil(longest / self.period_s) + 1)
+        n = len(k)
+        moved, e_moved, centroid = np.empty((2, n, 6)), np.empty((2, n)), np.empty(n)
+        _kernel.shape_taps(pv, ee, h, np.ascontiguousarray(amps), np.ascontiguousarray(times), w, self.period_s,
+                           self.compensate, self._d_s, moved, e_moved, centroid)
+        return self._shaped_rows(buf, h, moved, e_moved, centroid)
+
+    def _shaped_rows(self, buf: SetpointBlock, h: int, moved, e_moved, centroid) -> SetpointBlock:
+        """Rows h.. of buf moved by the shaper's taps: moved (2, N, 6) poses and velocities, e_moved (2, N) E and
+        its rate; each row belongs to the input sample at its taps' centroid (N,) s."""
+        length = len(buf)
+        out = buf.rows(slice(h, None))
+        out.poses = buf.poses[h:] + moved[0]
+        out.velocities = buf.velocities[h:] + moved[1]
+        out.e_m = buf.e_m[h:] + e_moved[0]
+        out.e_velocity_m_s = buf.e_velocity_m_s[h:] + e_moved[1]
+        src = np.clip(np.arange(h, length) - np.rint(centroid / self.period_s).astype(np.int64), 0, length - 1)
+        for name in ("line_no", "offset", "path_rate", "path_accel", "path_jerk", "segment", "kind"):
+            setattr(out, name, getattr(buf, name).take(src, axis=0))
+        return out
+
+    def _shape_numpy(self, buf: SetpointBlock, h: int) -> SetpointBlock:
+        """`_shape` in numpy (where the kernel was not built).
 
         Each output is its own sample plus Σ_i A_i·(x(t − t_i) − x(t)), x at the fractional row k − t_i/period
         between rows i0 and i0 + 1. The taps are gathered by flat row index (a 2-D fancy index costs ~9× a
@@ -498,9 +549,6 @@ class InputShaper:
         taps = _lerp_taps(pv.reshape(2, -1), i0 * 6 + _AXIS, 6, frac, pv[:, h:length, :, None])  # (2, N, 6, n)
         taps *= amps
         moved = sum_as_numpy(taps, axis=3)  # (2, N, 6)
-        out = buf.rows(slice(h, None))
-        out.poses = buf.poses[h:] + moved[0]
-        out.velocities = buf.velocities[h:] + moved[1]
         # E: the mix of the X, Y, Z shapers with weights w_j = v_j² / |v|² (the squared direction cosines of
         # the tip's motion), averaged over the shaper's window weighted by speed, so that they change
         # gradually through a corner instead of switching from one axis's shaper to another's at once
@@ -518,14 +566,9 @@ class InputShaper:
                             ee[:, h:length, None])  # (2, N, 3n)
         e_taps *= wa
         e_moved = sum_as_numpy(e_taps, axis=2)  # (2, N)
-        out.e_m = buf.e_m[h:] + e_moved[0]
-        out.e_velocity_m_s = buf.e_velocity_m_s[h:] + e_moved[1]
         # what the sample belongs to: the input sample at the shaper's centroid
         centroid = sum_as_numpy(wa * xyz_times, axis=1)
-        src = np.clip(k - np.rint(centroid / self.period_s).astype(np.int64), 0, length - 1)
-        for name in ("line_no", "offset", "path_rate", "path_accel", "path_jerk", "segment", "kind"):
-            setattr(out, name, getattr(buf, name).take(src, axis=0))
-        return out
+        return self._shaped_rows(buf, h, moved, e_moved, centroid)
 
 
 _AXIS = np.arange(6)[None, :, None]
