@@ -100,7 +100,7 @@ class PlainShaper(InputShaper):
         times = np.maximum(times + (self._d_s - centroid_s(amps, times))[..., None], 0.0)
         return self._final(amps, times)
 
-    def _delayed(self, buf, h):
+    def _delayed(self, buf, h, table=None):
         pos = np.clip(np.arange(h, len(buf)) - self._shaped_delay_s / self.period_s, 0.0, len(buf) - 1)
         i0 = np.floor(pos).astype(np.int64)
         frac = pos - i0
@@ -112,7 +112,7 @@ class PlainShaper(InputShaper):
             setattr(out, name, x[i0] + f * (x[i1] - x[i0]))
         return out
 
-    def _shape(self, buf, h):
+    def _shape(self, buf, h, table=None):
         length = len(buf)
         k = np.arange(h, length)
         amps, times = self._impulses(buf.poses[h:])

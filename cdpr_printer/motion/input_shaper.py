@@ -396,9 +396,10 @@ class InputShaper:
             parts.append(block.held(tail, self.period_s))
         buf = SetpointBlock.concatenate(parts)
         h = len(self._history)
-        out = self._shape(buf, h)
+        table = _fields_table(buf)
+        out = self._shape(buf, h, table)
         if self._limit is not None:
-            out = self._limit(out, self._delayed(buf, h), ends_at_rest)
+            out = self._limit(out, self._delayed(buf, h, table), ends_at_rest)
         out.t_s = out.t_s + self.tail_s
         if ends_at_rest:
             self.tail_s += (len(buf) - h - n) * self.period_s
@@ -452,32 +453,23 @@ class InputShaper:
             longest = (self._d_s + float((t[..., -1] - centroid_s(a, t)).max())) * (2.0 if self.compensate else 1.0)
         return int(math.ceil(longest / self.period_s)) + 2
 
-    def _impulses(self, poses: np.ndarray, final: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """(amplitudes, times) (N, 6, n) of each pose's shapers as streamed (F when compensating), or with
-        final=False the centred shapers S they come from."""
+    def _impulses(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(amplitudes, times) (N, 6, n) of each pose's shapers as streamed (F when compensating)."""
         if self._fixed is not None:
-            fixed = self._fixed if final else self._fixed_s
-            shape = (poses.shape[0],) + fixed[0].shape[1:]
-            return np.broadcast_to(fixed[0], shape), np.broadcast_to(fixed[1], shape)
-        centred = self._centred(*impulses(self.kind, *self.modes_at(poses)))
-        return self._final(*centred) if final else centred
+            shape = (poses.shape[0],) + self._fixed[0].shape[1:]
+            return np.broadcast_to(self._fixed[0], shape), np.broadcast_to(self._fixed[1], shape)
+        return self._final(*self._centred(*impulses(self.kind, *self.modes_at(poses))))
 
-    def _delayed(self, buf: SetpointBlock, h: int) -> SetpointBlock:
+    def _delayed(self, buf: SetpointBlock, h: int, table: np.ndarray) -> SetpointBlock:
         """Rows h.. of buf delayed by the shaped stream's delay (d, 2d compensated): the plan where the shaper
-        would put it if it did not round it (poses, velocities and E; the rest as in buf). The four fields side
-        by side, one gather of each end."""
+        would put it if it did not round it (poses, velocities and E; the rest as in buf). From buf's
+        `_fields_table`, one gather of each end."""
         length = len(buf)
         pos = np.clip(np.arange(h, length) - self._shaped_delay_s / self.period_s, 0.0, length - 1)
         i0 = np.floor(pos).astype(np.int64)
         frac = pos - i0
-        i1 = np.minimum(i0 + 1, length - 1)
-        x = np.empty((length, 14))
-        x[:, :6] = buf.poses
-        x[:, 6:12] = buf.velocities
-        x[:, 12] = buf.e_m
-        x[:, 13] = buf.e_velocity_m_s
-        a = x[i0]
-        y = x[i1]
+        a = table[i0]
+        y = table[i0 + 1]
         y -= a
         y *= frac[:, None]
         y += a
@@ -485,40 +477,38 @@ class InputShaper:
         out.poses, out.velocities, out.e_m, out.e_velocity_m_s = y[:, :6], y[:, 6:12], y[:, 12], y[:, 13]
         return out
 
-    def _shape(self, buf: SetpointBlock, h: int) -> SetpointBlock:
+    def _shape(self, buf: SetpointBlock, h: int, table: np.ndarray) -> SetpointBlock:
         """Rows h.. of buf shaped, reaching back into rows 0..h−1 (the history): compiled (motion/shaper_kernel.pyx)
-        where it was built, else `_shape_numpy`; the same sums in another order."""
+        where it was built, else `_shape_numpy`; the same sums in another order. table: buf's `_fields_table`."""
         if _kernel is None or not _use_kernel:
             return self._shape_numpy(buf, h)
         length = len(buf)
-        k = np.arange(h, length)
-        amps, times = self._impulses(buf.poses[h:], final=False)  # S's (N, 6, n); F is expanded in the kernel
-        pv = np.empty((2, length + 1, 6))  # [(pose, velocity), row, axis], the last row twice
-        pv[0, :length] = buf.poses
-        pv[1, :length] = buf.velocities
-        pv[:, length] = pv[:, length - 1]
-        ee = np.empty((2, length + 1))  # [(e, e rate), row], the last row twice
-        ee[0, :length] = buf.e_m
-        ee[1, :length] = buf.e_velocity_m_s
-        ee[:, length] = ee[:, length - 1]
-        last = times[:, :3].max(axis=(1, 2))  # each row's latest X, Y, Z impulse of S; F's is 2·that or that + d
-        longest = last + np.maximum(last, self._d_s) if self.compensate else last
-        w = _e_weights(buf.velocities[:, :3], k, np.ceil(longest / self.period_s) + 1)
-        n = len(k)
-        moved, e_moved, centroid = np.empty((2, n, 6)), np.empty((2, n)), np.empty(n)
-        _kernel.shape_taps(pv, ee, h, np.ascontiguousarray(amps), np.ascontiguousarray(times), w, self.period_s,
-                           self.compensate, self._d_s, moved, e_moved, centroid)
-        return self._shaped_rows(buf, h, moved, e_moved, centroid)
+        n = length - h
+        if self._fixed_s is not None:
+            amps = np.ascontiguousarray(np.broadcast_to(self._fixed_s[0], (n,) + self._fixed_s[0].shape[1:]))
+            times = np.ascontiguousarray(np.broadcast_to(self._fixed_s[1], amps.shape))
+        else:  # S's impulses per row and axis from its modes (F is expanded in shape_taps)
+            f, z = self.modes_at(buf.poses[h:])
+            amps, times = np.empty((n, 6, _IMPULSES[self.kind])), np.empty((n, 6, _IMPULSES[self.kind]))
+            grid, ei_a, ei_t = _ei_table() if self.kind == "ei" else _NO_TABLE
+            _kernel.centred_impulses(_KIND_CODE[self.kind], np.ascontiguousarray(f, dtype=float),
+                                     np.ascontiguousarray(z, dtype=float), self._d_s, grid, ei_a, ei_t, amps, times)
+        w = np.empty((n, 3))
+        _kernel.e_weights(np.ascontiguousarray(buf.velocities[:, :3]), h, times, self.compensate, self._d_s,
+                          self.period_s, w)
+        moved, centroid = np.empty((n, 14)), np.empty(n)
+        _kernel.shape_taps(table, h, amps, times, w, self.period_s, self.compensate, self._d_s, moved, centroid)
+        return self._shaped_rows(buf, h, moved[:, :6], moved[:, 6:12], moved[:, 12], moved[:, 13], centroid)
 
-    def _shaped_rows(self, buf: SetpointBlock, h: int, moved, e_moved, centroid) -> SetpointBlock:
-        """Rows h.. of buf moved by the shaper's taps: moved (2, N, 6) poses and velocities, e_moved (2, N) E and
-        its rate; each row belongs to the input sample at its taps' centroid (N,) s."""
+    def _shaped_rows(self, buf: SetpointBlock, h: int, poses, velocities, e_m, e_rate, centroid) -> SetpointBlock:
+        """Rows h.. of buf moved by the shaper's taps (poses, velocities (N, 6), E and its rate (N,), each the
+        output minus the row's own value); each row belongs to the input sample at its taps' centroid (N,) s."""
         length = len(buf)
         out = buf.rows(slice(h, None))
-        out.poses = buf.poses[h:] + moved[0]
-        out.velocities = buf.velocities[h:] + moved[1]
-        out.e_m = buf.e_m[h:] + e_moved[0]
-        out.e_velocity_m_s = buf.e_velocity_m_s[h:] + e_moved[1]
+        out.poses = buf.poses[h:] + poses
+        out.velocities = buf.velocities[h:] + velocities
+        out.e_m = buf.e_m[h:] + e_m
+        out.e_velocity_m_s = buf.e_velocity_m_s[h:] + e_rate
         src = np.clip(np.arange(h, length) - np.rint(centroid / self.period_s).astype(np.int64), 0, length - 1)
         for name in ("line_no", "offset", "path_rate", "path_accel", "path_jerk", "segment", "kind"):
             setattr(out, name, getattr(buf, name).take(src, axis=0))
@@ -568,10 +558,26 @@ class InputShaper:
         e_moved = sum_as_numpy(e_taps, axis=2)  # (2, N)
         # what the sample belongs to: the input sample at the shaper's centroid
         centroid = sum_as_numpy(wa * xyz_times, axis=1)
-        return self._shaped_rows(buf, h, moved, e_moved, centroid)
+        return self._shaped_rows(buf, h, moved[0], moved[1], e_moved[0], e_moved[1], centroid)
+
+
+def _fields_table(buf: SetpointBlock) -> np.ndarray:
+    """(L + 1, 14): per row of buf its pose (6), velocities (6), E and E's rate, and the last row once more, so
+    that a linear interpolation at row i0 + frac needs no clamp of i0 + 1 (at the last row frac is 0)."""
+    length = len(buf)
+    table = np.empty((length + 1, 14))
+    table[:length, :6] = buf.poses
+    table[:length, 6:12] = buf.velocities
+    table[:length, 12] = buf.e_m
+    table[:length, 13] = buf.e_velocity_m_s
+    table[length] = table[length - 1]
+    return table
 
 
 _AXIS = np.arange(6)[None, :, None]
+_KIND_CODE = {"zv": 1, "mzv": 2, "ei": 3}  # shaper_kernel.centred_impulses's kinds
+_IMPULSES = {"zv": 2, "mzv": 3, "ei": 3}
+_NO_TABLE = (np.zeros(2), np.zeros((2, 3)), np.zeros((2, 3)))
 
 
 def _lerp_taps(flat: np.ndarray, index: np.ndarray, row: int, frac: np.ndarray, own: np.ndarray) -> np.ndarray:
