@@ -598,3 +598,30 @@ def test_check_follows_set_input_shaper_in_the_file(tmp_path):
     bad.write_text(text.replace("G21\n", "G21\nSET_INPUT_SHAPER SHAPER_FREQ_X=-1\n", 1))
     with pytest.raises(GCodeError, match=r"bad.gcode:4: .*SHAPER_FREQ_X=-1 must be a frequency"):
         check_file(MACHINE, bad)
+
+
+@pytest.mark.parametrize("kind", ["zv", "mzv", "ei"])
+def test_after_a_reset_a_position_set_is_the_rest_the_next_move_starts_from(kind):
+    """A new planner after a stop: the shaper forgets its history (`reset`) and is told where the platform rests
+    (`set_position`); a move from there whose first sample is already one period into it is shaped as one block
+    with a rest there before it. Without the position the first sample would be taken for the rest (a jump of
+    one period's motion at the start)."""
+    modes = FixedModes.of(FREQS, 0.1)
+    whole = ramp_block(n_rest=20, n_move=120, n_after=40)
+    whole.velocities[20], whole.e_velocity_m_s[20], whole.path_rate[20] = 0.0, 0.0, 0.0  # rows 0..20 rest
+    rest, move = split(whole, [21])
+    one, _ = shape([rest, move], kind, modes)
+    for told in (True, False):
+        got = []
+        sh = InputShaper(got.append, PERIOD, kind, modes)
+        sh(ramp_block())  # something before, then a stop
+        sh.reset()
+        if told:
+            sh.set_position(rest.poses[-1], rest.e_m[-1])
+        sh(move)
+        n = len(got[-1])
+        err = np.abs(got[-1].poses - one.poses[-n:]).max()
+        if told:
+            assert err <= 1e-15
+        else:
+            assert err > 1e-7  # the first sample taken for the rest: the stream is another one

@@ -159,6 +159,7 @@ class Host(Streaming, Heating, Preloading, HostHooks):
         self._e_at_rest = self.gcode.e_m
         if self.pose is not None:
             self.planner.set_position(self._tip_of(self.pose), self.gcode.e_m)
+            self.shaper.set_position(self.pose, self.gcode.e_m)  # the shaped stream starts at rest there too
             self._sync_gcode_position()
 
     def _restart_drives(self) -> None:

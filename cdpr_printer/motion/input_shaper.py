@@ -302,6 +302,7 @@ class InputShaper:
         self._d_s = 0.0  # d: where each shaper S's centroid is moved
         self._floor_hz = self.min_freq_hz  # modes below this are shaped as at it: min_freq_hz or the source's lowest
         self._history: SetpointBlock | None = None  # the last samples seen, at least one once anything came
+        self._rest = None  # (pose (6,), e_m) set at rest after a reset (set_position): the rest before the next block
         self._moving = False  # the history holds motion: the shaped output is not yet at rest
         self._fixed = None  # (amplitudes, times) (1, 6, n) of fixed modes as streamed (F when compensating)
         self._fixed_s = None  # and the centred shapers S they come from
@@ -349,6 +350,7 @@ class InputShaper:
     def reset(self) -> None:
         """Forget the history (a new planner after a stop: the stream restarts where the platform is)."""
         self._history = None
+        self._rest = None
         self._moving = False
         if self._limit is not None:
             self._limit.reset()
@@ -357,13 +359,16 @@ class InputShaper:
         """The planner's position was set at rest, not moved to (`print --resume` puts E where the filament
         stopped): the rest held becomes platform pose (6,) m/rad and filament e_m, so the next move is shaped
         from there. (Forgetting the history instead, `reset`, would take the next block's first sample, already
-        one period into its move, for the rest pose.) Only at rest."""
+        one period into its move, for the rest pose.) After a `reset` (a new planner after a stop) it is the rest
+        the next block starts from. Only at rest."""
         if not self.at_rest:
             raise CdprError("the input shaper's position can be set only at rest (flush the queued moves first)")
         if self._history is not None:
             k = len(self._history)
             self._history = replace(self._history, poses=np.tile(np.asarray(pose, dtype=float), (k, 1)),
                                     e_m=np.full(k, float(e_m)))
+        else:  # after a reset: the first block's rest before its first sample is here
+            self._rest = (np.asarray(pose, dtype=float).copy(), float(e_m))
 
     # --- the sink ---------------------------------------------------------------------------------------
 
@@ -375,10 +380,13 @@ class InputShaper:
             self._history = block.rows(slice(-1, None))
             self.sink(self._on_stream_clock(block))
             return
-        if self._history is None:  # the platform rests on the first pose before the first sample
+        if self._history is None:  # the platform rests before the first sample: where set, else on that sample
             first = block.rows(slice(0, 1))
             first.velocities = np.zeros_like(first.velocities)
             first.e_velocity_m_s = np.zeros_like(first.e_velocity_m_s)
+            if self._rest is not None:
+                first.poses, first.e_m = self._rest[0][None, :].copy(), np.array([self._rest[1]])
+                self._rest = None
             self._history = first
         ends_at_rest = (np.abs(block.velocities[-1]).max() <= _REST_TOL
                         and abs(block.path_rate[-1]) <= _REST_TOL and abs(block.e_velocity_m_s[-1]) <= _REST_TOL)
