@@ -1,13 +1,15 @@
 """The input shaper's rounding limit (motion/rounding_limit.py): the blend of the shaped
 stream and the delayed plan, exact at both ends of its strength; the stream still ends at rest on the commanded
-pose; E in step on a line; the strength rule against brute force; on a planned U-turn less rounding than the full
-shaper; and on the twin's solid-infill U-turns less vibration than both the unshaped plan and the full shaper.
+pose; E in step on a line; the strength rule against brute force; the compiled pass (motion/rounding_kernel.pyx)
+against the numpy steps and their plain forms, on blocks cut anywhere; on a planned U-turn less rounding than the
+full shaper; and on the twin's solid-infill U-turns less vibration than both the unshaped plan and the full shaper.
 (An lsim of a bare second-order mode, with no inertial targets, rings as much after the U-turns with the limit as
 without any shaper: that check is the twin's, whose drives get the host's inertial targets.)"""
 
 import contextlib
 import dataclasses
 import math
+import shutil
 import sys
 from pathlib import Path
 
@@ -26,6 +28,7 @@ from cdpr_printer.twin.metrics import contour_errors, high_pass
 
 sys.path.insert(0, str(Path(__file__).parent))
 from machines import run_gcode  # noqa: E402
+from test_input_shaper_fast import close, plain_rounding_limit  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 PERIOD = 0.004
@@ -71,16 +74,38 @@ def shape(blocks, kind="mzv", modes=MODES, **kw):
     return SetpointBlock.concatenate(out), sh
 
 
+def require_kernel():
+    """The limit's compiled pass must have been built wherever a C compiler is (setup.py builds it at install)."""
+    if rounding_limit._kernel is None:
+        if shutil.which("cc") is None and shutil.which("gcc") is None:
+            pytest.skip("no C compiler: the rounding limit's kernel is not built here and its numpy steps run")
+        pytest.fail("the rounding limit's compiled kernel was not built (pip install -e . builds it; see setup.py)")
+
+
+@contextlib.contextmanager
+def limit_form(form):
+    """The rounding limit as its compiled pass ("compiled") or as its numpy steps ("numpy")."""
+    if form == "compiled":
+        require_kernel()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(rounding_limit, "_use_kernel", form == "compiled")
+        yield
+
+
 @contextlib.contextmanager
 def forced_strength(alpha):
-    """The rounding limit with its strength α forced to a constant (None: as computed)."""
-    real = rounding_limit.limited_strength
-    if alpha is not None:
-        rounding_limit.limited_strength = lambda *args: np.full_like(real(*args), alpha)
-    try:
+    """The rounding limit's numpy steps with the strength α forced to a constant (the compiled pass computes α
+    inside: forcing it selects the numpy steps); None: the limit as it runs, α as computed."""
+    if alpha is None:
         yield
-    finally:
-        rounding_limit.limited_strength = real
+        return
+    real = rounding_limit.limited_strength
+    with limit_form("numpy"):
+        rounding_limit.limited_strength = lambda *args: np.full_like(real(*args), alpha)
+        try:
+            yield
+        finally:
+            rounding_limit.limited_strength = real
 
 
 corners = st.lists(st.tuples(st.floats(-0.01, 0.01), st.floats(-0.01, 0.01)), min_size=1, max_size=5).filter(
@@ -89,11 +114,16 @@ corners = st.lists(st.tuples(st.floats(-0.01, 0.01), st.floats(-0.01, 0.01)), mi
 
 @settings(max_examples=25, deadline=None)
 @given(corners, st.lists(st.integers(1, 400), max_size=4), st.sampled_from(["zv", "mzv", "ei"]), st.booleans())
-def test_with_full_strength_the_output_is_the_full_shaper_bit_for_bit_later(pts, cuts, kind, compensate):
+@pytest.mark.parametrize("strength", ["forced", "compiled", "numpy"])
+def test_with_full_strength_the_output_is_the_full_shaper_bit_for_bit_later(strength, pts, cuts, kind, compensate):
+    # α = 1 forced at a limit of 1 µm (the numpy steps), or α = 1 by the rule itself at a limit of a metre (no
+    # path here is rounded by that much) in either form of the limit
     block = zigzag_block(pts)
     full, sh_full = shape(split(block, cuts), kind, compensate=compensate)
-    with forced_strength(1.0):
-        limited, sh = shape(split(block, cuts), kind, compensate=compensate, max_rounding_m=1e-6)
+    with forced_strength(1.0) if strength == "forced" else limit_form(strength):
+        limited, sh = shape(split(block, cuts), kind, compensate=compensate,
+                            max_rounding_m=1e-6 if strength == "forced" else 1.0)
+    assert sh._limit.limited == 0 and sh._limit.alpha_sum == sh._limit.samples > 0
     g = sh._limit.lead
     assert sh.delay_s == pytest.approx(sh_full.delay_s + g * PERIOD, abs=1e-15)
     # blocks at rest before the motion pass through alike (p rows); from the motion on, the full shaper's
@@ -114,6 +144,7 @@ def test_with_full_strength_the_output_is_the_full_shaper_bit_for_bit_later(pts,
 @settings(max_examples=25, deadline=None)
 @given(corners, st.lists(st.integers(1, 400), max_size=4), st.booleans())
 def test_with_zero_strength_the_output_is_the_delayed_plan(pts, cuts, compensate):
+    # α = 0 forced (the numpy steps: the compiled pass computes α inside)
     block = zigzag_block(pts)
     with forced_strength(0.0):
         out, sh = shape(split(block, cuts), "mzv", compensate=compensate, max_rounding_m=1e-6)
@@ -137,9 +168,11 @@ def turns(pts) -> bool:
 @settings(max_examples=30, deadline=None)
 @given(corners.filter(turns), st.lists(st.integers(1, 400), max_size=4), st.sampled_from(["zv", "mzv", "ei"]),
        st.booleans(), st.floats(0.2e-6, 5e-6))
-def test_the_limited_stream_ends_at_rest_exactly_on_the_commanded_pose(pts, cuts, kind, compensate, limit_m):
+@pytest.mark.parametrize("form", ["compiled", "numpy"])
+def test_the_limited_stream_ends_at_rest_exactly_on_the_commanded_pose(form, pts, cuts, kind, compensate, limit_m):
     block = zigzag_block(pts)
-    out, sh = shape(split(block, cuts), kind, compensate=compensate, max_rounding_m=limit_m)
+    with limit_form(form):
+        out, sh = shape(split(block, cuts), kind, compensate=compensate, max_rounding_m=limit_m)
     assert np.array_equal(out.poses[-1], block.poses[-1]) and not out.velocities[-1].any()
     assert out.e_m[-1] == block.e_m[-1] and out.e_velocity_m_s[-1] == 0.0
     assert sh.at_rest and abs(sh.tail_s - (len(out) - len(block)) * PERIOD) < 1e-12
@@ -229,14 +262,92 @@ def test_e_stays_in_step_with_the_tip_on_a_straight_line_with_speed_changes():
                           line_no=np.arange(n), offset=np.arange(n), path_rate=speed, path_accel=np.zeros(n),
                           path_jerk=np.zeros(n), segment=np.zeros(n, int), kind=np.full(n, LINE))
     modes = FixedModes.of(16.0, 0.05)  # equal x, y, z modes: the shaped E follows the shaped tip on a line
-    for alpha in (None, 0.0, 0.37, 1.0):
-        with forced_strength(alpha):
+    for alpha, form in ((None, "numpy"), (0.0, None), (0.37, None), (1.0, None), (None, "compiled")):
+        with forced_strength(alpha) if form is None else limit_form(form):
             out, _ = shape([block], "mzv", modes, max_rounding_m=1e-6)
         rel = out.poses[:, :3] - poses[0, :3]
         along = rel @ u
         assert np.abs(rel - along[:, None] * u).max() < 1e-15  # on the line
         assert np.abs((out.e_m - 0.002) - 0.033 * along).max() < 1e-15  # E in step
         assert out.e_m[-1] == e[-1]
+
+
+@settings(max_examples=30, deadline=None)
+@given(corners.filter(turns), st.lists(st.integers(1, 400), max_size=5), st.sampled_from(["zv", "mzv", "ei"]),
+       st.booleans(), st.floats(0.2e-6, 5e-6))
+def test_the_compiled_limit_is_the_numpy_steps_on_blocks_cut_anywhere(pts, cuts, kind, compensate, limit_m):
+    """The stream through the compiled pass, of the zigzag cut into blocks anywhere, against the numpy steps and
+    their plain forms (tests/test_input_shaper_fast.py's) on the same blocks: every field of every sample within
+    1e-12 of its scale, the same samples counted and limited; and against itself on the uncut block: the same
+    times, poses, E and rates (the line and segment of the rest after the motion are the shaper's, which picks
+    them from the rows it holds: they depend on where the blocks were cut with or without the limit)."""
+    require_kernel()
+    block = zigzag_block(pts)
+    kw = {"compensate": compensate, "max_rounding_m": limit_m}
+    with limit_form("compiled"):
+        got, sh = shape(split(block, cuts), kind, **kw)
+        whole, sh_whole = shape([block], kind, **kw)
+    with limit_form("numpy"):
+        steps, sh_steps = shape(split(block, cuts), kind, **kw)
+        with plain_rounding_limit():
+            plain, sh_plain = shape(split(block, cuts), kind, **kw)
+    blended = ("t_s", "poses", "velocities", "e_m", "e_velocity_m_s")
+    for other, sh_other in ((steps, sh_steps), (plain, sh_plain), (whole, sh_whole)):
+        for name in FIELDS if other is not whole else blended:
+            close(getattr(got, name), getattr(other, name), name)
+        assert (sh._limit.samples, sh._limit.limited) == (sh_other._limit.samples, sh_other._limit.limited)
+        assert sh._limit.alpha_sum == pytest.approx(sh_other._limit.alpha_sum, rel=1e-12)
+    assert sh._limit.limited > 0  # α below 1: a corner of 30°–150° at 50 mm/s is rounded by more than 5 µm
+
+
+def arbitrary_rows(rng, n, limit_m):
+    """A shaped stream and a delayed plan (n rows each) no shaper makes: the plan a random walk, its rate at
+    rest on some rows, the rounding B = S x − x_d noise of about limit_m to 10·limit_m that changes size along
+    the rows; the delayed plan's fields views of one array (strided), as the shaper hands them."""
+    v = rng.normal(size=(n, 6)) * 0.05 * (rng.random((n, 1)) > 0.15)
+    p = 0.1 + np.cumsum(v, axis=0) * PERIOD
+    e = 0.002 + np.cumsum(np.abs(v[:, 0])) * PERIOD * 0.033
+    packed = np.empty((n, 14))
+    packed[:, :6], packed[:, 6:12], packed[:, 12], packed[:, 13] = p, v, e, np.abs(v[:, 0]) * 0.033
+    size = limit_m * 10.0 ** rng.uniform(0.0, 1.0, size=(n, 1)) * (rng.random((n, 1)) > 0.1)
+    b = rng.normal(size=(n, 14)) * size
+    b[:, 6:] *= 10.0
+    shaped = packed + b
+    t = np.arange(n) * PERIOD
+    other = {"line_no": np.arange(n), "offset": np.arange(n) * 7, "path_rate": rng.random(n),
+             "path_accel": rng.random(n), "path_jerk": rng.random(n), "segment": np.arange(n) // 5,
+             "kind": np.full(n, LINE)}
+    z = SetpointBlock(t_s=t, poses=shaped[:, :6].copy(), velocities=shaped[:, 6:12].copy(), e_m=shaped[:, 12].copy(),
+                      e_velocity_m_s=shaped[:, 13].copy(), **other)
+    x = SetpointBlock(t_s=t, poses=packed[:, :6], velocities=packed[:, 6:12], e_m=packed[:, 12],
+                      e_velocity_m_s=packed[:, 13], **other)
+    return z, x
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.lists(st.integers(1, 120), min_size=2, max_size=8).filter(lambda s: sum(s) > 100),
+       st.lists(st.booleans(), min_size=8, max_size=8), st.floats(1e-7, 1e-5))
+def test_the_compiled_pass_is_the_numpy_steps_on_any_rows(seed, sizes, at_rest, limit_m):
+    """RoundingLimit itself on rows no shaper makes (`arbitrary_rows`) in blocks of one row to more than it holds
+    (2·lead), some of them ending at rest (the limit starts afresh after them): the compiled pass and the numpy
+    steps hand on the same rows (every field, within 1e-12 of its scale) and count alike."""
+    require_kernel()
+    rng = np.random.default_rng(seed)
+    z, x = arbitrary_rows(rng, sum(sizes), limit_m)
+    edges = np.concatenate([[0], np.cumsum(sizes)])
+    got = {}
+    for form in ("compiled", "numpy"):
+        limit = rounding_limit.RoundingLimit(limit_m, PERIOD)
+        with limit_form(form):
+            out = [limit(z.rows(slice(a, b)), x.rows(slice(a, b)), at_rest[k])
+                   for k, (a, b) in enumerate(zip(edges, edges[1:], strict=False))]
+        got[form] = (SetpointBlock.concatenate(out), limit)
+    (out, limit), (want, limit_steps) = got["compiled"], got["numpy"]
+    for name in FIELDS:
+        close(getattr(out, name), getattr(want, name), name)
+    assert (limit.samples, limit.limited) == (limit_steps.samples, limit_steps.limited)
+    assert limit.alpha_sum == pytest.approx(limit_steps.alpha_sum, rel=1e-12)
+    assert limit.limited > 0  # α below 1: the rounding exceeds the limit somewhere
 
 
 UTURN = ("G90\nM83\nG1 X0 Y0 F6000\nM400\nG1 X20 Y0 E0.66 F3000\nG1 X20 Y0.45 E0.015\nG1 X0 Y0.45 E0.66\n"

@@ -3,6 +3,10 @@
     RoundingLimit(max_rounding_m, period_s)(shaped, delayed, ends_at_rest) -> SetpointBlock   .lead_s ; .reset()
     rounding_spread, raw_strength, limited_strength, blend   its steps
 
+Each block goes through the steps in one compiled pass over its rows (motion/rounding_kernel.pyx, built at install
+where a C compiler is: the same arithmetic in the same order, so the same floats), else through the numpy steps
+(`CDPR_PRINTER_NO_KERNEL=1` selects them, as without a compiler).
+
 `max_rounding_m` (machine.cfg `input_shaper.max_rounding`; `InputShaper`, motion/input_shaper.py, runs it).
 Every shaper that cancels a mode of period T lasts about T (MZV ¾ T_d), and it rounds any feature of the path
 shorter than that: a solid infill's U-turn (a stop, 0.45 mm sideways, back: ~100 ms) is rounded by tens of µm
@@ -41,10 +45,18 @@ most of what a locked-motor mode would do, and what is left is not that mode's r
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from cdpr_printer.motion.ordered_sums import add_in_order, add_pairwise
 from cdpr_printer.motion.trajectory import SetpointBlock
+
+try:  # the whole block in one compiled pass, built at install where a C compiler is (setup.py)
+    from cdpr_printer.motion import rounding_kernel as _kernel
+except ImportError:
+    _kernel = None
+_use_kernel = not os.environ.get("CDPR_PRINTER_NO_KERNEL")  # set: the numpy steps, as without a compiler
 
 ROUNDING_HALF_WINDOW_S = 0.016  # the rounding limit: its spread is taken over ±16 ms about each sample,
 STRENGTH_AHEAD_S = 0.024  # the strength is the least the spread allows from this far ahead of a sample
@@ -159,14 +171,57 @@ class RoundingLimit:
         if self._shaped is None:  # at rest on the first pose before the first sample
             self._shaped = shaped.held(2 * g, self.period_s, before=True)
             self._delayed = delayed.held(2 * g, self.period_s, before=True)
+        if self._raw is None:  # the rows before the first sample rest: no rounding, full strength
+            self._raw = np.ones(self.back + self.ahead + 2 * self.strength_half + 2)
+        if _kernel is not None and _use_kernel:
+            out = self._limit_compiled(shaped, delayed)
+        else:
+            out = self._limit_numpy(shaped, delayed)
+        if ends_at_rest:  # the rows held are the rest pose: the next motion starts from it afresh
+            self.reset()
+        return out
+
+    def _limit_compiled(self, shaped: SetpointBlock, delayed: SetpointBlock) -> SetpointBlock:
+        """`_limit_numpy` in one compiled pass (motion/rounding_kernel.pyx): the same floats, without
+        concatenating the held rows to the new ones (the pass reads each where it lies)."""
+        g, n = self.lead, len(shaped)
+        z, x = self._shaped, self._delayed
+        keep = len(self._raw)
+        raw = np.empty(keep + n)
+        raw[:keep] = self._raw
+        poses, velocities, e_m, e_rate = np.empty((n, 6)), np.empty((n, 6)), np.empty(n), np.empty(n)
+        samples, alpha_sum, limited = _kernel.limit_rows(
+            z.poses, z.velocities, z.e_m, z.e_velocity_m_s, x.poses, x.velocities, x.e_m, x.e_velocity_m_s,
+            shaped.poses, shaped.velocities, shaped.e_m, shaped.e_velocity_m_s,
+            delayed.poses, delayed.velocities, delayed.e_m, delayed.e_velocity_m_s,
+            raw, g, self.spread_half, self.back, self.ahead, self.strength_half, self.max_rounding_m, _MOVING_TOL,
+            self.period_s, poses, velocities, e_m, e_rate)
+        self._raw = raw[n:]
+        self.samples += samples
+        self.alpha_sum += alpha_sum
+        self.limited += limited
+        # the rest of each row as the shaped stream has it, g rows later: held rows g.., then the new ones
+        fields = {}
+        for name in ("line_no", "offset", "path_rate", "path_accel", "path_jerk", "segment", "kind"):
+            held = getattr(z, name)[g:g + n]
+            fields[name] = np.concatenate([held, getattr(shaped, name)[:n - g]]) if n > g else held.copy()
+        # the clock of the rows that came in: the output is lead_s later
+        out = SetpointBlock(t_s=shaped.t_s.copy(), poses=poses, velocities=velocities, e_m=e_m,
+                            e_velocity_m_s=e_rate, **fields)
+        self._shaped = _last_rows(z, shaped, 2 * g)
+        self._delayed = _last_rows(x, delayed, 2 * g)
+        return out
+
+    def _limit_numpy(self, shaped: SetpointBlock, delayed: SetpointBlock) -> SetpointBlock:
+        """The block through the limit in numpy's steps: the held rows and the new ones side by side, the new
+        rows' raw strengths, α over the rows handed on (one more each side for α̇), the blend."""
+        g = self.lead
         zs = SetpointBlock.concatenate([self._shaped, shaped])
         xs = SetpointBlock.concatenate([self._delayed, delayed])
         n = len(shaped)
         out_rows = slice(g, g + n)  # rows handed on now: g behind the newest; each has g rows either side
         sh, back, ahead, half = self.spread_half, self.back, self.ahead, self.strength_half
-        keep = back + ahead + 2 * half + 2  # raw rows before the new ones that the next α reach back to
-        if self._raw is None:  # the rows before the first sample rest: no rounding, full strength
-            self._raw = np.ones(keep)
+        keep = len(self._raw)  # raw rows before the new ones that the next α reach back to
         # the new rows' raw strength: rows 2g − sh .. 2g + n − 1 − sh of zs have a whole spread window now
         lo = 2 * g - 2 * sh
         spread = rounding_spread(zs.poses[lo:, :3], xs.poses[lo:, :3],
@@ -190,9 +245,14 @@ class RoundingLimit:
         self.samples += int(moving.sum())
         self.alpha_sum += float(a[moving].sum())
         self.limited += int((a[moving] < 1.0).sum())
-        if ends_at_rest:  # the rows held are the rest pose: the next motion starts from it afresh
-            self.reset()
-        else:
-            self._shaped = zs.rows(slice(len(zs) - 2 * g, None))
-            self._delayed = xs.rows(slice(len(xs) - 2 * g, None))
+        self._shaped = zs.rows(slice(len(zs) - 2 * g, None))
+        self._delayed = xs.rows(slice(len(xs) - 2 * g, None))
         return out
+
+
+def _last_rows(held: SetpointBlock, new: SetpointBlock, k: int) -> SetpointBlock:
+    """The last k rows of held followed by new (held has k)."""
+    n = len(new)
+    if n >= k:
+        return new.rows(slice(n - k, None))
+    return SetpointBlock.concatenate([held.rows(slice(n, None)), new])
