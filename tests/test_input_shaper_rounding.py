@@ -326,18 +326,19 @@ def arbitrary_rows(rng, n, limit_m):
 
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**32 - 1), st.lists(st.integers(1, 120), min_size=2, max_size=8).filter(lambda s: sum(s) > 100),
-       st.lists(st.booleans(), min_size=8, max_size=8), st.floats(1e-7, 1e-5))
-def test_the_compiled_pass_is_the_numpy_steps_on_any_rows(seed, sizes, at_rest, limit_m):
+       st.lists(st.booleans(), min_size=8, max_size=8), st.floats(1e-7, 1e-5), st.sampled_from([0.001, 0.004, 0.01]))
+def test_the_compiled_pass_is_the_numpy_steps_on_any_rows(seed, sizes, at_rest, limit_m, period_s):
     """RoundingLimit itself on rows no shaper makes (`arbitrary_rows`) in blocks of one row to more than it holds
-    (2·lead), some of them ending at rest (the limit starts afresh after them): the compiled pass and the numpy
-    steps hand on the same rows (every field, within 1e-12 of its scale) and count alike."""
+    (2·lead), some of them ending at rest (the limit starts afresh after them), at control periods whose windows
+    are shorter and longer than 8 rows (the sums' two orders): the compiled pass and the numpy steps hand on the
+    same rows (every field, within 1e-12 of its scale) and count alike."""
     require_kernel()
     rng = np.random.default_rng(seed)
     z, x = arbitrary_rows(rng, sum(sizes), limit_m)
     edges = np.concatenate([[0], np.cumsum(sizes)])
     got = {}
     for form in ("compiled", "numpy"):
-        limit = rounding_limit.RoundingLimit(limit_m, PERIOD)
+        limit = rounding_limit.RoundingLimit(limit_m, period_s)
         with limit_form(form):
             out = [limit(z.rows(slice(a, b)), x.rows(slice(a, b)), at_rest[k])
                    for k, (a, b) in enumerate(zip(edges, edges[1:], strict=False))]
