@@ -145,8 +145,9 @@ class PlainShaper(InputShaper):
 
 @contextlib.contextmanager
 def plain_rounding_limit():
-    """The rounding limit's steps in their plain forms (the limit calls them by module name)."""
-    saved = {n: getattr(rounding_limit, n) for n in ("rounding_spread", "limited_strength", "blend")}
+    """The rounding limit's steps in their plain forms (the numpy form calls them by module name)."""
+    saved = {n: getattr(rounding_limit, n) for n in ("rounding_spread", "limited_strength", "blend", "_use_kernel")}
+    rounding_limit._use_kernel = False  # the compiled pass does not call the steps
     rounding_limit.rounding_spread = plain_rounding_spread
     rounding_limit.limited_strength = plain_limited_strength
     rounding_limit.blend = plain_blend
@@ -378,10 +379,11 @@ def test_the_stream_is_the_plain_shapers(maps, platform, corners, speed, cuts, k
         require_kernel()
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(input_shaper, "_use_kernel", taps == "compiled")
-        compare_streams(maps, platform, corners, speed, cuts, kind, follow, compensate, max_rounding_um)
+        compare_streams(maps, platform, corners, speed, cuts, kind, follow, compensate, max_rounding_um,
+                        exact_counts=taps == "numpy")
 
 
-def compare_streams(maps, platform, corners, speed, cuts, kind, follow, compensate, max_rounding_um):
+def compare_streams(maps, platform, corners, speed, cuts, kind, follow, compensate, max_rounding_um, exact_counts):
     m, fine, rough = maps[platform]
     modes = {"map": fine, "coarse": rough, "fixed": FixedModes.of((15.0, 18.0, 18.0, 30.0, 33.0, 45.0), 0.05),
              "fixed_f": OverrideModes(fine, freq_hz=(14.0, 16.0, 20.0, 30.0, 30.0, 40.0))}[follow]
@@ -397,5 +399,12 @@ def compare_streams(maps, platform, corners, speed, cuts, kind, follow, compensa
         close(getattr(got, name), getattr(want, name), name)
     assert fast.tail_s == plain.tail_s
     if fast._limit is not None:
-        assert (fast._limit.samples, fast._limit.limited) == (plain._limit.samples, plain._limit.limited)
-        assert fast._limit.alpha_sum == pytest.approx(plain._limit.alpha_sum, rel=REL)
+        counts = np.array([fast._limit.samples, fast._limit.limited])
+        want_counts = np.array([plain._limit.samples, plain._limit.limited])
+        if exact_counts:  # numpy's sums in numpy's order: the same floats, so the same rows counted
+            assert np.array_equal(counts, want_counts)
+            assert fast._limit.alpha_sum == pytest.approx(plain._limit.alpha_sum, rel=REL)
+        else:  # the compiled taps sum in another order: a rate that cancels to exactly 0 in one may be 1e-20 in
+            # the other, and a strength of exactly 1 may be 1 − 1 ulp, so a row at that edge may count or not
+            assert np.all(np.abs(counts - want_counts) <= 2 + 0.01 * want_counts)
+            assert abs(fast._limit.alpha_sum - plain._limit.alpha_sum) <= 2 + 0.01 * plain._limit.samples
