@@ -4,4 +4,6 @@ Everything else about the package is in pyproject.toml."""
 from setuptools import Extension, setup
 
 setup(ext_modules=[Extension("cdpr_printer.motion.shaper_kernel", ["cdpr_printer/motion/shaper_kernel.pyx"],
+                             extra_compile_args=["-O3"], optional=True),
+                   Extension("cdpr_printer.model.modes_kernel", ["cdpr_printer/model/modes_kernel.pyx"],
                              extra_compile_args=["-O3"], optional=True)])

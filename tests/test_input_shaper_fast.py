@@ -21,6 +21,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from machines import make_machine
 
+import cdpr_printer.model.modes as modes
 import cdpr_printer.motion.input_shaper as input_shaper
 import cdpr_printer.motion.rounding_limit as rounding_limit
 from cdpr_printer.model.modes import ModeMap, printing_box
@@ -195,16 +196,37 @@ def poses_in(machine, fracs, tilt):
 frac3 = st.tuples(st.floats(-0.2, 1.2), st.floats(-0.2, 1.2), st.floats(-0.2, 1.2))
 
 
+LOOKUPS = ("compiled", "numpy")
+
+
+@contextlib.contextmanager
+def lookup(form):
+    """`ModeMap.axis_modes` in one form: its compiled loop (model/modes_kernel.pyx, which must have been built
+    wherever a C compiler is) or its numpy form (what runs without one)."""
+    if form == "compiled" and modes._kernel is None:
+        if shutil.which("cc") is None and shutil.which("gcc") is None:
+            pytest.skip("no C compiler: the mode map's kernel is not built here and its numpy form runs")
+        pytest.fail("the mode map's compiled kernel was not built (pip install -e . builds it; see setup.py)")
+    saved = modes._use_kernel
+    modes._use_kernel = form == "compiled"
+    try:
+        yield
+    finally:
+        modes._use_kernel = saved
+
+
+@pytest.mark.parametrize("form", LOOKUPS)
 @settings(max_examples=40, deadline=None)
 @given(platform=st.sampled_from(["init_x", "optim"]), coarse=st.booleans(),
        fracs=st.lists(frac3, min_size=1, max_size=60), tilt=st.floats(-0.05, 0.05))
-def test_axis_modes_are_the_plain_interpolation_and_argmax(maps, platform, coarse, fracs, tilt):
+def test_axis_modes_are_the_plain_interpolation_and_argmax(maps, form, platform, coarse, fracs, tilt):
     """Poses in and around the box (clamped to it), decided cells and open ones alike: the same frequencies and
-    damping as interpolating all 48 values and taking each axis's largest share."""
+    damping as interpolating all 48 values and taking each axis's largest share, compiled and numpy alike."""
     m, fine, rough = maps[platform]
     mm = rough if coarse else fine
     p = poses_in(m, fracs, tilt)
-    f, z = mm.axis_modes(p)
+    with lookup(form):
+        f, z = mm.axis_modes(p)
     f_ref, z_ref = mm.axis_modes_reference(p)
     close(f, f_ref, "frequency")
     close(z, z_ref, "damping")
@@ -217,9 +239,10 @@ def test_both_kinds_of_cell_are_there(maps):
         assert 0 < mm._cell_decided.sum() < mm._cell_decided.size
 
 
+@pytest.mark.parametrize("form", LOOKUPS)
 @settings(max_examples=60, deadline=None)
 @given(platform=st.sampled_from(["init_x", "optim"]), coarse=st.booleans(), seed=st.integers(0, 2**32 - 1))
-def test_in_a_decided_cell_the_interpolated_argmax_is_the_cells_pick(maps, platform, coarse, seed):
+def test_in_a_decided_cell_the_interpolated_argmax_is_the_cells_pick(maps, form, platform, coarse, seed):
     """The proof's claim itself: anywhere in a decided cell (corners and faces included) the argmax of the
     interpolated shares is the pick the cell stores, and its frequency is the picked mode's interpolated one."""
     m, fine, rough = maps[platform]
@@ -237,8 +260,10 @@ def test_in_a_decided_cell_the_interpolated_argmax_is_the_cells_pick(maps, platf
     v = mm.interpolate(p)
     pick = np.argmax(v[:, 12:].reshape(-1, 6, 6), axis=1)
     assert np.all(pick == pick[0])
-    f, _ = mm.axis_modes(p)
+    with lookup(form):
+        f, z = mm.axis_modes(p)
     close(f, np.take_along_axis(v[:, :6], pick, axis=1), "frequency of the pick")
+    close(z, np.take_along_axis(v[:, 6:12], pick, axis=1), "damping of the pick")
 
 
 # --- the rounding limit's steps ----------------------------------------------------------------------------

@@ -46,6 +46,7 @@ participation in an acceleration along axis j is Γ_nj = φ_nᵀ M T e_j and its
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,6 +54,12 @@ import numpy as np
 from cdpr_printer.config.machine import Machine, Platform
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.pose import angular_velocity, as_poses, rotation_matrices
+
+try:  # the compiled look-up, built at install where a C compiler is (setup.py); else axis_modes' numpy form runs
+    from cdpr_printer.model import modes_kernel as _kernel
+except ImportError:
+    _kernel = None
+_use_kernel = not os.environ.get("CDPR_PRINTER_NO_KERNEL")  # set: the numpy form, as without a compiler
 
 AXES = ("x", "y", "z", "a", "b", "c")
 TENSION_CHOICES = ("preload",)
@@ -248,13 +255,16 @@ class ModeMap:
         self._table = table.reshape(-1, table.shape[-1])  # (nodes, 6 + 6 + 36), C order over (x, y, z)
         self._lo = np.array([a[0] for a in self.axes_m])
         self._step = np.array([(a[-1] - a[0]) / max(len(a) - 1, 1) for a in self.axes_m])
-        self._hi_cell = np.array(self.shape) - 2
+        self._hi_cell = np.array(self.shape, dtype=np.intp) - 2
+        self._top = np.array(self.shape, dtype=float) - 1.0  # the last node's index: positions clamp to [0, top]
         self._strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1])
         corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
         self._corners = corners  # (8, 3)
         self._corner_offsets = corners @ self._strides
-        self._cell_strides = np.array([(self.shape[1] - 1) * (self.shape[2] - 1), self.shape[2] - 1, 1])
+        self._cell_strides = np.array([(self.shape[1] - 1) * (self.shape[2] - 1), self.shape[2] - 1, 1],
+                                      dtype=np.intp)
         self._cell_modes, self._cell_decided = self._cell_picks()
+        self._cell_decided_u8 = self._cell_decided.astype(np.uint8)  # as the kernel takes it
 
     def _cell_picks(self) -> tuple[np.ndarray, np.ndarray]:
         """Per grid cell, the mode each axis picks wherever a query falls in it, where that is known in advance:
@@ -317,7 +327,7 @@ class ModeMap:
         """(cell (N, 3) the grid cell of each pose, clamped to the box; w (N, 8) its trilinear weights, corner order
         `_corners`: per corner, frac on the axes where it is the upper node, 1 − frac elsewhere)."""
         p = as_poses(poses)
-        x = np.clip((p[:, :3] - self._lo) / self._step, 0.0, np.array(self.shape) - 1.0)
+        x = np.clip((p[:, :3] - self._lo) / self._step, 0.0, self._top)
         cell = np.minimum(x.astype(np.intp), self._hi_cell)
         hi = x - cell
         lo = 1.0 - hi
@@ -342,8 +352,24 @@ class ModeMap:
     def axis_modes(self, poses) -> tuple[np.ndarray, np.ndarray]:
         """poses (N, 6) platform poses m/rad -> (freq_hz (N, 6), damping_ratio (N, 6)): for each platform axis
         x y z a b c the mode an acceleration along it excites most, its frequency and damping there. Where a
-        pose's cell decides every pick (`_cell_picks`) only the picked modes' values are interpolated: the same
-        floats as `interpolate` and the argmax over its shares give (`axis_modes_reference`)."""
+        pose's cell decides every pick (`_cell_picks`) only the picked modes' values are interpolated, by the
+        compiled loop (model/modes_kernel.pyx) where it was built, else by `_axis_modes_numpy`; elsewhere the
+        plain way (`axis_modes_reference`), whose values both give to rounding."""
+        if _kernel is None or not _use_kernel:
+            return self._axis_modes_numpy(poses)
+        p = np.ascontiguousarray(as_poses(poses), dtype=float)
+        v = np.empty((len(p), 12))
+        undecided = np.zeros(len(p), dtype=np.uint8)
+        if _kernel.axis_modes(p, self._lo, self._step, self._top, self._hi_cell, self._cell_strides,
+                              self._cell_modes, self._cell_decided_u8, v, undecided):
+            open_ = undecided.view(bool)
+            f, z = self.axis_modes_reference(p[open_])
+            v[open_, :6], v[open_, 6:] = f, z
+        return v[:, :6], v[:, 6:]
+
+    def _axis_modes_numpy(self, poses) -> tuple[np.ndarray, np.ndarray]:
+        """`axis_modes` in numpy (where the kernel was not built): the decided cells' 12 values by one gather and
+        one contraction; the same floats as `axis_modes_reference` gives there."""
         cell, w = self._cells(poses)
         index = cell @ self._cell_strides
         v = np.einsum("nc,ncv->nv", w, self._cell_modes[index])  # (N, 12)
