@@ -4,7 +4,12 @@ against the twin's linearised closed loop, and the map's interpolation error aga
 
 from __future__ import annotations
 
+import io
 import math
+import os
+import subprocess
+import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,10 +17,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from machines import held_twin, machine_dict, machine_text, make_machine
 
+import cdpr_printer.model.modes as modes
 from cdpr_printer.config.loader import parse_machine
 from cdpr_printer.config.machine import Platform
 from cdpr_printer.model.modes import (
     ModeMap,
+    cache_key,
+    default_cache_dir,
     modal_analysis,
     platform_modes,
     pose_jacobian,
@@ -366,3 +374,124 @@ def test_lowest_freq_hz_bounds_every_interpolated_mode_and_is_a_nodes_exact_lowe
     poses = np.zeros((len(nodes), 6))
     poses[:, :3] = nodes
     assert platform_modes(mm.robot, poses).freq_hz[:, 0].min() == pytest.approx(mm.lowest_freq_hz, abs=1e-9)
+
+
+# --- the cache ---------------------------------------------------------------------------------------------
+
+
+def same_map(a, b):
+    """Two maps hold the same nodes and the same cell picks, bit for bit."""
+    assert a.shape == b.shape and all(np.array_equal(x, y) for x, y in zip(a.axes_m, b.axes_m, strict=True))
+    assert np.array_equal(a._table, b._table)
+    assert np.array_equal(a._cell_modes, b._cell_modes) and np.array_equal(a._cell_decided, b._cell_decided)
+
+
+def test_a_cached_map_is_the_built_map_and_the_next_call_reads_it(machines, tmp_path, monkeypatch):
+    m = machines["optim"]
+    built = ModeMap.build(m, grid=(5, 4, 5))
+    first = ModeMap.cached(m, grid=(5, 4, 5), cache_dir=tmp_path)
+    same_map(first, built)
+    assert [p.name for p in tmp_path.iterdir()] == [f"{cache_key(m, 'preload', (5, 4, 5), None)}.npz"]
+
+    def no_model(*_a, **_k):
+        raise AssertionError("the map was built, not read")
+
+    monkeypatch.setattr(modes, "platform_modes", no_model)
+    again = ModeMap.cached(m, grid=(5, 4, 5), cache_dir=tmp_path)
+    same_map(again, built)
+    poses = np.array([box_pose(m, f) for f in np.random.default_rng(5).random((40, 3))])
+    assert np.array_equal(np.stack(again.axis_modes(poses)), np.stack(built.axis_modes(poses)))
+    with pytest.raises(AssertionError, match="built"):  # (the patch is what stands between them)
+        ModeMap.cached(m, grid=(5, 4, 6), cache_dir=tmp_path)
+    monkeypatch.undo()
+    assert np.array_equal(again.modes_at(poses[0])[0], built.modes_at(poses[0])[0])  # the same robot behind it
+
+
+def test_the_cache_key_follows_every_input_and_is_the_same_in_another_process(tmp_path):
+    """A map is only read back for the very inputs it was built from: another value anywhere in the machine
+    (here the rope's stiffness or the preload), another grid, another platform change the key; the same
+    machine.cfg loaded again, here or in a fresh process (another hash seed), gives the same key."""
+    cfg = tmp_path / "machine.cfg"
+    cfg.write_text(machine_text())
+    m = parse_machine(cfg.read_text(), str(cfg), "init_x")
+    key = cache_key(m, "preload", (13, 13, 13), None)
+    assert cache_key(parse_machine(cfg.read_text(), "elsewhere.cfg", "init_x"), "preload", (13, 13, 13), None) == key
+    stiffer = replace(m, material=replace(m.material, youngs_modulus_pa=m.material.youngs_modulus_pa * (1 + 1e-12)))
+    others = {cache_key(stiffer, "preload", (13, 13, 13), None), cache_key(m, "preload", (13, 13, 12), None),
+              cache_key(m, "preload", (13, 13, 13), 30.0), cache_key(m, "preload", (13, 13, 13), np.full(8, 30.0)),
+              cache_key(m.with_platform("optim"), "preload", (13, 13, 13), None)}
+    assert len(others) == 5 and key not in others
+    script = ("import sys; from cdpr_printer.config.loader import parse_machine; "
+              "from cdpr_printer.model.modes import cache_key; "
+              "print(cache_key(parse_machine(open(sys.argv[1]).read(), sys.argv[1], 'init_x'), 'preload', "
+              "(13, 13, 13), None))")
+    env = {**os.environ, "PYTHONHASHSEED": "12345", "PYTHONPATH": os.pathsep.join(sys.path)}
+    out = subprocess.run([sys.executable, "-c", script, str(cfg)], capture_output=True, text=True, check=True, env=env)
+    assert out.stdout.strip() == key
+
+
+def corruptions(good: bytes, key: str, counts: tuple) -> dict:
+    """Broken cache files: {what: bytes}."""
+    flipped = bytearray(good)
+    flipped[len(good) // 2] ^= 0x40  # inside the table's stored bytes: its CRC-32 no longer matches
+    out = {"empty": b"", "truncated": good[: len(good) // 2], "not a zip": b"PK\x03\x04" + b"x" * 500,
+           "a flipped bit": bytes(flipped)}
+    cells = (counts[0] - 1) * (counts[1] - 1) * (counts[2] - 1)
+    for what, arrays in {
+        "another key": dict(key="0" * 64, table=np.zeros(counts + (48,))),
+        "a wrong shape": dict(key=key, table=np.zeros(counts[:2] + (48,))),
+        "a NaN": dict(key=key, table=np.full(counts + (48,), np.nan)),
+        "a missing array": dict(key=key, table=np.zeros(counts + (48,))),
+        "ints": dict(key=key, table=np.zeros(counts + (48,), dtype=np.int64)),
+    }.items():
+        if what not in ("a missing array",):
+            arrays |= dict(cell_modes=np.zeros((cells, 8, 12)), cell_decided=np.zeros(cells, dtype=bool))
+        buf = io.BytesIO()
+        np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+        out[what] = buf.getvalue()
+    return out
+
+
+def test_a_broken_or_foreign_cache_file_is_built_anew_and_replaced(machines, tmp_path):
+    m = machines["init_x"]
+    counts = (4, 3, 4)
+    built = ModeMap.build(m, grid=counts)
+    ModeMap.cached(m, grid=counts, cache_dir=tmp_path)
+    (path,) = tmp_path.iterdir()
+    good = path.read_bytes()
+    key = path.stem
+    for what, data in corruptions(good, key, counts).items():
+        path.write_bytes(data)
+        same_map(ModeMap.cached(m, grid=counts, cache_dir=tmp_path), built)
+        assert path.read_bytes() == good, what  # replaced by the whole map
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]  # no temporary file left behind
+
+
+def test_a_cache_that_cannot_be_written_still_gives_the_map(machines, tmp_path):
+    m = machines["init_x"]
+    blocked = tmp_path / "a file"
+    blocked.write_text("not a directory")
+    same_map(ModeMap.cached(m, grid=3, cache_dir=blocked / "maps"), ModeMap.build(m, grid=3))
+    assert blocked.read_text() == "not a directory"
+
+
+def test_the_cache_keeps_its_most_recent_maps_only(machines, tmp_path, monkeypatch):
+    monkeypatch.setattr(modes, "CACHE_ENTRIES", 3)
+    m = machines["init_x"]
+    grids = [(2, 2, n) for n in range(2, 7)]
+    for i, g in enumerate(grids):
+        ModeMap.cached(m, grid=g, cache_dir=tmp_path)
+        os.utime(tmp_path / f"{cache_key(m, 'preload', g, None)}.npz", (1e9 + i, 1e9 + i))  # written in this order
+    kept = {p.stem for p in tmp_path.iterdir()}
+    assert kept == {cache_key(m, "preload", g, None) for g in grids[-3:]}
+
+
+def test_where_the_cache_is(monkeypatch, tmp_path):
+    monkeypatch.delenv("CDPR_PRINTER_NO_CACHE", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert default_cache_dir() == tmp_path / "cdpr-printer" / "mode-maps"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert default_cache_dir() == tmp_path / "home" / ".cache" / "cdpr-printer" / "mode-maps"
+    monkeypatch.setenv("CDPR_PRINTER_NO_CACHE", "1")
+    assert default_cache_dir() is None

@@ -62,9 +62,9 @@ class ShaperSettings:
         if not (self.follow_freq or self.follow_damping):
             return FixedModes.of(self.freq_hz, self.damping)
         if "map" not in cache:
-            from cdpr_printer.model.modes import ModeMap  # built only when asked: about 0.2 s
+            from cdpr_printer.model.modes import ModeMap  # only when asked: ~50 ms to build, ~1 ms cached
 
-            cache["map"] = ModeMap.build(machine)
+            cache["map"] = ModeMap.cached(machine)
         return OverrideModes(cache["map"], None if self.follow_freq else self.freq_hz,
                              None if self.follow_damping else self.damping)
 

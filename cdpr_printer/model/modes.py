@@ -8,6 +8,7 @@
     modal_analysis(platform, poses, stiffness (N, 6, 6)) -> (freq_hz, shapes, participation, phi)
     servo_stiffness(machine, omega_rad_s) -> the drive's dynamic stiffness at its shaft (N·m/rad, complex)
     ModeMap.build(machine, *, tensions="preload", grid=DEFAULT_GRID, preload_n=None) -> ModeMap
+    ModeMap.cached(machine, *, …, cache_dir=None) -> ModeMap   the same map, read from the cache when it holds it
         .axis_modes(poses (N, 6)) -> (freq_hz (N, 6), damping_ratio (N, 6))   interpolated, per axis
         .axis_modes_reference(poses)   the same the plain way (all 48 values interpolated, then the argmax)
         .all_modes(poses (N, 6)) -> (freq_hz (N, 6), damping_ratio (N, 6), share (N, 6, 6))   interpolated
@@ -37,6 +38,12 @@ rope, which lags below √(kp/tv) ≈ 29 Hz and takes ≈ 1 % of ζ from the low
 (`twin.stability.closed_loop_modes`) below 35 Hz, 0.3 % above. The frequencies stay the locked ones: the
 servo's softening and the rope's dynamic stiffening (Kramers–Kronig) cancel to 0.5 %.
 
+The map is built in every shaped `check` and print (~50 ms over the 13³ grid); `ModeMap.cached` keeps it in
+$XDG_CACHE_HOME (else ~/.cache)/cdpr-printer/mode-maps/<SHA-256 of its inputs>.npz, ~2 MB a map, the 16 most
+recent; CDPR_PRINTER_NO_CACHE=1 turns that off. The key covers every value of the machine, the model's source
+text and numpy's version, so a cached map is the one `build` would give, bit for bit; a file that is not whole
+or not that map's is rebuilt and replaced.
+
 Platform axes: the pose p = [x, y, z, a, b, c] of the platform origin; q = T p locally with
 T = [[I, −[R cog]× E], [0, E]] (E the Euler-rate → angular-velocity map of `pose.angular_velocity`). Mode n's
 participation in an acceleration along axis j is Γ_nj = φ_nᵀ M T e_j and its effective modal mass Γ_nj²
@@ -45,9 +52,14 @@ participation in an acceleration along axis j is Γ_nj = φ_nᵀ M T e_j and its
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import hashlib
 import math
 import os
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -67,6 +79,10 @@ TENSION_CHOICES = ("preload",)
 # (≤ 0.015 Hz interpolation error, ≈ 0.2 s to build; 50 mm steps: 0.06 Hz, 30 ms)
 DEFAULT_GRID = (13, 13, 13)
 PICK_MARGIN = 1e-12  # a mode ahead of every other by more than this at a cell's corners is its axis's pick there
+CACHE_FORMAT = 1  # in every cache key: raise when what a cache file holds changes
+CACHE_ENTRIES = 16  # the cache keeps this many maps, the most recently written
+# what a map is computed by: their text is in the cache key (the machine's values are too)
+_SOURCES = ("model/*.py", "pose.py", "units.py", "errors.py", "config/machine.py")
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -248,7 +264,9 @@ class ModeMap:
     the modes at orientation 0 at its position (docs/twin.md, "Modes across the workspace": the error
     at a few degrees). `modes_at` is the exact model at any pose."""
 
-    def __init__(self, robot: CableRobot, axes_m: tuple[np.ndarray, np.ndarray, np.ndarray], table: np.ndarray):
+    def __init__(self, robot: CableRobot, axes_m: tuple[np.ndarray, np.ndarray, np.ndarray], table: np.ndarray,
+                 picks: tuple[np.ndarray, np.ndarray] | None = None):
+        """table (nx, ny, nz, 48) the nodes' values; picks `_cell_picks` of it where already known (the cache)."""
         self.robot = robot
         self.axes_m = tuple(np.asarray(a, dtype=float) for a in axes_m)
         self.shape = tuple(len(a) for a in self.axes_m)
@@ -263,7 +281,7 @@ class ModeMap:
         self._corner_offsets = corners @ self._strides
         self._cell_strides = np.array([(self.shape[1] - 1) * (self.shape[2] - 1), self.shape[2] - 1, 1],
                                       dtype=np.intp)
-        self._cell_modes, self._cell_decided = self._cell_picks()
+        self._cell_modes, self._cell_decided = self._cell_picks() if picks is None else picks
         self._cell_decided_u8 = self._cell_decided.astype(np.uint8)  # as the kernel takes it
 
     def _cell_picks(self) -> tuple[np.ndarray, np.ndarray]:
@@ -299,16 +317,8 @@ class ModeMap:
         """The map over machine.cfg's printing box. tensions: "preload", the distribution the host streams at
         rest (`CableRobot.inverse`, about machine.cfg's `tension.reference` or preload_n, SET_PRELOAD's
         level, N or (8,) N). grid: nodes per axis (int) or (nx, ny, nz), each ≥ 2."""
-        if tensions not in TENSION_CHOICES:
-            raise ValueError(f"ModeMap tensions must be one of {', '.join(TENSION_CHOICES)}, got {tensions!r}")
-        counts = (grid,) * 3 if isinstance(grid, int) else tuple(int(g) for g in grid)
-        if len(counts) != 3 or min(counts) < 2:
-            raise ValueError(f"ModeMap grid must be an int or 3 ints, each at least 2, got {grid!r}")
-        robot = CableRobot(machine)
-        if preload_n is not None:
-            robot.t_ref_n = preload_n
-        lo, hi = printing_box(machine)
-        axes = tuple(np.linspace(lo[i], hi[i], counts[i]) for i in range(3))
+        counts = _grid_counts(tensions, grid)
+        robot, axes = cls._robot_and_axes(machine, counts, preload_n)
         nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         poses = np.zeros((len(nodes), 6))
         poses[:, :3] = nodes
@@ -316,6 +326,43 @@ class ModeMap:
         share = pm.participation / np.maximum(pm.participation.sum(axis=1, keepdims=True), 1e-300)
         table = np.concatenate([pm.freq_hz, pm.damping_ratio, share.reshape(len(poses), 36)], axis=1)
         return cls(robot, axes, table.reshape(counts + (table.shape[1],)))
+
+    @staticmethod
+    def _robot_and_axes(machine: Machine, counts: tuple, preload_n) -> tuple[CableRobot, tuple]:
+        robot = CableRobot(machine)
+        if preload_n is not None:
+            robot.t_ref_n = preload_n
+        lo, hi = printing_box(machine)
+        return robot, tuple(np.linspace(lo[i], hi[i], counts[i]) for i in range(3))
+
+    @classmethod
+    def cached(cls, machine: Machine, *, tensions: str = "preload", grid: int | tuple = DEFAULT_GRID,
+               preload_n: float | np.ndarray | None = None, cache_dir: str | os.PathLike | None = None) -> ModeMap:
+        """`build`'s map, read from the cache if it holds it, else built and written to it (~1 ms against ~50).
+
+        The cache is cache_dir, by default `default_cache_dir()` ($XDG_CACHE_HOME or ~/.cache, then
+        cdpr-printer/mode-maps; CDPR_PRINTER_NO_CACHE=1: none). A file is named by the SHA-256 of everything
+        the map is computed from (`cache_key`: the machine's values, the arguments, the model's source text,
+        numpy's version, whether the compiled inverse runs), so a changed machine.cfg or program never reads
+        another's map. A file that does not load, fails its zip checksums, holds another key or arrays of
+        another shape is built anew and replaced; one that cannot be written is only not cached. Files are
+        written whole under a temporary name and renamed into place, so a reader never sees half of one."""
+        counts = _grid_counts(tensions, grid)
+        folder = default_cache_dir() if cache_dir is None else Path(cache_dir)
+        try:
+            key = cache_key(machine, tensions, counts, preload_n)
+        except TypeError:  # a value the key cannot spell (not one machine.cfg gives): not cached
+            folder = None
+        if folder is None:
+            return cls.build(machine, tensions=tensions, grid=grid, preload_n=preload_n)
+        path = folder / f"{key}.npz"
+        arrays = _read_cached(path, key, counts)
+        if arrays is not None:
+            robot, axes = cls._robot_and_axes(machine, counts, preload_n)
+            return cls(robot, axes, arrays[0], picks=arrays[1:])
+        mm = cls.build(machine, tensions=tensions, grid=grid, preload_n=preload_n)
+        _write_cached(path, key, mm)
+        return mm
 
     @property
     def lowest_freq_hz(self) -> float:
@@ -398,3 +445,117 @@ class ModeMap:
         shapes (6, 6): row n is mode n in pose coordinates x y z a b c, largest |entry| 1)."""
         pm = platform_modes(self.robot, np.asarray(pose, dtype=float)[None, :])
         return pm.freq_hz[0], pm.damping_ratio[0], pm.shapes[0]
+
+
+def _grid_counts(tensions: str, grid) -> tuple[int, int, int]:
+    """`ModeMap.build`'s arguments checked: the nodes per axis (nx, ny, nz)."""
+    if tensions not in TENSION_CHOICES:
+        raise ValueError(f"ModeMap tensions must be one of {', '.join(TENSION_CHOICES)}, got {tensions!r}")
+    counts = (grid,) * 3 if isinstance(grid, int) else tuple(int(g) for g in grid)
+    if len(counts) != 3 or min(counts) < 2:
+        raise ValueError(f"ModeMap grid must be an int or 3 ints, each at least 2, got {grid!r}")
+    return counts
+
+
+def default_cache_dir() -> Path | None:
+    """Where `ModeMap.cached` keeps its maps: $XDG_CACHE_HOME (else ~/.cache)/cdpr-printer/mode-maps; None where
+    CDPR_PRINTER_NO_CACHE is set."""
+    if os.environ.get("CDPR_PRINTER_NO_CACHE"):
+        return None
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "cdpr-printer" / "mode-maps"
+
+
+def cache_key(machine: Machine, tensions: str, counts: tuple, preload_n) -> str:
+    """The SHA-256 (hex) of everything `ModeMap.build(machine, tensions=…, grid=counts, preload_n=…)` is computed
+    from: every value of the machine (but its file name and its parsed YAML, which the model does not read),
+    the arguments, the text of the modules that compute it (`_SOURCES`), numpy's version and whether the
+    compiled inverse chain runs (its sums round differently). TypeError for a value it cannot spell."""
+    from cdpr_printer.model import kernel  # the compiled inverse: available or not
+
+    h = hashlib.sha256()
+    h.update(f"format {CACHE_FORMAT}; numpy {np.__version__}; jit {kernel.available()}\n".encode())
+    h.update(f"tensions {tensions!r}; grid {counts!r}; preload ".encode())
+    _spell(preload_n, h)
+    values = {f.name: getattr(machine, f.name) for f in dataclasses.fields(machine) if f.name not in ("source", "raw")}
+    _spell(values, h)
+    root = Path(__file__).resolve().parent.parent
+    for pattern in _SOURCES:
+        for source in sorted(root.glob(pattern)):
+            h.update(source.relative_to(root).as_posix().encode() + b"\0" + source.read_bytes())
+    return h.hexdigest()
+
+
+def _spell(value, h) -> None:
+    """Feed value to the hash h unambiguously: dataclasses by field, dicts by sorted key, arrays by dtype, shape
+    and bytes, floats exactly (hex)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        h.update(f"<{type(value).__name__}".encode())
+        for f in dataclasses.fields(value):
+            h.update(f" {f.name}=".encode())
+            _spell(getattr(value, f.name), h)
+        h.update(b">")
+    elif isinstance(value, dict):
+        h.update(b"{")
+        for k in sorted(value, key=repr):
+            _spell(k, h)
+            h.update(b":")
+            _spell(value[k], h)
+        h.update(b"}")
+    elif isinstance(value, (list, tuple)):
+        h.update(b"[" if isinstance(value, list) else b"(")
+        for v in value:
+            _spell(v, h)
+            h.update(b",")
+        h.update(b"]")
+    elif isinstance(value, (np.ndarray, np.generic)):
+        a = np.ascontiguousarray(value)
+        if a.dtype.hasobject:
+            raise TypeError("an object array")
+        h.update(f"array {a.dtype.str} {a.shape} ".encode() + a.tobytes())
+    elif isinstance(value, float):
+        h.update(f"f{value.hex()}".encode())
+    elif value is None or isinstance(value, (bool, int, str)):
+        h.update(f"{type(value).__name__} {value!r}".encode())
+    else:
+        raise TypeError(f"cannot spell a {type(value).__name__} for the mode map's cache key")
+
+
+def _read_cached(path: Path, key: str, counts: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(table, cell_modes, cell_decided) of the cache file at path if it is whole and holds the map of key on a
+    grid of counts; None for anything else (missing, unreadable, truncated, another key or shape)."""
+    cells = (counts[0] - 1) * (counts[1] - 1) * (counts[2] - 1)
+    try:
+        with np.load(path, allow_pickle=False) as f:  # reading a member whole checks its CRC-32
+            if str(f["key"]) != key:
+                return None
+            table, cell_modes, decided = f["table"], f["cell_modes"], f["cell_decided"]
+    except Exception:  # noqa: BLE001 - whatever is wrong with the file, the map is built anew
+        return None
+    ok = (table.dtype == np.float64 and table.shape == counts + (48,) and np.isfinite(table).all()
+          and cell_modes.dtype == np.float64 and cell_modes.shape == (cells, 8, 12)
+          and decided.dtype == np.bool_ and decided.shape == (cells,))
+    return (table, np.ascontiguousarray(cell_modes), decided) if ok else None
+
+
+def _write_cached(path: Path, key: str, mm: ModeMap) -> None:
+    """Write mm under path whole (a temporary file renamed over it), then drop all but the CACHE_ENTRIES most
+    recent files; a cache that cannot be written is left as it is."""
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=".tmp-", suffix=".npz", delete=False) as f:
+            tmp = f.name
+            np.savez(f, key=np.array(key), table=mm._table.reshape(mm.shape + (-1,)), cell_modes=mm._cell_modes,
+                     cell_decided=mm._cell_decided)
+        os.replace(tmp, path)
+        tmp = None
+        entries = sorted(path.parent.glob("*.npz"), key=lambda p: p.stat().st_mtime, reverse=True)
+        for old in entries[CACHE_ENTRIES:]:
+            old.unlink(missing_ok=True)
+    except OSError:
+        pass
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
