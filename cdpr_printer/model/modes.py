@@ -121,11 +121,17 @@ def stiffness_matrix(robot: CableRobot, poses, tensions_n, free_length_m):
     """(elastic (N, 6, 6), geometric (N, 6, 6)) stiffness −∂wrench/∂[δc, δφ] in N/m, N, N·m/rad with the
     motors locked: tensions_n (N, 8) N carried by cables of free length free_length_m (N, 8) m."""
     p = as_poses(poses)
+    elastic, geometric, _w = _stiffness(robot, _cable_geometry(robot, p), tensions_n, free_length_m)
+    return elastic, geometric
+
+
+def _stiffness(robot: CableRobot, geometry, tensions_n, free_length_m):
+    """`stiffness_matrix` from `_cable_geometry`'s (u, arm, hess), and the wrench rows w (N, 8, 6) of eq. 24."""
+    u, arm, hess = geometry
     t = np.asarray(tensions_n, dtype=float)
-    u, arm, hess = _cable_geometry(robot, p)
     w = np.concatenate([u, np.cross(arm, u)], axis=-1)  # (N, 8, 6): eq. 24 about the CoG
     k = robot.es_n / np.asarray(free_length_m, dtype=float)
-    elastic = np.einsum("nci,nc,ncj->nij", w, k, w)
+    elastic = (np.transpose(w, (0, 2, 1)) * k[:, None, :]) @ w  # W diag(k) Wᵀ
     sr, su = _skew(arm), _skew(u)
     h_sr = hess @ sr
     geo = np.empty(u.shape[:2] + (6, 6))
@@ -133,8 +139,8 @@ def stiffness_matrix(robot: CableRobot, poses, tensions_n, free_length_m):
     geo[..., :3, 3:] = -h_sr
     geo[..., 3:, :3] = sr @ hess
     geo[..., 3:, 3:] = -sr @ h_sr - su @ sr
-    geometric = np.einsum("nc,ncij->nij", t, geo)
-    return elastic, 0.5 * (geometric + np.transpose(geometric, (0, 2, 1)))
+    geometric = (t[:, None, :] @ geo.reshape(len(t), -1, 36)).reshape(-1, 6, 6)  # Σ_i t_i geo_i
+    return elastic, 0.5 * (geometric + np.transpose(geometric, (0, 2, 1))), w
 
 
 def pose_jacobian(platform: Platform, poses) -> np.ndarray:
@@ -225,16 +231,15 @@ def platform_modes(robot: CableRobot, poses, tensions_n=None, loss_factor: float
     at rest there); loss_factor η of the ropes (None: machine.cfg's `twin.cable_loss_factor`)."""
     p = as_poses(poses)
     inv = robot.inverse(p, tensions_n=None if tensions_n is None else np.asarray(tensions_n, dtype=float))
-    elastic, geometric = stiffness_matrix(robot, p, inv.tension_n, inv.free_length_m)
+    elastic, geometric, w = _stiffness(robot, _cable_geometry(robot, p), inv.tension_n, inv.free_length_m)
     stiffness = elastic + geometric
     freq, shapes, participation, phi = modal_analysis(robot.machine.platform, p, stiffness)
-    lam = np.einsum("nim,nij,njm->nm", phi, stiffness, phi)  # ω² of each mode (< 0: statically unstable)
+    lam = (phi * (stiffness @ phi)).sum(axis=1)  # ω² of each mode φᵀ K φ (< 0: statically unstable)
     eta = robot.machine.twin.cable_loss_factor if loss_factor is None else loss_factor
     # each mode's cable stiffness φᵀ W diag(k_c) Wᵀ φ for per-cable complex stiffnesses k_c (N, 6 modes, 8)
-    u, arm, _ = _cable_geometry(robot, p)
-    wphi = np.einsum("nci,nim->nmc", np.concatenate([u, np.cross(arm, u)], axis=-1), phi) ** 2
+    wphi = np.transpose(w @ phi, (0, 2, 1)) ** 2
     k = robot.es_n / inv.free_length_m  # (N, 8)
-    lam_geo = lam - np.einsum("nmc,nc->nm", wphi, k)  # the tensions' (lossless) share of ω²
+    lam_geo = lam - (wphi @ k[:, :, None])[..., 0]  # the tensions' (lossless) share of ω²
     locked = 0.5 * eta * (lam - lam_geo) / np.maximum(lam, 1e-300)
     k_c = k[:, None, :] * (1.0 + 1j * eta)
     z_cable = servo_stiffness(robot.machine, 2.0 * math.pi * freq)[..., None] / inv.radius_m[:, None, :] ** 2
@@ -343,7 +348,7 @@ class ModeMap:
         The cache is cache_dir, by default `default_cache_dir()` ($XDG_CACHE_HOME or ~/.cache, then
         cdpr-printer/mode-maps; CDPR_PRINTER_NO_CACHE=1: none). A file is named by the SHA-256 of everything
         the map is computed from (`cache_key`: the machine's values, the arguments, the model's source text,
-        numpy's version, whether the compiled inverse runs), so a changed machine.cfg or program never reads
+        numpy's version, whether the compiled inverse is loaded), so a changed machine.cfg or program never reads
         another's map. A file that does not load, fails its zip checksums, holds another key or arrays of
         another shape is built anew and replaced; one that cannot be written is only not cached. Files are
         written whole under a temporary name and renamed into place, so a reader never sees half of one."""
@@ -470,11 +475,12 @@ def cache_key(machine: Machine, tensions: str, counts: tuple, preload_n) -> str:
     """The SHA-256 (hex) of everything `ModeMap.build(machine, tensions=…, grid=counts, preload_n=…)` is computed
     from: every value of the machine (but its file name and its parsed YAML, which the model does not read),
     the arguments, the text of the modules that compute it (`_SOURCES`), numpy's version and whether the
-    compiled inverse chain runs (its sums round differently). TypeError for a value it cannot spell."""
-    from cdpr_printer.model import kernel  # the compiled inverse: available or not
+    compiled inverse chain is loaded (then `CableRobot.inverse` runs it, ~1e-10 from the numpy path; `check`
+    and `print` build the map before it loads). TypeError for a value it cannot spell."""
+    from cdpr_printer.model import kernel
 
     h = hashlib.sha256()
-    h.update(f"format {CACHE_FORMAT}; numpy {np.__version__}; jit {kernel.available()}\n".encode())
+    h.update(f"format {CACHE_FORMAT}; numpy {np.__version__}; jit {kernel.loaded()}\n".encode())
     h.update(f"tensions {tensions!r}; grid {counts!r}; preload ".encode())
     _spell(preload_n, h)
     values = {f.name: getattr(machine, f.name) for f in dataclasses.fields(machine) if f.name not in ("source", "raw")}
