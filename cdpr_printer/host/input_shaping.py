@@ -62,7 +62,7 @@ class ShaperSettings:
         if not (self.follow_freq or self.follow_damping):
             return FixedModes.of(self.freq_hz, self.damping)
         if "map" not in cache:
-            from cdpr_printer.model.modes import ModeMap  # only when asked: ~50 ms to build, ~1 ms cached
+            from cdpr_printer.model.modes import ModeMap  # only when asked: ~50 ms to build, a few ms cached
 
             cache["map"] = ModeMap.cached(machine)
         return OverrideModes(cache["map"], None if self.follow_freq else self.freq_hz,

@@ -76,7 +76,7 @@ _use_kernel = not os.environ.get("CDPR_PRINTER_NO_KERNEL")  # set: the numpy for
 AXES = ("x", "y", "z", "a", "b", "c")
 TENSION_CHOICES = ("preload",)
 # grid nodes along x, y, z of the platform's box at orientation 0: 25 mm steps over machine.cfg's 300 mm box
-# (≤ 0.015 Hz interpolation error, ≈ 0.2 s to build; 50 mm steps: 0.06 Hz, 30 ms)
+# (≤ 0.015 Hz interpolation error, ≈ 50 ms to build, a few ms from `ModeMap.cached`; 50 mm steps: 0.06 Hz)
 DEFAULT_GRID = (13, 13, 13)
 PICK_MARGIN = 1e-12  # a mode ahead of every other by more than this at a cell's corners is its axis's pick there
 CACHE_FORMAT = 1  # in every cache key: raise when what a cache file holds changes
@@ -343,7 +343,7 @@ class ModeMap:
     @classmethod
     def cached(cls, machine: Machine, *, tensions: str = "preload", grid: int | tuple = DEFAULT_GRID,
                preload_n: float | np.ndarray | None = None, cache_dir: str | os.PathLike | None = None) -> ModeMap:
-        """`build`'s map, read from the cache if it holds it, else built and written to it (~1 ms against ~50).
+        """`build`'s map, read from the cache if it holds it, else built and written to it (a few ms against ~50).
 
         The cache is cache_dir, by default `default_cache_dir()` ($XDG_CACHE_HOME or ~/.cache, then
         cdpr-printer/mode-maps; CDPR_PRINTER_NO_CACHE=1: none). A file is named by the SHA-256 of everything
