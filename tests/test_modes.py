@@ -20,6 +20,7 @@ from machines import held_twin, machine_dict, machine_text, make_machine
 import cdpr_printer.model.modes as modes
 from cdpr_printer.config.loader import parse_machine
 from cdpr_printer.config.machine import Platform
+from cdpr_printer.model import kernel
 from cdpr_printer.model.modes import (
     ModeMap,
     cache_key,
@@ -407,10 +408,12 @@ def test_a_cached_map_is_the_built_map_and_the_next_call_reads_it(machines, tmp_
     assert np.array_equal(again.modes_at(poses[0])[0], built.modes_at(poses[0])[0])  # the same robot behind it
 
 
-def test_the_cache_key_follows_every_input_and_is_the_same_in_another_process(tmp_path):
+def test_the_cache_key_follows_every_input_and_is_the_same_in_another_process(tmp_path, monkeypatch):
     """A map is only read back for the very inputs it was built from: another value anywhere in the machine
-    (here the rope's stiffness or the preload), another grid, another platform change the key; the same
-    machine.cfg loaded again, here or in a fresh process (another hash seed), gives the same key."""
+    (here the rope's stiffness or the preload), another grid, another platform, the compiled inverse loaded
+    or not change the key; the same machine.cfg loaded again, here or in a fresh process (another hash seed,
+    the compiled inverse not loaded, as in a fresh `check`), gives the same key."""
+    monkeypatch.setattr(kernel, "loaded", lambda: False)  # as in the fresh process (earlier tests may load it)
     cfg = tmp_path / "machine.cfg"
     cfg.write_text(machine_text())
     m = parse_machine(cfg.read_text(), str(cfg), "init_x")
@@ -420,7 +423,10 @@ def test_the_cache_key_follows_every_input_and_is_the_same_in_another_process(tm
     others = {cache_key(stiffer, "preload", (13, 13, 13), None), cache_key(m, "preload", (13, 13, 12), None),
               cache_key(m, "preload", (13, 13, 13), 30.0), cache_key(m, "preload", (13, 13, 13), np.full(8, 30.0)),
               cache_key(m.with_platform("optim"), "preload", (13, 13, 13), None)}
-    assert len(others) == 5 and key not in others
+    with monkeypatch.context() as jit:
+        jit.setattr(kernel, "loaded", lambda: True)
+        others.add(cache_key(m, "preload", (13, 13, 13), None))
+    assert len(others) == 6 and key not in others
     script = ("import sys; from cdpr_printer.config.loader import parse_machine; "
               "from cdpr_printer.model.modes import cache_key; "
               "print(cache_key(parse_machine(open(sys.argv[1]).read(), sys.argv[1], 'init_x'), 'preload', "
