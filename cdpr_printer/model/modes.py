@@ -131,7 +131,7 @@ def _stiffness(robot: CableRobot, geometry, tensions_n, free_length_m):
     t = np.asarray(tensions_n, dtype=float)
     w = np.concatenate([u, np.cross(arm, u)], axis=-1)  # (N, 8, 6): eq. 24 about the CoG
     k = robot.es_n / np.asarray(free_length_m, dtype=float)
-    elastic = (np.transpose(w, (0, 2, 1)) * k[:, None, :]) @ w  # W diag(k) Wᵀ
+    elastic = np.einsum("nci,nc,ncj->nij", w, k, w)
     sr, su = _skew(arm), _skew(u)
     h_sr = hess @ sr
     geo = np.empty(u.shape[:2] + (6, 6))
@@ -139,7 +139,7 @@ def _stiffness(robot: CableRobot, geometry, tensions_n, free_length_m):
     geo[..., :3, 3:] = -h_sr
     geo[..., 3:, :3] = sr @ hess
     geo[..., 3:, 3:] = -sr @ h_sr - su @ sr
-    geometric = (t[:, None, :] @ geo.reshape(len(t), -1, 36)).reshape(-1, 6, 6)  # Σ_i t_i geo_i
+    geometric = np.einsum("nc,ncij->nij", t, geo)
     return elastic, 0.5 * (geometric + np.transpose(geometric, (0, 2, 1))), w
 
 
@@ -234,12 +234,12 @@ def platform_modes(robot: CableRobot, poses, tensions_n=None, loss_factor: float
     elastic, geometric, w = _stiffness(robot, _cable_geometry(robot, p), inv.tension_n, inv.free_length_m)
     stiffness = elastic + geometric
     freq, shapes, participation, phi = modal_analysis(robot.machine.platform, p, stiffness)
-    lam = (phi * (stiffness @ phi)).sum(axis=1)  # ω² of each mode φᵀ K φ (< 0: statically unstable)
+    lam = np.einsum("nim,nij,njm->nm", phi, stiffness, phi)  # ω² of each mode (< 0: statically unstable)
     eta = robot.machine.twin.cable_loss_factor if loss_factor is None else loss_factor
     # each mode's cable stiffness φᵀ W diag(k_c) Wᵀ φ for per-cable complex stiffnesses k_c (N, 6 modes, 8)
-    wphi = np.transpose(w @ phi, (0, 2, 1)) ** 2
+    wphi = np.einsum("nci,nim->nmc", w, phi) ** 2
     k = robot.es_n / inv.free_length_m  # (N, 8)
-    lam_geo = lam - (wphi @ k[:, :, None])[..., 0]  # the tensions' (lossless) share of ω²
+    lam_geo = lam - np.einsum("nmc,nc->nm", wphi, k)  # the tensions' (lossless) share of ω²
     locked = 0.5 * eta * (lam - lam_geo) / np.maximum(lam, 1e-300)
     k_c = k[:, None, :] * (1.0 + 1j * eta)
     z_cable = servo_stiffness(robot.machine, 2.0 * math.pi * freq)[..., None] / inv.radius_m[:, None, :] ** 2
