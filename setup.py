@@ -6,4 +6,6 @@ from setuptools import Extension, setup
 setup(ext_modules=[Extension("cdpr_printer.motion.shaper_kernel", ["cdpr_printer/motion/shaper_kernel.pyx"],
                              extra_compile_args=["-O3"], optional=True),
                    Extension("cdpr_printer.motion.rounding_kernel", ["cdpr_printer/motion/rounding_kernel.pyx"],
-                             extra_compile_args=["-O3", "-ffp-contract=off"], optional=True)])
+                             extra_compile_args=["-O3", "-ffp-contract=off"], optional=True),
+                   Extension("cdpr_printer.model.modes_kernel", ["cdpr_printer/model/modes_kernel.pyx"],
+                             extra_compile_args=["-O3"], optional=True)])

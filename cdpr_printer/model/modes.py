@@ -8,6 +8,7 @@
     modal_analysis(platform, poses, stiffness (N, 6, 6)) -> (freq_hz, shapes, participation, phi)
     servo_stiffness(machine, omega_rad_s) -> the drive's dynamic stiffness at its shaft (N·m/rad, complex)
     ModeMap.build(machine, *, tensions="preload", grid=DEFAULT_GRID, preload_n=None) -> ModeMap
+    ModeMap.cached(machine, *, …, cache_dir=None) -> ModeMap   the same map, read from the cache when it holds it
         .axis_modes(poses (N, 6)) -> (freq_hz (N, 6), damping_ratio (N, 6))   interpolated, per axis
         .axis_modes_reference(poses)   the same the plain way (all 48 values interpolated, then the argmax)
         .all_modes(poses (N, 6)) -> (freq_hz (N, 6), damping_ratio (N, 6), share (N, 6, 6))   interpolated
@@ -37,6 +38,12 @@ rope, which lags below √(kp/tv) ≈ 29 Hz and takes ≈ 1 % of ζ from the low
 (`twin.stability.closed_loop_modes`) below 35 Hz, 0.3 % above. The frequencies stay the locked ones: the
 servo's softening and the rope's dynamic stiffening (Kramers–Kronig) cancel to 0.5 %.
 
+The map is built in every shaped `check` and print (~50 ms over the 13³ grid); `ModeMap.cached` keeps it in
+$XDG_CACHE_HOME (else ~/.cache)/cdpr-printer/mode-maps/<SHA-256 of its inputs>.npz, ~2 MB a map, the 16 most
+recent; CDPR_PRINTER_NO_CACHE=1 turns that off. The key covers every value of the machine, the model's source
+text and numpy's version, so a cached map is the one `build` would give, bit for bit; a file that is not whole
+or not that map's is rebuilt and replaced.
+
 Platform axes: the pose p = [x, y, z, a, b, c] of the platform origin; q = T p locally with
 T = [[I, −[R cog]× E], [0, E]] (E the Euler-rate → angular-velocity map of `pose.angular_velocity`). Mode n's
 participation in an acceleration along axis j is Γ_nj = φ_nᵀ M T e_j and its effective modal mass Γ_nj²
@@ -45,8 +52,14 @@ participation in an acceleration along axis j is Γ_nj = φ_nᵀ M T e_j and its
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import hashlib
 import math
+import os
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -54,12 +67,22 @@ from cdpr_printer.config.machine import Machine, Platform
 from cdpr_printer.model.robot import CableRobot
 from cdpr_printer.pose import angular_velocity, as_poses, rotation_matrices
 
+try:  # the compiled look-up, built at install where a C compiler is (setup.py); else axis_modes' numpy form runs
+    from cdpr_printer.model import modes_kernel as _kernel
+except ImportError:
+    _kernel = None
+_use_kernel = not os.environ.get("CDPR_PRINTER_NO_KERNEL")  # set: the numpy form, as without a compiler
+
 AXES = ("x", "y", "z", "a", "b", "c")
 TENSION_CHOICES = ("preload",)
 # grid nodes along x, y, z of the platform's box at orientation 0: 25 mm steps over machine.cfg's 300 mm box
-# (≤ 0.015 Hz interpolation error, ≈ 0.2 s to build; 50 mm steps: 0.06 Hz, 30 ms)
+# (≤ 0.015 Hz interpolation error, ≈ 50 ms to build, a few ms from `ModeMap.cached`; 50 mm steps: 0.06 Hz)
 DEFAULT_GRID = (13, 13, 13)
 PICK_MARGIN = 1e-12  # a mode ahead of every other by more than this at a cell's corners is its axis's pick there
+CACHE_FORMAT = 1  # in every cache key: raise when what a cache file holds changes
+CACHE_ENTRIES = 16  # the cache keeps this many maps, the most recently written
+# what a map is computed by: their text is in the cache key (the machine's values are too)
+_SOURCES = ("model/*.py", "pose.py", "units.py", "errors.py", "config/machine.py")
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -98,8 +121,14 @@ def stiffness_matrix(robot: CableRobot, poses, tensions_n, free_length_m):
     """(elastic (N, 6, 6), geometric (N, 6, 6)) stiffness −∂wrench/∂[δc, δφ] in N/m, N, N·m/rad with the
     motors locked: tensions_n (N, 8) N carried by cables of free length free_length_m (N, 8) m."""
     p = as_poses(poses)
+    elastic, geometric, _w = _stiffness(robot, _cable_geometry(robot, p), tensions_n, free_length_m)
+    return elastic, geometric
+
+
+def _stiffness(robot: CableRobot, geometry, tensions_n, free_length_m):
+    """`stiffness_matrix` from `_cable_geometry`'s (u, arm, hess), and the wrench rows w (N, 8, 6) of eq. 24."""
+    u, arm, hess = geometry
     t = np.asarray(tensions_n, dtype=float)
-    u, arm, hess = _cable_geometry(robot, p)
     w = np.concatenate([u, np.cross(arm, u)], axis=-1)  # (N, 8, 6): eq. 24 about the CoG
     k = robot.es_n / np.asarray(free_length_m, dtype=float)
     elastic = np.einsum("nci,nc,ncj->nij", w, k, w)
@@ -111,7 +140,7 @@ def stiffness_matrix(robot: CableRobot, poses, tensions_n, free_length_m):
     geo[..., 3:, :3] = sr @ hess
     geo[..., 3:, 3:] = -sr @ h_sr - su @ sr
     geometric = np.einsum("nc,ncij->nij", t, geo)
-    return elastic, 0.5 * (geometric + np.transpose(geometric, (0, 2, 1)))
+    return elastic, 0.5 * (geometric + np.transpose(geometric, (0, 2, 1))), w
 
 
 def pose_jacobian(platform: Platform, poses) -> np.ndarray:
@@ -202,14 +231,13 @@ def platform_modes(robot: CableRobot, poses, tensions_n=None, loss_factor: float
     at rest there); loss_factor η of the ropes (None: machine.cfg's `twin.cable_loss_factor`)."""
     p = as_poses(poses)
     inv = robot.inverse(p, tensions_n=None if tensions_n is None else np.asarray(tensions_n, dtype=float))
-    elastic, geometric = stiffness_matrix(robot, p, inv.tension_n, inv.free_length_m)
+    elastic, geometric, w = _stiffness(robot, _cable_geometry(robot, p), inv.tension_n, inv.free_length_m)
     stiffness = elastic + geometric
     freq, shapes, participation, phi = modal_analysis(robot.machine.platform, p, stiffness)
     lam = np.einsum("nim,nij,njm->nm", phi, stiffness, phi)  # ω² of each mode (< 0: statically unstable)
     eta = robot.machine.twin.cable_loss_factor if loss_factor is None else loss_factor
     # each mode's cable stiffness φᵀ W diag(k_c) Wᵀ φ for per-cable complex stiffnesses k_c (N, 6 modes, 8)
-    u, arm, _ = _cable_geometry(robot, p)
-    wphi = np.einsum("nci,nim->nmc", np.concatenate([u, np.cross(arm, u)], axis=-1), phi) ** 2
+    wphi = np.einsum("nci,nim->nmc", w, phi) ** 2
     k = robot.es_n / inv.free_length_m  # (N, 8)
     lam_geo = lam - np.einsum("nmc,nc->nm", wphi, k)  # the tensions' (lossless) share of ω²
     locked = 0.5 * eta * (lam - lam_geo) / np.maximum(lam, 1e-300)
@@ -241,20 +269,25 @@ class ModeMap:
     the modes at orientation 0 at its position (docs/twin.md, "Modes across the workspace": the error
     at a few degrees). `modes_at` is the exact model at any pose."""
 
-    def __init__(self, robot: CableRobot, axes_m: tuple[np.ndarray, np.ndarray, np.ndarray], table: np.ndarray):
+    def __init__(self, robot: CableRobot, axes_m: tuple[np.ndarray, np.ndarray, np.ndarray], table: np.ndarray,
+                 picks: tuple[np.ndarray, np.ndarray] | None = None):
+        """table (nx, ny, nz, 48) the nodes' values; picks `_cell_picks` of it where already known (the cache)."""
         self.robot = robot
         self.axes_m = tuple(np.asarray(a, dtype=float) for a in axes_m)
         self.shape = tuple(len(a) for a in self.axes_m)
         self._table = table.reshape(-1, table.shape[-1])  # (nodes, 6 + 6 + 36), C order over (x, y, z)
         self._lo = np.array([a[0] for a in self.axes_m])
         self._step = np.array([(a[-1] - a[0]) / max(len(a) - 1, 1) for a in self.axes_m])
-        self._hi_cell = np.array(self.shape) - 2
+        self._hi_cell = np.array(self.shape, dtype=np.intp) - 2
+        self._top = np.array(self.shape, dtype=float) - 1.0  # the last node's index: positions clamp to [0, top]
         self._strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1])
         corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
         self._corners = corners  # (8, 3)
         self._corner_offsets = corners @ self._strides
-        self._cell_strides = np.array([(self.shape[1] - 1) * (self.shape[2] - 1), self.shape[2] - 1, 1])
-        self._cell_modes, self._cell_decided = self._cell_picks()
+        self._cell_strides = np.array([(self.shape[1] - 1) * (self.shape[2] - 1), self.shape[2] - 1, 1],
+                                      dtype=np.intp)
+        self._cell_modes, self._cell_decided = self._cell_picks() if picks is None else picks
+        self._cell_decided_u8 = self._cell_decided.astype(np.uint8)  # as the kernel takes it
 
     def _cell_picks(self) -> tuple[np.ndarray, np.ndarray]:
         """Per grid cell, the mode each axis picks wherever a query falls in it, where that is known in advance:
@@ -289,16 +322,8 @@ class ModeMap:
         """The map over machine.cfg's printing box. tensions: "preload", the distribution the host streams at
         rest (`CableRobot.inverse`, about machine.cfg's `tension.reference` or preload_n, SET_PRELOAD's
         level, N or (8,) N). grid: nodes per axis (int) or (nx, ny, nz), each ≥ 2."""
-        if tensions not in TENSION_CHOICES:
-            raise ValueError(f"ModeMap tensions must be one of {', '.join(TENSION_CHOICES)}, got {tensions!r}")
-        counts = (grid,) * 3 if isinstance(grid, int) else tuple(int(g) for g in grid)
-        if len(counts) != 3 or min(counts) < 2:
-            raise ValueError(f"ModeMap grid must be an int or 3 ints, each at least 2, got {grid!r}")
-        robot = CableRobot(machine)
-        if preload_n is not None:
-            robot.t_ref_n = preload_n
-        lo, hi = printing_box(machine)
-        axes = tuple(np.linspace(lo[i], hi[i], counts[i]) for i in range(3))
+        counts = _grid_counts(tensions, grid)
+        robot, axes = cls._robot_and_axes(machine, counts, preload_n)
         nodes = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         poses = np.zeros((len(nodes), 6))
         poses[:, :3] = nodes
@@ -306,6 +331,43 @@ class ModeMap:
         share = pm.participation / np.maximum(pm.participation.sum(axis=1, keepdims=True), 1e-300)
         table = np.concatenate([pm.freq_hz, pm.damping_ratio, share.reshape(len(poses), 36)], axis=1)
         return cls(robot, axes, table.reshape(counts + (table.shape[1],)))
+
+    @staticmethod
+    def _robot_and_axes(machine: Machine, counts: tuple, preload_n) -> tuple[CableRobot, tuple]:
+        robot = CableRobot(machine)
+        if preload_n is not None:
+            robot.t_ref_n = preload_n
+        lo, hi = printing_box(machine)
+        return robot, tuple(np.linspace(lo[i], hi[i], counts[i]) for i in range(3))
+
+    @classmethod
+    def cached(cls, machine: Machine, *, tensions: str = "preload", grid: int | tuple = DEFAULT_GRID,
+               preload_n: float | np.ndarray | None = None, cache_dir: str | os.PathLike | None = None) -> ModeMap:
+        """`build`'s map, read from the cache if it holds it, else built and written to it (a few ms against ~50).
+
+        The cache is cache_dir, by default `default_cache_dir()` ($XDG_CACHE_HOME or ~/.cache, then
+        cdpr-printer/mode-maps; CDPR_PRINTER_NO_CACHE=1: none). A file is named by the SHA-256 of everything
+        the map is computed from (`cache_key`: the machine's values, the arguments, the model's source text,
+        numpy's version, whether the compiled inverse is loaded), so a changed machine.cfg or program never reads
+        another's map. A file that does not load, fails its zip checksums, holds another key or arrays of
+        another shape is built anew and replaced; one that cannot be written is only not cached. Files are
+        written whole under a temporary name and renamed into place, so a reader never sees half of one."""
+        counts = _grid_counts(tensions, grid)
+        folder = default_cache_dir() if cache_dir is None else Path(cache_dir)
+        try:
+            key = cache_key(machine, tensions, counts, preload_n)
+        except TypeError:  # a value the key cannot spell (not one machine.cfg gives): not cached
+            folder = None
+        if folder is None:
+            return cls.build(machine, tensions=tensions, grid=grid, preload_n=preload_n)
+        path = folder / f"{key}.npz"
+        arrays = _read_cached(path, key, counts)
+        if arrays is not None:
+            robot, axes = cls._robot_and_axes(machine, counts, preload_n)
+            return cls(robot, axes, arrays[0], picks=arrays[1:])
+        mm = cls.build(machine, tensions=tensions, grid=grid, preload_n=preload_n)
+        _write_cached(path, key, mm)
+        return mm
 
     @property
     def lowest_freq_hz(self) -> float:
@@ -317,7 +379,7 @@ class ModeMap:
         """(cell (N, 3) the grid cell of each pose, clamped to the box; w (N, 8) its trilinear weights, corner order
         `_corners`: per corner, frac on the axes where it is the upper node, 1 − frac elsewhere)."""
         p = as_poses(poses)
-        x = np.clip((p[:, :3] - self._lo) / self._step, 0.0, np.array(self.shape) - 1.0)
+        x = np.clip((p[:, :3] - self._lo) / self._step, 0.0, self._top)
         cell = np.minimum(x.astype(np.intp), self._hi_cell)
         hi = x - cell
         lo = 1.0 - hi
@@ -342,8 +404,24 @@ class ModeMap:
     def axis_modes(self, poses) -> tuple[np.ndarray, np.ndarray]:
         """poses (N, 6) platform poses m/rad -> (freq_hz (N, 6), damping_ratio (N, 6)): for each platform axis
         x y z a b c the mode an acceleration along it excites most, its frequency and damping there. Where a
-        pose's cell decides every pick (`_cell_picks`) only the picked modes' values are interpolated: the same
-        floats as `interpolate` and the argmax over its shares give (`axis_modes_reference`)."""
+        pose's cell decides every pick (`_cell_picks`) only the picked modes' values are interpolated, by the
+        compiled loop (model/modes_kernel.pyx) where it was built, else by `_axis_modes_numpy`; elsewhere the
+        plain way (`axis_modes_reference`), whose values both give to rounding."""
+        if _kernel is None or not _use_kernel:
+            return self._axis_modes_numpy(poses)
+        p = np.ascontiguousarray(as_poses(poses), dtype=float)
+        v = np.empty((len(p), 12))
+        undecided = np.zeros(len(p), dtype=np.uint8)
+        if _kernel.axis_modes(p, self._lo, self._step, self._top, self._hi_cell, self._cell_strides,
+                              self._cell_modes, self._cell_decided_u8, v, undecided):
+            open_ = undecided.view(bool)
+            f, z = self.axis_modes_reference(p[open_])
+            v[open_, :6], v[open_, 6:] = f, z
+        return v[:, :6], v[:, 6:]
+
+    def _axis_modes_numpy(self, poses) -> tuple[np.ndarray, np.ndarray]:
+        """`axis_modes` in numpy (where the kernel was not built): the decided cells' 12 values by one gather and
+        one contraction; the same floats as `axis_modes_reference` gives there."""
         cell, w = self._cells(poses)
         index = cell @ self._cell_strides
         v = np.einsum("nc,ncv->nv", w, self._cell_modes[index])  # (N, 12)
@@ -372,3 +450,118 @@ class ModeMap:
         shapes (6, 6): row n is mode n in pose coordinates x y z a b c, largest |entry| 1)."""
         pm = platform_modes(self.robot, np.asarray(pose, dtype=float)[None, :])
         return pm.freq_hz[0], pm.damping_ratio[0], pm.shapes[0]
+
+
+def _grid_counts(tensions: str, grid) -> tuple[int, int, int]:
+    """`ModeMap.build`'s arguments checked: the nodes per axis (nx, ny, nz)."""
+    if tensions not in TENSION_CHOICES:
+        raise ValueError(f"ModeMap tensions must be one of {', '.join(TENSION_CHOICES)}, got {tensions!r}")
+    counts = (grid,) * 3 if isinstance(grid, int) else tuple(int(g) for g in grid)
+    if len(counts) != 3 or min(counts) < 2:
+        raise ValueError(f"ModeMap grid must be an int or 3 ints, each at least 2, got {grid!r}")
+    return counts
+
+
+def default_cache_dir() -> Path | None:
+    """Where `ModeMap.cached` keeps its maps: $XDG_CACHE_HOME (else ~/.cache)/cdpr-printer/mode-maps; None where
+    CDPR_PRINTER_NO_CACHE is set."""
+    if os.environ.get("CDPR_PRINTER_NO_CACHE"):
+        return None
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "cdpr-printer" / "mode-maps"
+
+
+def cache_key(machine: Machine, tensions: str, counts: tuple, preload_n) -> str:
+    """The SHA-256 (hex) of everything `ModeMap.build(machine, tensions=…, grid=counts, preload_n=…)` is computed
+    from: every value of the machine (but its file name and its parsed YAML, which the model does not read),
+    the arguments, the text of the modules that compute it (`_SOURCES`), numpy's version and whether the
+    compiled inverse chain is loaded (then `CableRobot.inverse` runs it, ~1e-10 from the numpy path; `check`
+    and `print` build the map before it loads). TypeError for a value it cannot spell."""
+    from cdpr_printer.model import kernel
+
+    h = hashlib.sha256()
+    h.update(f"format {CACHE_FORMAT}; numpy {np.__version__}; jit {kernel.loaded()}\n".encode())
+    h.update(f"tensions {tensions!r}; grid {counts!r}; preload ".encode())
+    _spell(preload_n, h)
+    values = {f.name: getattr(machine, f.name) for f in dataclasses.fields(machine) if f.name not in ("source", "raw")}
+    _spell(values, h)
+    root = Path(__file__).resolve().parent.parent
+    for pattern in _SOURCES:
+        for source in sorted(root.glob(pattern)):
+            h.update(source.relative_to(root).as_posix().encode() + b"\0" + source.read_bytes())
+    return h.hexdigest()
+
+
+def _spell(value, h) -> None:
+    """Feed value to the hash h unambiguously: dataclasses by field, dicts by sorted key, arrays by dtype, shape
+    and bytes, floats exactly (hex)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        h.update(f"<{type(value).__name__}".encode())
+        for f in dataclasses.fields(value):
+            h.update(f" {f.name}=".encode())
+            _spell(getattr(value, f.name), h)
+        h.update(b">")
+    elif isinstance(value, dict):
+        h.update(b"{")
+        for k in sorted(value, key=repr):
+            _spell(k, h)
+            h.update(b":")
+            _spell(value[k], h)
+        h.update(b"}")
+    elif isinstance(value, (list, tuple)):
+        h.update(b"[" if isinstance(value, list) else b"(")
+        for v in value:
+            _spell(v, h)
+            h.update(b",")
+        h.update(b"]")
+    elif isinstance(value, (np.ndarray, np.generic)):
+        a = np.ascontiguousarray(value)
+        if a.dtype.hasobject:
+            raise TypeError("an object array")
+        h.update(f"array {a.dtype.str} {a.shape} ".encode() + a.tobytes())
+    elif isinstance(value, float):
+        h.update(f"f{value.hex()}".encode())
+    elif value is None or isinstance(value, (bool, int, str)):
+        h.update(f"{type(value).__name__} {value!r}".encode())
+    else:
+        raise TypeError(f"cannot spell a {type(value).__name__} for the mode map's cache key")
+
+
+def _read_cached(path: Path, key: str, counts: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(table, cell_modes, cell_decided) of the cache file at path if it is whole and holds the map of key on a
+    grid of counts; None for anything else (missing, unreadable, truncated, another key or shape)."""
+    cells = (counts[0] - 1) * (counts[1] - 1) * (counts[2] - 1)
+    try:
+        with np.load(path, allow_pickle=False) as f:  # reading a member whole checks its CRC-32
+            if str(f["key"]) != key:
+                return None
+            table, cell_modes, decided = f["table"], f["cell_modes"], f["cell_decided"]
+    except Exception:  # noqa: BLE001 - whatever is wrong with the file, the map is built anew
+        return None
+    ok = (table.dtype == np.float64 and table.shape == counts + (48,) and np.isfinite(table).all()
+          and cell_modes.dtype == np.float64 and cell_modes.shape == (cells, 8, 12)
+          and decided.dtype == np.bool_ and decided.shape == (cells,))
+    return (table, np.ascontiguousarray(cell_modes), decided) if ok else None
+
+
+def _write_cached(path: Path, key: str, mm: ModeMap) -> None:
+    """Write mm under path whole (a temporary file renamed over it), then drop all but the CACHE_ENTRIES most
+    recent files; a cache that cannot be written is left as it is."""
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=".tmp-", suffix=".npz", delete=False) as f:
+            tmp = f.name
+            np.savez(f, key=np.array(key), table=mm._table.reshape(mm.shape + (-1,)), cell_modes=mm._cell_modes,
+                     cell_decided=mm._cell_decided)
+        os.replace(tmp, path)
+        tmp = None
+        entries = sorted(path.parent.glob("*.npz"), key=lambda p: p.stat().st_mtime, reverse=True)
+        for old in entries[CACHE_ENTRIES:]:
+            old.unlink(missing_ok=True)
+    except OSError:
+        pass
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
