@@ -46,7 +46,8 @@ def test_the_cases_are_machine_cfg_edits_the_loader_checks():
     text = (ROOT / "machine.cfg").read_text()
     a, _ = bench.case_machine(text, "machine.cfg", "optim", "a", "mzv", 12.0, 0.1)
     b, note = bench.case_machine(text, "machine.cfg", "optim", "b", "mzv", 12.0, 0.1)
-    assert a.motion.max_jerk_m_s3 == pytest.approx(50.0)  # machine.cfg's 50 000 mm/s³
+    assert a.motion.max_jerk_m_s3 == pytest.approx(50.0)  # issue 17's 50 000 mm/s³, whatever machine.cfg says
+    assert a.input_shaper.kind == "none"
     # no jerk limit: `none` where the loader knows it (its representation is the shaper branch's), else the
     # 10⁹ mm/s³ fallback, which the note names
     if "1e+09" in note:
@@ -63,3 +64,17 @@ def test_max_rounding_goes_to_case_d_only():
     d, _ = bench.case_machine(text, "machine.cfg", "optim", "d", "mzv", 12.0, 0.1, max_rounding_um=2.5)
     assert d.input_shaper.max_rounding_m == pytest.approx(2.5e-6) and d.input_shaper.freq_hz is None
     assert c.input_shaper.max_rounding_m is None
+
+
+def test_the_cases_do_not_take_machine_cfgs_shaper():
+    # machine.cfg ships case d compensated and limited; the bench's cases set compensate and max_rounding
+    # themselves, so (c) and (d) are what their flags say on any machine.cfg
+    text = (ROOT / "machine.cfg").read_text()
+    assert "max_jerk: none" in text and "compensate: true" in text  # the shipped default this test is about
+    for case in "cd":
+        plain, _ = bench.case_machine(text, "machine.cfg", "optim", case, "mzv", 12.0, 0.1)
+        comp, _ = bench.case_machine(text, "machine.cfg", "optim", case, "mzv", 12.0, 0.1, compensate=True)
+        assert plain.input_shaper.kind == "mzv" and not plain.input_shaper.compensate
+        assert plain.input_shaper.max_rounding_m is None
+        assert comp.input_shaper.compensate and comp.input_shaper.max_rounding_m is None
+        assert plain.motion.max_jerk_m_s3 != pytest.approx(50.0)

@@ -10,18 +10,22 @@ Each run goes through the real print host on the digital twin (`twin.simulate.si
 the nominal twin, for each platform, target and case. The cases are machine.cfg edited in memory
 (`config.writer.update_text`, so the loader checks them as it checks the file):
 
-  a  today's jerk limit (machine.cfg's motion.max_jerk), no shaper (input_shaper.type none)
+  a  the jerk limit of 50 000 mm/s³ (machine.cfg's motion.max_jerk before the shaper became its default), no
+     shaper (input_shaper.type none)
   b  no jerk limit (motion.max_jerk: none), no shaper
-  c  no jerk limit, a fixed-frequency shaper: input_shaper {type: SHAPER, frequency: F, damping_ratio: ZETA},
-     F = the platform's lowest mode at the box centre (the twin's `modal_frequencies` at rest there with the
-     model's tensions) unless --fixed-hz names one
+  c  no jerk limit, a fixed-frequency shaper: input_shaper {type: SHAPER, frequency: F, damping_ratio: ZETA,
+     max_rounding: none}, F = the platform's lowest mode at the box centre (the twin's `modal_frequencies` at
+     rest there with the model's tensions) unless --fixed-hz names one
   d  no jerk limit, the pose-following shaper: input_shaper {type: SHAPER, frequency: follow,
-     damping_ratio: follow}
+     damping_ratio: follow, max_rounding: none}
 
---compensate: cases c and d with `input_shaper.compensate: true` (the smoothing-compensated shaper).
---max-rounding UM: case d with `input_shaper.max_rounding: UM` (the shaper's rounding limit, µm; without it
-case d has machine.cfg's); the strength α it chose (its mean and the share of samples below 1, from the planner
-and the shaper alone on the same cut) is listed after the run.
+Every case sets each of these keys itself, so a case is the same whatever machine.cfg's own shaper and jerk
+limit are (machine.cfg's default is case d with --compensate --max-rounding 0.5).
+--compensate: cases c and d with `input_shaper.compensate: true` (the smoothing-compensated shaper; without it
+false).
+--max-rounding UM: case d with `input_shaper.max_rounding: UM` (the shaper's rounding limit, µm); the strength α
+it chose (its mean and the share of samples below 1, from the planner and the shaper alone on the same cut) is
+listed after the run.
 A case whose configuration the loader refuses (before the shaper is merged: c and d) is reported as
 "not available: <the loader's message>" and the others go on. Where `max_jerk: none` is refused, b–d run with
 max_jerk 1e9 mm/s³ (no limit in practice: a 2000 mm/s² ramp in 2 µs) and say so.
@@ -77,6 +81,7 @@ DISC = ROOT / "gcode" / "disc_short.gcode"
 CASES = {"a": "jerk limit, no shaper", "b": "no jerk limit, no shaper", "c": "fixed-frequency shaper",
          "d": "pose-following shaper"}
 NO_JERK_FALLBACK_MM_S3 = 1e9
+JERK_LIMIT_MM_S3 = 50000  # case a: issue 17's "today's jerk limit"
 CIRCLE_RADIUS_MM, CIRCLE_Z_MM, CIRCLE_F_MM_MIN = 100.0, 100.0, 6000.0
 SETTLE_S = 1.0  # circle: the hold before (the approach's ringing dies out) and after (the stop's is measured)
 TIME_TOLERANCE = 0.02  # item 4: (d)'s print time within 2 % of (b)'s
@@ -120,11 +125,11 @@ def case_attempts(case: str, shaper: str, fixed_hz: float, damping: float,
     else:
         shaping = [{"input_shaper.type": shaper, "input_shaper.frequency": "follow",
                     "input_shaper.damping_ratio": "follow"}]
-    if compensate and case in "cd":
-        shaping = [{**sh, "input_shaper.compensate": True} for sh in shaping]
-    if max_rounding_um is not None and case == "d":
-        shaping = [{**sh, "input_shaper.max_rounding": max_rounding_um} for sh in shaping]
-    jerks = [({}, "")] if case == "a" else [
+    if case in "cd":
+        rounding = max_rounding_um if max_rounding_um is not None and case == "d" else "none"
+        shaping = [{**sh, "input_shaper.compensate": bool(compensate), "input_shaper.max_rounding": rounding}
+                   for sh in shaping]
+    jerks = [({"motion.max_jerk": JERK_LIMIT_MM_S3}, "")] if case == "a" else [
         ({"motion.max_jerk": "none"}, ""),
         ({"motion.max_jerk": NO_JERK_FALLBACK_MM_S3}, f"max_jerk {NO_JERK_FALLBACK_MM_S3:g} mm/s³ for none")]
     out = []
@@ -275,7 +280,7 @@ def main(argv=None) -> int:
     ap.add_argument("--damping", type=float, default=0.1, help="case c's damping ratio (default 0.1)")
     ap.add_argument("--compensate", action="store_true", help="cases c and d smoothing-compensated")
     ap.add_argument("--max-rounding", type=float, default=None, metavar="UM",
-                    help="case d with input_shaper.max_rounding UM (µm; default: machine.cfg's)")
+                    help="case d with input_shaper.max_rounding UM (µm; default: none)")
     ap.add_argument("--quick", action="store_true", help="the circle and the disc's first layer")
     ap.add_argument("--config", default=str(ROOT / "machine.cfg"))
     ap.add_argument("--json", metavar="FILE", help="write the rows and the checks as JSON")
