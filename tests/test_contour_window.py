@@ -100,12 +100,14 @@ def staircase_gcode(steps: int = 5, step_mm: float = 5.0) -> str:
 
 
 def run_spied(tmp_path, monkeypatch, **shaper):
-    """A staircase through the host on init_x with machine.cfg's MZV following the modes, its rounding limited to
-    3 µm and `shaper` on top; the run and the arguments `simulate` gave `contour_errors` for the contour error."""
+    """A staircase through the host on init_x with the MZV following the modes, uncompensated, its rounding
+    limited to 3 µm and `shaper` on top (each key set here, not machine.cfg's); the run and the arguments
+    `simulate` gave `contour_errors` for the contour error."""
     path = tmp_path / "stairs.gcode"
     path.write_text(staircase_gcode())
     upd = {"motion.max_jerk": "none", "input_shaper.type": "mzv", "input_shaper.frequency": "follow",
-           "input_shaper.damping_ratio": "follow", "input_shaper.max_rounding": 3, **shaper}
+           "input_shaper.damping_ratio": "follow", "input_shaper.compensate": False,
+           "input_shaper.max_rounding": 3, **shaper}
     m = parse_machine(update_text((ROOT / "machine.cfg").read_text(), upd, "m.cfg"), "m.cfg", "init_x")
     calls = []
     real = simulate.contour_errors

@@ -431,18 +431,28 @@ def test_no_jerk_limit_plans_trapezoids_that_are_faster():
 def test_input_shaper_options_and_their_errors():
     text = (ROOT / "machine.cfg").read_text()
     m = parse_machine(text, "machine.cfg")
-    assert m.input_shaper.kind == "none"
-    cfg = re.sub(r"\n  type: none", "\n  type: ei", text)
-    cfg = re.sub(r"\n  frequency: 40", "\n  frequency: [30, 31, 32, 10, 11, 12]", cfg)
-    cfg = re.sub(r"\n  damping_ratio: 0.1", "\n  damping_ratio: follow", cfg)
+    # the shipped default (issue 17): MZV following the modes, compensated, rounding ≤ 0.5 µm, no jerk limit
+    assert m.input_shaper == InputShaperConfig("mzv", None, None, compensate=True, max_rounding_m=0.5e-6)
+    assert m.motion.max_jerk_m_s3 == math.inf
+    cfg = re.sub(r"\n  type: mzv", "\n  type: ei", text)
+    cfg = re.sub(r"\n  frequency: follow", "\n  frequency: [30, 31, 32, 10, 11, 12]", cfg)
+    cfg = re.sub(r"\n  damping_ratio: follow", "\n  damping_ratio: 0.1", cfg)
+    cfg = re.sub(r"\n  compensate: true", "\n  compensate: false", cfg)
+    cfg = re.sub(r"\n  max_rounding: 0.5", "\n  max_rounding: none", cfg)
     m = parse_machine(cfg, "machine.cfg")
-    assert m.input_shaper == InputShaperConfig("ei", (30.0, 31.0, 32.0, 10.0, 11.0, 12.0), None)
-    line = text[:text.index("\n  frequency: 40")].count("\n") + 2
+    assert m.input_shaper == InputShaperConfig("ei", (30.0, 31.0, 32.0, 10.0, 11.0, 12.0), (0.1,) * 6)
+    line = text[:text.index("\n  frequency: follow")].count("\n") + 2
     with pytest.raises(ConfigError, match=rf"^machine.cfg:{line}: input_shaper.frequency: .* got 0.5$"):
-        parse_machine(text.replace("\n  frequency: 40", "\n  frequency: 0.5"), "machine.cfg")
+        parse_machine(text.replace("\n  frequency: follow", "\n  frequency: 0.5"), "machine.cfg")
     with pytest.raises(ConfigError, match=r"input_shaper.type: expected one of none, zv, mzv, ei, got 'zx'"):
-        parse_machine(text.replace("\n  type: none", "\n  type: zx"), "machine.cfg")
-    assert parse_machine(text.replace("max_jerk: 50000", "max_jerk: none"), "m.cfg").motion.max_jerk_m_s3 == math.inf
+        parse_machine(text.replace("\n  type: mzv", "\n  type: zx"), "machine.cfg")
+    jerk = parse_machine(text.replace("max_jerk: none", "max_jerk: 50000"), "m.cfg").motion.max_jerk_m_s3
+    assert jerk == pytest.approx(50.0)  # 50 000 mm/s³
+
+
+def unshaped(machine):
+    """machine without its input shaper (machine.cfg ships one): the plain stream a shaped one is compared with."""
+    return dataclasses.replace(machine, input_shaper=InputShaperConfig("none"))
 
 
 def _host(tmp_path, kind="none"):
@@ -553,7 +563,7 @@ def test_check_verifies_the_shaped_poses(tmp_path):
     from cdpr_printer.host.preflight import check_file
 
     gcode = square_layers(tmp_path / "sq.gcode", layers=1)
-    plain = check_file(MACHINE, gcode)
+    plain = check_file(unshaped(MACHINE), gcode)
     shaped_machine = dataclasses.replace(MACHINE, input_shaper=InputShaperConfig("ei", (20.0,) * 6, (0.1,) * 6))
     shaped = check_file(shaped_machine, gcode)
     tail_samples = shaped.samples - plain.samples
@@ -575,10 +585,11 @@ def test_plan_counts_the_shapers_tails_as_check_does_and_takes_set_input_shaper(
     shaped.write_text(plain.read_text().replace("G21\n", "G21\nSET_INPUT_SHAPER SHAPER_TYPE=mzv SHAPER_FREQ_X=20 "
                                                         "SHAPER_FREQ_Y=20 SHAPER_FREQ_Z=20\n", 1))
     zv = dataclasses.replace(MACHINE, input_shaper=InputShaperConfig("zv", (30.0,) * 6, (0.1,) * 6))
-    unshaped = plan_file(plain, MACHINE).print_time_s
-    for machine, path in ((MACHINE, shaped), (zv, plain)):
+    none = unshaped(MACHINE)
+    unshaped_s = plan_file(plain, none).print_time_s
+    for machine, path in ((none, shaped), (zv, plain), (MACHINE, plain)):  # MACHINE: machine.cfg's own shaper
         planned, checked = plan_file(path, machine).print_time_s, check_file(machine, path).print_time_s
-        assert planned >= unshaped + 0.02  # at least the tail at the end: ZV at 30 Hz 24 ms, MZV at 20 Hz 44 ms
+        assert planned >= unshaped_s + 0.02  # at least the tail at the end: ZV at 30 Hz 24 ms, MZV at 20 Hz 44 ms
         assert planned == pytest.approx(checked, abs=1e-9)
 
 
@@ -592,7 +603,7 @@ def test_check_follows_set_input_shaper_in_the_file(tmp_path):
     shaped = tmp_path / "shaped.gcode"
     shaped.write_text(text.replace("G21\n", "G21\nSET_INPUT_SHAPER SHAPER_TYPE=zv SHAPER_FREQ_X=25 SHAPER_FREQ_Y=25 "
                                             "SHAPER_FREQ_Z=25\n", 1))
-    a, b = check_file(MACHINE, plain), check_file(MACHINE, shaped)
+    a, b = check_file(unshaped(MACHINE), plain), check_file(unshaped(MACHINE), shaped)
     assert b.samples > a.samples and b.violations == []
     bad = tmp_path / "bad.gcode"
     bad.write_text(text.replace("G21\n", "G21\nSET_INPUT_SHAPER SHAPER_FREQ_X=-1\n", 1))

@@ -148,12 +148,12 @@ def test_compensate_in_machine_cfg_and_set_input_shaper(tmp_path):
     from cdpr_printer.errors import ConfigError, GCodeError
 
     text = (ROOT / "machine.cfg").read_text()
-    assert parse_machine(text, "machine.cfg").input_shaper.compensate is False
-    on = text.replace("\n  compensate: false", "\n  compensate: true")
-    assert parse_machine(on, "machine.cfg").input_shaper.compensate is True
-    line = text[:text.index("\n  compensate: false")].count("\n") + 2
+    assert parse_machine(text, "machine.cfg").input_shaper.compensate is True  # the shipped default
+    off = text.replace("\n  compensate: true", "\n  compensate: false")
+    assert parse_machine(off, "machine.cfg").input_shaper.compensate is False
+    line = text[:text.index("\n  compensate: true")].count("\n") + 2
     with pytest.raises(ConfigError, match=rf"^machine.cfg:{line}: input_shaper.compensate: .*'often'"):
-        parse_machine(text.replace("\n  compensate: false", "\n  compensate: often"), "machine.cfg")
+        parse_machine(text.replace("\n  compensate: true", "\n  compensate: often"), "machine.cfg")
     h = _host(tmp_path, "mzv")
     said = []
     h.respond_fn = said.append

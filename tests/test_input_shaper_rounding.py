@@ -283,7 +283,8 @@ def test_on_the_twin_u_turns_with_the_limit_vibrate_less_than_unshaped_and_than_
     path.write_text(infill_gcode(8))
     text = (ROOT / "machine.cfg").read_text()
     follow = {"motion.max_jerk": "none", "input_shaper.type": "mzv", "input_shaper.frequency": "follow",
-              "input_shaper.damping_ratio": "follow"}
+              "input_shaper.damping_ratio": "follow", "input_shaper.compensate": False,
+              "input_shaper.max_rounding": "none"}  # each key set: not machine.cfg's compensated, limited shaper
     got = {}
     for name, upd in (("none", {"motion.max_jerk": "none", "input_shaper.type": "none"}), ("full", follow),
                       ("limited", {**follow, "input_shaper.max_rounding": 3})):

@@ -237,9 +237,12 @@ def test_simulate_streams_the_targets_print_streams_for_a_bundled_file(tmp_path,
     n = int(round(5.0 / machine.bus.period_s))
     assert len(printed) > n and len(simulated) > n
     np.testing.assert_array_equal(t_print[:n], t_sim[:n])  # the same samples, in the same order
-    # it retracted (`G1 E-.8`: no advance on a retract) and extruded: the extruder targets were compared too
+    # it retracted (`G1 E-.8`: no advance on a retract) and extruded: the extruder targets were compared too.
+    # machine.cfg's compensated shaper carries E a little past the retract (F's negative impulses: 0.09 %;
+    # unshaped or uncompensated the least E is the retract to 1e-6)
     retract_rad = -0.8e-3 / machine.extruder.rotation_distance_m * 2 * np.pi
-    assert simulated[:n, 8].min() == pytest.approx(retract_rad, rel=1e-6) and simulated[:n, 8].max() > 0.5
+    assert 1.01 * retract_rad < simulated[:n, 8].min() <= retract_rad * (1 - 1e-6)
+    assert simulated[:n, 8].max() > 0.5
     # the encoders read the start pose to ~1e-6 rad (holding error, quantisation): the first targets differ
     # by that much at most, and the plan from there is the same
     np.testing.assert_allclose(simulated[:n], printed[:n], rtol=0, atol=2e-5)
