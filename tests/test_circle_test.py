@@ -27,6 +27,7 @@ from cdpr_printer.twin.circle import (
     circle_block,
     circle_path,
     controller_machine,
+    details,
     format_table,
     quintic,
     run_circle,
@@ -201,6 +202,8 @@ def test_circle_test_streams_the_circle_through_the_configured_shaper_and_ends_o
     assert np.ptp(shaped.commanded_poses[-2:], axis=0).max() == 0.0
     assert len(shaped.commanded_poses) - len(plain.commanded_poses) >= math.ceil(half_td / period)
     assert shaped.table()["shaper"]["type"] == "zv" and plain.table()["shaper"]["type"] == "none"
+    assert shaped.table()["shaper"]["compensate"] is False and shaped.table()["shaper"]["max_rounding_um"] is None
+    assert "input shaper zv 20 Hz: every axis delayed" in details(shaped) and "compensated" not in details(shaped)
 
 
 def test_a_shaped_circle_is_late_by_the_shapers_centroid_and_rounder_by_its_averaging(unshaped_and_zv):

@@ -78,6 +78,10 @@ def test_circle_test_calibrate_meets_issue_15s_target_where_the_uncalibrated_run
     assert block["poses"] >= 20 and block["residual_rms_um"] < 10
     assert abs(block["errors_vs_twin"]["es_percent"]["after"]) < abs(block["errors_vs_twin"]["es_percent"]["before"])
     json.dumps(cal, allow_nan=False)
+    # the circles ran through machine.cfg's shaper (the shipped one is compensated and limited), and say so
+    sh, cfg = cal["shaper"], m.input_shaper
+    assert (sh["type"], sh["compensate"]) == (cfg.kind, cfg.compensate)
+    assert sh["max_rounding_um"] == (None if cfg.max_rounding_m is None else pytest.approx(cfg.max_rounding_m * 1e6))
 
 
 def test_calibrate_twin_writes_a_config_that_loads_and_refuses_an_implausible_pulley(tmp_path, capsys):

@@ -376,10 +376,12 @@ def run_circle(machine: Machine, spec: CircleSpec = CircleSpec()) -> CircleRun:
 
 def shaper_report(host: Host) -> dict:
     """The host's input shaper as the run used it: type, frequencies (Hz) and damping ratios per axis (None
-    where they follow the modes), and the common delay of every axis (ms)."""
+    where they follow the modes), whether it is smoothing-compensated, its rounding limit (µm, None: full
+    shaping) and the common delay of every axis (ms)."""
     st = host.shaping.settings
     return {"type": st.kind, "freq_hz": None if st.follow_freq else list(st.freq_hz),
-            "damping_ratio": None if st.follow_damping else list(st.damping),
+            "damping_ratio": None if st.follow_damping else list(st.damping), "compensate": st.compensate,
+            "max_rounding_um": None if st.max_rounding_m is None else round(st.max_rounding_m * 1e6, 6),
             "delay_ms": host.shaper.delay_s * 1e3}
 
 
@@ -436,5 +438,9 @@ def _shaper_details(t: dict) -> str:
         return ""
     r = t["shaped_radial_um"]
     f = shaper_frequencies(sh["freq_hz"], "following the modes")
+    if sh["compensate"]:
+        f += ", smoothing compensated"
+    if sh["max_rounding_um"] is not None:
+        f += f", rounding limited to {sh['max_rounding_um']:g} µm"
     return (f"\n  input shaper {sh['type']} {f}: every axis delayed {sh['delay_ms']:.2f} ms; "
             f"the shaped command's own radial error {r['min']:.1f}..{r['max']:.1f} µm")
