@@ -397,7 +397,7 @@ def test_the_input_shaper_object_reports_klippers_fields_for_six_axes_and_follow
         assert {st0[f"shaper_type_{a}"] for a in axes} == {"none"} and st0["delay"] == 0.0
         assert [st0[f"shaper_freq_{a}"] for a in axes] == [40.0] * 6
         assert [st0[f"damping_ratio_{a}"] for a in axes] == [0.1] * 6
-        assert st0["follow_freq"] is False and st0["follow_damping"] is False
+        assert st0["follow_freq"] is False and st0["follow_damping"] is False and st0["compensate"] is False
         n = len(c.received)
         c.call(2, "gcode/script", {"script": "SET_INPUT_SHAPER SHAPER_TYPE=zv SHAPER_FREQ_X=30 DAMPING_RATIO_B=0.2"})
         upd = c.wait(lambda m: m.get("method") == "process_status_update"
@@ -411,9 +411,9 @@ def test_the_input_shaper_object_reports_klippers_fields_for_six_axes_and_follow
         # (at b, 40 Hz with ζ = 0.2: 0.3396·12.76 ms = 4.33 ms against x's 0.4217·16.75 ms = 7.06 ms)
         k = math.exp(-0.1 * math.pi / math.sqrt(1 - 0.01))
         assert st1["delay"] == pytest.approx(k / (1 + k) * 0.5 / (30 * math.sqrt(1 - 0.01)), rel=1e-9)
-        c.call(4, "gcode/script", {"script": "SET_INPUT_SHAPER SHAPER_TYPE=mzv FOLLOW=1"})
+        c.call(4, "gcode/script", {"script": "SET_INPUT_SHAPER SHAPER_TYPE=mzv FOLLOW=1 COMPENSATE=1"})
         st2 = c.call(5, "objects/query", {"objects": {"input_shaper": None}})["result"]["status"]["input_shaper"]
-        assert st2["follow_freq"] is True and st2["follow_damping"] is True
+        assert st2["follow_freq"] is True and st2["follow_damping"] is True and st2["compensate"] is True
         # the modes at the pose (the twin finds 9–48 Hz over the box), not the fixed values, and above the floor
         freqs = [st2[f"shaper_freq_{a}"] for a in axes]
         assert all(5.0 <= f <= 60.0 for f in freqs) and 30.0 not in freqs and len(set(freqs)) > 1
@@ -422,8 +422,8 @@ def test_the_input_shaper_object_reports_klippers_fields_for_six_axes_and_follow
         st3 = c.call(7, "objects/query", {"objects": {"input_shaper": None}})["result"]["status"]["input_shaper"]
         assert st3 == st2  # a refused command changes nothing
     finally:
-        c.call(8, "gcode/script", {"script": "SET_INPUT_SHAPER SHAPER_TYPE=none FOLLOW=0 SHAPER_FREQ_X=40 "
-                                              "DAMPING_RATIO_B=0.1"})
+        c.call(8, "gcode/script", {"script": "SET_INPUT_SHAPER SHAPER_TYPE=none FOLLOW=0 COMPENSATE=0 "
+                                              "SHAPER_FREQ_X=40 DAMPING_RATIO_B=0.1"})
         c.close()
 
 

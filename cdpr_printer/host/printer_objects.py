@@ -238,6 +238,7 @@ class PrinterObjects:
                 float(shaper.freq_hz[i])
             settings["input_shaper"][f"damping_ratio_{axis}"] = "follow" if shaper.damping is None else \
                 float(shaper.damping[i])
+        settings["input_shaper"]["compensate"] = shaper.compensate
         settings["input_shaper"]["max_rounding"] = "none" if shaper.max_rounding_m is None else \
             shaper.max_rounding_m / UM
         for i, axis in enumerate("xyz"):
@@ -320,7 +321,8 @@ class PrinterObjects:
             out[f"shaper_freq_{a}"] = None if freq is None else _finite(freq[i])
             out[f"damping_ratio_{a}"] = None if damping is None else _finite(damping[i])
         out.update({"shaper_type": st.kind, "follow_freq": bool(st.follow_freq),
-                    "follow_damping": bool(st.follow_damping), "delay": _finite(host.shaper.delay_s),
+                    "follow_damping": bool(st.follow_damping), "compensate": bool(st.compensate),
+                    "delay": _finite(host.shaper.delay_s),
                     "max_rounding": None if st.max_rounding_m is None else _finite(st.max_rounding_m / UM)})
         return out
 
