@@ -471,16 +471,20 @@ class InputShaper:
     def _delayed(self, buf: SetpointBlock, h: int, table: np.ndarray) -> SetpointBlock:
         """Rows h.. of buf delayed by the shaped stream's delay (d, 2d compensated): the plan where the shaper
         would put it if it did not round it (poses, velocities and E; the rest as in buf). From buf's
-        `_fields_table`, one gather of each end."""
+        `_fields_table`: compiled where the kernel was built, else one gather of each end (the same floats)."""
         length = len(buf)
-        pos = np.clip(np.arange(h, length) - self._shaped_delay_s / self.period_s, 0.0, length - 1)
-        i0 = np.floor(pos).astype(np.int64)
-        frac = pos - i0
-        a = table[i0]
-        y = table[i0 + 1]
-        y -= a
-        y *= frac[:, None]
-        y += a
+        if _kernel is not None and _use_kernel:
+            y = np.empty((length - h, 14))
+            _kernel.delayed_rows(table, h, self._shaped_delay_s / self.period_s, y)
+        else:
+            pos = np.clip(np.arange(h, length) - self._shaped_delay_s / self.period_s, 0.0, length - 1)
+            i0 = np.floor(pos).astype(np.int64)
+            frac = pos - i0
+            a = table[i0]
+            y = table[i0 + 1]
+            y -= a
+            y *= frac[:, None]
+            y += a
         out = buf.rows(slice(h, None))
         out.poses, out.velocities, out.e_m, out.e_velocity_m_s = y[:, :6], y[:, 6:12], y[:, 12], y[:, 13]
         return out
@@ -492,6 +496,9 @@ class InputShaper:
             return self._shape_numpy(buf, h)
         length = len(buf)
         n = length - h
+        # the axes that move anywhere in the buffer; the kernel skips the others (their output is their input)
+        active = np.empty(6, dtype=np.uint8)
+        _kernel.moving_axes(table, active)
         if self._fixed_s is not None:
             amps = np.ascontiguousarray(np.broadcast_to(self._fixed_s[0], (n,) + self._fixed_s[0].shape[1:]))
             times = np.ascontiguousarray(np.broadcast_to(self._fixed_s[1], amps.shape))
@@ -500,12 +507,14 @@ class InputShaper:
             amps, times = np.empty((n, 6, _IMPULSES[self.kind])), np.empty((n, 6, _IMPULSES[self.kind]))
             grid, ei_a, ei_t = _ei_table() if self.kind == "ei" else _NO_TABLE
             _kernel.centred_impulses(_KIND_CODE[self.kind], np.ascontiguousarray(f, dtype=float),
-                                     np.ascontiguousarray(z, dtype=float), self._d_s, grid, ei_a, ei_t, amps, times)
+                                     np.ascontiguousarray(z, dtype=float), self._d_s, grid, ei_a, ei_t, active,
+                                     amps, times)
         w = np.empty((n, 3))
         _kernel.e_weights(np.ascontiguousarray(buf.velocities[:, :3]), h, times, self.compensate, self._d_s,
                           self.period_s, w)
         moved, centroid = np.empty((n, 14)), np.empty(n)
-        _kernel.shape_taps(table, h, amps, times, w, self.period_s, self.compensate, self._d_s, moved, centroid)
+        _kernel.shape_taps(table, h, amps, times, w, self.period_s, self.compensate, self._d_s, active, moved,
+                           centroid)
         return self._shaped_rows(buf, h, moved[:, :6], moved[:, 6:12], moved[:, 12], moved[:, 13], centroid)
 
     def _shaped_rows(self, buf: SetpointBlock, h: int, poses, velocities, e_m, e_rate, centroid) -> SetpointBlock:
