@@ -17,14 +17,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from machines import held_twin, machine_dict, machine_text, make_machine
 
+import cdpr_printer.model.mode_cache as mode_cache
 import cdpr_printer.model.modes as modes
 from cdpr_printer.config.loader import parse_machine
 from cdpr_printer.config.machine import Platform
 from cdpr_printer.model import kernel
+from cdpr_printer.model.mode_cache import cache_key, default_cache_dir
 from cdpr_printer.model.modes import (
     ModeMap,
-    cache_key,
-    default_cache_dir,
     modal_analysis,
     platform_modes,
     pose_jacobian,
@@ -428,7 +428,7 @@ def test_the_cache_key_follows_every_input_and_is_the_same_in_another_process(tm
         others.add(cache_key(m, "preload", (13, 13, 13), None))
     assert len(others) == 6 and key not in others
     script = ("import sys; from cdpr_printer.config.loader import parse_machine; "
-              "from cdpr_printer.model.modes import cache_key; "
+              "from cdpr_printer.model.mode_cache import cache_key; "
               "print(cache_key(parse_machine(open(sys.argv[1]).read(), sys.argv[1], 'init_x'), 'preload', "
               "(13, 13, 13), None))")
     env = {**os.environ, "PYTHONHASHSEED": "12345", "PYTHONPATH": os.pathsep.join(sys.path)}
@@ -482,7 +482,7 @@ def test_a_cache_that_cannot_be_written_still_gives_the_map(machines, tmp_path):
 
 
 def test_the_cache_keeps_its_most_recent_maps_only(machines, tmp_path, monkeypatch):
-    monkeypatch.setattr(modes, "CACHE_ENTRIES", 3)
+    monkeypatch.setattr(mode_cache, "CACHE_ENTRIES", 3)
     m = machines["init_x"]
     grids = [(2, 2, n) for n in range(2, 7)]
     for i, g in enumerate(grids):
