@@ -510,8 +510,7 @@ class InputShaper:
                                      np.ascontiguousarray(z, dtype=float), self._d_s, grid, ei_a, ei_t, active,
                                      amps, times)
         w = np.empty((n, 3))
-        _kernel.e_weights(np.ascontiguousarray(buf.velocities[:, :3]), h, times, self.compensate, self._d_s,
-                          self.period_s, w)
+        _kernel.e_weights(table, h, times, self.compensate, self._d_s, self.period_s, w)
         moved, centroid = np.empty((n, 14)), np.empty(n)
         _kernel.shape_taps(table, h, amps, times, w, self.period_s, self.compensate, self._d_s, active, moved,
                            centroid)
@@ -527,7 +526,7 @@ class InputShaper:
         out.e_m = buf.e_m[h:] + e_m
         out.e_velocity_m_s = buf.e_velocity_m_s[h:] + e_rate
         src = np.clip(np.arange(h, length) - np.rint(centroid / self.period_s).astype(np.int64), 0, length - 1)
-        for name in ("line_no", "offset", "path_rate", "path_accel", "path_jerk", "segment", "kind"):
+        for name in SetpointBlock.PLAN_FIELDS:
             setattr(out, name, getattr(buf, name).take(src, axis=0))
         return out
 

@@ -202,7 +202,7 @@ class RoundingLimit:
         self.limited += limited
         # the rest of each row as the shaped stream has it, g rows later: held rows g.., then the new ones
         fields = {}
-        for name in ("line_no", "offset", "path_rate", "path_accel", "path_jerk", "segment", "kind"):
+        for name in SetpointBlock.PLAN_FIELDS:
             held = getattr(z, name)[g:g + n]
             fields[name] = np.concatenate([held, getattr(shaped, name)[:n - g]]) if n > g else held.copy()
         # the clock of the rows that came in: the output is lead_s later

@@ -5,7 +5,7 @@
     moving_axes(table, active)
     delayed_rows(table, h, shift_rows, out)
     centred_impulses(kind, freq_hz, damping, delay_s, ei_damping, ei_amps, ei_times, active, amps, times)
-    e_weights(v, h, times, compensate, delay_s, period_s, w)
+    e_weights(table, h, times, compensate, delay_s, period_s, w)
     shape_taps(table, h, amps, times, w, period_s, compensate, delay_s, active, moved, centroid)
 
 Built at install (setup.py, Cython) where a C compiler is; where it is not, the shaper runs its numpy form, the
@@ -121,22 +121,24 @@ def centred_impulses(int kind, const double[:, ::1] freq_hz, const double[:, ::1
                 times[r, j, i] = t if t > 0.0 else 0.0
 
 
-def e_weights(const double[:, ::1] v, int h, const double[:, :, ::1] times, bint compensate, double delay_s,
+def e_weights(const double[:, ::1] table, int h, const double[:, :, ::1] times, bint compensate, double delay_s,
               double period_s, double[:, ::1] w):
-    """E's weights of the X, Y, Z shapers for rows h .. h + N − 1 of the buffer's tip velocities v (L, 3):
-    Σ v_j²/|v| over Σ |v| across the window of ceil(longest / period) + 1 rows up to each row, `longest` the
-    latest impulse of the row's X, Y, Z shapers as streamed (times (N, 6, n) of S; F's latest is 2·S's, or
-    S's + d if that is later), equal weights where nothing moved in it; each row's weights sum to 1
-    (`_e_weights`). w (N, 3) out. The window sums are differences of running sums, as the numpy form's."""
-    cdef Py_ssize_t length = v.shape[0], n_rows = w.shape[0], n_imp = times.shape[2], r, j, i, row, lo
-    cdef double speed, sq, den, total, window, longest
+    """E's weights of the X, Y, Z shapers for rows h .. h + N − 1 of the buffer, from its tip velocities (the
+    table's columns 6..8; table (L + 1, 14) as `shape_taps` takes it): Σ v_j²/|v| over Σ |v| across the window
+    of ceil(longest / period) + 1 rows up to each row, `longest` the latest impulse of the row's X, Y, Z shapers
+    as streamed (times (N, 6, n) of S; F's latest is 2·S's, or S's + d if that is later), equal weights where
+    nothing moved in it; each row's weights sum to 1 (`_e_weights`). w (N, 3) out. The window sums are
+    differences of running sums, as the numpy form's."""
+    cdef Py_ssize_t length = table.shape[0] - 1, n_rows = w.shape[0], n_imp = times.shape[2], r, j, i, row, lo
+    cdef double speed, sq, den, total, window, longest, v
     cdef double[:, ::1] c_share = np.zeros((length + 1, 3))
     cdef double[::1] c_speed = np.zeros(length + 1)
     for row in range(length):
-        sq = v[row, 0] * v[row, 0] + v[row, 1] * v[row, 1] + v[row, 2] * v[row, 2]
+        sq = table[row, 6] * table[row, 6] + table[row, 7] * table[row, 7] + table[row, 8] * table[row, 8]
         speed = sqrt(sq)
         for j in range(3):
-            c_share[row + 1, j] = c_share[row, j] + (v[row, j] * v[row, j] / speed if speed > 0.0 else 0.0)
+            v = table[row, 6 + j]
+            c_share[row + 1, j] = c_share[row, j] + (v * v / speed if speed > 0.0 else 0.0)
         c_speed[row + 1] = c_speed[row] + speed
     for r in range(n_rows):
         row = h + r

@@ -91,6 +91,10 @@ class SetpointBlock:
     segment: np.ndarray
     kind: np.ndarray
 
+    # where on the plan a sample lies, not how it moves: a shaped or delayed sample takes these from the input
+    # sample it belongs to
+    PLAN_FIELDS = ("line_no", "offset", "path_rate", "path_accel", "path_jerk", "segment", "kind")
+
     def __len__(self) -> int:
         return self.t_s.shape[0]
 
