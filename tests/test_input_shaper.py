@@ -636,3 +636,25 @@ def test_after_a_reset_a_position_set_is_the_rest_the_next_move_starts_from(kind
             assert err <= 1e-15
         else:
             assert err > 1e-7  # the first sample taken for the rest: the stream is another one
+
+
+def test_plan_samples_only_from_where_a_shaper_is_turned_on(tmp_path):
+    """`plan` plans unsampled while no shaper is on; a SET_INPUT_SHAPER halfway turns the sampling on from that
+    point of the plan, not from its start (it had made and shaped the first half's samples at the start pose)."""
+    from test_print import MACHINE, square_layers
+
+    from cdpr_printer.host.plan import plan_file
+
+    first = square_layers(tmp_path / "first.gcode", layers=2).read_text()
+    switch = "SET_INPUT_SHAPER SHAPER_TYPE=zv SHAPER_FREQ_X=30 SHAPER_FREQ_Y=30 SHAPER_FREQ_Z=30\n"
+    path = tmp_path / "switch.gcode"
+    path.write_text(first + switch + "G1 X10 Y10 F3000\nG1 X-10 Y-10 F3000\n")
+    before = tmp_path / "before.gcode"
+    before.write_text(first)
+    none = unshaped(MACHINE)
+    t_switch = plan_file(before, none).print_time_s  # where the plan stands when the shaper goes on
+    report = plan_file(path, none)
+    period = MACHINE.bus.period_s
+    after = (report.print_time_s - t_switch) / period  # grid points from the switch to the end, tail included
+    tail = duration_s("zv", 30.0, 0.5) / period + 2  # the shaper's tail is played by it, not sampled by the plan
+    assert after - tail - 1 <= report.samples <= after + 1  # it had been the whole plan's, 2 489

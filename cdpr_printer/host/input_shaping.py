@@ -3,8 +3,7 @@
     ShaperSettings.of(config: InputShaperConfig)   kind, freq_hz (6,), damping (6,), follow_freq, follow_damping,
                                                    compensate, max_rounding_m
         .modes(machine, cache) -> ModeSource | None   FixedModes, or the pose-following ModeMap (model/modes.py)
-    ShaperControl(machine, sink, flush, respond, on_change=None)   machine.cfg's shaper (.shaper) in front of
-                                                   a planner sink; on_change() after each SET_INPUT_SHAPER change
+    ShaperControl(machine, sink, flush, respond)   machine.cfg's shaper (.shaper) in front of a planner sink
         .register(gcode)   SET_INPUT_SHAPER on a G-code registry; .settings
     HELP             its help text (docs/gcode.md, docs/console.md)
 
@@ -84,12 +83,11 @@ class ShaperControl:
     """machine.cfg's input shaper in front of a planner sink, and SET_INPUT_SHAPER to change it.
 
     flush(): makes the queued moves run (the planner's final release: the shaper then plays its tail);
-    respond(message): where the command's report goes; on_change(): called once a change took effect (`plan`
-    samples its plan through the shaper only while one is on). .shaper is the planner's sink; .settings what it
-    is set to.
+    respond(message): where the command's report goes. .shaper is the planner's sink; .settings what it is set
+    to.
     """
 
-    def __init__(self, machine, sink, flush, respond, on_change=None):
+    def __init__(self, machine, sink, flush, respond):
         self.machine = machine
         self.settings = ShaperSettings.of(machine.input_shaper)
         self.cache: dict = {}  # the pose-following mode map, built once
@@ -98,7 +96,6 @@ class ShaperControl:
                                   max_rounding_m=self.settings.max_rounding_m)
         self.flush = flush
         self.respond = respond
-        self.on_change = on_change
 
     def register(self, gcode) -> None:
         """SET_INPUT_SHAPER on a G-code registry (the host's, or `check`'s)."""
@@ -145,8 +142,6 @@ class ShaperControl:
         self.flush()  # the queued moves end at rest and the shaper plays its tail
         self.shaper.configure(new.kind, modes, new.compensate, new.max_rounding_m)
         self.settings = new
-        if self.on_change is not None:
-            self.on_change()
         self.respond(new.describe())
 
 

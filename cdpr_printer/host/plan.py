@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 from cdpr_printer.gcode.interpreter import FollowedHeaters, GCodeInterpreter
 from cdpr_printer.gcode.parser import read_file
+from cdpr_printer.host.input_shaping import HELP as SHAPER_HELP
 from cdpr_printer.host.input_shaping import ShaperControl
 from cdpr_printer.model.motion_limits import CableRobotLimits
 from cdpr_printer.motion.planner import Planner
@@ -43,16 +44,19 @@ def plan_file(path, machine, robot=None, sample: bool = False) -> PlanReport:
     """Plan a G-code file on machine (machine.py objects) with robot (the machine model, or None); sample: at
     the control period even without a shaper (to time it)."""
     model = CableRobotLimits.of(robot) if robot is not None else None
-    shaping = ShaperControl(machine, lambda block: None, lambda: planner.flush(), lambda message: None,
-                            on_change=lambda: sampled())
     planner = Planner.of(machine, model, source=str(path))
+    shaping = ShaperControl(machine, lambda block: None, planner.flush, lambda message: None)
 
     def sampled() -> None:  # samples are needed only to shape them (or to time the sampling)
-        planner.sink = shaping.shaper if sample or shaping.shaper.kind != "none" else None
+        planner.set_sink(shaping.shaper if sample or shaping.shaper.kind != "none" else None)
+
+    def set_input_shaper(line) -> None:
+        shaping.set_input_shaper(interp, line)
+        sampled()
 
     sampled()
     interp = GCodeInterpreter.of(machine, planner, FollowedHeaters.of(machine), source=str(path))
-    shaping.register(interp)
+    interp.register("SET_INPUT_SHAPER", set_input_shaper, SHAPER_HELP)
     start = time.perf_counter()
     interp.run(read_file(path))
     wall = time.perf_counter() - start

@@ -738,6 +738,14 @@ class Planner:
             st.max_speed_m_s = max(st.max_speed_m_s, float(seg.phase_v[moving_xyz].max()))
         st.ruckig_calls = self._profiler.calls
 
+    def set_sink(self, sink) -> None:
+        """Hand the samples to sink from now on (None: plan without sampling). The samples start at the grid
+        point at or after the planner's clock, as if there had been a sink all along: none are made for the
+        time planned without one."""
+        if self.sink is None and sink is not None:
+            self._next_sample = max(self._next_sample, math.ceil(self._t / self.period_s - 1e-9))
+        self.sink = sink
+
     def _release(self, seg: Segments, final: bool) -> None:
         """Advance the clock over seg and hand its samples to the sink."""
         if len(seg) == 0:
