@@ -158,9 +158,14 @@ class Host(Streaming, Heating, Preloading, HostHooks):
         self._last_sample = None
         self._e_at_rest = self.gcode.e_m
         if self.pose is not None:
-            self.planner.set_position(self._tip_of(self.pose), self.gcode.e_m)
-            self.shaper.set_position(self.pose, self.gcode.e_m)  # the shaped stream starts at rest there too
+            self._place(self.pose, self.gcode.e_m)
             self._sync_gcode_position()
+
+    def _place(self, pose, e_m: float) -> None:
+        """The planner and the input shaper at rest at platform pose (6,) and filament e_m: their position set,
+        not moved to (a new planner, a pose read from the encoders, a resume)."""
+        self.planner.set_position(self._tip_of(pose), e_m)
+        self.shaper.set_position(pose, e_m)
 
     def _restart_drives(self) -> None:
         """Start the drives anew (the old bus closed) and re-read the pose, keeping the filament count."""
@@ -237,7 +242,7 @@ class Host(Streaming, Heating, Preloading, HostHooks):
         enc = self.bus.feedback.position_rad
         guess = self.pose if self.pose is not None else self.machine.volume.home_pose
         self.pose, _ = pose_from_encoders(self.robot, enc, self.offsets, guess)
-        self.gcode.planner.set_position(self._tip_of(self.pose), self.gcode.e_m)
+        self._place(self.pose, self.gcode.e_m)
         self._e_at_rest = self.gcode.e_m
         self._sync_gcode_position()
         LOG.info("pose from encoders: %s", format_pose(self.pose))
@@ -559,8 +564,7 @@ class Host(Streaming, Heating, Preloading, HostHooks):
         # the G-code state as it was before the stopped line, the filament where it stopped
         restore_gcode_state(job, g.state, g.retraction)
         g.e_m = job.e_before_m
-        self.planner.set_position(stop_tip, job.e_m)
-        self.shaper.set_position(job.pose, job.e_m)  # at rest; it held the E before, not a motion to blend
+        self._place(job.pose, job.e_m)  # at rest; the shaper held the E before, not a motion to blend
         # the filament motor is where it stopped: from here on E = e_stop maps to its present angle
         self.e_motor_offset = float(self._last_targets[self.n_cables]) - job.e_m * self.machine.extruder.motor_rad_per_m
         self.pa = self._new_pressure_advance()
