@@ -71,10 +71,11 @@ def _extrusion_limits(es: Section) -> dict:
             "max_extrude_only_distance_m": es.get("max_extrude_only_distance", POS_MM, 50.0 * MM)}
 
 
-def _or_none(conv):
-    """conv, or math.inf for `none` (no limit: motion.max_jerk, motion.max_angular_jerk)."""
+def _or_none(conv, none=np.inf):
+    """conv, or `none` for the word none (by default math.inf, no limit: motion.max_jerk, motion.max_angular_jerk;
+    None for input_shaper.max_rounding: full shaping)."""
     def either(v, where):
-        return np.inf if v == "none" else conv(v, where)
+        return none if v == "none" else conv(v, where)
     return either
 
 
@@ -102,8 +103,7 @@ def _input_shaper(s: Section) -> InputShaperConfig:
         freq_hz=s.get("frequency", _per_axis("a frequency in Hz within [5, 500]", 5.0, 500.0), d.freq_hz),
         damping=s.get("damping_ratio", _per_axis("a damping ratio within [0, 0.5]", 0.0, 0.5), d.damping),
         compensate=s.get("compensate", boolean, d.compensate),
-        max_rounding_m=s.get("max_rounding", lambda v, where: None if v == "none" else rounding(v, where),
-                             d.max_rounding_m),
+        max_rounding_m=s.get("max_rounding", _or_none(rounding, None), d.max_rounding_m),
     )
     s.done()
     return cfg

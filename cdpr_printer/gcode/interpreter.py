@@ -170,24 +170,22 @@ class GCodeInterpreter(GCodeDispatch):
                 else:
                     rows.append(row)
                 continue
-            if rows:
-                try:
-                    line = parse_line(raw, line_no, here, source)
-                except GCodeError:
+            try:
+                line = parse_line(raw, line_no, here, source)
+            except GCodeError:
+                if rows:
                     batch(rows, between)  # the moves before a line that cannot be read are queued first
-                    raise
-                if line is None:
-                    continue
+                raise
+            if line is None:
+                continue
+            if rows:
                 if across and len(rows) < RUN_LINES and commutes(line):
                     between.append((len(rows), line))  # run after the run's moves (`GCodeMove.plain_rows`)
                     continue
                 batch(rows, between)
                 rows = []
                 between = []
-            else:
-                line = parse_line(raw, line_no, here, source)
-            if line is not None:
-                execute(line)
+            execute(line)
         if rows:
             batch(rows, between)
 
