@@ -389,6 +389,7 @@ class GCodeMove:
                 finally:
                     if self.plain_e_mm is not None:
                         e_at = self.plain_e_mm[[k for k, _ in between]].tolist()
+                        self.plain_e_mm = None  # the run's array is not kept past it
         except BaseException:
             self._run_between(between, e_at, gcode.lines)
             raise

@@ -1,6 +1,6 @@
 """Klipper-style pressure advance on the extruder axis.
 
-    PressureAdvance(k_s, smooth_s, period_s).apply(e_m (N,), e_velocity_m_s (N,), printing (N,) bool) -> (N,) m
+    PressureAdvance(k_s, smooth_s, period_s).apply(e_m (N,), e_velocity_m_s (N,), moving (N,) bool) -> (N,) m
 
 E + K·Ė where the nozzle moves and extrudes (Ė > 0), the advance term averaged over a trailing window of
 n = round(smooth_s / period_s) samples that carries over from one call to the next (the stream is cut into
@@ -21,13 +21,13 @@ class PressureAdvance:
         self.n = max(1, int(round(smooth_s / period_s)))
         self._tail = np.zeros(self.n - 1)
 
-    def apply(self, e_m: np.ndarray, e_velocity_m_s: np.ndarray, printing: np.ndarray) -> np.ndarray:
-        """printing (N,) bool: the nozzle moves. As Klipper, only extrusion while the nozzle moves is advanced:
+    def apply(self, e_m: np.ndarray, e_velocity_m_s: np.ndarray, moving: np.ndarray) -> np.ndarray:
+        """moving (N,) bool: the nozzle moves. As Klipper, only extrusion while the nozzle moves is advanced:
         retracts (Ė < 0, also while moving: a wipe, or a retract an input shaper spread into the travel beside
         it) and extrude-only moves get no advance."""
         if self.k_s == 0.0:
             return e_m
-        adv = self.k_s * e_velocity_m_s * (printing & (e_velocity_m_s > 0.0))
+        adv = self.k_s * e_velocity_m_s * (moving & (e_velocity_m_s > 0.0))
         ext = np.concatenate([self._tail, adv])
         c = np.cumsum(np.concatenate([[0.0], ext]))
         smooth = (c[self.n:] - c[:-self.n]) / self.n

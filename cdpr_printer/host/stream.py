@@ -119,8 +119,8 @@ class Streaming:
             return
         targets = np.empty((stop - start, len(self.machine.bus.axes)))
         targets[:, : self.n_cables] = inv.motor_angle_rad - self.offsets
-        printing = np.abs(block.velocities[start:stop, :3]).sum(axis=1) > 1e-9
-        e = self.pa.apply(block.e_m[start:stop], block.e_velocity_m_s[start:stop], printing)
+        moving = np.abs(block.velocities[start:stop, :3]).sum(axis=1) > 1e-9
+        e = self.pa.apply(block.e_m[start:stop], block.e_velocity_m_s[start:stop], moving)
         targets[:, self.n_cables] = self.e_motor_offset + e * self.machine.extruder.motor_rad_per_m
         self._world_load(inv.torque_nm)
         wall0, t0 = time.monotonic(), self.clock.now()
